@@ -1,0 +1,74 @@
+"""Helpers shared by the benchmark scripts: map lookup, timing, table printing, JSON output."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_MAPS = Path(os.environ.get("LMMCODRIVE_TEST_MAPS", REPO.parent / "shared" / "maps"))
+RESULTS = REPO / "benchmarks" / "results"
+
+
+def shared_map(name: str) -> Path | None:
+    """Path of a CARLA map in ../shared/maps, or None (the caller prints why it skips)."""
+    path = SHARED_MAPS / f"{name}.xodr"
+    return path if path.is_file() else None
+
+
+def best_of(fn: Callable[[], object], repeat: int = 5) -> float:
+    """Smallest wall time of ``repeat`` calls [s]."""
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def percentile(values, q: float) -> float:
+    values = sorted(values)
+    if not values:
+        return float("nan")
+    k = min(len(values) - 1, max(0, round(q / 100.0 * (len(values) - 1))))
+    return values[k]
+
+
+def median(values) -> float:
+    return statistics.median(values) if values else float("nan")
+
+
+def print_table(title: str, header: list[str], rows: list[list[object]]) -> str:
+    """Print a Markdown table and return it."""
+    lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(_fmt(v) for v in row) + " |" for row in rows]
+    text = "\n".join(lines)
+    print(text + "\n")
+    return text
+
+
+def _fmt(v: object) -> str:
+    if isinstance(v, float):
+        return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+    return str(v)
+
+
+def write_json(name: str, payload: dict, out: str | None = None) -> Path:
+    path = Path(out) if out else RESULTS / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "machine": {
+            "python": platform.python_version(),
+            "processor": platform.processor(),
+            "cpu_count": os.cpu_count(),
+        },
+        **payload,
+    }
+    path.write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
+    print(f"wrote {path}")
+    return path

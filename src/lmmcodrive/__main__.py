@@ -1,0 +1,7 @@
+"""``python -m lmmcodrive`` is the ``lmmcodrive`` command."""
+
+import sys
+
+from lmmcodrive.cli import main
+
+sys.exit(main())

@@ -1,0 +1,17 @@
+"""Typed exceptions. Each message is one line a user can act on."""
+
+
+class LMMCoDriveError(Exception):
+    """Base class of every error the library raises on purpose."""
+
+
+class ConfigError(LMMCoDriveError):
+    """A configuration file or value is invalid (the message names the dotted path)."""
+
+
+class MapError(LMMCoDriveError):
+    """An OpenDRIVE map cannot be found, parsed, or used (the message names the file)."""
+
+
+class RouteError(LMMCoDriveError):
+    """No route exists between two points on the lane graph."""

@@ -1,0 +1,1 @@
+"""Experiments: run directories, the jobs behind the CLI, tables and reports."""

@@ -1,0 +1,61 @@
+"""Run directories: one folder per run holding its resolved config, code revision and outputs."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import re
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from lmmcodrive import __version__
+from lmmcodrive.config import to_dict
+
+
+def git_revision(path: Path | None = None) -> str | None:
+    """The git commit of the code, with ``-dirty`` when the tree has changes; ``None`` outside a checkout."""
+    where = path or Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(
+            ["git", "describe", "--always", "--dirty", "--abbrev=12"],
+            cwd=where,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return rev or None
+
+
+def create_run_dir(base: str | Path, label: str, out: str | Path | None = None) -> Path:
+    """Make ``out`` if given, else ``base/<UTC time>-<label>`` (a suffix keeps names unique)."""
+    if out is not None:
+        path = Path(out)
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    slug = re.sub(r"[^A-Za-z0-9_.-]+", "-", label).strip("-") or "run"
+    path = Path(base) / f"{stamp}-{slug}"
+    n = 1
+    while path.exists():
+        n += 1
+        path = Path(base) / f"{stamp}-{slug}-{n}"
+    path.mkdir(parents=True)
+    return path
+
+
+def write_run_metadata(run_dir: Path, config: Any, command: str) -> None:
+    """Save ``config.yaml`` (the resolved config) and ``run.json`` (command, version, revision, time)."""
+    (run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False), encoding="utf-8")
+    meta = {
+        "command": command,
+        "lmmcodrive_version": __version__,
+        "git_revision": git_revision(),
+        "started_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+    (run_dir / "run.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")

@@ -1,0 +1,65 @@
+"""Planar geometry on arrays: angles, polylines, headings and curvature.
+
+Conventions: right-handed world frame, x east and y north [m]; yaw counter-clockwise from +x [rad].
+Every function is pure and vectorised; shapes are stated in the docstrings.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def wrap_to_pi(angle: np.ndarray | float) -> np.ndarray | float:
+    """Wrap angles [rad] into [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def arc_length(xy: np.ndarray) -> np.ndarray:
+    """Cumulative arc length [m] of a polyline ``xy: (K, 2)``; returns ``s: (K,)`` with ``s[0] = 0``."""
+    if len(xy) == 0:
+        return np.zeros(0)
+    step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    return np.concatenate(([0.0], np.cumsum(step)))
+
+
+def drop_duplicate_points(xy: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """Remove consecutive points closer than ``tol`` [m]; ``xy: (K, 2) -> (K', 2)``."""
+    if len(xy) < 2:
+        return xy
+    keep = np.concatenate(([True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > tol))
+    return xy[keep]
+
+
+def resample_polyline(xy: np.ndarray, spacing: float) -> np.ndarray:
+    """Resample ``xy: (K, 2)`` at (nearly) uniform arc-length ``spacing`` [m], keeping both end points.
+
+    The number of intervals is ``ceil(length / spacing)``, so the actual spacing is ``<= spacing``.
+    """
+    xy = drop_duplicate_points(np.asarray(xy, dtype=float))
+    s = arc_length(xy)
+    if len(xy) < 2 or s[-1] == 0.0:
+        return xy.copy()
+    n = max(1, int(np.ceil(s[-1] / spacing - 1e-9)))
+    s_new = np.linspace(0.0, s[-1], n + 1)
+    return np.column_stack((np.interp(s_new, s, xy[:, 0]), np.interp(s_new, s, xy[:, 1])))
+
+
+def polyline_heading(xy: np.ndarray) -> np.ndarray:
+    """Heading [rad] of a polyline ``xy: (K, 2)`` at each vertex (central differences), ``(K,)``, unwrapped."""
+    if len(xy) < 2:
+        return np.zeros(len(xy))
+    d = np.gradient(xy, axis=0)
+    return np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+
+
+def polyline_curvature(yaw: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Signed curvature [1/m] from unwrapped heading ``yaw: (K,)`` over arc length ``s: (K,)``; left is positive."""
+    if len(yaw) < 3:
+        return np.zeros(len(yaw))
+    return np.gradient(yaw, s)
+
+
+def heading_change_per_metre(yaw: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Absolute heading change per metre between consecutive vertices, ``(K-1,)`` [rad/m]."""
+    ds = np.maximum(np.diff(s), 1e-9)
+    return np.abs(wrap_to_pi(np.diff(yaw))) / ds

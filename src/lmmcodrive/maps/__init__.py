@@ -1,0 +1,76 @@
+"""Road networks: OpenDRIVE loading (through carla), the built-in town, and map lookup by name or path.
+
+``load_map("gridtown")`` is the built-in town; ``load_map("path/to/Town.xodr")`` loads a file; ``load_map("Town10HD")``
+looks for ``Town10HD.xodr`` in the directory named by the ``LMMCODRIVE_MAPS`` environment variable.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from lmmcodrive.errors import MapError
+from lmmcodrive.maps.network import LaneId, LanePoint, LaneSegment, Marking, RoadNetwork, sample_lane_points
+from lmmcodrive.maps.opendrive import network_from_xodr, read_xodr
+from lmmcodrive.maps.town import BUILTIN_TOWN, TownSpec, generate_town
+
+__all__ = [
+    "BUILTIN_TOWN",
+    "MAPS_ENV",
+    "LaneId",
+    "LanePoint",
+    "LaneSegment",
+    "Marking",
+    "RoadNetwork",
+    "TownSpec",
+    "available_maps",
+    "load_map",
+    "resolve_map",
+    "sample_lane_points",
+]
+
+#: Environment variable naming a directory of ``.xodr`` files, so that ``--map NAME`` finds ``NAME.xodr``.
+MAPS_ENV = "LMMCODRIVE_MAPS"
+
+
+def _maps_dir() -> Path | None:
+    value = os.environ.get(MAPS_ENV)
+    return Path(value) if value else None
+
+
+def available_maps() -> dict[str, str]:
+    """Map names usable with ``--map``: the built-in town and every ``.xodr`` in ``$LMMCODRIVE_MAPS``."""
+    found = {BUILTIN_TOWN: "built-in (generated)"}
+    directory = _maps_dir()
+    if directory is not None and directory.is_dir():
+        found.update({p.stem: str(p) for p in sorted(directory.glob("*.xodr"))})
+    return found
+
+
+def resolve_map(spec: str | os.PathLike | None) -> Path | str:
+    """Turn a ``--map`` value into a file path, or ``BUILTIN_TOWN`` for the built-in town."""
+    if spec is None or str(spec) == BUILTIN_TOWN:
+        return BUILTIN_TOWN
+    text = str(spec)
+    path = Path(text)
+    if path.suffix.lower() == ".xodr" or os.sep in text or path.is_file():
+        return path
+    directory = _maps_dir()
+    if directory is None:
+        raise MapError(
+            f"{text}: not a map file and not the built-in '{BUILTIN_TOWN}'; "
+            f"pass a path to an .xodr file or set {MAPS_ENV} to a directory of maps"
+        )
+    for candidate in sorted(directory.glob("*.xodr")):
+        if candidate.stem.lower() == text.lower():
+            return candidate
+    names = ", ".join(n for n in available_maps() if n != BUILTIN_TOWN) or "none"
+    raise MapError(f"{text}: no {text}.xodr in {MAPS_ENV}={directory} (maps there: {names})")
+
+
+def load_map(spec: str | os.PathLike | None = None, *, step: float = 1.0) -> RoadNetwork:
+    """Load a road network by name or path (``None``: the built-in town). Raises ``MapError``."""
+    target = resolve_map(spec)
+    if target == BUILTIN_TOWN:
+        return network_from_xodr(generate_town(TownSpec()), BUILTIN_TOWN, f"builtin:{BUILTIN_TOWN}", step=step)
+    return network_from_xodr(read_xodr(target), Path(target).stem, str(target), step=step)

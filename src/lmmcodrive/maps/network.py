@@ -1,0 +1,199 @@
+"""The road network as plain project data: lane segments, their lane graph, and its strongly connected core.
+
+Nothing here knows about carla. A ``LaneSegment`` is one lane of one lane section of one road, traced along its
+driving direction; the lane graph has an edge ``u -> v`` wherever a vehicle at the end of ``u`` can continue into
+``v``. Routing, sampling of spawn and request points and drawing all use these records.
+
+Frame: right-handed, x east, y north [m]; yaw counter-clockwise from +x [rad]. (CARLA's own frame is left-handed,
+y flipped; ``opendrive.py`` converts at the boundary.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import networkx as nx
+import numpy as np
+
+
+class LaneId(NamedTuple):
+    """OpenDRIVE identity of a lane segment: road id, lane-section index, lane id (negative = right of centre)."""
+
+    road: int
+    section: int
+    lane: int
+
+
+@dataclass(frozen=True)
+class Marking:
+    """A lane marking on one side of a lane, as the map states it (e.g. ``Solid``/``Broken``/``SolidSolid``)."""
+
+    type: str
+    color: str
+
+    @property
+    def crossable(self) -> bool:
+        """True when the marking, seen from this lane, allows crossing (broken on this side)."""
+        return self.type in ("Broken", "BrokenBroken", "BrokenSolid", "NONE")
+
+
+class LanePoint(NamedTuple):
+    """A point on a lane centreline: segment index, distance along it [m], position [m], heading [rad]."""
+
+    segment: int
+    s: float
+    x: float
+    y: float
+    yaw: float
+
+    @property
+    def xy(self) -> np.ndarray:
+        return np.array([self.x, self.y])
+
+
+@dataclass(frozen=True, eq=False)
+class LaneSegment:
+    """One driving lane segment, traced along its driving direction.
+
+    Attributes:
+        index: position in ``RoadNetwork.segments``.
+        lane_id: OpenDRIVE identity.
+        xy: centreline ``(K, 2)`` [m], at about the map's sampling step.
+        yaw: heading ``(K,)`` [rad], unwrapped along the segment.
+        s: cumulative length ``(K,)`` [m] from the segment start.
+        width: lane width ``(K,)`` [m].
+        left, right: markings on the left and right side (relative to the driving direction), sampled mid-segment.
+        is_junction: whether the segment lies inside a junction; ``junction_id`` is -1 otherwise.
+        successors: indices of the segments reachable from the end of this one.
+        left_neighbour, right_neighbour: index of the adjacent same-direction driving lane a vehicle may change
+            into (marking crossable and the map permits it), else -1.
+        is_rightmost: no same-direction driving lane to the right: the kerb lane, where passengers wait.
+    """
+
+    index: int
+    lane_id: LaneId
+    xy: np.ndarray
+    yaw: np.ndarray
+    s: np.ndarray
+    width: np.ndarray
+    left: Marking
+    right: Marking
+    is_junction: bool
+    junction_id: int
+    successors: tuple[int, ...]
+    left_neighbour: int = -1
+    right_neighbour: int = -1
+    is_rightmost: bool = True
+
+    @property
+    def length(self) -> float:
+        """Length of the centreline [m]."""
+        return float(self.s[-1])
+
+    def boundaries(self) -> tuple[np.ndarray, np.ndarray]:
+        """Left and right lane edges ``(K, 2)`` each [m], relative to the driving direction."""
+        normal = np.column_stack((-np.sin(self.yaw), np.cos(self.yaw))) * (0.5 * self.width)[:, None]
+        return self.xy + normal, self.xy - normal
+
+    def point_at(self, s: float) -> LanePoint:
+        """The centreline point ``s`` metres from the segment start (clamped to the segment)."""
+        s = min(max(float(s), 0.0), self.length)
+        x = float(np.interp(s, self.s, self.xy[:, 0]))
+        y = float(np.interp(s, self.s, self.xy[:, 1]))
+        return LanePoint(self.index, s, x, y, float(np.interp(s, self.s, self.yaw)))
+
+
+@dataclass(frozen=True, eq=False)
+class RoadNetwork:
+    """All driving lane segments of a map, the lane graph, and its largest strongly connected component.
+
+    Attributes:
+        name: map name (file stem or built-in name).
+        source: where the map came from (a path, or ``builtin:<name>``).
+        segments: every driving lane segment of the map.
+        graph: ``networkx.DiGraph`` over segment indices; edge ``u -> v`` has ``weight = length(u)`` [m].
+        component: indices of the largest strongly connected component; everything a trip touches stays in it.
+    """
+
+    name: str
+    source: str
+    segments: tuple[LaneSegment, ...]
+    graph: nx.DiGraph = field(repr=False)
+    component: frozenset[int]
+
+    @property
+    def total_length(self) -> float:
+        """Length of all driving lanes [m]."""
+        return float(sum(seg.length for seg in self.segments))
+
+    @property
+    def component_length(self) -> float:
+        """Length of the driving lanes in the strongly connected component [m]."""
+        return float(sum(self.segments[i].length for i in self.component))
+
+    @property
+    def junction_ids(self) -> frozenset[int]:
+        """Ids of the junctions that lanes pass through."""
+        return frozenset(seg.junction_id for seg in self.segments if seg.is_junction)
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """``(xmin, ymin, xmax, ymax)`` of all centrelines [m]."""
+        pts = np.concatenate([seg.xy for seg in self.segments])
+        return (*pts.min(axis=0), *pts.max(axis=0))
+
+    def summary(self) -> dict[str, object]:
+        """Counts a user wants to see once: lanes, lengths, junctions, component size."""
+        return {
+            "map": self.name,
+            "source": self.source,
+            "lane_segments": len(self.segments),
+            "links": self.graph.number_of_edges(),
+            "component_segments": len(self.component),
+            "lane_km": round(self.total_length / 1000.0, 3),
+            "component_lane_km": round(self.component_length / 1000.0, 3),
+            "junctions": len(self.junction_ids),
+        }
+
+
+def sample_lane_points(
+    network: RoadNetwork,
+    rng: np.random.Generator,
+    n: int,
+    *,
+    min_separation: float = 20.0,
+    kerb_only: bool = True,
+    margin: float = 5.0,
+    max_tries: int = 20_000,
+) -> list[LanePoint]:
+    """Draw ``n`` centreline points inside the strongly connected component, uniformly by length.
+
+    Points avoid junctions, keep ``margin`` [m] from segment ends and ``min_separation`` [m] from each other; with
+    ``kerb_only`` they lie on kerb-side lanes (roadside pick-up points). Raises ``MapError`` if the map cannot
+    hold that many points.
+    """
+    from lmmcodrive.errors import MapError
+
+    pool = [
+        network.segments[i]
+        for i in sorted(network.component)
+        if not network.segments[i].is_junction
+        and network.segments[i].length > 2 * margin
+        and (network.segments[i].is_rightmost or not kerb_only)
+    ]
+    if not pool:
+        raise MapError(f"{network.source}: no lane outside junctions is long enough to place points on")
+    usable = np.array([seg.length - 2 * margin for seg in pool])
+    points: list[LanePoint] = []
+    for _ in range(max_tries):
+        if len(points) == n:
+            return points
+        seg = pool[rng.choice(len(pool), p=usable / usable.sum())]
+        p = seg.point_at(margin + rng.uniform(0.0, seg.length - 2 * margin))
+        if all(np.hypot(p.x - q.x, p.y - q.y) >= min_separation for q in points):
+            points.append(p)
+    raise MapError(
+        f"{network.source}: placed only {len(points)} of {n} points {min_separation:g} m apart; "
+        "ask for fewer points or a smaller separation"
+    )

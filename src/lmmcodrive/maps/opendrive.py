@@ -1,0 +1,196 @@
+"""Load OpenDRIVE maps through CARLA's map engine (``carla.Map(name, xodr_text)``, no server needed).
+
+This module and ``town.py`` are the only places that import carla. Everything leaves here as plain project data
+(``RoadNetwork``, ``LaneSegment``): the CARLA frame (left-handed, y down, yaw in degrees clockwise) is converted to
+the project frame (right-handed, x east, y north, yaw in radians counter-clockwise) by ``_pose``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import tempfile
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+
+from lmmcodrive.errors import MapError
+from lmmcodrive.geometry import arc_length
+from lmmcodrive.maps.network import LaneId, LaneSegment, Marking, RoadNetwork
+
+log = logging.getLogger(__name__)
+
+#: A component shorter than this cannot serve trips [m].
+MIN_COMPONENT_LENGTH = 500.0
+
+_NEVER_CROSS = {"Solid", "SolidSolid", "Curb", "Grass"}
+
+
+def read_xodr(path: str | Path) -> str:
+    """Read an ``.xodr`` file as text; ``MapError`` naming the file if it is missing or unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise MapError(f"{path}: no such map file")
+    try:
+        return path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MapError(f"{path}: cannot read map file ({exc})") from exc
+
+
+def validate_xodr(text: str, source: str) -> None:
+    """Check that ``text`` is XML whose root is ``<OpenDRIVE>`` with at least one ``<road>``.
+
+    carla.Map accepts any XML silently and returns an empty map, so the check happens here.
+    """
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise MapError(f"{source}: not XML ({exc})") from exc
+    if root.tag != "OpenDRIVE":
+        raise MapError(f"{source}: XML root is <{root.tag}>, not <OpenDRIVE>; is this an OpenDRIVE map?")
+    if root.find("road") is None:
+        raise MapError(f"{source}: OpenDRIVE file has no <road> elements")
+
+
+@contextlib.contextmanager
+def _captured_stderr() -> Iterator[list[str]]:
+    """Capture what carla's C++ core writes to file descriptor 2 and hand it to logging instead."""
+    lines: list[str] = []
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        saved = os.dup(2)
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            lines.extend(tmp.read().decode("utf-8", "replace").splitlines())
+            for line in lines:
+                log.debug("carla: %s", line)
+
+
+def _carla_map(text: str, name: str, source: str):
+    import carla  # the map engine; imported lazily so that importing lmmcodrive stays cheap
+
+    with _captured_stderr() as messages:
+        try:
+            cmap = carla.Map(name, text)
+        except RuntimeError as exc:
+            detail = next((m for m in messages if m.startswith("ERROR")), str(exc))
+            raise MapError(f"{source}: carla cannot build a map from it ({detail})") from exc
+    return cmap
+
+
+def _pose(wp) -> tuple[float, float, float]:
+    loc, rot = wp.transform.location, wp.transform.rotation
+    return loc.x, -loc.y, -np.deg2rad(rot.yaw)
+
+
+def _key(wp) -> LaneId:
+    return LaneId(int(wp.road_id), int(wp.section_id), int(wp.lane_id))
+
+
+def _trace(start, step: float) -> list:
+    """Waypoints from ``start`` to the end of its lane segment, about ``step`` [m] apart."""
+    return [start, *start.next_until_lane_end(step)]
+
+
+def _neighbour(wp, side: str, keys: dict[LaneId, int]) -> tuple[int, bool]:
+    """(index of the same-direction driving lane on ``side`` or -1, whether changing into it is permitted)."""
+    other = wp.get_left_lane() if side == "left" else wp.get_right_lane()
+    if other is None or str(other.lane_type) != "Driving" or (other.lane_id > 0) != (wp.lane_id > 0):
+        return -1, False
+    index = keys.get(_key(other), -1)
+    marking = wp.left_lane_marking if side == "left" else wp.right_lane_marking
+    allowed = str(wp.lane_change) in ("Both", "Left" if side == "left" else "Right")
+    return index, index >= 0 and allowed and str(marking.type) not in _NEVER_CROSS
+
+
+def _segment(index: int, wps: list, successors: tuple[int, ...], keys: dict[LaneId, int]) -> LaneSegment:
+    pose = np.array([_pose(w) for w in wps])
+    if not np.isfinite(pose).all():
+        lane = _key(wps[0])
+        raise MapError(
+            f"road {lane.road} lane {lane.lane}: the map engine returned non-finite coordinates "
+            "(a spiral whose start and end curvature are equal can cause this)"
+        )
+    keep = np.concatenate(([True], np.linalg.norm(np.diff(pose[:, :2], axis=0), axis=1) > 1e-3))
+    if keep.sum() == 1 and len(wps) > 1:
+        keep[-1] = True  # a lane of (nearly) zero length keeps both ends
+    wps = [w for w, k in zip(wps, keep, strict=True) if k]
+    pose = pose[keep]
+    xy = pose[:, :2]
+    mid = wps[len(wps) // 2]
+    left, left_ok = _neighbour(mid, "left", keys)
+    right, right_ok = _neighbour(mid, "right", keys)
+    return LaneSegment(
+        index=index,
+        lane_id=_key(wps[0]),
+        xy=xy,
+        yaw=np.unwrap(pose[:, 2]),
+        s=arc_length(xy),
+        width=np.array([w.lane_width for w in wps]),
+        left=Marking(str(mid.left_lane_marking.type), str(mid.left_lane_marking.color)),
+        right=Marking(str(mid.right_lane_marking.type), str(mid.right_lane_marking.color)),
+        is_junction=bool(mid.is_junction),
+        junction_id=int(mid.junction_id) if mid.is_junction else -1,
+        successors=successors,
+        left_neighbour=left if left_ok else -1,
+        right_neighbour=right if right_ok else -1,
+        is_rightmost=right < 0,
+    )
+
+
+def network_from_xodr(
+    text: str,
+    name: str,
+    source: str,
+    *,
+    step: float = 1.0,
+    min_component_length: float = MIN_COMPONENT_LENGTH,
+) -> RoadNetwork:
+    """Build a ``RoadNetwork`` from OpenDRIVE text.
+
+    Args:
+        text: the OpenDRIVE XML.
+        name: map name; source: where it came from (used in error messages).
+        step: centreline sampling step [m].
+        min_component_length: smallest acceptable strongly connected component [m].
+    """
+    validate_xodr(text, source)
+    cmap = _carla_map(text, name, source)
+    topology = cmap.get_topology()
+    starts: dict[LaneId, object] = {}
+    for a, b in topology:
+        starts.setdefault(_key(a), a)
+        starts.setdefault(_key(b), b)
+    if not starts:
+        raise MapError(f"{source}: the map has no driving lanes")
+    keys = {k: i for i, k in enumerate(starts)}
+    succ: dict[int, list[int]] = {i: [] for i in keys.values()}
+    for a, b in topology:
+        if keys[_key(b)] not in succ[keys[_key(a)]]:
+            succ[keys[_key(a)]].append(keys[_key(b)])
+    try:
+        segments = tuple(_segment(keys[k], _trace(wp, step), tuple(succ[keys[k]]), keys) for k, wp in starts.items())
+    except MapError as exc:
+        raise MapError(f"{source}: {exc}") from None
+    graph = nx.DiGraph()
+    graph.add_nodes_from(range(len(segments)))
+    for seg in segments:
+        graph.add_edges_from((seg.index, j, {"weight": seg.length}) for j in seg.successors)
+    component = frozenset(max(nx.strongly_connected_components(graph), key=len))
+    network = RoadNetwork(name=name, source=source, segments=segments, graph=graph, component=component)
+    if not network.component_length >= min_component_length:
+        raise MapError(
+            f"{source}: largest strongly connected part of the lane graph is only "
+            f"{network.component_length:.0f} m of lanes ({len(component)} segments); "
+            f"at least {min_component_length:.0f} m are needed to serve trips"
+        )
+    log.info("loaded %s: %s", source, network.summary())
+    return network

@@ -1,0 +1,98 @@
+"""Loading OpenDRIVE through carla: conversion to project data, the component, and every bad-input case."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lmmcodrive.errors import MapError
+from lmmcodrive.geometry import wrap_to_pi
+from lmmcodrive.maps import load_map, resolve_map
+from lmmcodrive.maps.opendrive import network_from_xodr
+from tests.support import BAD_MAPS, constant_spiral_road, shared_map
+
+
+def test_town10hd_component_and_counts(town10hd):
+    assert len(town10hd.segments) == 168
+    assert town10hd.graph.number_of_edges() == 200
+    assert len(town10hd.component) == 149
+    assert 4500.0 < town10hd.component_length < 6500.0
+
+
+def test_town01_is_strongly_connected():
+    network = load_map(shared_map("Town01"))
+    assert len(network.component) == len(network.segments)
+
+
+@pytest.mark.parametrize("fixture", ["town", "town10hd"])
+def test_yaw_points_along_the_centreline(fixture, request):
+    """The frame conversion is consistent: heading agrees with the direction the points advance in."""
+    network = request.getfixturevalue(fixture)
+    for seg in network.segments:
+        if len(seg.xy) < 3:
+            continue
+        d = np.diff(seg.xy, axis=0)
+        direction = np.arctan2(d[:, 1], d[:, 0])
+        assert np.abs(wrap_to_pi(direction - seg.yaw[:-1])).max() < 0.35, seg.lane_id
+
+
+def test_right_hand_traffic_in_project_frame(town):
+    """Right-hand traffic: a lane's opposite-direction partner lies to its left."""
+    by_road = {}
+    for seg in town.segments:
+        if not seg.is_junction and abs(seg.lane_id.lane) == 1:
+            by_road.setdefault(seg.lane_id.road, []).append(seg)
+    checked = 0
+    for pair in by_road.values():
+        if len(pair) != 2:
+            continue
+        a, b = pair
+        mid = a.xy[len(a.xy) // 2]
+        left = np.array([-np.sin(a.yaw[len(a.xy) // 2]), np.cos(a.yaw[len(a.xy) // 2])])
+        nearest = b.xy[np.argmin(np.linalg.norm(b.xy - mid, axis=1))]
+        assert np.dot(nearest - mid, left) > 0.0
+        checked += 1
+    assert checked >= 10
+
+
+def test_successors_continue_where_segments_end(town10hd):
+    for seg in town10hd.segments:
+        for j in seg.successors:
+            gap = np.linalg.norm(town10hd.segments[j].xy[0] - seg.xy[-1])
+            assert gap < 1.0, (seg.lane_id, town10hd.segments[j].lane_id, gap)
+
+
+def test_segments_outside_component_exist_on_town10hd(town10hd):
+    outside = set(range(len(town10hd.segments))) - town10hd.component
+    assert len(outside) == 19
+
+
+@pytest.mark.parametrize("case", sorted(BAD_MAPS))
+def test_bad_maps_raise_map_error_naming_the_file(case, tmp_path):
+    text, needle = BAD_MAPS[case]
+    path = tmp_path / f"{case}.xodr"
+    if text is not None:
+        path.write_text(text)
+    with pytest.raises(MapError) as info:
+        load_map(path)
+    message = str(info.value)
+    assert str(path) in message and needle in message and "\n" not in message
+
+
+def test_unknown_name_without_maps_dir(monkeypatch):
+    monkeypatch.delenv("LMMCODRIVE_MAPS", raising=False)
+    with pytest.raises(MapError, match="LMMCODRIVE_MAPS"):
+        resolve_map("Town10HD")
+
+
+def test_name_lookup_in_maps_dir(monkeypatch):
+    path = shared_map("Town10HD")
+    monkeypatch.setenv("LMMCODRIVE_MAPS", str(path.parent))
+    assert resolve_map("town10hd") == path
+    with pytest.raises(MapError, match="Town10HD"):
+        resolve_map("NoSuchTown")
+
+
+def test_non_finite_geometry_is_an_error():
+    with pytest.raises(MapError, match="non-finite"):
+        network_from_xodr(constant_spiral_road(), "spiral", "spiral.xodr")

@@ -1,0 +1,62 @@
+"""The built-in town: its size, junction mix, lane layout, strong connectivity and determinism."""
+
+from __future__ import annotations
+
+import collections
+import xml.etree.ElementTree as ET
+
+from lmmcodrive.maps.town import TownSpec, generate_town
+
+
+def test_component_is_the_whole_town(town):
+    assert len(town.component) == len(town.segments) == 108
+
+
+def test_at_least_three_km_of_driving_lanes(town):
+    assert town.component_length >= 3000.0
+    assert 5800.0 < town.total_length < 6100.0
+
+
+def test_junctions_include_four_way_and_t(town):
+    arms = collections.Counter()
+    root = ET.fromstring(generate_town(TownSpec()))
+    for junction in root.iter("junction"):
+        arms[junction.get("id")] = len({c.get("incomingRoad") for c in junction.iter("connection")})
+    assert len(town.junction_ids) == len(arms) >= 6
+    assert sorted(collections.Counter(arms.values()).items()) == [(3, 6), (4, 2)]
+
+
+def test_two_way_roads_and_one_road_with_two_lanes_per_direction(town):
+    per_road = collections.defaultdict(lambda: [0, 0])
+    for seg in town.segments:
+        if not seg.is_junction:
+            per_road[seg.lane_id.road][seg.lane_id.lane > 0] += 1
+    assert all(right >= 1 and left >= 1 for right, left in per_road.values())
+    assert any(right == 2 and left == 2 for right, left in per_road.values())
+    assert sum(right == left == 1 for right, left in per_road.values()) >= 10
+
+
+def test_markings_of_the_wide_road(town):
+    wide = [s for s in town.segments if not s.is_junction and abs(s.lane_id.lane) == 2]
+    inner = [
+        s
+        for s in town.segments
+        if not s.is_junction and abs(s.lane_id.lane) == 1 and s.lane_id.road in {w.lane_id.road for w in wide}
+    ]
+    assert wide and inner
+    assert all(s.left.type == "Broken" and s.right.type == "Solid" for s in wide)
+    assert all(s.left.type == "SolidSolid" and s.right.type == "Broken" for s in inner)
+    assert all(s.left_neighbour >= 0 for s in wide)  # may change into the inner lane
+    assert all(not s.is_rightmost for s in inner)
+
+
+def test_generation_is_deterministic():
+    first = generate_town(TownSpec())
+    generate_town.cache_clear()
+    assert generate_town(TownSpec()) == first
+
+
+def test_no_constant_curvature_spirals_are_written():
+    root = ET.fromstring(generate_town(TownSpec()))
+    for spiral in root.iter("spiral"):
+        assert spiral.get("curvStart") != spiral.get("curvEnd")

@@ -1,0 +1,59 @@
+"""Test support: CARLA's maps from ../shared/maps, and small OpenDRIVE texts for error cases."""
+
+from __future__ import annotations
+
+import os
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_MAPS = Path(os.environ.get("LMMCODRIVE_TEST_MAPS", REPO.parent / "shared" / "maps"))
+
+
+def shared_map(name: str) -> Path:
+    """Path of a CARLA map from ../shared/maps, or skip the test saying why."""
+    path = SHARED_MAPS / f"{name}.xodr"
+    if not path.is_file():
+        pytest.skip(f"{path} not present (CARLA's maps live in ../shared/maps; set LMMCODRIVE_TEST_MAPS)")
+    return path
+
+
+def _write(odr) -> str:
+    root = odr.get_element()
+    return ET.tostring(root, encoding="unicode")
+
+
+def single_road(length: float = 50.0, lane_type: str | None = None) -> str:
+    """One straight two-way road: no cycle, so its strongly connected component is one short lane."""
+    from scenariogeneration import xodr
+
+    odr = xodr.OpenDrive("single")
+    odr.add_road(xodr.create_road(xodr.Line(length), 1, 1, 1))
+    odr.adjust_roads_and_lanes()
+    text = _write(odr)
+    if lane_type is not None:
+        text = text.replace('type="driving"', f'type="{lane_type}"')
+    return text
+
+
+def constant_spiral_road() -> str:
+    """A loop-free road whose middle geometry is a spiral with equal start and end curvature."""
+    from scenariogeneration import xodr
+
+    odr = xodr.OpenDrive("spiral")
+    odr.add_road(xodr.create_road([xodr.Line(10), xodr.Spiral(-5e-10, -5e-10, 10), xodr.Line(10)], 1, 1, 1))
+    odr.adjust_roads_and_lanes()
+    return _write(odr)
+
+
+#: case -> (file text or None for a missing file, text the error message must contain)
+BAD_MAPS = {
+    "missing": (None, "no such map file"),
+    "not_xml": ("this is not < xml", "not XML"),
+    "not_opendrive": ("<?xml version='1.0'?><osm version='0.6'><node id='1'/></osm>", "not <OpenDRIVE>"),
+    "no_roads": ("<OpenDRIVE><header revMajor='1' revMinor='4'/></OpenDRIVE>", "no <road>"),
+    "no_driving_lanes": (single_road(lane_type="sidewalk"), "no driving lanes"),
+    "component_too_small": (single_road(), "strongly connected"),
+}

@@ -1,0 +1,92 @@
+"""The ``lmmcodrive`` command as a user runs it: a subprocess, its exit status and what it prints."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tests.support import BAD_MAPS, shared_map
+
+
+def lmmcodrive(*args: str, env: dict | None = None, cwd=None) -> subprocess.CompletedProcess:
+    full_env = {**os.environ, **(env or {})}
+    return subprocess.run(
+        [sys.executable, "-m", "lmmcodrive", *args],
+        capture_output=True,
+        text=True,
+        env=full_env,
+        cwd=cwd,
+        timeout=120,
+    )
+
+
+def test_help_lists_subcommands():
+    out = lmmcodrive("--help")
+    assert out.returncode == 0
+    assert "run" in out.stdout and "maps" in out.stdout
+
+
+def test_run_on_builtin_town_writes_picture_and_summary(tmp_path):
+    out = lmmcodrive("run", "--out", str(tmp_path / "r"), "--trips", "3")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["map"] == "gridtown" and summary["routes_planned"] == 3
+    assert summary["junctions"] == 8 and summary["component_segments"] == 108
+    png = (tmp_path / "r" / "map.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    assert (tmp_path / "r" / "config.yaml").is_file() and (tmp_path / "r" / "run.json").is_file()
+
+
+def test_run_by_name_through_maps_env(tmp_path):
+    maps_dir = shared_map("Town10HD").parent
+    out = lmmcodrive(
+        "run", "--map", "Town10HD", "--out", str(tmp_path), "--trips", "2", env={"LMMCODRIVE_MAPS": str(maps_dir)}
+    )
+    assert out.returncode == 0, out.stderr
+    assert json.loads((tmp_path / "summary.json").read_text())["component_segments"] == 149
+
+
+def test_default_run_dir_is_created_under_runs_dir(tmp_path):
+    out = lmmcodrive("run", "--runs-dir", str(tmp_path), "--trips", "1")
+    assert out.returncode == 0, out.stderr
+    (made,) = list(tmp_path.iterdir())
+    assert made.name.endswith("run-gridtown") and (made / "map.png").is_file()
+
+
+@pytest.mark.parametrize("case", sorted(BAD_MAPS))
+def test_bad_map_is_one_line_and_exit_2(case, tmp_path):
+    text, needle = BAD_MAPS[case]
+    path = tmp_path / f"{case}.xodr"
+    if text is not None:
+        path.write_text(text)
+    out = lmmcodrive("run", "--map", str(path), "--out", str(tmp_path / "run"))
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(path) in lines[0] and needle in lines[0]
+
+
+def test_unknown_map_name_is_one_line_and_exit_2(tmp_path):
+    out = lmmcodrive("run", "--map", "Nowhere", "--out", str(tmp_path), env={"LMMCODRIVE_MAPS": str(tmp_path)})
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "Nowhere" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_config_with_unknown_key_names_the_dotted_path(tmp_path):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("routing:\n  spacng: 2.0\n")
+    out = lmmcodrive("run", "--config", str(cfg), "--out", str(tmp_path / "r"))
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "routing.spacng: unknown key" in out.stderr
+
+
+def test_maps_lists_builtin_and_env_maps():
+    maps_dir = shared_map("Town10HD").parent
+    out = lmmcodrive("maps", env={"LMMCODRIVE_MAPS": str(maps_dir)})
+    assert out.returncode == 0
+    names = [line.split("\t")[0] for line in out.stdout.splitlines()]
+    assert names[0] == "gridtown" and "Town10HD" in names and "Town01" in names
