@@ -57,3 +57,18 @@ BAD_MAPS = {
     "no_driving_lanes": (single_road(lane_type="sidewalk"), "no driving lanes"),
     "component_too_small": (single_road(), "strongly connected"),
 }
+
+
+def small_config(**sections):
+    """A fast experiment config: 4 vehicles, requests for 20 s, 90 s cap; ``sections`` override per section,
+    e.g. ``small_config(fleet={"vehicles": 2})``."""
+    from lmmcodrive.config import ExperimentConfig, apply_overrides
+
+    base = {
+        "fleet": {"vehicles": 4},
+        "demand": {"initial_requests": 4, "duration": 20.0, "wave_max": 2},
+        "episode": {"episodes": [1], "time_cap": 90.0},
+    }
+    for name, values in sections.items():
+        base.setdefault(name, {}).update(values)
+    return apply_overrides(ExperimentConfig(), base)

@@ -31,7 +31,7 @@ def test_help_lists_subcommands():
 
 
 def test_run_on_builtin_town_writes_picture_and_summary(tmp_path):
-    out = lmmcodrive("run", "--out", str(tmp_path / "r"), "--trips", "3")
+    out = lmmcodrive("map", "--out", str(tmp_path / "r"), "--trips", "3")
     assert out.returncode == 0, out.stderr
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert summary["map"] == "gridtown" and summary["routes_planned"] == 3
@@ -44,17 +44,17 @@ def test_run_on_builtin_town_writes_picture_and_summary(tmp_path):
 def test_run_by_name_through_maps_env(tmp_path):
     maps_dir = shared_map("Town10HD").parent
     out = lmmcodrive(
-        "run", "--map", "Town10HD", "--out", str(tmp_path), "--trips", "2", env={"LMMCODRIVE_MAPS": str(maps_dir)}
+        "map", "--map", "Town10HD", "--out", str(tmp_path), "--trips", "2", env={"LMMCODRIVE_MAPS": str(maps_dir)}
     )
     assert out.returncode == 0, out.stderr
     assert json.loads((tmp_path / "summary.json").read_text())["component_segments"] == 149
 
 
 def test_default_run_dir_is_created_under_runs_dir(tmp_path):
-    out = lmmcodrive("run", "--runs-dir", str(tmp_path), "--trips", "1")
+    out = lmmcodrive("map", "--runs-dir", str(tmp_path), "--trips", "1")
     assert out.returncode == 0, out.stderr
     (made,) = list(tmp_path.iterdir())
-    assert made.name.endswith("run-gridtown") and (made / "map.png").is_file()
+    assert made.name.endswith("map-gridtown") and (made / "map.png").is_file()
 
 
 @pytest.mark.parametrize("case", sorted(BAD_MAPS))
@@ -63,7 +63,7 @@ def test_bad_map_is_one_line_and_exit_2(case, tmp_path):
     path = tmp_path / f"{case}.xodr"
     if text is not None:
         path.write_text(text)
-    out = lmmcodrive("run", "--map", str(path), "--out", str(tmp_path / "run"))
+    out = lmmcodrive("map", "--map", str(path), "--out", str(tmp_path / "run"))
     assert out.returncode == 2
     assert "Traceback" not in out.stderr
     lines = out.stderr.strip().splitlines()
@@ -79,7 +79,7 @@ def test_unknown_map_name_is_one_line_and_exit_2(tmp_path):
 def test_config_with_unknown_key_names_the_dotted_path(tmp_path):
     cfg = tmp_path / "bad.yaml"
     cfg.write_text("routing:\n  spacng: 2.0\n")
-    out = lmmcodrive("run", "--config", str(cfg), "--out", str(tmp_path / "r"))
+    out = lmmcodrive("map", "--config", str(cfg), "--out", str(tmp_path / "r"))
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert "routing.spacng: unknown key" in out.stderr
 
@@ -90,3 +90,54 @@ def test_maps_lists_builtin_and_env_maps():
     assert out.returncode == 0
     names = [line.split("\t")[0] for line in out.stdout.splitlines()]
     assert names[0] == "gridtown" and "Town10HD" in names and "Town01" in names
+
+
+def test_compare_prints_table1_and_writes_the_run(tmp_path):
+    out = lmmcodrive(
+        "compare",
+        "--out",
+        str(tmp_path),
+        "--methods",
+        "fcfs,df",
+        "--episodes",
+        "1",
+        "--vehicles",
+        "3",
+        "--duration",
+        "10",
+        "--time-cap",
+        "40",
+    )
+    assert out.returncode == 0, out.stderr
+    assert "| Method | Ep1 T_atc | Ep1 T_stc | Ep1 T_mtc |" in out.stdout
+    assert "| FCFS |" in out.stdout and "| DF |" in out.stdout and "collisions" in out.stdout
+    for name in ("table1.md", "table1.csv", "table1.tex", "config.yaml", "episodes/df-ep1/requests.csv"):
+        assert (tmp_path / name).is_file(), name
+
+
+def test_run_is_the_comparison_with_a_map_picture(tmp_path):
+    out = lmmcodrive(
+        "run",
+        "--out",
+        str(tmp_path),
+        "--methods",
+        "hungarian",
+        "--episodes",
+        "2",
+        "--vehicles",
+        "3",
+        "--duration",
+        "10",
+        "--time-cap",
+        "30",
+    )
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "map.png").is_file() and (tmp_path / "table1.md").is_file()
+    assert "| Hungarian |" in out.stdout
+
+
+def test_bad_method_and_bad_list_are_one_line_errors(tmp_path):
+    out = lmmcodrive("compare", "--out", str(tmp_path), "--methods", "fcfs,nope")
+    assert out.returncode == 2 and "Traceback" not in out.stderr and "unknown method 'nope'" in out.stderr
+    out = lmmcodrive("compare", "--episodes", "one,two")
+    assert out.returncode == 2 and "comma-separated" in out.stderr

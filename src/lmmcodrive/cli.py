@@ -1,8 +1,10 @@
 """The ``lmmcodrive`` command.
 
 Subcommands:
-  run    load a map, route random trips, write a picture and a summary into a new run directory
-  maps   list the maps ``--map`` can name
+  run      the main job: the dispatcher comparison (Table I) on the default map, plus a map picture
+  compare  methods x episodes on any map, with every option
+  map      load a map, route random trips, write map.png and summary.json
+  maps     list the maps ``--map`` can name
 
 Errors the user can fix (bad map, bad config) print one line and exit with status 2; no traceback.
 """
@@ -32,6 +34,25 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
 
 
+def _csv(kind):
+    def parse(text: str):
+        try:
+            return tuple(kind(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}") from None
+
+    return parse
+
+
+def _add_experiment(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--methods", type=_csv(str), metavar="A,B", help="dispatchers (default fcfs,df,hungarian)")
+    p.add_argument("--episodes", type=_csv(int), metavar="1,2", help="episode numbers = seeds (default 1,2,3,4)")
+    p.add_argument("--vehicles", type=int, metavar="N", help="fleet size (default 10)")
+    p.add_argument("--duration", type=float, metavar="S", help="seconds during which requests arrive (default 200)")
+    p.add_argument("--time-cap", type=float, metavar="S", help="longest episode in simulated seconds (default 600)")
+    p.add_argument("--idle-policy", choices=["cruise", "park"], help="what free vehicles do (default cruise)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lmmcodrive",
@@ -40,50 +61,138 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"lmmcodrive {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    run = sub.add_parser("run", help="load a map, route random trips, write map.png and summary.json")
+    run = sub.add_parser("run", help="the main job: compare dispatchers (Table I) on the default map")
     _add_common(run)
-    run.add_argument("--trips", type=int, metavar="N", help="number of random trips (default 8)")
-    run.add_argument("--seed", type=int, help="seed of the trip sampler (default 0)")
+    _add_experiment(run)
     run.set_defaults(func=cmd_run)
+
+    cmp_ = sub.add_parser("compare", help="run methods x episodes and print the Table I layout")
+    _add_common(cmp_)
+    _add_experiment(cmp_)
+    cmp_.set_defaults(func=cmd_compare)
+
+    mp = sub.add_parser("map", help="load a map, route random trips, write map.png and summary.json")
+    _add_common(mp)
+    mp.add_argument("--trips", type=int, metavar="N", help="number of random trips (default 8)")
+    mp.add_argument("--seed", type=int, help="seed of the trip sampler (default 0)")
+    mp.set_defaults(func=cmd_map)
 
     maps = sub.add_parser("maps", help="list the maps that --map can name")
     maps.set_defaults(func=cmd_maps)
     return parser
 
 
+_FLAGS = {  # argparse dest -> (config section, field)
+    "map": ("map", "name"),
+    "methods": ("schedule", "methods"),
+    "episodes": ("episode", "episodes"),
+    "vehicles": ("fleet", "vehicles"),
+    "duration": ("demand", "duration"),
+    "time_cap": ("episode", "time_cap"),
+    "idle_policy": ("fleet", "idle_policy"),
+    "trips": ("preview", "trips"),
+    "seed": ("preview", "seed"),
+}
+
+
 def _config(args: argparse.Namespace):
     from lmmcodrive.config import load_config
 
     overrides: dict = {}
-    if getattr(args, "map", None):
-        overrides.setdefault("map", {})["name"] = args.map
-    if getattr(args, "trips", None) is not None:
-        overrides.setdefault("preview", {})["trips"] = args.trips
-    if getattr(args, "seed", None) is not None:
-        overrides.setdefault("preview", {})["seed"] = args.seed
+    for dest, (section, key) in _FLAGS.items():
+        value = getattr(args, dest, None)
+        if value is not None:
+            overrides.setdefault(section, {})[key] = list(value) if isinstance(value, tuple) else value
     return load_config(args.config, overrides)
 
 
+def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool) -> int:
+    from pathlib import Path
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from lmmcodrive.experiment.compare import build_scenario, compare, validate
+    from lmmcodrive.experiment.rundir import create_run_dir, write_run_metadata
+    from lmmcodrive.experiment.tables import table1_markdown
+
+    config = _config(args)
+    validate(config)
+    console = Console(stderr=True)
+    scenario = build_scenario(config)
+    run_dir = create_run_dir(args.runs_dir, f"{label}-{Path(config.map.name).stem}", args.out)
+    write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *sys.argv[1:]]))
+    if with_map_picture:
+        from lmmcodrive.render.mapplot import save_network_png
+
+        save_network_png(
+            run_dir / "map.png",
+            scenario.network,
+            title=f"{scenario.network.name}: request points",
+            points=scenario.points,
+        )
+    total = len(config.schedule.methods) * len(config.episode.episodes)
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()]
+    with Progress(*columns, console=console, transient=True) as progress:
+        overall = progress.add_task("episodes", total=total)
+        sim = progress.add_task("simulated s", total=config.episode.time_cap)
+
+        def on_round(method, episode, world):
+            progress.update(sim, completed=world.time, description=f"{method} ep{episode} simulated s")
+
+        def on_episode(result):
+            progress.advance(overall)
+            progress.update(sim, completed=0)
+
+        results = compare(config, run_dir, scenario, on_round, on_episode)
+    out = Console()
+    out.print(
+        f"Task completion time [s] on {scenario.network.name}, {config.fleet.vehicles} CAVs "
+        f"(planner: {config.planner.name})",
+        markup=False,
+        highlight=False,
+    )
+    out.print(table1_markdown(results), markup=False, highlight=False)
+    for r in results:
+        m = r.metrics
+        out.print(
+            f"{r.method} ep{r.episode}: served {m['served']}/{m['requests']}, collisions {m['collisions']}, "
+            f"planner {m['planner_ms_median']:.1f} ms/round (median)",
+            markup=False,
+            highlight=False,
+        )
+    out.print(f"wrote {run_dir}", markup=False, highlight=False)
+    return 0
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    return _run_comparison(args, "run", with_map_picture=True)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    return _run_comparison(args, "compare", with_map_picture=False)
+
+
+def cmd_map(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from rich.console import Console
     from rich.table import Table
 
+    from lmmcodrive.errors import ConfigError
     from lmmcodrive.experiment.preview import run_preview
     from lmmcodrive.experiment.rundir import create_run_dir, write_run_metadata
 
     config = _config(args)
     if config.preview.trips < 1:
-        raise_user("--trips must be at least 1")
-    label = f"run-{Path(config.map.name).stem}"
-    run_dir = create_run_dir(args.runs_dir, label, args.out)
+        raise ConfigError("--trips must be at least 1")
+    run_dir = create_run_dir(args.runs_dir, f"map-{Path(config.map.name).stem}", args.out)
     write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *sys.argv[1:]]))
     summary = run_preview(config, run_dir)
-    console = Console()
-    table = Table(title=f"lmmcodrive run: {summary['map']}", show_header=False)
+    table = Table(title=f"lmmcodrive map: {summary['map']}", show_header=False)
     for key, value in summary.items():
         table.add_row(key, str(value))
+    console = Console()
     console.print(table)
     console.print(f"wrote {run_dir / 'map.png'} and {run_dir / 'summary.json'}")
     return 0
@@ -97,12 +206,6 @@ def cmd_maps(args: argparse.Namespace) -> int:
     if len(available_maps()) == 1:
         print(f"(set {MAPS_ENV} to a directory of .xodr files to name more maps)")
     return 0
-
-
-def raise_user(message: str):
-    from lmmcodrive.errors import ConfigError
-
-    raise ConfigError(message)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -51,7 +51,7 @@ class RoutingConfig:
 
 @dataclass(frozen=True)
 class PreviewConfig:
-    """The map preview of ``lmmcodrive run``.
+    """The map preview of ``lmmcodrive map``.
 
     Attributes:
         trips: number of random trips routed and drawn.
@@ -65,12 +65,137 @@ class PreviewConfig:
 
 
 @dataclass(frozen=True)
+class VehicleConfig:
+    """Vehicle model (DESIGN §10) and footprint.
+
+    Attributes:
+        dt: simulation and planning step [s].
+        wheelbase: L [m].
+        steer_max: steering bound |delta| [rad].
+        accel_min, accel_max: acceleration bounds [m/s^2].
+        length, width: footprint for the collision check [m].
+        center_offset: footprint centre ahead of the state's reference point (rear axle) [m].
+    """
+
+    dt: float = 0.1
+    wheelbase: float = 2.4
+    steer_max: float = 0.6
+    accel_min: float = -5.0
+    accel_max: float = 3.0
+    length: float = 4.8
+    width: float = 2.0
+    center_offset: float = 1.2
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Motion planning (MPC).
+
+    Attributes:
+        name: ``independent`` (each vehicle plans alone with iLQR).
+        horizon: planning horizon T_p [steps]; execute: executed steps T_e per MPC round.
+        v_ref: target speed of vehicles with a task [m/s]; v_cruise: of free cruising vehicles [m/s].
+        a_lat: lateral acceleration allowed in curves [m/s^2]; a_dec: braking used by the speed profile [m/s^2].
+        q: state weights (p_x, p_y, theta, v); r: input weights (delta, a).
+        max_iter, tol: iLQR iteration cap and relative cost tolerance.
+        window_back, window_size: reference window around the vehicle's route progress [route points].
+    """
+
+    name: str = "independent"
+    horizon: int = 15
+    execute: int = 10
+    v_ref: float = 10.0
+    v_cruise: float = 5.0
+    a_lat: float = 3.0
+    a_dec: float = 2.0
+    q: tuple[float, ...] = (1.0, 1.0, 0.0, 0.1)
+    r: tuple[float, ...] = (10.0, 0.1)
+    max_iter: int = 4
+    tol: float = 1e-3
+    window_back: int = 5
+    window_size: int = 45
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """The fleet.
+
+    Attributes:
+        vehicles: number of CAVs.
+        idle_policy: ``cruise`` (free vehicles drive random routes at ``v_cruise``) or ``park`` (they wait at the
+            kerb, off the lane, until assigned).
+        spawn_separation: smallest distance between initial vehicle positions [m].
+    """
+
+    vehicles: int = 10
+    idle_policy: str = "cruise"
+    spawn_separation: float = 20.0
+
+
+@dataclass(frozen=True)
+class DemandConfig:
+    """Passenger demand (DESIGN §4).
+
+    Attributes:
+        request_points: number of roadside request points; points_seed: their seed (fixed per map).
+        initial_requests: size of the first wave at t = 0.
+        wave_interval: time between later waves [s]; wave_max: each wave has 0..wave_max requests.
+        duration: no new requests after this time [s].
+        min_trip: shortest route distance from origin to destination [m].
+        point_separation: smallest distance between request points [m].
+    """
+
+    request_points: int = 40
+    points_seed: int = 0
+    initial_requests: int = 10
+    wave_interval: float = 10.0
+    wave_max: int = 5
+    duration: float = 200.0
+    min_trip: float = 100.0
+    point_separation: float = 15.0
+
+
+@dataclass(frozen=True)
+class ScheduleConfig:
+    """Scheduling.
+
+    Attributes:
+        period: T_s, time between dispatch decisions [s].
+        pickup_radius: pick-up and drop-off happen within this distance of the point [m].
+        methods: dispatchers compared by ``lmmcodrive compare`` (fcfs, df, hungarian).
+    """
+
+    period: float = 10.0
+    pickup_radius: float = 5.0
+    methods: tuple[str, ...] = ("fcfs", "df", "hungarian")
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """Episodes.
+
+    Attributes:
+        episodes: episode numbers; episode k uses seed k for demand and spawn positions.
+        time_cap: an episode stops here even if requests are undelivered [s].
+    """
+
+    episodes: tuple[int, ...] = (1, 2, 3, 4)
+    time_cap: float = 600.0
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """Everything a run needs; each field is one subsystem."""
 
     map: MapConfig = field(default_factory=MapConfig)
     routing: RoutingConfig = field(default_factory=RoutingConfig)
     preview: PreviewConfig = field(default_factory=PreviewConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    fleet: FleetConfig = field(default_factory=FleetConfig)
+    demand: DemandConfig = field(default_factory=DemandConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    episode: EpisodeConfig = field(default_factory=EpisodeConfig)
 
 
 def to_dict(config: Any) -> dict[str, Any]:
@@ -92,7 +217,8 @@ def _check_value(value: Any, annotation: Any, path: str) -> Any:
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{path}: expected a list, got {value!r}")
-        (item,) = typing.get_args(annotation)[:1] or (Any,)
+        args = [a for a in typing.get_args(annotation) if a is not Ellipsis]
+        item = args[0] if args else Any
         return tuple(_check_value(v, item, f"{path}[{i}]") for i, v in enumerate(value))
     if annotation is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):

@@ -63,3 +63,36 @@ def heading_change_per_metre(yaw: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Absolute heading change per metre between consecutive vertices, ``(K-1,)`` [rad/m]."""
     ds = np.maximum(np.diff(s), 1e-9)
     return np.abs(wrap_to_pi(np.diff(yaw))) / ds
+
+
+def box_corners(center: np.ndarray, yaw: np.ndarray, length: float, width: float) -> np.ndarray:
+    """Corners ``(..., 4, 2)`` [m] of oriented rectangles with centres ``(..., 2)`` and headings ``(...,)``."""
+    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
+    dx = np.array([0.5, 0.5, -0.5, -0.5]) * length
+    dy = np.array([0.5, -0.5, -0.5, 0.5]) * width
+    return np.stack((center[..., :1] + c * dx - s * dy, center[..., 1:] + s * dx + c * dy), axis=-1)
+
+
+def boxes_overlap(
+    c1: np.ndarray, yaw1: np.ndarray, c2: np.ndarray, yaw2: np.ndarray, length: float, width: float
+) -> np.ndarray:
+    """Whether pairs of equal oriented rectangles overlap (separating-axis test), vectorised.
+
+    Args:
+        c1, c2: centres ``(P, 2)`` [m]; yaw1, yaw2: headings ``(P,)`` [rad]; length, width: rectangle size [m].
+
+    Returns:
+        ``(P,)`` bool; touching counts as overlapping.
+    """
+    d = c2 - c1
+    hl, hw = 0.5 * length, 0.5 * width
+    u1 = np.stack((np.cos(yaw1), np.sin(yaw1)), -1)
+    v1 = np.stack((-u1[:, 1], u1[:, 0]), -1)
+    u2 = np.stack((np.cos(yaw2), np.sin(yaw2)), -1)
+    v2 = np.stack((-u2[:, 1], u2[:, 0]), -1)
+    overlap = np.ones(len(d), dtype=bool)
+    for axis in (u1, v1, u2, v2):
+        r1 = hl * np.abs(np.sum(u1 * axis, -1)) + hw * np.abs(np.sum(v1 * axis, -1))
+        r2 = hl * np.abs(np.sum(u2 * axis, -1)) + hw * np.abs(np.sum(v2 * axis, -1))
+        overlap &= np.abs(np.sum(d * axis, -1)) <= r1 + r2
+    return overlap

@@ -167,6 +167,19 @@ class Router:
             raise RouteError(f"no route from lane segment {a} to lane segment {b}")
         return best[1], best[0] - start.s + goal.s
 
+    def distances_from(self, start: LanePoint, goals: list[LanePoint]) -> np.ndarray:
+        """Route lengths ``(G,)`` [m] from ``start`` to each goal (one Dijkstra run; ``inf`` if unreachable)."""
+        if start.segment not in self.graph:
+            return np.full(len(goals), np.inf)
+        reach = nx.single_source_dijkstra_path_length(self.graph, start.segment, weight="weight")
+        out = np.empty(len(goals))
+        for k, g in enumerate(goals):
+            if g.segment == start.segment:
+                out[k] = g.s - start.s if g.s >= start.s else self.segment_path(start, g)[1]
+            else:
+                out[k] = reach.get(g.segment, np.inf) - start.s + g.s
+        return out
+
     def distance(self, start: LanePoint, goal: LanePoint) -> float:
         """Route length [m] between two lane points (no polyline is built)."""
         return self.segment_path(start, goal)[1]

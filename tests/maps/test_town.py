@@ -14,7 +14,7 @@ def test_component_is_the_whole_town(town):
 
 def test_at_least_three_km_of_driving_lanes(town):
     assert town.component_length >= 3000.0
-    assert 5800.0 < town.total_length < 6100.0
+    assert 6200.0 < town.total_length < 6500.0
 
 
 def test_junctions_include_four_way_and_t(town):

@@ -5,7 +5,7 @@ corners (one road with a 90-degree arc), the other border sites are T junctions 
 junctions. Every road is two-way with one lane per direction, except the roads of row ``wide_row``, which have two
 lanes per direction with a broken line between them and a double solid centre line; their outer lanes turn right
 into, and are entered by right turns from, the one-lane roads. The default (4 x 3, 130 m blocks) has 8 junctions
-(6 T, 2 four-way) and about 6 km of driving lanes, strongly connected. The output is deterministic.
+(6 T, 2 four-way) and about 6.3 km of driving lanes, strongly connected. The output is deterministic.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ class TownSpec:
     columns: int = 4
     rows: int = 3
     block: float = 130.0
-    junction_radius: float = 12.0
+    junction_radius: float = 18.0
     corner_radius: float = 15.0
     lane_width: float = 3.5
     wide_row: int = 1

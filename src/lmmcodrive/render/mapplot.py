@@ -10,7 +10,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
 
-from lmmcodrive.maps.network import RoadNetwork
+from lmmcodrive.maps.network import LanePoint, RoadNetwork
 from lmmcodrive.routing import Route
 
 _MARK_STYLE = {  # marking type -> (linestyle, linewidth)
@@ -24,8 +24,15 @@ _MARK_STYLE = {  # marking type -> (linestyle, linewidth)
 _MARK_COLOR = {"Yellow": "#e0b000", "White": "white", "Standard": "white"}
 
 
-def draw_network(network: RoadNetwork, routes: Sequence[Route] = (), *, title: str | None = None) -> Figure:
-    """Figure of lanes (grey: outside the strongly connected component), markings, and ``routes``."""
+def draw_network(
+    network: RoadNetwork,
+    routes: Sequence[Route] = (),
+    *,
+    title: str | None = None,
+    points: Sequence[LanePoint] = (),
+) -> Figure:
+    """Figure of lanes (brown: outside the strongly connected component), markings, ``routes`` (circle = start,
+    square = end) and request ``points`` (red squares, numbered)."""
     fig = Figure(figsize=(9, 9), dpi=110)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
@@ -50,6 +57,9 @@ def draw_network(network: RoadNetwork, routes: Sequence[Route] = (), *, title: s
         ax.plot(*route.xy.T, color=colour, lw=2.2, alpha=0.9)
         ax.plot(*route.xy[0], "o", color=colour, ms=7, mec="black")
         ax.plot(*route.xy[-1], "s", color=colour, ms=7, mec="black")
+    for k, p in enumerate(points):
+        ax.plot(p.x, p.y, "s", color="#d62728", ms=6, mec="white")
+        ax.annotate(str(k), (p.x, p.y), xytext=(4, 4), textcoords="offset points", color="white", fontsize=7)
     xmin, ymin, xmax, ymax = network.bounds
     pad = 10.0
     ax.set_xlim(xmin - pad, xmax + pad)

@@ -1,0 +1,91 @@
+"""Fleet benchmark: one episode with 10 CAVs (requests for 200 s, run until delivered or the cap), independent
+planner, DF dispatch, on the built-in town and Town10HD.
+
+Reports simulated seconds per wall second (the ratio to real time) and planner time per MPC round (median, p90),
+and what share of the wall time the planner takes. Goal (issue: fleet): at least 20x faster than real time.
+
+    python benchmarks/fleet.py [--episode 1] [--out results.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from _common import percentile, print_table, shared_map, write_json
+from lmmcodrive.config import ExperimentConfig, apply_overrides
+from lmmcodrive.experiment.compare import build_scenario
+from lmmcodrive.experiment.episode import run_episode
+from lmmcodrive.plan.planner import make_planner
+from lmmcodrive.schedule import make_dispatcher
+
+
+def bench(map_name: str, episode: int) -> dict:
+    config = apply_overrides(ExperimentConfig(), {"map": {"name": map_name}})
+    scenario = build_scenario(config)
+    t = time.perf_counter()
+    result = run_episode(scenario, config, make_dispatcher("df"), make_planner(config.planner, config.vehicle), episode)
+    wall = time.perf_counter() - t
+    planner = [r["planner_s"] * 1000 for r in result.rounds]
+    m = result.metrics
+    return {
+        "map": scenario.network.name,
+        "episode": episode,
+        "sim_s": m["sim_time_s"],
+        "wall_s": wall,
+        "realtime_factor": m["sim_time_s"] / wall,
+        "planner_ms_median": percentile(planner, 50),
+        "planner_ms_p90": percentile(planner, 90),
+        "planner_share": sum(planner) / 1000 / wall,
+        "served": m["served"],
+        "requests": m["requests"],
+        "collisions": m["collisions"],
+        "T_atc": m["T_atc"],
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episode", type=int, default=1)
+    parser.add_argument("--out", help="JSON output path (default benchmarks/results/fleet.json)")
+    args = parser.parse_args()
+    maps = ["gridtown"]
+    path = shared_map("Town10HD")
+    if path is None:
+        print("skip Town10HD: not found in ../shared/maps (set LMMCODRIVE_TEST_MAPS)")
+    else:
+        maps.append(str(path))
+    results = [bench(m, args.episode) for m in maps]
+    table = print_table(
+        "Fleet: one episode, 10 CAVs, independent iLQR planner, DF dispatch",
+        [
+            "map",
+            "sim s",
+            "wall s",
+            "x real time",
+            "planner ms/round median",
+            "p90",
+            "planner share",
+            "served",
+            "collisions",
+        ],
+        [
+            [
+                r["map"],
+                r["sim_s"],
+                r["wall_s"],
+                r["realtime_factor"],
+                r["planner_ms_median"],
+                r["planner_ms_p90"],
+                r["planner_share"],
+                f"{r['served']}/{r['requests']}",
+                r["collisions"],
+            ]
+            for r in results
+        ],
+    )
+    write_json("fleet", {"results": results, "table": table}, args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,98 @@
+"""Methods x episodes on one map: the comparison behind ``lmmcodrive compare`` and ``lmmcodrive run``.
+
+Everything an episode produced is written as soon as it finishes, so an interrupted comparison keeps what it
+completed: ``episodes/<method>-ep<k>/{metrics.json,requests.csv,rounds.csv}``; at the end ``table1.md`` and
+``table1.tex`` (the paper's layout) and ``table1.csv`` (every metric, one row per method and episode).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+from lmmcodrive.config import ExperimentConfig
+from lmmcodrive.errors import ConfigError
+from lmmcodrive.experiment.episode import EpisodeResult, Scenario, run_episode
+from lmmcodrive.experiment.tables import table1_csv, table1_latex, table1_markdown
+from lmmcodrive.maps import load_map
+from lmmcodrive.plan.planner import make_planner
+from lmmcodrive.routing import Router
+from lmmcodrive.schedule import DISPATCHERS, make_dispatcher
+from lmmcodrive.sim.demand import point_distances, request_points
+from lmmcodrive.sim.world import World
+
+
+def validate(config: ExperimentConfig) -> None:
+    """Reject settings that cannot run, naming the dotted path."""
+    checks = [
+        (config.fleet.vehicles >= 1, "fleet.vehicles: need at least one vehicle"),
+        (config.fleet.idle_policy in ("cruise", "park"), "fleet.idle_policy: must be 'cruise' or 'park'"),
+        (1 <= config.planner.execute <= config.planner.horizon, "planner.execute: must be in 1..planner.horizon"),
+        (
+            config.planner.window_size > config.planner.window_back + config.planner.horizon,
+            "planner.window_size: must exceed window_back + horizon",
+        ),
+        (config.schedule.period > 0, "schedule.period: must be positive"),
+        (len(config.episode.episodes) > 0, "episode.episodes: name at least one episode"),
+        (len(config.schedule.methods) > 0, "schedule.methods: name at least one method"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ConfigError(message)
+    for m in config.schedule.methods:
+        if m not in DISPATCHERS:
+            raise ConfigError(f"schedule.methods: unknown method {m!r}; known: {', '.join(DISPATCHERS)}")
+
+
+def build_scenario(config: ExperimentConfig) -> Scenario:
+    """Load the map, its router, request points and the distances between them."""
+    network = load_map(config.map.name, step=config.map.step)
+    router = Router(network, spacing=config.routing.spacing)
+    points = request_points(network, config.demand)
+    return Scenario(network, router, points, point_distances(router, points))
+
+
+def _write_rows(path: Path, rows: list[dict]) -> None:
+    if not rows:
+        path.write_text("", encoding="utf-8")
+        return
+    with path.open("w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def save_episode(run_dir: Path, result: EpisodeResult) -> None:
+    out = run_dir / "episodes" / f"{result.method}-ep{result.episode}"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n", encoding="utf-8")
+    _write_rows(out / "requests.csv", result.requests)
+    _write_rows(out / "rounds.csv", result.rounds)
+
+
+def compare(
+    config: ExperimentConfig,
+    run_dir: Path,
+    scenario: Scenario | None = None,
+    on_round: Callable[[str, int, World], None] | None = None,
+    on_episode: Callable[[EpisodeResult], None] | None = None,
+) -> list[EpisodeResult]:
+    """Run every method on every episode; write per-episode files as they finish, then the tables."""
+    validate(config)
+    scenario = scenario or build_scenario(config)
+    results = []
+    for method in config.schedule.methods:
+        for episode in config.episode.episodes:
+            callback = (lambda w, m=method, e=episode: on_round(m, e, w)) if on_round else None
+            planner = make_planner(config.planner, config.vehicle)
+            result = run_episode(scenario, config, make_dispatcher(method), planner, episode, callback)
+            save_episode(run_dir, result)
+            results.append(result)
+            if on_episode is not None:
+                on_episode(result)
+    (run_dir / "table1.md").write_text(table1_markdown(results) + "\n", encoding="utf-8")
+    (run_dir / "table1.csv").write_text(table1_csv(results), encoding="utf-8")
+    (run_dir / "table1.tex").write_text(table1_latex(results), encoding="utf-8")
+    return results

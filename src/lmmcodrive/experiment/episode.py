@@ -1,0 +1,93 @@
+"""One episode: demand from the episode's seed, the world, and the dispatch / plan / execute loop."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from lmmcodrive.config import ExperimentConfig
+from lmmcodrive.maps.network import LanePoint, RoadNetwork
+from lmmcodrive.plan.planner import Planner
+from lmmcodrive.routing import Router
+from lmmcodrive.schedule import Dispatcher, validate_assignment
+from lmmcodrive.sim.demand import generate_requests
+from lmmcodrive.sim.metrics import summarize
+from lmmcodrive.sim.world import World
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """What every episode on a map shares: the network, its router, request points and their distances."""
+
+    network: RoadNetwork
+    router: Router
+    points: list[LanePoint]
+    distances: np.ndarray
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """Metrics, the per-request table and the per-round table of one (method, episode)."""
+
+    method: str
+    episode: int
+    metrics: dict
+    requests: list[dict]
+    rounds: list[dict]
+
+
+def run_episode(
+    scenario: Scenario,
+    config: ExperimentConfig,
+    dispatcher: Dispatcher,
+    planner: Planner,
+    episode: int,
+    on_round: Callable[[World], None] | None = None,
+) -> EpisodeResult:
+    """Run episode ``episode`` (its number is its seed) to completion or the time cap."""
+    rng = np.random.default_rng(episode)
+    requests = generate_requests(scenario.points, scenario.distances, rng, config.demand)
+    world = World(scenario.network, scenario.router, config, requests, rng, scenario.points)
+    period = config.schedule.period
+    next_dispatch = 0.0
+    rounds: list[dict] = []
+    while not world.done():
+        world.release_requests()
+        dispatch_s = 0.0
+        if world.time >= next_dispatch - 1e-9:
+            t = time.perf_counter()
+            snapshot = world.dispatch_snapshot()
+            assignment = validate_assignment(snapshot, dispatcher.assign(snapshot))
+            world.apply_assignment(assignment)
+            dispatch_s = time.perf_counter() - t
+            next_dispatch += period
+        result = planner.plan(world.planning_problem())
+        world.execute(result)
+        rounds.append(
+            {
+                "time": world.time,
+                "planner_s": result.solve_time,
+                "dispatch_s": dispatch_s,
+                "iterations": result.iterations,
+                "vehicles": len(result.X),
+                "collisions": len(world.collisions.events),
+            }
+        )
+        if on_round is not None:
+            on_round(world)
+    metrics = summarize(
+        list(world.records.values()),
+        world.odometer,
+        world.empty_odometer,
+        world.collisions,
+        [r["planner_s"] for r in rounds],
+        config.vehicle.dt,
+        world.time,
+    )
+    return EpisodeResult(
+        dispatcher.name, episode, metrics, [dataclasses.asdict(r) for r in world.records.values()], rounds
+    )

@@ -1,0 +1,69 @@
+"""The paper's Table I layout: method rows; per episode T_atc, T_stc, T_mtc. Markdown, CSV and LaTeX."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections.abc import Sequence
+
+from lmmcodrive.experiment.episode import EpisodeResult
+
+COLUMNS = ("T_atc", "T_stc", "T_mtc")
+_LATEX = {"T_atc": r"$T_{atc}$", "T_stc": r"$T_{stc}$", "T_mtc": r"$T_{mtc}$"}
+_NAMES = {"fcfs": "FCFS", "df": "DF", "hungarian": "Hungarian", "lmm": "LMMCoDrive"}
+
+
+def _grid(results: Sequence[EpisodeResult]) -> tuple[list[str], list[int], dict]:
+    methods = list(dict.fromkeys(r.method for r in results))
+    episodes = sorted({r.episode for r in results})
+    cell = {(r.method, r.episode): r.metrics for r in results}
+    return methods, episodes, cell
+
+
+def _fmt(v: float) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f}"
+
+
+def table1_markdown(results: Sequence[EpisodeResult]) -> str:
+    """Markdown table: one row per method, three columns per episode (simulated seconds)."""
+    methods, episodes, cell = _grid(results)
+    head = ["Method"] + [f"Ep{e} {c}" for e in episodes for c in COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m in methods:
+        vals = [_fmt(cell.get((m, e), {}).get(c, math.nan)) for e in episodes for c in COLUMNS]
+        lines.append("| " + " | ".join([_NAMES.get(m, m), *vals]) + " |")
+    return "\n".join(lines)
+
+
+def table1_csv(results: Sequence[EpisodeResult]) -> str:
+    """Long-form CSV: method, episode and every metric of that episode."""
+    if not results:
+        return ""
+    keys = list(results[0].metrics)
+    out = io.StringIO()
+    writer = csv.writer(out)
+    writer.writerow(["method", "episode", *keys])
+    for r in results:
+        writer.writerow([r.method, r.episode, *[r.metrics[k] for k in keys]])
+    return out.getvalue()
+
+
+def table1_latex(results: Sequence[EpisodeResult]) -> str:
+    """LaTeX (booktabs) in the layout of the paper's Table I."""
+    methods, episodes, cell = _grid(results)
+    n = len(episodes)
+    lines = [
+        r"\begin{tabular}{c" + "ccc" * n + "}",
+        r"\toprule",
+        r"\multirow{2}{*}{Method} & "
+        + " & ".join(rf"\multicolumn{{3}}{{c}}{{Episode {e}}}" for e in episodes)
+        + r" \\",
+        rf"\cmidrule{{2-{1 + 3 * n}}} & " + " & ".join(_LATEX[c] for _ in episodes for c in COLUMNS) + r" \\",
+        r"\midrule",
+    ]
+    for m in methods:
+        vals = [_fmt(cell.get((m, e), {}).get(c, math.nan)) for e in episodes for c in COLUMNS]
+        lines.append(" & ".join([_NAMES.get(m, m), *vals]) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,189 @@
+"""Batched iterative LQR for route tracking, one independent problem per vehicle.
+
+Problem per vehicle (DESIGN §10 cost, no coupling)::
+
+    min_U  sum_{t<T} [ e_t' Q e_t + u_t' R u_t ] + e_T' Q e_T,     e_t = x_t - x_ref,t
+    s.t.   x_{t+1} = f(x_t, u_t),  u in [u_lower, u_upper]
+
+with ``Q = diag(1, 1, 0, 0.1)``, ``R = diag(10, 0.1)``; ``x_ref,t`` is the nearest point of the vehicle's reference
+window to ``x_t`` (position and target speed). Because that point is the foot of the perpendicular, the position
+error is lateral; the Gauss-Newton model uses the matching Hessian ``n n'`` (n = path normal) for the position
+block, so moving along the path is not penalised in the quadratic model.
+
+Each iteration: linearise (``jacobians``), Riccati backward pass with Levenberg-Marquardt regularisation ``mu`` on
+``Q_uu``, then a clipped nonlinear rollout ``u = clip(u_bar + K (x - x_bar) + alpha k)`` for every alpha in
+``alphas``; each vehicle keeps its best alpha if it lowers its cost. Arrays: ``X: (N, T+1, 4)``, ``U: (N, T, 2)``,
+``K: (N, T, 2, 4)``, ``k: (N, T, 2)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lmmcodrive.plan.dynamics import VehicleParams, jacobians, rollout, step
+from lmmcodrive.plan.reference import RefWindow, nearest_on_window
+
+
+@dataclass(frozen=True)
+class TrackingWeights:
+    """Cost weights: ``q = (p_x, p_y, theta, v)`` on the state error, ``r = (delta, a)`` on the input."""
+
+    q: tuple[float, float, float, float] = (1.0, 1.0, 0.0, 0.1)
+    r: tuple[float, float] = (10.0, 0.1)
+
+
+@dataclass(frozen=True)
+class ILQRSettings:
+    """Solver settings: iteration cap, relative cost tolerance, line-search steps, initial regularisation."""
+
+    max_iter: int = 10
+    tol: float = 1e-3
+    alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1)
+    mu0: float = 1e-3
+
+
+@dataclass(frozen=True)
+class ILQRResult:
+    """Solution of a batch: trajectories, last feedback gains, per-vehicle cost, iterations, cost history."""
+
+    X: np.ndarray
+    U: np.ndarray
+    K: np.ndarray
+    k: np.ndarray
+    cost: np.ndarray
+    iterations: int
+    cost_history: np.ndarray
+
+
+def evaluate(X: np.ndarray, U: np.ndarray, ref: RefWindow, w: TrackingWeights):
+    """Cost per vehicle ``(..., N)`` of ``X: (..., N, T+1, 4)``, ``U: (..., N, T, 2)``, and the references used
+    (``foot: (..., N, T+1, 2)``, ``yaw``, ``v_ref: (..., N, T+1)``)."""
+    foot, yaw, v_ref = nearest_on_window(X[..., :2], ref)
+    q, r = np.asarray(w.q), np.asarray(w.r)
+    pos = q[0] * np.sum((X[..., :2] - foot) ** 2, axis=-1)  # q[0] == q[1]: lateral distance squared
+    speed = q[3] * (X[..., 3] - v_ref) ** 2
+    inputs = np.sum(r * U**2, axis=-1)
+    return pos.sum(-1) + speed.sum(-1) + inputs.sum(-1), (foot, yaw, v_ref)
+
+
+def tracking_cost(X: np.ndarray, U: np.ndarray, ref: RefWindow, w: TrackingWeights) -> np.ndarray:
+    """Cost per vehicle ``(..., N)`` of trajectories ``X: (..., N, T+1, 4)``, ``U: (..., N, T, 2)``."""
+    return evaluate(X, U, ref, w)[0]
+
+
+def _inv2(M: np.ndarray) -> np.ndarray:
+    a, b, c, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 0], M[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty_like(M)
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
+    return out
+
+
+def quadratise(X: np.ndarray, U: np.ndarray, refs, w: TrackingWeights):
+    """Gradient and Hessian of the stage costs at the references ``refs = (foot, yaw, v_ref)`` from ``evaluate``:
+    ``lx: (N, T+1, 4)``, ``lxx: (N, T+1, 4, 4)``, ``lu: (N, T, 2)``, ``luu: (N, T, 2, 2)``."""
+    foot, yaw, v_ref = refs
+    q, r = np.asarray(w.q), np.asarray(w.r)
+    n = np.stack((-np.sin(yaw), np.cos(yaw)), axis=-1)  # path normal at the reference
+    lx = np.zeros(X.shape)
+    lx[..., :2] = 2.0 * q[0] * (X[..., :2] - foot)
+    lx[..., 3] = 2.0 * q[3] * (X[..., 3] - v_ref)
+    lxx = np.zeros((*X.shape, 4))
+    lxx[..., :2, :2] = 2.0 * q[0] * n[..., :, None] * n[..., None, :]
+    lxx[..., 2, 2] = 2.0 * q[2]
+    lxx[..., 3, 3] = 2.0 * q[3]
+    lu = 2.0 * r * U
+    luu = np.zeros((*U.shape, 2))
+    luu[..., 0, 0], luu[..., 1, 1] = 2.0 * r[0], 2.0 * r[1]
+    return lx, lxx, lu, luu
+
+
+def backward_pass(A, B, lx, lxx, lu, luu, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Riccati recursion; returns ``K: (N, T, 2, 4)`` and ``k: (N, T, 2)``. ``mu: (N,)`` regularises ``Q_uu``."""
+    N, T = lu.shape[:2]
+    K = np.empty((N, T, 2, 4))
+    k = np.empty((N, T, 2))
+    Vx, Vxx = lx[:, T], lxx[:, T]
+    eye = np.eye(2) * mu[:, None, None]
+    for t in range(T - 1, -1, -1):
+        At, Bt = A[:, t], B[:, t]
+        Qx = lx[:, t] + np.einsum("nji,nj->ni", At, Vx)
+        Qu = lu[:, t] + np.einsum("nji,nj->ni", Bt, Vx)
+        VA = Vxx @ At
+        Qxx = lxx[:, t] + np.swapaxes(At, 1, 2) @ VA
+        Qux = np.swapaxes(Bt, 1, 2) @ VA
+        Quu = luu[:, t] + np.swapaxes(Bt, 1, 2) @ Vxx @ Bt
+        inv = _inv2(Quu + eye)
+        K[:, t] = -inv @ Qux
+        k[:, t] = -np.einsum("nij,nj->ni", inv, Qu)
+        KT = np.swapaxes(K[:, t], 1, 2)
+        Vx = Qx + np.einsum("nij,nj->ni", KT, np.einsum("nij,nj->ni", Quu, k[:, t]) + Qu)
+        Vx += np.einsum("nji,nj->ni", Qux, k[:, t])
+        Vxx = Qxx + KT @ Quu @ K[:, t] + KT @ Qux + np.swapaxes(Qux, 1, 2) @ K[:, t]
+        Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, 1, 2))
+    return K, k
+
+
+def feedback_rollout(X, U, K, k, alphas: np.ndarray, p: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """Clipped closed-loop rollouts for every step size: ``(nA, N, T+1, 4)`` and ``(nA, N, T, 2)``."""
+    nA = len(alphas)
+    T = U.shape[1]
+    Xn = np.empty((nA, *X.shape))
+    Un = np.empty((nA, *U.shape))
+    Xn[:, :, 0] = X[:, 0]
+    lo, hi = p.u_lower, p.u_upper
+    a = alphas[:, None, None]
+    for t in range(T):
+        dx = Xn[:, :, t] - X[:, t]
+        dx[..., 2] = (dx[..., 2] + np.pi) % (2 * np.pi) - np.pi
+        u = U[:, t] + np.einsum("nij,anj->ani", K[:, t], dx) + a * k[:, t]
+        Un[:, :, t] = np.clip(u, lo, hi)
+        Xn[:, :, t + 1] = step(Xn[:, :, t], Un[:, :, t], p)
+    return Xn, Un
+
+
+def solve(
+    x0: np.ndarray,
+    U0: np.ndarray,
+    ref: RefWindow,
+    p: VehicleParams,
+    w: TrackingWeights = TrackingWeights(),
+    s: ILQRSettings = ILQRSettings(),
+) -> ILQRResult:
+    """iLQR for ``N`` independent vehicles from states ``x0: (N, 4)`` and initial inputs ``U0: (N, T, 2)``."""
+    U = np.clip(U0, p.u_lower, p.u_upper)
+    X = rollout(x0, U, p)
+    J, refs = evaluate(X, U, ref, w)
+    mu = np.full(len(x0), s.mu0)
+    alphas = np.asarray(s.alphas)
+    history = [J.sum()]
+    K = np.zeros((*U.shape, 4))
+    k = np.zeros(U.shape)
+    iterations = 0
+    while iterations < s.max_iter:
+        iterations += 1
+        A, B = jacobians(X[:, :-1], U, p)
+        lx, lxx, lu, luu = quadratise(X, U, refs, w)
+        K, k = backward_pass(A, B, lx, lxx, lu, luu, mu)
+        Xn, Un = feedback_rollout(X, U, K, k, alphas, p)
+        Jn, refs_n = evaluate(Xn, Un, ref, w)  # (nA, N)
+        best = np.argmin(Jn, axis=0)
+        pick = (best, np.arange(len(x0)))
+        Jbest = Jn[pick]
+        better = Jbest < J
+        X = np.where(better[:, None, None], Xn[pick], X)
+        U = np.where(better[:, None, None], Un[pick], U)
+        refs = tuple(
+            np.where(better.reshape(-1, *[1] * (old.ndim - 1)), new[pick], old)
+            for new, old in zip(refs_n, refs, strict=True)
+        )
+        rel = (J - Jbest) / np.maximum(J, 1e-9)
+        J = np.where(better, Jbest, J)
+        mu = np.where(better, np.maximum(mu / 10.0, 1e-6), mu * 10.0)
+        history.append(J.sum())
+        converged = np.where(better, rel < s.tol, mu >= 1e4)  # a failed step is final only once mu is large
+        if np.all(converged):
+            break
+    return ILQRResult(X, U, K, k, J, iterations, np.asarray(history))

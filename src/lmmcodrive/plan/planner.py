@@ -1,0 +1,95 @@
+"""Planners behind one protocol, and the MPC warm start.
+
+The world hands a planner a ``PlanningProblem`` every MPC round: the vehicles' actual states, a warm-start input
+sequence (the previous plan shifted by the executed steps), their reference windows, and optionally a partition
+into groups (for cooperative planners; graph evolution decides it). The planner returns full-horizon trajectories;
+the world executes the first T_e steps of each.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from lmmcodrive.config import PlannerConfig, VehicleConfig
+from lmmcodrive.errors import ConfigError
+from lmmcodrive.plan import ilqr
+from lmmcodrive.plan.dynamics import VehicleParams
+from lmmcodrive.plan.reference import RefWindow
+
+
+@dataclass(frozen=True)
+class PlanningProblem:
+    """One MPC round: ``x0: (N, 4)``, ``U0: (N, T, 2)``, ``ref`` windows of the N vehicles, ``groups`` (index
+    arrays into 0..N-1, empty when the planner should decide or plan each vehicle alone)."""
+
+    x0: np.ndarray
+    U0: np.ndarray
+    ref: RefWindow
+    groups: tuple[np.ndarray, ...] = ()
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """Planned trajectories ``X: (N, T+1, 4)``, ``U: (N, T, 2)``; solver iterations; wall time [s]; sizes of the
+    groups solved; solver-specific details."""
+
+    X: np.ndarray
+    U: np.ndarray
+    iterations: int
+    solve_time: float
+    group_sizes: tuple[int, ...]
+    info: dict = field(default_factory=dict)
+
+
+class Planner(Protocol):
+    """Anything with a ``name`` and ``plan(problem) -> PlanResult``."""
+
+    name: str
+
+    def plan(self, problem: PlanningProblem) -> PlanResult: ...
+
+
+def vehicle_params(config: VehicleConfig) -> VehicleParams:
+    """The model parameters of a vehicle config."""
+    return VehicleParams(config.dt, config.wheelbase, config.steer_max, config.accel_min, config.accel_max)
+
+
+class IndependentPlanner:
+    """Each vehicle plans alone (batched iLQR): the no-cooperation baseline and ablation."""
+
+    name = "independent"
+
+    def __init__(self, planner: PlannerConfig, vehicle: VehicleConfig) -> None:
+        self.params = vehicle_params(vehicle)
+        self.weights = ilqr.TrackingWeights(tuple(planner.q), tuple(planner.r))
+        self.settings = ilqr.ILQRSettings(max_iter=planner.max_iter, tol=planner.tol)
+
+    def plan(self, problem: PlanningProblem) -> PlanResult:
+        t = time.perf_counter()
+        res = ilqr.solve(problem.x0, problem.U0, problem.ref, self.params, self.weights, self.settings)
+        return PlanResult(
+            res.X, res.U, res.iterations, time.perf_counter() - t, (1,) * len(problem.x0), {"cost": res.cost}
+        )
+
+
+#: name -> factory(planner config, vehicle config). The ADMM and centralized planners register here.
+PLANNERS = {"independent": IndependentPlanner}
+
+
+def make_planner(planner: PlannerConfig, vehicle: VehicleConfig) -> Planner:
+    try:
+        factory = PLANNERS[planner.name]
+    except KeyError:
+        raise ConfigError(f"planner.name: unknown planner {planner.name!r}; known: {', '.join(PLANNERS)}") from None
+    return factory(planner, vehicle)
+
+
+def shift_inputs(U: np.ndarray, executed: int) -> np.ndarray:
+    """Warm start for the next round: drop the ``executed`` first inputs of ``U: (N, T, 2)``, repeat the last."""
+    if executed >= U.shape[1]:
+        return np.repeat(U[:, -1:], U.shape[1], axis=1)
+    return np.concatenate([U[:, executed:], np.repeat(U[:, -1:], executed, axis=1)], axis=1)

@@ -1,0 +1,313 @@
+"""The AMoD world: fleet state as arrays, tasks, pick-ups and drop-offs, collision accounting, odometers.
+
+The world does not decide anything. Each MPC round the episode loop (``experiment.episode``) asks it for a
+``DispatchSnapshot`` when a scheduling period starts, applies the returned assignment, asks it for a
+``PlanningProblem``, lets a planner solve it, and hands the plan back to ``execute``, which advances the world
+T_e steps of dt along the planned (exact, input-bounded) trajectories and records what happened at every step.
+
+Vehicle states: FREE (cruising on a random route, or parked at the kerb), ASSIGNED (driving to a pick-up),
+OCCUPIED (driving to a drop-off). A pick-up or drop-off happens at the first step within ``pickup_radius`` of the
+point; the new route starts at the next round. Vehicles never stop being obstacles: collisions are oriented-box
+overlaps of every pair at every step, whatever their state; they are counted, not prevented.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+from lmmcodrive.config import ExperimentConfig
+from lmmcodrive.geometry import boxes_overlap
+from lmmcodrive.maps.network import LanePoint, RoadNetwork, sample_lane_points
+from lmmcodrive.plan.planner import PlanningProblem, PlanResult, shift_inputs
+from lmmcodrive.plan.reference import RefWindow, make_window, speed_profile, stack_windows
+from lmmcodrive.routing import Route, Router, smooth_route
+from lmmcodrive.sim.demand import Request
+from lmmcodrive.sim.snapshot import DispatchSnapshot
+
+
+class Status(IntEnum):
+    FREE = 0
+    ASSIGNED = 1
+    OCCUPIED = 2
+
+
+@dataclass
+class RequestRecord:
+    """What happened to one request; times [s], distances [m]; NaN until it happens."""
+
+    id: int
+    time: float
+    origin_x: float
+    origin_y: float
+    destination_x: float
+    destination_y: float
+    trip_distance: float
+    vehicle: int = -1
+    assign_time: float = math.nan
+    pickup_time: float = math.nan
+    dropoff_time: float = math.nan
+    pickup_distance: float = math.nan
+
+
+@dataclass
+class CollisionLog:
+    """Collision accounting: events (a pair starts to overlap), pair-steps overlapping, minimum centre distance."""
+
+    events: list[tuple[float, int, int]] = field(default_factory=list)
+    overlap_steps: int = 0
+    min_distance: float = math.inf
+
+
+class World:
+    """The fleet and its requests over one episode.
+
+    Args:
+        network, router: the road network and its router.
+        config: the experiment config (vehicle, planner, fleet, schedule, episode sections are used).
+        requests: the episode's requests (``sim.demand.generate_requests``).
+        rng: randomness for spawn positions and cruise destinations.
+        cruise_points: destinations for cruising free vehicles (the request points).
+    """
+
+    def __init__(
+        self,
+        network: RoadNetwork,
+        router: Router,
+        config: ExperimentConfig,
+        requests: list[Request],
+        rng: np.random.Generator,
+        cruise_points: list[LanePoint],
+    ) -> None:
+        self.network, self.router, self.config, self.rng = network, router, config, rng
+        self.cruise_points = cruise_points
+        self.requests = sorted(requests, key=lambda r: (r.time, r.id))
+        self.records = {
+            r.id: RequestRecord(r.id, r.time, r.origin.x, r.origin.y, r.destination.x, r.destination.y, r.trip_distance)
+            for r in self.requests
+        }
+        self._by_id = {r.id: r for r in self.requests}
+        self._unreleased = list(self.requests)
+        self.pending: list[int] = []
+        self.time = 0.0
+        n = config.fleet.vehicles
+        spawn = sample_lane_points(network, rng, n, min_separation=config.fleet.spawn_separation)
+        self.x = np.array([[p.x, p.y, p.yaw, 0.0] for p in spawn])
+        self.status = np.full(n, Status.FREE, dtype=int)
+        self.task = np.full(n, -1)
+        self.parked = np.zeros(n, dtype=bool)
+        self.routes: list[Route | None] = [None] * n
+        self.speeds: list[np.ndarray | None] = [None] * n
+        self.progress = np.zeros(n, dtype=int)
+        self.U = np.zeros((n, config.planner.horizon, 2))
+        self.odometer = np.zeros(n)
+        self.empty_odometer = np.zeros(n)
+        self.collisions = CollisionLog()
+        self._pairs = np.triu_indices(n, k=1)
+        self._overlap = np.zeros(len(self._pairs[0]), dtype=bool)
+        self._window_start = np.zeros(n, dtype=int)
+        self._replan: set[int] = set()  # vehicles whose task changed this round; new route next round
+        for i in range(n):
+            self._become_free(i)
+
+    # -- routes ---------------------------------------------------------------------------------------------
+
+    def _lane_point(self, i: int) -> LanePoint:
+        return self.router.project(self.x[i, :2], yaw=float(self.x[i, 2]))
+
+    def _set_route(self, i: int, goal: LanePoint, v_max: float) -> float:
+        """Route vehicle ``i`` from where it is to ``goal``; returns the route length [m]."""
+        route = smooth_route(
+            self.router.route(self._lane_point(i), goal),
+            self.config.routing.smooth_window,
+            self.config.routing.smooth_order,
+        )
+        p = self.config.planner
+        self.routes[i] = route
+        self.speeds[i] = speed_profile(route, v_max, p.a_lat, p.a_dec)
+        self.progress[i] = 0
+        return route.length
+
+    def _become_free(self, i: int) -> None:
+        self.status[i], self.task[i] = Status.FREE, -1
+        if self.config.fleet.idle_policy == "park":
+            self._park(i)
+            return
+        here = self._lane_point(i)
+        far = [p for p in self.cruise_points if math.hypot(p.x - here.x, p.y - here.y) > 50.0]
+        goal = far[int(self.rng.integers(len(far)))] if far else self.cruise_points[0]
+        self._set_route(i, goal, self.config.planner.v_cruise)
+
+    def _park(self, i: int) -> None:
+        """Move vehicle ``i`` off its lane to the kerb and stop it (the manoeuvre itself is not simulated)."""
+        p = self._lane_point(i)
+        seg = self.network.segments[p.segment]
+        half = 0.5 * float(np.interp(p.s, seg.s, seg.width))
+        offset = half + 0.5 * self.config.vehicle.width + 0.2
+        self.x[i] = [p.x + offset * math.sin(p.yaw), p.y - offset * math.cos(p.yaw), p.yaw, 0.0]
+        self.parked[i] = True
+        self.routes[i] = self.speeds[i] = None
+        self.U[i] = 0.0
+
+    def _unpark(self, i: int) -> None:
+        p = self.router.project(self.x[i, :2], yaw=float(self.x[i, 2]))
+        self.x[i] = [p.x, p.y, p.yaw, 0.0]
+        self.parked[i] = False
+
+    # -- scheduling -----------------------------------------------------------------------------------------
+
+    def release_requests(self) -> None:
+        """Make requests whose time has come pending."""
+        while self._unreleased and self._unreleased[0].time <= self.time + 1e-9:
+            self.pending.append(self._unreleased.pop(0).id)
+
+    def dispatch_snapshot(self) -> DispatchSnapshot:
+        """Free vehicles, pending requests (oldest first) and route distances between them."""
+        free = np.flatnonzero(self.status == Status.FREE)
+        reqs = [self._by_id[r] for r in self.pending]
+        origins = [r.origin for r in reqs]
+        if len(free) and reqs:
+            dist = np.stack([self.router.distances_from(self._lane_point(int(i)), origins) for i in free])
+        else:
+            dist = np.zeros((len(free), len(reqs)))
+        return DispatchSnapshot(
+            time=self.time,
+            vehicle_ids=free,
+            vehicle_xy=self.x[free, :2].copy(),
+            request_ids=np.array([r.id for r in reqs], dtype=int),
+            request_times=np.array([r.time for r in reqs]),
+            request_xy=np.array([[r.origin.x, r.origin.y] for r in reqs]).reshape(-1, 2),
+            distance=dist,
+        )
+
+    def apply_assignment(self, assignment: dict[int, int]) -> None:
+        """Send vehicle ``v`` to pick up request ``r`` for each ``r: v`` (already validated)."""
+        for r, v in assignment.items():
+            if self.parked[v]:
+                self._unpark(v)
+            self.status[v], self.task[v] = Status.ASSIGNED, r
+            self.pending.remove(r)
+            rec = self.records[r]
+            rec.vehicle, rec.assign_time = v, self.time
+            rec.pickup_distance = self._set_route(v, self._by_id[r].origin, self.config.planner.v_ref)
+
+    # -- planning and execution -----------------------------------------------------------------------------
+
+    @property
+    def active(self) -> np.ndarray:
+        """Indices of the vehicles that plan this round (all but the parked)."""
+        return np.flatnonzero(~self.parked)
+
+    def reference_windows(self, index: np.ndarray) -> RefWindow:
+        p = self.config.planner
+        wins = []
+        for i in index:
+            self._window_start[i] = int(self.progress[i]) - p.window_back
+            wins.append(
+                make_window(self.routes[i], self.speeds[i], int(self.progress[i]), p.window_back, p.window_size)
+            )
+        return stack_windows(wins)
+
+    def planning_problem(self) -> PlanningProblem:
+        """The MPC problem of the active vehicles (rows in the order of ``active``)."""
+        idx = self.active
+        return PlanningProblem(self.x[idx].copy(), self.U[idx].copy(), self.reference_windows(idx))
+
+    def execute(self, plan: PlanResult) -> None:
+        """Advance T_e steps along ``plan`` (rows: ``active`` vehicles), recording events and collisions."""
+        idx = self.active
+        dt, steps = self.config.vehicle.dt, self.config.planner.execute
+        changed: set[int] = set()
+        for k in range(1, steps + 1):
+            new = self.x.copy()
+            new[idx] = plan.X[:, k]
+            moved = np.linalg.norm(new[:, :2] - self.x[:, :2], axis=1)
+            self.odometer += moved
+            self.empty_odometer += np.where(self.status == Status.OCCUPIED, 0.0, moved)
+            self.x = new
+            t = self.time + k * dt
+            changed |= self._events(t)
+            self._check_collisions(t)
+        self.U[idx] = shift_inputs(plan.U, steps)
+        self.time = round(self.time + steps * dt, 9)
+        self._update_progress(idx)
+        for i in sorted(changed):
+            self._on_event(i)
+
+    def _events(self, t: float) -> set[int]:
+        radius = self.config.schedule.pickup_radius
+        changed = set()
+        for i in np.flatnonzero((self.status != Status.FREE) | ~self.parked):
+            i = int(i)
+            if i in self._replan:
+                continue
+            if self.status[i] == Status.ASSIGNED:
+                target = self._by_id[int(self.task[i])].origin
+            elif self.status[i] == Status.OCCUPIED:
+                target = self._by_id[int(self.task[i])].destination
+            else:
+                route = self.routes[i]
+                target = LanePoint(-1, 0.0, float(route.xy[-1, 0]), float(route.xy[-1, 1]), 0.0)
+            if math.hypot(self.x[i, 0] - target.x, self.x[i, 1] - target.y) <= radius:
+                rec = self.records.get(int(self.task[i]))
+                if self.status[i] == Status.ASSIGNED:
+                    rec.pickup_time = t
+                    self.status[i] = Status.OCCUPIED
+                elif self.status[i] == Status.OCCUPIED:
+                    rec.dropoff_time = t
+                    self.status[i] = Status.FREE
+                self._replan.add(i)
+                changed.add(i)
+        return changed
+
+    def _on_event(self, i: int) -> None:
+        """Replan the route of a vehicle whose task changed during the last round."""
+        self._replan.discard(i)
+        if self.status[i] == Status.OCCUPIED:
+            self._set_route(i, self._by_id[int(self.task[i])].destination, self.config.planner.v_ref)
+        else:
+            self._become_free(i)
+
+    def _update_progress(self, idx: np.ndarray) -> None:
+        """Advance each vehicle's route index to the route point nearest to it within its window."""
+        size = self.config.planner.window_size
+        for i in idx:
+            route = self.routes[i]
+            lo = max(0, int(self._window_start[i]))
+            hi = min(len(route.xy), lo + size)
+            d = np.sum((route.xy[lo:hi] - self.x[i, :2]) ** 2, axis=1)
+            self.progress[i] = lo + int(np.argmin(d))
+
+    def footprint_centres(self) -> np.ndarray:
+        """Footprint centres ``(N, 2)`` [m] (the state is the rear axle)."""
+        off = self.config.vehicle.center_offset
+        return self.x[:, :2] + off * np.column_stack((np.cos(self.x[:, 2]), np.sin(self.x[:, 2])))
+
+    def _check_collisions(self, t: float) -> None:
+        if len(self._pairs[0]) == 0:
+            return
+        c = self.footprint_centres()
+        a, b = self._pairs
+        v = self.config.vehicle
+        overlap = boxes_overlap(c[a], self.x[a, 2], c[b], self.x[b, 2], v.length, v.width)
+        for k in np.flatnonzero(overlap & ~self._overlap):
+            self.collisions.events.append((t, int(a[k]), int(b[k])))
+        self._overlap = overlap
+        self.collisions.overlap_steps += int(overlap.sum())
+        self.collisions.min_distance = min(
+            self.collisions.min_distance, float(np.linalg.norm(c[a] - c[b], axis=1).min())
+        )
+
+    # -- end ------------------------------------------------------------------------------------------------
+
+    def all_released(self) -> bool:
+        return not self._unreleased
+
+    def done(self) -> bool:
+        """Every request delivered, or the time cap reached."""
+        if self.time >= self.config.episode.time_cap - 1e-9:
+            return True
+        return self.all_released() and all(not math.isnan(r.dropoff_time) for r in self.records.values())

@@ -1,0 +1,107 @@
+"""The world: the free -> assigned -> occupied -> free cycle, parking, collision accounting."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from lmmcodrive.config import ExperimentConfig, apply_overrides
+from lmmcodrive.experiment.compare import build_scenario
+from lmmcodrive.experiment.episode import run_episode
+from lmmcodrive.plan.planner import IndependentPlanner
+from lmmcodrive.schedule import DistanceFirst
+from lmmcodrive.sim.demand import generate_requests
+from lmmcodrive.sim.world import Status, World
+from tests.support import small_config
+
+
+def _world(config, n_requests=0, seed=1):
+    scenario = build_scenario(config)
+    rng = np.random.default_rng(seed)
+    reqs = generate_requests(scenario.points, scenario.distances, rng, config.demand)[:n_requests]
+    return scenario, World(scenario.network, scenario.router, config, reqs, rng, scenario.points)
+
+
+def test_one_request_goes_through_every_state():
+    config = small_config(
+        fleet={"vehicles": 1},
+        demand={"initial_requests": 1, "wave_max": 0, "duration": 0.0},
+        episode={"time_cap": 300.0},
+    )
+    scenario = build_scenario(config)
+    seen = []
+    result = run_episode(
+        scenario,
+        config,
+        DistanceFirst(),
+        IndependentPlanner(config.planner, config.vehicle),
+        1,
+        on_round=lambda w: seen.append(int(w.status[0])),
+    )
+    (req,) = result.requests
+    assert req["assign_time"] == 0.0 and req["vehicle"] == 0
+    assert 0 < req["pickup_time"] < req["dropoff_time"]
+    # no faster than the speed cap allows (the radius is counted at both ends)
+    radius, v_max = config.schedule.pickup_radius, config.planner.v_ref + 0.5
+    assert (req["dropoff_time"] - req["pickup_time"]) * v_max >= req["trip_distance"] - 2 * radius
+    states = [s for i, s in enumerate(seen) if i == 0 or s != seen[i - 1]]
+    assert states == [Status.ASSIGNED, Status.OCCUPIED, Status.FREE]
+    assert result.metrics["served"] == 1 and result.metrics["T_atc"] == req["dropoff_time"]
+
+
+def test_pickup_happens_within_the_radius():
+    config = small_config(
+        fleet={"vehicles": 2},
+        demand={"initial_requests": 2, "wave_max": 0, "duration": 0.0},
+        episode={"time_cap": 200.0},
+    )
+    _scenario, world = _world(config, n_requests=2)
+    world.release_requests()
+    world.apply_assignment(DistanceFirst().assign(world.dispatch_snapshot()))
+    planner = IndependentPlanner(config.planner, config.vehicle)
+    picked = {}
+    while not world.done() and len(picked) < 2:
+        before = world.status.copy()
+        world.execute(planner.plan(world.planning_problem()))
+        for i in np.flatnonzero((before == Status.ASSIGNED) & (world.status == Status.OCCUPIED)):
+            picked[int(i)] = world.x[i, :2].copy()
+    assert len(picked) == 2
+    for i, xy in picked.items():
+        origin = world._by_id[int(world.task[i])].origin
+        # the recorded step was within the radius; by round end the car has moved at most one round further
+        assert math.hypot(xy[0] - origin.x, xy[1] - origin.y) <= config.schedule.pickup_radius + 10.5
+
+
+def test_park_policy_moves_free_vehicles_off_the_lane():
+    config = small_config(fleet={"idle_policy": "park"})
+    scenario, world = _world(config)
+    assert world.parked.all() and (world.x[:, 3] == 0).all() and len(world.active) == 0
+    for i in range(len(world.x)):
+        p = scenario.router.project(world.x[i, :2], yaw=float(world.x[i, 2]))
+        assert math.hypot(world.x[i, 0] - p.x, world.x[i, 1] - p.y) >= 1.75 + 1.0  # half lane + half car
+
+
+def test_overlapping_vehicles_are_one_collision_event():
+    config = small_config(fleet={"vehicles": 2})
+    _, world = _world(config)
+    world.x[1] = world.x[0]
+    world.U[:] = 0.0
+    planner = IndependentPlanner(config.planner, config.vehicle)
+    world.execute(planner.plan(world.planning_problem()))
+    assert len(world.collisions.events) == 1  # counted when the overlap starts, not at every step
+    assert world.collisions.events[0][1:] == (0, 1)
+    assert world.collisions.overlap_steps >= 1 and world.collisions.min_distance < 1.0
+
+
+def test_time_cap_ends_an_episode_with_unserved_requests():
+    config = apply_overrides(small_config(), {"episode": {"time_cap": 5.0}})
+    scenario = build_scenario(config)
+    result = run_episode(scenario, config, DistanceFirst(), IndependentPlanner(config.planner, config.vehicle), 1)
+    assert result.metrics["sim_time_s"] == 5.0 and result.metrics["unserved"] > 0
+
+
+def test_default_config_is_the_paper_scenario():
+    c = ExperimentConfig()
+    assert c.fleet.vehicles == 10 and c.demand.request_points == 40 and c.schedule.period == 10.0
+    assert c.planner.horizon == 15 and c.planner.execute == 10 and c.episode.episodes == (1, 2, 3, 4)
