@@ -3,6 +3,7 @@
 Subcommands:
   run      the main job: the dispatcher comparison (Table I) on the default map, plus a map picture
   compare  methods x episodes on any map, with every option
+  render   turn a run's recorded episode into an animated GIF or MP4 of BEV frames
   map      load a map, route random trips, write map.png and summary.json
   maps     list the maps ``--map`` can name
 
@@ -70,6 +71,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(cmp_)
     _add_experiment(cmp_)
     cmp_.set_defaults(func=cmd_compare)
+
+    rd = sub.add_parser("render", help="animate a recorded episode of a run (GIF or MP4 of BEV frames)")
+    rd.add_argument("run_dir", metavar="RUN_DIR", help="a directory written by run or compare")
+    rd.add_argument("--episode", metavar="NAME", help="episode folder, e.g. df-ep1 (default: the first)")
+    rd.add_argument("--format", choices=["gif", "mp4"], default="gif", help="animation format (default gif)")
+    rd.add_argument("--size", type=int, metavar="PX", help="frame side in pixels (default 640)")
+    rd.add_argument("--fps", type=int, help="frames per second; one frame is one MPC round (default 10)")
+    rd.add_argument("--view", choices=["map", "window"], default="map", help="whole map or a window (default map)")
+    rd.add_argument("--out", metavar="FILE", help="output file (default RUN_DIR/episodes/NAME/bev.<format>)")
+    rd.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
+    rd.set_defaults(func=cmd_render)
 
     mp = sub.add_parser("map", help="load a map, route random trips, write map.png and summary.json")
     _add_common(mp)
@@ -145,6 +157,8 @@ def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool
             progress.update(sim, completed=0)
 
         results = compare(config, run_dir, scenario, on_round, on_episode)
+    if with_map_picture and results and results[0].frames is not None:
+        _save_fig4(run_dir, results[0], config)
     out = Console()
     out.print(
         f"Task completion time [s] on {scenario.network.name}, {config.fleet.vehicles} CAVs "
@@ -162,6 +176,64 @@ def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool
             highlight=False,
         )
     out.print(f"wrote {run_dir}", markup=False, highlight=False)
+    return 0
+
+
+def _save_fig4(run_dir, result, config) -> None:
+    """The paper's Fig. 4 pair: the initial BEV and the BEV after ``render.fig4_round`` rounds, with the text."""
+    from PIL import Image
+
+    from lmmcodrive.render.bev import BEVConfig, BEVRenderer
+    from lmmcodrive.render.text import decision_message, system_message
+
+    frames = result.frames.frames
+    renderer = BEVRenderer()
+    bev = BEVConfig(width=config.render.bev_size, height=config.render.bev_size)
+    k = min(config.render.fig4_round, len(frames) - 1)
+    for name, frame in (("bev_initial", frames[0]), (f"bev_round{k}", frames[k])):
+        Image.fromarray(renderer.render(frame, bev)[0]).save(run_dir / f"{name}.png")
+        text = system_message(frame.network) + "\n\n" + decision_message(frame)
+        (run_dir / f"{name}.txt").write_text(text + "\n", encoding="utf-8")
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import yaml
+    from rich.progress import Progress
+
+    from lmmcodrive.config import ExperimentConfig, apply_overrides
+    from lmmcodrive.errors import ConfigError
+    from lmmcodrive.experiment.frames import load_frames
+    from lmmcodrive.maps import load_map
+    from lmmcodrive.render.animate import write_animation
+    from lmmcodrive.render.bev import BEVConfig
+
+    run_dir = Path(args.run_dir)
+    if not (run_dir / "config.yaml").is_file():
+        raise ConfigError(f"{run_dir}: not a run directory (no config.yaml)")
+    config = apply_overrides(ExperimentConfig(), yaml.safe_load((run_dir / "config.yaml").read_text()))
+    recorded = sorted(p.parent.name for p in (run_dir / "episodes").glob("*/frames.npz"))
+    if not recorded:
+        raise ConfigError(f"{run_dir}: no recorded episodes (run with render.record: true)")
+    name = args.episode or recorded[0]
+    if name not in recorded:
+        raise ConfigError(f"{run_dir}: no recorded episode {name!r}; recorded: {', '.join(recorded)}")
+    network = load_map(config.map.name, step=config.map.step)
+    frames = load_frames(run_dir / "episodes" / name / "frames.npz", network)
+    size = args.size or config.render.animation_size
+    out = Path(args.out) if args.out else run_dir / "episodes" / name / f"bev.{args.format}"
+    bev = BEVConfig(width=size, height=size, view=args.view, font_size=max(10, size // 64))
+    with Progress(transient=True) as progress:
+        task = progress.add_task(f"rendering {name}", total=len(frames))
+        write_animation(
+            frames,
+            out,
+            bev,
+            fps=args.fps or config.render.fps,
+            on_frame=lambda k: progress.update(task, completed=k + 1),
+        )
+    print(f"wrote {out} ({len(frames)} frames)")
     return 0
 
 

@@ -184,6 +184,24 @@ class EpisodeConfig:
 
 
 @dataclass(frozen=True)
+class RenderConfig:
+    """Pictures of a run.
+
+    Attributes:
+        record: keep one frame per MPC round of every episode (``frames.npz``), for ``lmmcodrive render``.
+        bev_size: side of the BEV snapshots saved by ``run`` [px].
+        fig4_round: the second BEV of the paper's Fig. 4 pair shows the scene after this many MPC rounds.
+        animation_size: side of animation frames [px]; fps: animation frames per second (one frame per round).
+    """
+
+    record: bool = True
+    bev_size: int = 1024
+    fig4_round: int = 20
+    animation_size: int = 640
+    fps: int = 10
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """Everything a run needs; each field is one subsystem."""
 
@@ -196,6 +214,7 @@ class ExperimentConfig:
     demand: DemandConfig = field(default_factory=DemandConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
 
 
 def to_dict(config: Any) -> dict[str, Any]:

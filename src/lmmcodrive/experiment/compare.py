@@ -1,7 +1,7 @@
 """Methods x episodes on one map: the comparison behind ``lmmcodrive compare`` and ``lmmcodrive run``.
 
 Everything an episode produced is written as soon as it finishes, so an interrupted comparison keeps what it
-completed: ``episodes/<method>-ep<k>/{metrics.json,requests.csv,rounds.csv}``; at the end ``table1.md`` and
+completed: ``episodes/<method>-ep<k>/{metrics.json,requests.csv,rounds.csv,frames.npz}``; at the end ``table1.md`` and
 ``table1.tex`` (the paper's layout) and ``table1.csv`` (every metric, one row per method and episode).
 """
 
@@ -70,6 +70,8 @@ def save_episode(run_dir: Path, result: EpisodeResult) -> None:
     (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n", encoding="utf-8")
     _write_rows(out / "requests.csv", result.requests)
     _write_rows(out / "rounds.csv", result.rounds)
+    if result.frames is not None:
+        result.frames.save(out / "frames.npz")
 
 
 def compare(
@@ -87,7 +89,9 @@ def compare(
         for episode in config.episode.episodes:
             callback = (lambda w, m=method, e=episode: on_round(m, e, w)) if on_round else None
             planner = make_planner(config.planner, config.vehicle)
-            result = run_episode(scenario, config, make_dispatcher(method), planner, episode, callback)
+            result = run_episode(
+                scenario, config, make_dispatcher(method), planner, episode, callback, record=config.render.record
+            )
             save_episode(run_dir, result)
             results.append(result)
             if on_episode is not None:

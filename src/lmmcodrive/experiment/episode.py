@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lmmcodrive.config import ExperimentConfig
+from lmmcodrive.experiment.frames import FrameLog
 from lmmcodrive.maps.network import LanePoint, RoadNetwork
 from lmmcodrive.plan.planner import Planner
 from lmmcodrive.routing import Router
@@ -31,13 +32,14 @@ class Scenario:
 
 @dataclass(frozen=True)
 class EpisodeResult:
-    """Metrics, the per-request table and the per-round table of one (method, episode)."""
+    """Metrics, the per-request table, the per-round table and (if recorded) the frames of one (method, episode)."""
 
     method: str
     episode: int
     metrics: dict
     requests: list[dict]
     rounds: list[dict]
+    frames: FrameLog | None = None
 
 
 def run_episode(
@@ -47,14 +49,20 @@ def run_episode(
     planner: Planner,
     episode: int,
     on_round: Callable[[World], None] | None = None,
+    record: bool = False,
 ) -> EpisodeResult:
-    """Run episode ``episode`` (its number is its seed) to completion or the time cap."""
+    """Run episode ``episode`` (its number is its seed) to completion or the time cap; ``record`` keeps a frame
+    per round (``experiment.frames``)."""
     rng = np.random.default_rng(episode)
     requests = generate_requests(scenario.points, scenario.distances, rng, config.demand)
     world = World(scenario.network, scenario.router, config, requests, rng, scenario.points)
     period = config.schedule.period
     next_dispatch = 0.0
     rounds: list[dict] = []
+    frames = FrameLog() if record else None
+    if frames is not None:
+        world.release_requests()
+        frames.add(world)
     while not world.done():
         world.release_requests()
         dispatch_s = 0.0
@@ -77,6 +85,8 @@ def run_episode(
                 "collisions": len(world.collisions.events),
             }
         )
+        if frames is not None:
+            frames.add(world)
         if on_round is not None:
             on_round(world)
     metrics = summarize(
@@ -89,5 +99,5 @@ def run_episode(
         world.time,
     )
     return EpisodeResult(
-        dispatcher.name, episode, metrics, [dataclasses.asdict(r) for r in world.records.values()], rounds
+        dispatcher.name, episode, metrics, [dataclasses.asdict(r) for r in world.records.values()], rounds, frames
     )

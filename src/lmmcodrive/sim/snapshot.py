@@ -1,14 +1,19 @@
-"""Immutable views of the world handed to decision makers (dispatchers now; BEV renderers and LMMs next).
+"""Immutable views of the world handed to decision makers, renderers and LMM prompts.
 
 Every T_s the world builds a ``DispatchSnapshot`` (DESIGN §5): the free vehicles, the pending requests in order of
 arrival, and route distances from each free vehicle to each request's pick-up point (``inf`` where no route).
+A ``WorldSnapshot`` is the whole scene at one instant, for the BEV renderer and the supplementary text.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from lmmcodrive.maps.network import RoadNetwork
 
 
 @dataclass(frozen=True)
@@ -34,3 +39,51 @@ class DispatchSnapshot:
     request_xy: np.ndarray
     distance: np.ndarray
     extras: dict = field(default_factory=dict)
+
+
+#: Vehicle states as they appear in snapshots, text and images.
+STATUS_NAMES = ("free", "assigned", "occupied")
+
+
+@dataclass(frozen=True, eq=False)
+class WorldSnapshot:
+    """The scene at one instant.
+
+    Attributes:
+        network: the road network (static; the renderer caches its layers per network).
+        time: simulation time [s].
+        vehicle_ids: ``(N,)``; x: states ``(N, 4)`` (rear axle x, y [m], yaw [rad], speed [m/s]).
+        status: ``(N,)`` codes into ``STATUS_NAMES``.
+        target_xy: ``(N, 2)`` pick-up point of assigned vehicles, NaN otherwise [m].
+        destination_xy: ``(N, 2)`` drop-off point of occupied vehicles, NaN otherwise [m].
+        lanes: ``(N, 3)`` (road, section, lane) each vehicle drives in.
+        request_ids, request_xy ``(R, 2)``, request_wait ``(R,)`` [s]: the pending requests, oldest first.
+        planned_xy: ``(N, T+1, 2)`` planned positions, or None.
+        groups: ``(N,)`` group label per vehicle (graph evolution), or None.
+        free_distance: ``(F, R)`` route distance [m] from each free vehicle (in ``vehicle_ids`` order) to each
+            request's pick-up point, or None.
+        vehicle_length, vehicle_width, center_offset: footprint [m], centred ``center_offset`` ahead of the axle.
+    """
+
+    network: RoadNetwork
+    time: float
+    vehicle_ids: np.ndarray
+    x: np.ndarray
+    status: np.ndarray
+    target_xy: np.ndarray
+    destination_xy: np.ndarray
+    lanes: np.ndarray
+    request_ids: np.ndarray
+    request_xy: np.ndarray
+    request_wait: np.ndarray
+    planned_xy: np.ndarray | None = None
+    groups: np.ndarray | None = None
+    free_distance: np.ndarray | None = None
+    vehicle_length: float = 4.8
+    vehicle_width: float = 2.0
+    center_offset: float = 1.2
+
+    @property
+    def centres(self) -> np.ndarray:
+        """Footprint centres ``(N, 2)`` [m]."""
+        return self.x[:, :2] + self.center_offset * np.column_stack((np.cos(self.x[:, 2]), np.sin(self.x[:, 2])))

@@ -26,7 +26,7 @@ from lmmcodrive.plan.planner import PlanningProblem, PlanResult, shift_inputs
 from lmmcodrive.plan.reference import RefWindow, make_window, speed_profile, stack_windows
 from lmmcodrive.routing import Route, Router, smooth_route
 from lmmcodrive.sim.demand import Request
-from lmmcodrive.sim.snapshot import DispatchSnapshot
+from lmmcodrive.sim.snapshot import DispatchSnapshot, WorldSnapshot
 
 
 class Status(IntEnum):
@@ -193,6 +193,39 @@ class World:
             rec = self.records[r]
             rec.vehicle, rec.assign_time = v, self.time
             rec.pickup_distance = self._set_route(v, self._by_id[r].origin, self.config.planner.v_ref)
+
+    def snapshot(self, with_distances: bool = False, planned_xy: np.ndarray | None = None) -> WorldSnapshot:
+        """The scene now, for rendering and text; ``with_distances`` adds free-vehicle-to-request distances."""
+        n = len(self.x)
+        target = np.full((n, 2), np.nan)
+        dest = np.full((n, 2), np.nan)
+        for i in range(n):
+            if self.task[i] >= 0:
+                req = self._by_id[int(self.task[i])]
+                p = req.origin if self.status[i] == Status.ASSIGNED else req.destination
+                (target if self.status[i] == Status.ASSIGNED else dest)[i] = (p.x, p.y)
+        lanes = np.array([tuple(self.network.segments[self._lane_point(i).segment].lane_id) for i in range(n)])
+        reqs = [self._by_id[r] for r in self.pending]
+        dist = self.dispatch_snapshot().distance if with_distances else None
+        v = self.config.vehicle
+        return WorldSnapshot(
+            network=self.network,
+            time=self.time,
+            vehicle_ids=np.arange(n),
+            x=self.x.copy(),
+            status=self.status.copy(),
+            target_xy=target,
+            destination_xy=dest,
+            lanes=lanes.reshape(n, 3),
+            request_ids=np.array([r.id for r in reqs], dtype=int),
+            request_xy=np.array([[r.origin.x, r.origin.y] for r in reqs]).reshape(-1, 2),
+            request_wait=np.array([self.time - r.time for r in reqs]),
+            planned_xy=planned_xy,
+            free_distance=dist,
+            vehicle_length=v.length,
+            vehicle_width=v.width,
+            center_offset=v.center_offset,
+        )
 
     # -- planning and execution -----------------------------------------------------------------------------
 

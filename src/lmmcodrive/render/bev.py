@@ -1,0 +1,373 @@
+"""Bird's-eye-view (BEV) raster images of a ``WorldSnapshot`` (DESIGN §6), headless with Pillow.
+
+Static layer (once per map and scale, cached): road surface, lane markings drawn by type and colour from the map
+(solid, broken 3 m / 3 m, double), lane centrelines. Dynamic layer (every frame): each CAV as an oriented rectangle
+with a nose line and an id label ``V<id>`` (green free, blue assigned, yellow occupied); in the scheduling variant
+each pending request as a red square labelled ``R<id>``, pick-up targets of assigned cars as blue outlines, and the
+destination of each occupied car as a yellow diamond labelled ``D<id>``; in the graph-evolution variant headings and
+planned paths instead of requests, optionally coloured by group. Labels are placed where they overlap no earlier
+label and are kept inside the image. A legend sits in the lower-left corner.
+
+Views: ``map`` fits the whole map; ``window`` shows a ``window`` x ``window`` metre square around the vehicles at a
+fixed scale, cut out of one static layer of the whole map.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+from PIL import Image, ImageDraw, ImageFont
+
+from lmmcodrive.geometry import arc_length, box_corners
+from lmmcodrive.maps.network import RoadNetwork
+from lmmcodrive.sim.snapshot import WorldSnapshot
+
+#: Colours (RGB) of the image; the same words are used in the supplementary text.
+COLOURS = {
+    "background": (34, 38, 34),
+    "road": (92, 92, 92),
+    "junction": (104, 104, 104),
+    "white": (235, 235, 235),
+    "yellow": (240, 190, 0),
+    "centreline": (120, 160, 200),
+    "free": (40, 200, 60),
+    "assigned": (40, 130, 255),
+    "occupied": (250, 220, 0),
+    "request": (230, 30, 30),
+    "destination": (250, 220, 0),
+    "label_bg": (255, 255, 255),
+    "label_fg": (0, 0, 0),
+    "path": (255, 255, 255),
+}
+_STATUS_COLOUR = ("free", "assigned", "occupied")
+_GROUP_PALETTE = [
+    (228, 26, 28),
+    (55, 126, 184),
+    (77, 175, 74),
+    (152, 78, 163),
+    (255, 127, 0),
+    (166, 86, 40),
+    (247, 129, 191),
+    (0, 200, 200),
+    (200, 200, 0),
+    (120, 120, 255),
+]
+_DASH = (3.0, 3.0)  # broken markings: 3 m painted, 3 m gap
+
+
+@dataclass(frozen=True)
+class BEVConfig:
+    """Drawing parameters.
+
+    Attributes:
+        width, height: image size [px].
+        view: ``map`` (whole map) or ``window`` (a square around the vehicles).
+        window: side of the window view [m]; center: its centre [m] (None: the middle of the vehicles' extent);
+            margin: border around the map in the map view [m]. Only what falls inside the frame is labelled.
+        variant: ``schedule`` (requests shown) or ``graph`` (headings and planned paths, no requests).
+        group_colours: in the graph variant, fill vehicles by group instead of by state.
+        legend: draw the colour legend; font_size: label size [px]; supersample: static-layer anti-aliasing.
+    """
+
+    width: int = 1024
+    height: int = 1024
+    view: str = "map"
+    window: float = 120.0
+    center: tuple[float, float] | None = None
+    margin: float = 8.0
+    variant: str = "schedule"
+    group_colours: bool = False
+    legend: bool = True
+    font_size: int = 14
+    supersample: int = 2
+
+
+@dataclass(frozen=True)
+class ViewTransform:
+    """World [m] to pixel: pixel (0, 0) is the top-left corner at world ``(x0, y0)``; ``scale`` [px/m]."""
+
+    x0: float
+    y0: float
+    scale: float
+
+    def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
+        """``(..., 2)`` world points [m] -> ``(..., 2)`` pixel coordinates (u right, v down)."""
+        xy = np.asarray(xy, dtype=float)
+        return np.stack(((xy[..., 0] - self.x0) * self.scale, (self.y0 - xy[..., 1]) * self.scale), axis=-1)
+
+    def pixel_to_world(self, uv: np.ndarray) -> np.ndarray:
+        uv = np.asarray(uv, dtype=float)
+        return np.stack((self.x0 + uv[..., 0] / self.scale, self.y0 - uv[..., 1] / self.scale), axis=-1)
+
+
+@dataclass(frozen=True)
+class BEVLayout:
+    """Where things were drawn: label boxes ``{text: (u0, v0, u1, v1)}`` and the frame's transform."""
+
+    labels: dict[str, tuple[int, int, int, int]]
+    transform: ViewTransform
+
+
+@functools.lru_cache(maxsize=8)
+def _font(size: int) -> ImageFont.FreeTypeFont:
+    return ImageFont.load_default(size=size)
+
+
+# -- static layer ---------------------------------------------------------------------------------------------
+
+
+def _dashes(pts: np.ndarray, on: float, off: float) -> list[np.ndarray]:
+    """Pieces of polyline ``pts: (K, 2)`` [m] that are painted in a broken marking."""
+    s = arc_length(pts)
+    if len(pts) < 2 or s[-1] <= 0:
+        return []
+    out = []
+    start = 0.0
+    while start < s[-1]:
+        end = min(start + on, s[-1])
+        grid = np.concatenate(([start], s[(s > start) & (s < end)], [end]))
+        out.append(np.column_stack((np.interp(grid, s, pts[:, 0]), np.interp(grid, s, pts[:, 1]))))
+        start += on + off
+    return out
+
+
+def _offset(pts: np.ndarray, d: float) -> np.ndarray:
+    """Polyline shifted ``d`` [m] to its left."""
+    t = np.gradient(pts, axis=0)
+    n = np.column_stack((-t[:, 1], t[:, 0])) / np.maximum(np.linalg.norm(t, axis=1), 1e-9)[:, None]
+    return pts + d * n
+
+
+def _draw_marking(draw: ImageDraw.ImageDraw, tf: ViewTransform, edge: np.ndarray, kind: str, colour, ss: int):
+    """Draw one lane edge as marking ``kind`` (Solid, Broken, or a double such as SolidSolid / SolidBroken)."""
+    width = max(ss, round(0.15 * tf.scale))
+    if kind in ("SolidSolid", "BrokenBroken", "SolidBroken", "BrokenSolid"):
+        gap = max(0.2, 2.0 * ss / tf.scale)  # world offset of each line of a double marking [m]
+        first = "Solid" if kind.startswith("Solid") else "Broken"
+        second = "Solid" if kind.endswith("Solid") else "Broken"
+        lines = [(_offset(edge, gap), first), (_offset(edge, -gap), second)]
+    elif kind in ("Solid", "Broken"):
+        lines = [(edge, kind)]
+    else:
+        return
+    for pts, k in lines:
+        for piece in [pts] if k == "Solid" else _dashes(pts, *_DASH):
+            if len(piece) >= 2:
+                draw.line([tuple(p) for p in tf.world_to_pixel(piece)], fill=colour, width=width)
+
+
+def render_static(network: RoadNetwork, tf: ViewTransform, size: tuple[int, int], ss: int = 2) -> Image.Image:
+    """The static layer of ``network`` for transform ``tf`` and image ``size`` (w, h), anti-aliased by ``ss``."""
+    big = ViewTransform(tf.x0, tf.y0, tf.scale * ss)
+    img = Image.new("RGB", (size[0] * ss, size[1] * ss), COLOURS["background"])
+    draw = ImageDraw.Draw(img)
+    for seg in network.segments:
+        left, right = seg.boundaries()
+        poly = big.world_to_pixel(np.concatenate([left, right[::-1]]))
+        draw.polygon([tuple(p) for p in poly], fill=COLOURS["junction" if seg.is_junction else "road"])
+    for seg in network.segments:
+        if seg.is_junction:
+            continue
+        left, right = seg.boundaries()
+        for edge, mark in ((left, seg.left), (right, seg.right)):
+            colour = COLOURS["yellow"] if mark.color == "Yellow" else COLOURS["white"]
+            _draw_marking(draw, big, edge, mark.type, colour, ss)
+    for seg in network.segments:
+        draw.line([tuple(p) for p in big.world_to_pixel(seg.xy)], fill=COLOURS["centreline"], width=max(1, ss // 2))
+    return img.resize(size, Image.Resampling.LANCZOS) if ss > 1 else img
+
+
+# -- renderer ---------------------------------------------------------------------------------------------------
+
+
+class BEVRenderer:
+    """Renders snapshots, keeping one static layer per (network, scale, size) alive as long as the network."""
+
+    def __init__(self) -> None:
+        self._static: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+        self.static_renders = 0
+
+    def _map_transform(self, network: RoadNetwork, config: BEVConfig) -> tuple[ViewTransform, tuple[int, int]]:
+        xmin, ymin, xmax, ymax = network.bounds
+        m = config.margin
+        if config.view == "map":
+            scale = min(config.width / (xmax - xmin + 2 * m), config.height / (ymax - ymin + 2 * m))
+            cx, cy = 0.5 * (xmin + xmax), 0.5 * (ymin + ymax)
+            tf = ViewTransform(cx - 0.5 * config.width / scale, cy + 0.5 * config.height / scale, scale)
+            return tf, (config.width, config.height)
+        if config.view != "window":
+            raise ValueError(f"view must be 'map' or 'window', not {config.view!r}")
+        scale = min(config.width, config.height) / config.window
+        pad = 0.5 * max(config.width, config.height) / scale
+        tf = ViewTransform(xmin - pad, ymax + pad, scale)
+        size = (math.ceil((xmax - xmin + 2 * pad) * scale), math.ceil((ymax - ymin + 2 * pad) * scale))
+        return tf, size
+
+    def static_layer(self, network: RoadNetwork, config: BEVConfig) -> tuple[Image.Image, ViewTransform]:
+        """The cached static layer for this network and config, and its transform."""
+        tf, size = self._map_transform(network, config)
+        per_net = self._static.setdefault(network, {})
+        key = (round(tf.scale, 6), size, config.supersample)
+        if key not in per_net:
+            per_net[key] = render_static(network, tf, size, config.supersample)
+            self.static_renders += 1
+        return per_net[key], tf
+
+    def render(self, snapshot: WorldSnapshot, config: BEVConfig = BEVConfig()) -> tuple[np.ndarray, BEVLayout]:
+        """Image ``(H, W, 3)`` uint8 and where its labels went."""
+        static, tf = self.static_layer(snapshot.network, config)
+        if config.view == "window":
+            if config.center is not None:
+                centre = np.asarray(config.center, dtype=float)
+            elif len(snapshot.x):
+                centre = 0.5 * (snapshot.centres.min(axis=0) + snapshot.centres.max(axis=0))
+            else:
+                centre = np.zeros(2)
+            uv = tf.world_to_pixel(centre)
+            u0, v0 = round(uv[0] - config.width / 2), round(uv[1] - config.height / 2)
+            img = static.crop((u0, v0, u0 + config.width, v0 + config.height))
+            tf = ViewTransform(tf.x0 + u0 / tf.scale, tf.y0 - v0 / tf.scale, tf.scale)
+        else:
+            img = static.copy()
+        layout = _Painter(img, tf, config).paint(snapshot)
+        return np.asarray(img, dtype=np.uint8), layout
+
+
+class _Painter:
+    """Draws the dynamic layer of one frame."""
+
+    def __init__(self, img: Image.Image, tf: ViewTransform, config: BEVConfig) -> None:
+        self.img, self.tf, self.config = img, tf, config
+        self.draw = ImageDraw.Draw(img)
+        self.font = _font(config.font_size)
+        self.boxes: list[tuple[int, int, int, int]] = []
+        self.labels: dict[str, tuple[int, int, int, int]] = {}
+
+    def paint(self, snap: WorldSnapshot) -> BEVLayout:
+        cfg = self.config
+        reserved = []
+        if cfg.legend:
+            reserved.append(self._legend())
+        self.boxes.extend(reserved)
+        if cfg.variant == "graph" and snap.planned_xy is not None:
+            for path in snap.planned_xy:
+                self.draw.line([tuple(p) for p in self.tf.world_to_pixel(path)], fill=COLOURS["path"], width=2)
+        if cfg.variant == "schedule":
+            self._requests(snap)
+            self._targets(snap)
+        self._vehicles(snap)
+        return BEVLayout(dict(self.labels), self.tf)
+
+    def _fill(self, snap: WorldSnapshot, i: int):
+        if self.config.group_colours and snap.groups is not None:
+            return _GROUP_PALETTE[int(snap.groups[i]) % len(_GROUP_PALETTE)]
+        return COLOURS[_STATUS_COLOUR[int(snap.status[i])]]
+
+    def _vehicles(self, snap: WorldSnapshot) -> None:
+        corners = box_corners(snap.centres, snap.x[:, 2], snap.vehicle_length, snap.vehicle_width)
+        px = self.tf.world_to_pixel(corners)
+        for i in range(len(snap.x)):
+            self._obstacle(px[i])
+        for i in range(len(snap.x)):
+            self.draw.polygon([tuple(p) for p in px[i]], fill=self._fill(snap, i), outline=(0, 0, 0))
+            c = snap.centres[i]
+            head = np.array([np.cos(snap.x[i, 2]), np.sin(snap.x[i, 2])])
+            nose = self.tf.world_to_pixel(np.array([c, c + 0.5 * snap.vehicle_length * head]))
+            self.draw.line([tuple(p) for p in nose], fill=(0, 0, 0), width=2)
+            if self.config.variant == "graph":
+                tip = self.tf.world_to_pixel(c + (0.5 * snap.vehicle_length + 3.0) * head)
+                self.draw.line([tuple(nose[1]), tuple(tip)], fill=(255, 255, 255), width=2)
+        for i in range(len(snap.x)):
+            self._label(f"V{int(snap.vehicle_ids[i])}", self.tf.world_to_pixel(snap.centres[i]))
+
+    def _requests(self, snap: WorldSnapshot) -> None:
+        half = max(4.0, 1.75 * self.tf.scale)
+        for xy in snap.request_xy:
+            u, v = self.tf.world_to_pixel(xy)
+            self.draw.rectangle((u - half, v - half, u + half, v + half), fill=COLOURS["request"], outline=(0, 0, 0))
+            self._obstacle(np.array([[u - half, v - half], [u + half, v + half]]))
+        for rid, xy in zip(snap.request_ids, snap.request_xy, strict=True):
+            self._label(f"R{int(rid)}", self.tf.world_to_pixel(xy))
+
+    def _targets(self, snap: WorldSnapshot) -> None:
+        half = max(4.0, 1.75 * self.tf.scale)
+        for i in range(len(snap.x)):
+            if np.isfinite(snap.target_xy[i]).all():
+                u, v = self.tf.world_to_pixel(snap.target_xy[i])
+                self.draw.rectangle((u - half, v - half, u + half, v + half), outline=COLOURS["assigned"], width=3)
+            if np.isfinite(snap.destination_xy[i]).all():
+                u, v = self.tf.world_to_pixel(snap.destination_xy[i])
+                diamond = [(u, v - half * 1.3), (u + half * 1.3, v), (u, v + half * 1.3), (u - half * 1.3, v)]
+                self.draw.polygon(diamond, outline=COLOURS["destination"], width=3)
+                self._label(f"D{int(snap.vehicle_ids[i])}", np.array([u, v]))
+
+    def _obstacle(self, pixels: np.ndarray) -> None:
+        """Keep labels off the bounding box of ``pixels: (K, 2)`` (a car or a request square)."""
+        lo, hi = np.floor(pixels.min(axis=0)), np.ceil(pixels.max(axis=0))
+        self.boxes.append((int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1])))
+
+    def _label(self, text: str, anchor: np.ndarray) -> None:
+        """Place ``text`` near ``anchor`` (pixels) where it overlaps no earlier label; keep it in the image.
+        Anchors outside the frame get no label."""
+        W, H = self.img.size
+        u, v = float(anchor[0]), float(anchor[1])
+        if not (0 <= u < W and 0 <= v < H):
+            return
+        left, top, right, bottom = self.draw.textbbox((0, 0), text, font=self.font)
+        w, h = right - left + 4, bottom - top + 2
+        placed = None
+        for radius in (10, 18, 28, 40, 56, 80):
+            for du, dv in ((1, -1), (1, 1), (-1, -1), (-1, 1), (0, -1.4), (0, 1.4), (1.4, 0), (-1.4, 0)):
+                u0 = u + du * radius - (w if du < 0 else 0 if du > 0 else w / 2)
+                v0 = v + dv * radius - (h if dv < 0 else 0 if dv > 0 else h / 2)
+                box = (int(min(max(u0, 0), W - w)), int(min(max(v0, 0), H - h)))
+                box = (*box, box[0] + w, box[1] + h)
+                if not any(_intersects(box, other) for other in self.boxes):
+                    placed = box
+                    break
+            if placed:
+                break
+        if placed is None:  # crowded: accept an overlap rather than drop the id
+            u0 = int(min(max(u + 10, 0), W - w))
+            v0 = int(min(max(v - 10 - h, 0), H - h))
+            placed = (u0, v0, u0 + w, v0 + h)
+        cu, cv = 0.5 * (placed[0] + placed[2]), 0.5 * (placed[1] + placed[3])
+        if math.hypot(cu - u, cv - v) > 14:
+            self.draw.line([(u, v), (cu, cv)], fill=COLOURS["label_bg"], width=1)
+        self.draw.rectangle(placed, fill=COLOURS["label_bg"], outline=(0, 0, 0))
+        self.draw.text((placed[0] + 2 - left, placed[1] + 1 - top), text, fill=COLOURS["label_fg"], font=self.font)
+        self.boxes.append(placed)
+        self.labels[text] = placed
+
+    def _legend(self) -> tuple[int, int, int, int]:
+        entries = [("free", "free CAV"), ("assigned", "assigned CAV"), ("occupied", "occupied CAV")]
+        if self.config.variant == "schedule":
+            entries += [("request", "request R<id>"), ("destination", "destination D<id>")]
+        font = _font(max(10, self.config.font_size - 2))
+        line = font.size + 6
+        width = 10 + 18 + max(int(self.draw.textlength(t, font=font)) for _, t in entries) + 10
+        height = 8 + line * len(entries)
+        x0, y1 = 6, self.img.size[1] - 6
+        y0 = y1 - height
+        self.draw.rectangle((x0, y0, x0 + width, y1), fill=(255, 255, 255), outline=(0, 0, 0))
+        for k, (colour, text) in enumerate(entries):
+            y = y0 + 6 + k * line
+            self.draw.rectangle((x0 + 8, y + 2, x0 + 22, y + line - 6), fill=COLOURS[colour], outline=(0, 0, 0))
+            self.draw.text((x0 + 28, y), text, fill=(0, 0, 0), font=font)
+        return (x0, y0, x0 + width, y1)
+
+
+def _intersects(a, b) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+_DEFAULT = BEVRenderer()
+
+
+def render_bev(snapshot: WorldSnapshot, config: BEVConfig = BEVConfig()) -> np.ndarray:
+    """BEV image ``(H, W, 3)`` uint8 of ``snapshot`` (static layers cached per map in a shared renderer)."""
+    return _DEFAULT.render(snapshot, config)[0]

@@ -1,0 +1,75 @@
+"""Recorded frames round-trip; animations have one frame per round; the render command works on a run."""
+
+from __future__ import annotations
+
+import imageio.v2 as imageio
+import numpy as np
+
+from lmmcodrive.experiment.compare import build_scenario
+from lmmcodrive.experiment.episode import run_episode
+from lmmcodrive.experiment.frames import load_frames
+from lmmcodrive.plan.planner import IndependentPlanner
+from lmmcodrive.render.animate import write_animation
+from lmmcodrive.render.bev import BEVConfig
+from lmmcodrive.schedule import DistanceFirst
+from tests.support import small_config
+from tests.test_cli import lmmcodrive
+
+
+def _recorded(tmp_path):
+    config = small_config(episode={"time_cap": 12.0})
+    sc = build_scenario(config)
+    res = run_episode(sc, config, DistanceFirst(), IndependentPlanner(config.planner, config.vehicle), 1, record=True)
+    res.frames.save(tmp_path / "frames.npz")
+    return sc, res
+
+
+def test_frames_round_trip(tmp_path):
+    sc, res = _recorded(tmp_path)
+    frames = res.frames.frames
+    assert len(frames) == res.metrics["rounds"] + 1 and frames[0].time == 0.0
+    assert (frames[0].status == 0).all() and len(frames[0].request_ids) == 4  # before the first dispatch
+    loaded = load_frames(tmp_path / "frames.npz", sc.network)
+    for a, b in zip(frames, loaded, strict=True):
+        assert a.time == b.time and np.array_equal(a.x, b.x) and np.array_equal(a.status, b.status)
+        assert np.array_equal(a.request_ids, b.request_ids) and np.allclose(a.request_xy, b.request_xy)
+        assert np.array_equal(a.destination_xy, b.destination_xy, equal_nan=True)
+
+
+def test_gif_and_mp4_have_one_frame_per_round(tmp_path):
+    _, res = _recorded(tmp_path)
+    frames = res.frames.frames
+    cfg = BEVConfig(width=160, height=160, font_size=10)
+    gif = write_animation(frames, tmp_path / "a.gif", cfg, fps=5)
+    assert len(imageio.mimread(gif)) == len(frames)
+    mp4 = write_animation(frames, tmp_path / "a.mp4", cfg, fps=5)
+    reader = imageio.get_reader(mp4)
+    assert reader.count_frames() == len(frames) and reader.get_data(0).shape == (160, 160, 3)
+
+
+def test_render_command_on_a_run(tmp_path):
+    out = lmmcodrive(
+        "run",
+        "--out",
+        str(tmp_path),
+        "--methods",
+        "df",
+        "--episodes",
+        "1",
+        "--vehicles",
+        "3",
+        "--duration",
+        "10",
+        "--time-cap",
+        "25",
+    )
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "bev_initial.png").is_file() and (tmp_path / "bev_round20.png").is_file()
+    assert "V0:" in (tmp_path / "bev_round20.txt").read_text()
+    out = lmmcodrive("render", str(tmp_path), "--size", "200")
+    assert out.returncode == 0, out.stderr
+    assert len(imageio.mimread(tmp_path / "episodes" / "df-ep1" / "bev.gif")) == 26
+    bad = lmmcodrive("render", str(tmp_path / "episodes"))
+    assert bad.returncode == 2 and "not a run directory" in bad.stderr
+    missing = lmmcodrive("render", str(tmp_path), "--episode", "fcfs-ep9")
+    assert missing.returncode == 2 and "recorded: df-ep1" in missing.stderr
