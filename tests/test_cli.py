@@ -141,3 +141,29 @@ def test_bad_method_and_bad_list_are_one_line_errors(tmp_path):
     assert out.returncode == 2 and "Traceback" not in out.stderr and "unknown method 'nope'" in out.stderr
     out = lmmcodrive("compare", "--episodes", "one,two")
     assert out.returncode == 2 and "comma-separated" in out.stderr
+
+
+def test_compare_with_the_admm_planner_and_grouping(tmp_path):
+    out = lmmcodrive(
+        "compare",
+        "--out",
+        str(tmp_path),
+        "--methods",
+        "df",
+        "--episodes",
+        "1",
+        "--vehicles",
+        "4",
+        "--duration",
+        "10",
+        "--time-cap",
+        "20",
+        "--planner",
+        "admm",
+        "--grouping",
+        "manhattan",
+    )
+    assert out.returncode == 0, out.stderr
+    assert "planner: admm, grouping: manhattan" in out.stdout
+    rounds = (tmp_path / "episodes" / "df-ep1" / "rounds.csv").read_text().splitlines()
+    assert rounds[0].split(",")[-3:] == ["groups", "max_group", "collisions"]

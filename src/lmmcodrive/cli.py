@@ -52,6 +52,14 @@ def _add_experiment(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="seconds during which requests arrive (default 200)")
     p.add_argument("--time-cap", type=float, metavar="S", help="longest episode in simulated seconds (default 600)")
     p.add_argument("--idle-policy", choices=["cruise", "park"], help="what free vehicles do (default cruise)")
+    p.add_argument(
+        "--planner", choices=["independent", "admm", "centralized"], help="motion planner (default independent)"
+    )
+    p.add_argument(
+        "--grouping",
+        choices=["manhattan", "all", "none"],
+        help="graph evolution for admm/centralized (default manhattan)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -102,6 +110,8 @@ _FLAGS = {  # argparse dest -> (config section, field)
     "duration": ("demand", "duration"),
     "time_cap": ("episode", "time_cap"),
     "idle_policy": ("fleet", "idle_policy"),
+    "planner": ("planner", "name"),
+    "grouping": ("planner", "grouping"),
     "trips": ("preview", "trips"),
     "seed": ("preview", "seed"),
 }
@@ -159,14 +169,15 @@ def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool
         results = compare(config, run_dir, scenario, on_round, on_episode)
     if with_map_picture and results and results[0].frames is not None:
         _save_fig4(run_dir, results[0], config)
-    out = Console()
+    out = Console(soft_wrap=True)
+    grouping = f", grouping: {config.planner.grouping}" if config.planner.name != "independent" else ""
     out.print(
         f"Task completion time [s] on {scenario.network.name}, {config.fleet.vehicles} CAVs "
-        f"(planner: {config.planner.name})",
+        f"(planner: {config.planner.name}{grouping})",
         markup=False,
         highlight=False,
     )
-    out.print(table1_markdown(results), markup=False, highlight=False)
+    print(table1_markdown(results), flush=True)  # plain print: a Markdown table must not be wrapped
     for r in results:
         m = r.metrics
         out.print(

@@ -99,6 +99,14 @@ class PlannerConfig:
         q: state weights (p_x, p_y, theta, v); r: input weights (delta, a).
         max_iter, tol: iLQR iteration cap and relative cost tolerance.
         window_back, window_size: reference window around the vehicle's route progress [route points].
+        grouping: graph evolution each round for cooperative planners: manhattan, all, none.
+        grouping_margin: added to the Manhattan reach [m] (0: the paper's rule; see plan/grouping.py).
+        sigma, rho, admm_iters, min_outer, max_outer, admm_tol: consensus ADMM parameters (DESIGN §10).
+        road_half_width: lateral room from the reference in the ADMM's road rows [m].
+        penalty_per_vehicle, penalty_offset: a group stops once ``sum min(l - offset, 0)^2 < penalty_per_vehicle * n``
+            (DESIGN §10: offset 0, 0.05 per vehicle).
+        parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool, one task per group);
+            workers: pool size (0: the number of cores).
     """
 
     name: str = "independent"
@@ -114,6 +122,19 @@ class PlannerConfig:
     tol: float = 1e-3
     window_back: int = 5
     window_size: int = 45
+    grouping: str = "manhattan"
+    grouping_margin: float = 8.55
+    sigma: float = 0.05
+    rho: float = 0.002
+    admm_iters: int = 2
+    min_outer: int = 5
+    max_outer: int = 200
+    admm_tol: float = 1e-3
+    road_half_width: float = 1.75
+    penalty_per_vehicle: float = 0.05
+    penalty_offset: float = 0.0
+    parallel: str = "batch"
+    workers: int = 0
 
 
 @dataclass(frozen=True)

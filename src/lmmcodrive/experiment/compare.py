@@ -37,10 +37,20 @@ def validate(config: ExperimentConfig) -> None:
         (config.schedule.period > 0, "schedule.period: must be positive"),
         (len(config.episode.episodes) > 0, "episode.episodes: name at least one episode"),
         (len(config.schedule.methods) > 0, "schedule.methods: name at least one method"),
+        (config.planner.parallel in ("batch", "process"), "planner.parallel: must be 'batch' or 'process'"),
     ]
     for ok, message in checks:
         if not ok:
             raise ConfigError(message)
+    from lmmcodrive.plan.grouping import GROUPINGS
+    from lmmcodrive.plan.planner import PLANNERS
+
+    if config.planner.name not in PLANNERS:
+        raise ConfigError(f"planner.name: unknown planner {config.planner.name!r}; known: {', '.join(PLANNERS)}")
+    if config.planner.grouping not in GROUPINGS:
+        raise ConfigError(
+            f"planner.grouping: unknown grouping {config.planner.grouping!r}; known: {', '.join(GROUPINGS)}"
+        )
     for m in config.schedule.methods:
         if m not in DISPATCHERS:
             raise ConfigError(f"schedule.methods: unknown method {m!r}; known: {', '.join(DISPATCHERS)}")
@@ -89,9 +99,14 @@ def compare(
         for episode in config.episode.episodes:
             callback = (lambda w, m=method, e=episode: on_round(m, e, w)) if on_round else None
             planner = make_planner(config.planner, config.vehicle)
-            result = run_episode(
-                scenario, config, make_dispatcher(method), planner, episode, callback, record=config.render.record
-            )
+            try:
+                result = run_episode(
+                    scenario, config, make_dispatcher(method), planner, episode, callback, record=config.render.record
+                )
+            finally:
+                close = getattr(planner, "close", None)
+                if close is not None:
+                    close()
             save_episode(run_dir, result)
             results.append(result)
             if on_episode is not None:

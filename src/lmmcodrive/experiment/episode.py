@@ -12,6 +12,7 @@ import numpy as np
 from lmmcodrive.config import ExperimentConfig
 from lmmcodrive.experiment.frames import FrameLog
 from lmmcodrive.maps.network import LanePoint, RoadNetwork
+from lmmcodrive.plan.grouping import make_grouping
 from lmmcodrive.plan.planner import Planner
 from lmmcodrive.routing import Router
 from lmmcodrive.schedule import Dispatcher, validate_assignment
@@ -57,6 +58,14 @@ def run_episode(
     requests = generate_requests(scenario.points, scenario.distances, rng, config.demand)
     world = World(scenario.network, scenario.router, config, requests, rng, scenario.points)
     period = config.schedule.period
+    cooperative = config.planner.name != "independent"
+    grouping = (
+        make_grouping(
+            config.planner.grouping, config.vehicle.dt, config.planner.horizon, config.planner.grouping_margin
+        )
+        if cooperative
+        else None
+    )
     next_dispatch = 0.0
     rounds: list[dict] = []
     frames = FrameLog() if record else None
@@ -73,15 +82,25 @@ def run_episode(
             world.apply_assignment(assignment)
             dispatch_s = time.perf_counter() - t
             next_dispatch += period
-        result = planner.plan(world.planning_problem())
+        problem = world.planning_problem()
+        group_s = 0.0
+        if grouping is not None:
+            t = time.perf_counter()
+            problem = dataclasses.replace(problem, groups=grouping.partition(problem.x0).groups)
+            group_s = time.perf_counter() - t
+        result = planner.plan(problem)
         world.execute(result)
+        sizes = result.group_sizes or (1,)
         rounds.append(
             {
                 "time": world.time,
                 "planner_s": result.solve_time,
+                "grouping_s": group_s,
                 "dispatch_s": dispatch_s,
                 "iterations": result.iterations,
                 "vehicles": len(result.X),
+                "groups": len(sizes),
+                "max_group": max(sizes),
                 "collisions": len(world.collisions.events),
             }
         )

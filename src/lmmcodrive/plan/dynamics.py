@@ -89,11 +89,26 @@ def jacobians(x: np.ndarray, u: np.ndarray, p: VehicleParams) -> tuple[np.ndarra
     return A, B
 
 
-def rollout(x0: np.ndarray, U: np.ndarray, p: VehicleParams) -> np.ndarray:
-    """States ``X: (..., T+1, 4)`` from ``x0: (..., 4)`` under inputs ``U: (..., T, 2)`` (clipped to bounds)."""
-    U = np.clip(U, p.u_lower, p.u_upper)
-    X = np.empty((*U.shape[:-1][:-1], U.shape[-2] + 1, 4))
+def clip_inputs(u: np.ndarray, x: np.ndarray, p: VehicleParams) -> np.ndarray:
+    """Inputs ``u: (..., 2)`` clipped to their bounds and so that the speed of ``x: (..., 4)`` stays >= 0
+    (vehicles brake to a stop; they never reverse): ``a >= -v / dt``."""
+    u = np.clip(u, p.u_lower, p.u_upper)
+    u[..., 1] = np.maximum(u[..., 1], -np.maximum(x[..., 3], 0.0) / p.dt)
+    return u
+
+
+def rollout_applied(x0: np.ndarray, U: np.ndarray, p: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """States ``X: (..., T+1, 4)`` from ``x0: (..., 4)`` under inputs ``U: (..., T, 2)`` clipped by
+    ``clip_inputs``, and the inputs actually applied."""
+    applied = np.empty(U.shape)
+    X = np.empty((*U.shape[:-2], U.shape[-2] + 1, 4))
     X[..., 0, :] = x0
     for t in range(U.shape[-2]):
-        X[..., t + 1, :] = step(X[..., t, :], U[..., t, :], p)
-    return X
+        applied[..., t, :] = clip_inputs(U[..., t, :], X[..., t, :], p)
+        X[..., t + 1, :] = step(X[..., t, :], applied[..., t, :], p)
+    return X, applied
+
+
+def rollout(x0: np.ndarray, U: np.ndarray, p: VehicleParams) -> np.ndarray:
+    """States ``X: (..., T+1, 4)`` of ``rollout_applied``."""
+    return rollout_applied(x0, U, p)[0]

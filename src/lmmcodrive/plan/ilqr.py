@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmmcodrive.plan.dynamics import VehicleParams, jacobians, rollout, step
+from lmmcodrive.plan.dynamics import VehicleParams, clip_inputs, jacobians, rollout_applied, step
 from lmmcodrive.plan.reference import RefWindow, nearest_on_window
 
 
@@ -126,6 +126,53 @@ def backward_pass(A, B, lx, lxx, lu, luu, mu: np.ndarray) -> tuple[np.ndarray, n
     return K, k
 
 
+@dataclass(frozen=True)
+class RiccatiFactor:
+    """The matrix part of an LQR backward pass (depends on the Hessians only): feedback gains ``K: (N, T, 2, 4)``,
+    ``Q_uu^-1: (N, T, 2, 2)``, ``Q_xu: (N, T, 4, 2)`` and the stacked model ``[A B]' : (N, T, 6, 4)``."""
+
+    K: np.ndarray
+    inv_quu: np.ndarray
+    qxu: np.ndarray
+    FT: np.ndarray
+
+
+def riccati_factor(A, B, lxx, luu, mu: float = 0.0) -> RiccatiFactor:
+    """Matrix recursion of the LQR pass for Hessians ``lxx: (N, T+1, 4, 4)``, ``luu: (N, T, 2, 2)``."""
+    N, T = luu.shape[:2]
+    F = np.concatenate([A, B], axis=-1)  # (N, T, 4, 6)
+    FT = np.swapaxes(F, -1, -2)
+    K = np.empty((N, T, 2, 4))
+    inv_quu = np.empty((N, T, 2, 2))
+    qxu = np.empty((N, T, 4, 2))
+    Vxx = lxx[:, T]
+    reg = mu * np.eye(2)
+    for t in range(T - 1, -1, -1):
+        Q = FT[:, t] @ Vxx @ F[:, t]
+        Q[:, :4, :4] += lxx[:, t]
+        Q[:, 4:, 4:] += luu[:, t]
+        inv = _inv2(Q[:, 4:, 4:] + reg)
+        K[:, t] = -inv @ Q[:, 4:, :4]
+        inv_quu[:, t], qxu[:, t] = inv, Q[:, :4, 4:]
+        Vxx = Q[:, :4, :4] + qxu[:, t] @ K[:, t]
+        Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, 1, 2))
+    return RiccatiFactor(K, inv_quu, qxu, FT)
+
+
+def riccati_solve(factor: RiccatiFactor, lx: np.ndarray, lu: np.ndarray) -> np.ndarray:
+    """Vector recursion: feed-forward terms ``k: (N, T, 2)`` for gradients ``lx: (N, T+1, 4)``, ``lu: (N, T, 2)``.
+    Together with ``factor.K`` this is exactly ``backward_pass`` (with ``V_x = q_x + Q_xu k``)."""
+    T = lu.shape[1]
+    k = np.empty(lu.shape)
+    Vx = lx[:, T, :, None]
+    for t in range(T - 1, -1, -1):
+        q = factor.FT[:, t] @ Vx
+        kt = -factor.inv_quu[:, t] @ (q[:, 4:] + lu[:, t, :, None])
+        k[:, t] = kt[..., 0]
+        Vx = q[:, :4] + lx[:, t, :, None] + factor.qxu[:, t] @ kt
+    return k
+
+
 def feedback_rollout(X, U, K, k, alphas: np.ndarray, p: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
     """Clipped closed-loop rollouts for every step size: ``(nA, N, T+1, 4)`` and ``(nA, N, T, 2)``."""
     nA = len(alphas)
@@ -133,13 +180,12 @@ def feedback_rollout(X, U, K, k, alphas: np.ndarray, p: VehicleParams) -> tuple[
     Xn = np.empty((nA, *X.shape))
     Un = np.empty((nA, *U.shape))
     Xn[:, :, 0] = X[:, 0]
-    lo, hi = p.u_lower, p.u_upper
     a = alphas[:, None, None]
     for t in range(T):
         dx = Xn[:, :, t] - X[:, t]
         dx[..., 2] = (dx[..., 2] + np.pi) % (2 * np.pi) - np.pi
         u = U[:, t] + np.einsum("nij,anj->ani", K[:, t], dx) + a * k[:, t]
-        Un[:, :, t] = np.clip(u, lo, hi)
+        Un[:, :, t] = clip_inputs(u, Xn[:, :, t], p)
         Xn[:, :, t + 1] = step(Xn[:, :, t], Un[:, :, t], p)
     return Xn, Un
 
@@ -153,8 +199,7 @@ def solve(
     s: ILQRSettings = ILQRSettings(),
 ) -> ILQRResult:
     """iLQR for ``N`` independent vehicles from states ``x0: (N, 4)`` and initial inputs ``U0: (N, T, 2)``."""
-    U = np.clip(U0, p.u_lower, p.u_upper)
-    X = rollout(x0, U, p)
+    X, U = rollout_applied(x0, U0, p)
     J, refs = evaluate(X, U, ref, w)
     mu = np.full(len(x0), s.mu0)
     alphas = np.asarray(s.alphas)

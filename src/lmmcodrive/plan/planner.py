@@ -76,8 +76,20 @@ class IndependentPlanner:
         )
 
 
-#: name -> factory(planner config, vehicle config). The ADMM and centralized planners register here.
-PLANNERS = {"independent": IndependentPlanner}
+def _admm(planner: PlannerConfig, vehicle: VehicleConfig) -> Planner:
+    from lmmcodrive.plan.cooperative import ADMMPlanner
+
+    return ADMMPlanner(planner, vehicle)
+
+
+def _centralized(planner: PlannerConfig, vehicle: VehicleConfig) -> Planner:
+    from lmmcodrive.plan.cooperative import CentralizedPlanner
+
+    return CentralizedPlanner(planner, vehicle)
+
+
+#: name -> factory(planner config, vehicle config).
+PLANNERS = {"independent": IndependentPlanner, "admm": _admm, "centralized": _centralized}
 
 
 def make_planner(planner: PlannerConfig, vehicle: VehicleConfig) -> Planner:

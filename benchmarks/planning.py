@@ -1,0 +1,242 @@
+"""Planning benchmark (the performance anchor): ADMM against IPOPT on the same junction problems, and whole fleets
+with Manhattan grouping.
+
+Part 1: groups of N = 2, 4, 8, 16 vehicles approaching one junction from four arms (8 m/s, staggered 10 m per
+vehicle on an arm): wall time per MPC solve (median, p90) of ADMM (DESIGN defaults) and of IPOPT on the same
+problem, their ratio, the cost ratio, the worst constraint value and the minimum centre distance.
+Part 2: fleets of 10, 20, 50, 100 CAVs on Town04 and Town10HD, DF dispatch, Manhattan grouping, ADMM: time per
+MPC round (median, p90), group sizes, collisions over ``--rounds`` rounds; a least-squares fit of
+log(time) against log(fleet size) gives the scaling exponent.
+
+Goals (issue: cooperative planning): a group of 4 in <= 20 ms median and a 10-CAV round in <= 50 ms on one core;
+>= 20x faster than IPOPT at equal safety and cost within 10%; time per round growing no faster than linearly.
+
+    python benchmarks/planning.py [--repeat 5] [--rounds 40] [--ipopt-max 8] [--out results.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+
+from _common import median, percentile, print_table, shared_map, write_json
+from lmmcodrive.config import ExperimentConfig, apply_overrides
+from lmmcodrive.experiment.compare import build_scenario
+from lmmcodrive.maps.network import LanePoint
+from lmmcodrive.plan import admm, centralized, ilqr
+from lmmcodrive.plan.collision import pair_values
+from lmmcodrive.plan.dynamics import VehicleParams
+from lmmcodrive.plan.grouping import ConditionalManhattan
+from lmmcodrive.plan.planner import make_planner
+from lmmcodrive.plan.reference import make_window, stack_windows
+from lmmcodrive.routing import _make_route
+from lmmcodrive.schedule import DistanceFirst
+from lmmcodrive.sim.demand import generate_requests
+from lmmcodrive.sim.world import World
+
+P = VehicleParams()
+ARMS = [((-1, 0), (1, 0)), ((0, -1), (0, 1)), ((1, 0), (-1, 0)), ((0, 1), (0, -1))]  # (arm side, direction)
+
+
+def junction(n: int):
+    """``n`` vehicles driving into one junction from four arms, right-hand lanes, 10 m apart on an arm."""
+    starts, dirs = [], []
+    for i in range(n):
+        (sx, sy), (dx, dy) = ARMS[i % 4]
+        dist = 13.0 + 10.0 * (i // 4)
+        lane = 1.75
+        starts.append((sx * dist + dy * lane, sy * dist - dx * lane))  # right of the direction of travel
+        dirs.append((dx, dy))
+    routes = []
+    for s, d in zip(starts, dirs, strict=True):
+        xy = np.asarray(s) + np.outer(np.arange(0.0, 120.0), d)
+        p = LanePoint(0, 0.0, float(xy[0, 0]), float(xy[0, 1]), 0.0)
+        routes.append(_make_route(xy, (0,), p, p))
+    ref = stack_windows([make_window(r, np.full(len(r.xy), 10.0), 0, 0, 45) for r in routes])
+    x0 = np.array([[*s, np.arctan2(d[1], d[0]), 8.0] for s, d in zip(starts, dirs, strict=True)])
+    return x0, np.zeros((n, 15, 2)), ref
+
+
+def quality(X: np.ndarray) -> tuple[float, float]:
+    """(worst constraint value min l, minimum centre distance [m])."""
+    n = len(X)
+    pairs = np.array([[i, j] for i in range(n) for j in range(i + 1, n)])
+    centres = X[..., :2] + 1.2 * np.stack((np.cos(X[..., 2]), np.sin(X[..., 2])), -1)
+    dist = np.linalg.norm(centres[pairs[:, 0], 1:] - centres[pairs[:, 1], 1:], axis=-1).min()
+    return float(pair_values(X, pairs)[:, 1:].min()), float(dist)
+
+
+def part1(repeat: int, ipopt_max: int) -> list[dict]:
+    rows = []
+    for n in (2, 4, 8, 16):
+        x0, U0, ref = junction(n)
+        times, res = [], None
+        for _ in range(repeat):
+            t = time.perf_counter()
+            res = admm.solve(x0, U0, ref, np.zeros(n, int), P)
+            times.append(time.perf_counter() - t)
+        indep = ilqr.solve(x0, U0, ref, P)
+        row = {
+            "N": n,
+            "admm_ms_median": 1000 * median(times),
+            "admm_ms_p90": 1000 * percentile(times, 90),
+            "admm_outer": res.outer_iterations[0],
+            "admm_status": res.status[0],
+            "admm_cost": float(res.cost.sum()),
+            "admm_min_l": quality(res.X)[0],
+            "admm_min_dist": quality(res.X)[1],
+            "independent_min_l": quality(indep.X)[0],
+        }
+        if n <= ipopt_max:
+            ctimes, c = [], None
+            for _ in range(max(1, repeat // 3) if n <= 4 else 1):
+                c = centralized.solve(x0, U0, ref, P)
+                ctimes.append(c.wall_time)
+            row.update(
+                {
+                    "ipopt_ms_median": 1000 * median(ctimes),
+                    "ipopt_status": c.status,
+                    "ipopt_cost": float(c.cost.sum()),
+                    "ipopt_min_l": quality(c.X)[0],
+                    "ipopt_min_dist": quality(c.X)[1],
+                }
+            )
+            row["speedup"] = row["ipopt_ms_median"] / row["admm_ms_median"]
+            row["cost_ratio"] = row["admm_cost"] / row["ipopt_cost"]
+        rows.append(row)
+        print(
+            f"  N={n}: ADMM {row['admm_ms_median']:.0f} ms"
+            + (f", IPOPT {row['ipopt_ms_median']:.0f} ms" if "ipopt_ms_median" in row else "")
+        )
+    return rows
+
+
+def part2(map_path: str, fleet: int, rounds: int) -> dict:
+    config = apply_overrides(
+        ExperimentConfig(),
+        {
+            "map": {"name": map_path},
+            "planner": {"name": "admm"},
+            "fleet": {"vehicles": fleet, "spawn_separation": 6.0},
+            "demand": {"initial_requests": max(10, fleet // 2)},
+        },
+    )
+    sc = build_scenario(config)
+    rng = np.random.default_rng(1)
+    world = World(
+        sc.network, sc.router, config, generate_requests(sc.points, sc.distances, rng, config.demand), rng, sc.points
+    )
+    planner = make_planner(config.planner, config.vehicle)
+    grouping = ConditionalManhattan(config.vehicle.dt, config.planner.horizon)
+    times, sizes = [], []
+    for k in range(rounds):
+        world.release_requests()
+        if k % 10 == 0:
+            world.apply_assignment(DistanceFirst().assign(world.dispatch_snapshot()))
+        problem = world.planning_problem()
+        t = time.perf_counter()
+        groups = grouping.partition(problem.x0).groups
+        result = planner.plan(dataclasses.replace(problem, groups=groups))
+        times.append(time.perf_counter() - t)
+        sizes += [len(g) for g in groups]
+        world.execute(result)
+    sizes = np.array(sizes)
+    return {
+        "map": sc.network.name,
+        "fleet": fleet,
+        "round_ms_median": 1000 * median(times),
+        "round_ms_p90": 1000 * percentile(times, 90),
+        "mean_group": float(sizes.mean()),
+        "max_group": int(sizes.max()),
+        "share_in_groups": float((sizes[sizes > 1]).sum() / sizes.sum()),
+        "collisions": len(world.collisions.events),
+        "rounds": rounds,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=40)
+    parser.add_argument("--ipopt-max", type=int, default=8, help="largest group also solved by IPOPT")
+    parser.add_argument("--fleets", default="10,20,50,100")
+    parser.add_argument("--out", help="JSON output path (default benchmarks/results/planning.json)")
+    args = parser.parse_args()
+    print("part 1: junction groups")
+    p1 = part1(args.repeat, args.ipopt_max)
+    t1 = print_table(
+        "Group solves: ADMM (DESIGN defaults) vs IPOPT on the same junction problem",
+        [
+            "N",
+            "ADMM ms median",
+            "p90",
+            "outer",
+            "IPOPT ms",
+            "speedup",
+            "cost ratio",
+            "ADMM min l",
+            "IPOPT min l",
+            "uncoordinated min l",
+            "ADMM min dist m",
+        ],
+        [
+            [
+                r["N"],
+                r["admm_ms_median"],
+                r["admm_ms_p90"],
+                r["admm_outer"],
+                r.get("ipopt_ms_median", "-"),
+                r.get("speedup", "-"),
+                r.get("cost_ratio", "-"),
+                r["admm_min_l"],
+                r.get("ipopt_min_l", "-"),
+                r["independent_min_l"],
+                r["admm_min_dist"],
+            ]
+            for r in p1
+        ],
+    )
+    fleets = [int(f) for f in args.fleets.split(",")]
+    p2 = []
+    for name in ("Town10HD", "Town04"):
+        path = shared_map(name)
+        if path is None:
+            print(f"skip {name}: not found in ../shared/maps (set LMMCODRIVE_TEST_MAPS)")
+            continue
+        for fleet in fleets:
+            print(f"part 2: {name}, {fleet} CAVs")
+            p2.append(part2(str(path), fleet, args.rounds))
+    fits = {}
+    for name in {r["map"] for r in p2}:
+        rs = [r for r in p2 if r["map"] == name]
+        if len(rs) >= 2:
+            slope = np.polyfit(np.log([r["fleet"] for r in rs]), np.log([r["round_ms_median"] for r in rs]), 1)[0]
+            fits[name] = float(slope)
+    t2 = print_table(
+        "Fleets: ADMM with Manhattan grouping, time per MPC round",
+        ["map", "CAVs", "round ms median", "p90", "mean group", "max group", "share in groups", "collisions", "rounds"],
+        [
+            [
+                r["map"],
+                r["fleet"],
+                r["round_ms_median"],
+                r["round_ms_p90"],
+                r["mean_group"],
+                r["max_group"],
+                r["share_in_groups"],
+                r["collisions"],
+                r["rounds"],
+            ]
+            for r in p2
+        ],
+    )
+    for name, slope in fits.items():
+        print(f"scaling exponent on {name}: time per round ~ CAVs^{slope:.2f}")
+    write_json("planning", {"groups": p1, "fleets": p2, "scaling_exponent": fits, "tables": [t1, t2]}, args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,116 @@
+"""The ADMM iteration of ``plan.admm`` written as one agent per vehicle with explicit messages.
+
+Each ``VehicleAgent`` holds only its own linearisation (dynamics, cost model, own rows), its copies of the rows of
+the pairs it belongs to, and the multipliers of those rows. The only messages are the agent's ``y`` copies of
+shared pair rows, sent to the pair partner before each iteration. ``run_agents`` drives a set of agents for a
+number of iterations, exchanging messages through a dictionary as a network would; the result is the same as the
+batched ``admm.admm_iteration`` (a test checks this), so the batched form is a faithful, faster simulation of a
+decentralized deployment in which every vehicle runs its own process.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lmmcodrive.plan.admm import (
+    _GU,
+    ADMMSettings,
+    Linearization,
+    lqr_step,
+    own_terms,
+    pair_terms,
+)
+
+
+@dataclass
+class PairSide:
+    """An agent's side of one pair block: its Jacobian rows, its share of ``k``, and its copies."""
+
+    pair: int
+    partner: int
+    G: np.ndarray  # (T, 4, 4)
+    k_share: np.ndarray  # (T, 4)
+    y: np.ndarray
+    z: np.ndarray
+    p: np.ndarray
+    s: np.ndarray
+
+
+@dataclass
+class VehicleAgent:
+    """One vehicle's local ADMM state (own rows and its sides of pair rows)."""
+
+    index: int
+    lin: Linearization  # only entries [index] and the agent's own pair rows are read
+    yu: np.ndarray
+    zu: np.ndarray
+    su: np.ndarray
+    yr: np.ndarray
+    zr: np.ndarray
+    sr: np.ndarray
+    sides: list[PairSide] = field(default_factory=list)
+    factor: object = None
+
+    def outbox(self) -> dict[int, np.ndarray]:
+        """Messages: ``{pair: y}`` for every shared block, addressed to the partner."""
+        return {side.pair: side.y.copy() for side in self.sides}
+
+    def iterate(self, inbox: dict[int, np.ndarray], s: ADMMSettings) -> tuple[np.ndarray, np.ndarray]:
+        """Steps 2-5 with the partner copies in ``inbox``; returns the primal step ``(dX, dU)`` (T+1, 4), (T, 2)."""
+        i = np.array([self.index])
+        cp = 1.0 / (s.sigma + 2.0 * s.rho)
+        self.su += s.sigma * (self.yu - self.zu)
+        self.sr += s.sigma * (self.yr - self.zr)
+        ru = s.sigma * self.zu - self.su + self.lin.ku[self.index]
+        rr = s.sigma * self.zr - self.sr + self.lin.kr[self.index]
+        lx, lxx, lu, luu = own_terms(self.lin, i, ru[None], rr[None], s.sigma)
+        rps = []
+        for side in self.sides:
+            other = inbox[side.pair]
+            side.p += s.rho * (side.y - other)
+            side.s += s.sigma * (side.y - side.z)
+            r = s.sigma * side.z + s.rho * (side.y + other) - side.p - side.s + side.k_share
+            plx, plxx = pair_terms(side.G[None], r[None], cp)
+            lx[:, 1:] += plx
+            lxx[:, 1:] += plxx
+            rps.append(r)
+        dX, dU, _, _, self.factor = lqr_step(self.lin, i, (lx, lxx, lu, luu), self.factor)
+        self.yu = (1.0 / s.sigma) * (ru + np.einsum("ri,ti->tr", _GU, dU[0]))
+        self.yr = (1.0 / s.sigma) * (rr + np.einsum("tri,ti->tr", self.lin.Gr[self.index], dX[0, 1:]))
+        self.zu = np.maximum(0.0, self.yu + self.su / s.sigma)
+        self.zr = np.maximum(0.0, self.yr + self.sr / s.sigma)
+        for side, r in zip(self.sides, rps, strict=True):
+            side.y = cp * (r + np.einsum("tri,ti->tr", side.G, dX[0, 1:]))
+            side.z = np.maximum(0.0, side.y + side.s / s.sigma)
+        return dX[0], dU[0]
+
+
+def make_agents(lin: Linearization, pairs: np.ndarray) -> list[VehicleAgent]:
+    """Agents for every vehicle of a linearisation, all copies and multipliers zero."""
+    n, T = lin.ku.shape[:2]
+    agents = [
+        VehicleAgent(i, lin, *(np.zeros((T, 4)) for _ in range(3)), *(np.zeros((T, 3)) for _ in range(3)))
+        for i in range(n)
+    ]
+    for k, (a, b) in enumerate(pairs):
+        for me, partner, G in ((a, b, lin.Ga[k]), (b, a, lin.Gb[k])):
+            agents[me].sides.append(
+                PairSide(k, int(partner), G, 0.5 * lin.kp[k], *(np.zeros((T, 4)) for _ in range(4)))
+            )
+    return agents
+
+
+def run_agents(agents: list[VehicleAgent], iterations: int, s: ADMMSettings):
+    """Run the agents with message exchange; returns the last primal steps ``dX: (N, T+1, 4)``, ``dU: (N, T, 2)``."""
+    steps = []
+    for _ in range(iterations):
+        mail: dict[tuple[int, int], np.ndarray] = {}
+        for agent in agents:  # 1. every agent sends its copies of shared rows to the partner
+            for side in agent.sides:
+                mail[(side.partner, side.pair)] = agent.outbox()[side.pair]
+        steps = [
+            agent.iterate({side.pair: mail[(agent.index, side.pair)] for side in agent.sides}, s) for agent in agents
+        ]
+    return np.stack([d[0] for d in steps]), np.stack([d[1] for d in steps])

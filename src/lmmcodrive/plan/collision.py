@@ -1,0 +1,97 @@
+"""The two-circles-versus-ellipse collision constraint (DESIGN §10), vectorised, with analytic gradients.
+
+For an ordered pair (a, b): two circles on vehicle a, centred ``d in circle_offsets`` [m] along its heading from its
+state position (the rear axle), must stay outside an ellipse around vehicle b, aligned with theta_b, with
+semi-axes ``(3 + 1.275, 1.1 + 1.275)`` [m]::
+
+    l = || S R(theta_b) (c_a - m_b) || - 1  >=  eps,     S = diag(1 / 4.275, 1 / 2.375)
+
+``R(theta)`` rotates world vectors into b's frame. The ellipse is centred on b's footprint centre
+``m_b = p_b + center_offset * (cos theta_b, sin theta_b)`` (the footprint the circles of a cover too), not on b's
+rear axle; with a semi-major axis of 3 m centred on the axle, b's front would stick out of its own ellipse.
+Both orders (a, b) and (b, a) are constrained for every coupled pair.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class EllipseModel:
+    """Constraint geometry [m]: circle centres on the vehicle, ellipse semi-axes, ellipse centre offset, margin."""
+
+    circle_offsets: tuple[float, float] = (2.68, -0.28)
+    semi_axes: tuple[float, float] = (3.0 + 1.275, 1.1 + 1.275)
+    center_offset: float = 1.2
+    eps: float = 0.1
+
+
+def ellipse_value(xa: np.ndarray, xb: np.ndarray, model: EllipseModel = EllipseModel()) -> np.ndarray:
+    """``l`` for every circle of a against b's ellipse: ``xa, xb: (..., 4)`` -> ``(..., 2)`` (one per circle)."""
+    return ellipse_rows(xa, xb, model)[0]
+
+
+def ellipse_rows(xa: np.ndarray, xb: np.ndarray, model: EllipseModel = EllipseModel()):
+    """Values and gradients of ``l``.
+
+    Returns:
+        ``l: (..., 2)``; ``dla: (..., 2, 4)`` and ``dlb: (..., 2, 4)``, the gradients with respect to the states
+        of a and b (only position and heading entries are non-zero).
+    """
+    ta, tb = xa[..., 2], xb[..., 2]
+    ca, sa, cb, sb = np.cos(ta), np.sin(ta), np.cos(tb), np.sin(tb)
+    d = np.asarray(model.circle_offsets)
+    inv = 1.0 / np.asarray(model.semi_axes)
+    mb = xb[..., :2] + model.center_offset * np.stack((cb, sb), -1)
+    circles = xa[..., None, :2] + d[:, None] * np.stack((ca, sa), -1)[..., None, :]  # (..., 2, 2)
+    delta = circles - mb[..., None, :]
+    # rotate into b's frame: R = [[cb, sb], [-sb, cb]]
+    local = np.stack(
+        (
+            cb[..., None] * delta[..., 0] + sb[..., None] * delta[..., 1],
+            -sb[..., None] * delta[..., 0] + cb[..., None] * delta[..., 1],
+        ),
+        -1,
+    )
+    e = local * inv
+    norm = np.maximum(np.linalg.norm(e, axis=-1), 1e-9)
+    value = norm - 1.0
+    g = e / norm[..., None] * inv  # d l / d local
+    # d local / d delta = R ; so d l / d delta = g @ R
+    gd = np.stack(
+        (g[..., 0] * cb[..., None] - g[..., 1] * sb[..., None], g[..., 0] * sb[..., None] + g[..., 1] * cb[..., None]),
+        -1,
+    )
+    shape = (*value.shape, 4)
+    dla = np.zeros(shape)
+    dlb = np.zeros(shape)
+    dla[..., :2] = gd
+    dla[..., 2] = d * (gd[..., 0] * -sa[..., None] + gd[..., 1] * ca[..., None])
+    dlb[..., :2] = -gd
+    # through m_b (centre offset) and through the rotation R(theta_b)
+    dm = model.center_offset * (-gd[..., 0] * -sb[..., None] - gd[..., 1] * cb[..., None])
+    dR_local = np.stack(
+        (
+            -sb[..., None] * delta[..., 0] + cb[..., None] * delta[..., 1],
+            -cb[..., None] * delta[..., 0] - sb[..., None] * delta[..., 1],
+        ),
+        -1,
+    )
+    dlb[..., 2] = dm + np.sum(g * dR_local, axis=-1)
+    return value, dla, dlb
+
+
+def pair_values(X: np.ndarray, pairs: np.ndarray, model: EllipseModel = EllipseModel()) -> np.ndarray:
+    """``l`` for both orders and both circles: ``X: (N, T+1, 4)``, ``pairs: (P, 2)`` -> ``(P, T+1, 4)``."""
+    a, b = X[pairs[:, 0]], X[pairs[:, 1]]
+    return np.concatenate([ellipse_value(a, b, model), ellipse_value(b, a, model)], axis=-1)
+
+
+def collision_penalty(X: np.ndarray, pairs: np.ndarray, model: EllipseModel = EllipseModel()) -> float:
+    """``sum min(l, 0)^2`` over pairs, steps 1..T, both orders and circles (DESIGN §10 stopping rule)."""
+    if len(pairs) == 0:
+        return 0.0
+    return float(np.sum(np.minimum(pair_values(X, pairs, model)[:, 1:], 0.0) ** 2))

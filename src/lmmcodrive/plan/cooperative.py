@@ -1,0 +1,161 @@
+"""Cooperative planners for a partition into groups: ``admm`` (DESIGN §10) and ``centralized`` (IPOPT).
+
+Vehicles alone in their group plan with the batched iLQR of the independent planner (there is nothing to
+coordinate); groups of two or more are solved by the group solver. With ``parallel = "batch"`` all groups go to one
+batched ADMM call (a converged group is frozen while the others continue, so each group's answer is the one it would
+get alone); with ``parallel = "process"`` each group is a task for a process pool sized to the cores (serial when
+there is one group).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from lmmcodrive.config import PlannerConfig, VehicleConfig
+from lmmcodrive.plan import admm, centralized, ilqr
+from lmmcodrive.plan.planner import PlanningProblem, PlanResult, vehicle_params
+
+
+def admm_settings(config: PlannerConfig) -> admm.ADMMSettings:
+    return admm.ADMMSettings(
+        sigma=config.sigma,
+        rho=config.rho,
+        admm_iters=config.admm_iters,
+        min_outer=config.min_outer,
+        max_outer=config.max_outer,
+        tol=config.admm_tol,
+        road_half_width=config.road_half_width,
+        penalty_per_vehicle=config.penalty_per_vehicle,
+        penalty_offset=config.penalty_offset,
+    )
+
+
+def _solve_admm_group(args):
+    x0, U0, ref, p, w, s = args
+    res = admm.solve(x0, U0, ref, np.zeros(len(x0), dtype=int), p, w, s)
+    return res.X, res.U, res.outer_iterations[0], res.status[0], float(res.collision_penalty[0]), res.wall_time
+
+
+def _solve_central_group(args):
+    x0, U0, ref, p, w = args
+    res = centralized.solve(x0, U0, ref, p, w)
+    return res.X, res.U, res.iterations, res.status, float("nan"), res.wall_time
+
+
+class _GroupPlanner:
+    name = "group"
+
+    def __init__(self, planner: PlannerConfig, vehicle: VehicleConfig) -> None:
+        self.config = planner
+        self.params = vehicle_params(vehicle)
+        self.weights = ilqr.TrackingWeights(tuple(planner.q), tuple(planner.r))
+        self.ilqr_settings = ilqr.ILQRSettings(max_iter=planner.max_iter, tol=planner.tol)
+        self._pool: ProcessPoolExecutor | None = None
+
+    def _group_args(self, problem: PlanningProblem, g: np.ndarray):
+        raise NotImplementedError
+
+    def _group_fn(self):
+        raise NotImplementedError
+
+    def _batched(self, problem: PlanningProblem, multi: list[np.ndarray]):
+        """Solve all multi-vehicle groups; returns per-group (X, U, iterations, status, penalty, seconds)."""
+        fn = self._group_fn()
+        tasks = [self._group_args(problem, g) for g in multi]
+        workers = self.config.workers or os.cpu_count() or 1
+        if self.config.parallel == "process" and len(tasks) > 1 and workers > 1:
+            if self._pool is None:
+                self._pool = ProcessPoolExecutor(max_workers=workers)
+            return list(self._pool.map(fn, tasks))
+        return [fn(t) for t in tasks]
+
+    def plan(self, problem: PlanningProblem) -> PlanResult:
+        t0 = time.perf_counter()
+        n = len(problem.x0)
+        groups = problem.groups or tuple(np.array([i]) for i in range(n))
+        X = np.empty((n, problem.U0.shape[1] + 1, 4))
+        U = np.empty_like(problem.U0)
+        singles = np.array([int(g[0]) for g in groups if len(g) == 1], dtype=int)
+        multi = [np.asarray(g, dtype=int) for g in groups if len(g) > 1]
+        iterations, info = 0, {"group_sizes": [len(g) for g in groups], "status": [], "group_seconds": []}
+        if len(singles):
+            res = ilqr.solve(
+                problem.x0[singles],
+                problem.U0[singles],
+                problem.ref.take(singles),
+                self.params,
+                self.weights,
+                self.ilqr_settings,
+            )
+            X[singles], U[singles] = res.X, res.U
+            iterations = res.iterations
+        for g, (Xg, Ug, it, status, _, secs) in zip(multi, self._solve_groups(problem, multi), strict=True):
+            X[g], U[g] = Xg, Ug
+            iterations = max(iterations, int(it))
+            info["status"].append(status)
+            info["group_seconds"].append(secs)
+        return PlanResult(X, U, iterations, time.perf_counter() - t0, tuple(len(g) for g in groups), info)
+
+    def _solve_groups(self, problem, multi):
+        return self._batched(problem, multi) if multi else []
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+
+class ADMMPlanner(_GroupPlanner):
+    """Decentralized consensus ADMM per group (``plan.admm``)."""
+
+    name = "admm"
+
+    def __init__(self, planner: PlannerConfig, vehicle: VehicleConfig) -> None:
+        super().__init__(planner, vehicle)
+        self.settings = admm_settings(planner)
+
+    def _group_args(self, problem, g):
+        return (problem.x0[g], problem.U0[g], problem.ref.take(g), self.params, self.weights, self.settings)
+
+    def _group_fn(self):
+        return _solve_admm_group
+
+    def _solve_groups(self, problem, multi):
+        if not multi or self.config.parallel == "process":
+            return super()._solve_groups(problem, multi)
+        idx = np.concatenate(multi)
+        labels = np.concatenate([np.full(len(g), k) for k, g in enumerate(multi)])
+        res = admm.solve(
+            problem.x0[idx], problem.U0[idx], problem.ref.take(idx), labels, self.params, self.weights, self.settings
+        )
+        out, start = [], 0
+        for k, g in enumerate(multi):
+            sl = slice(start, start + len(g))
+            out.append(
+                (
+                    res.X[sl],
+                    res.U[sl],
+                    res.outer_iterations[k],
+                    res.status[k],
+                    float(res.collision_penalty[k]),
+                    res.wall_time,
+                )
+            )
+            start += len(g)
+        return out
+
+
+class CentralizedPlanner(_GroupPlanner):
+    """IPOPT on each group's joint problem (``plan.centralized``): the yardstick, not fast."""
+
+    name = "centralized"
+
+    def _group_args(self, problem, g):
+        return (problem.x0[g], problem.U0[g], problem.ref.take(g), self.params, self.weights)
+
+    def _group_fn(self):
+        return _solve_central_group

@@ -1,0 +1,168 @@
+"""Cooperative planning: uncoordinated plans collide, ADMM plans keep the constraints and bounds; the inner ADMM
+solves the linearised QP exactly; the decentralized agents equal the batched form; IPOPT as the yardstick."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lmmcodrive.plan import admm, centralized, ilqr
+from lmmcodrive.plan.admm_agents import make_agents, run_agents
+from lmmcodrive.plan.collision import pair_values
+from lmmcodrive.plan.dynamics import VehicleParams, rollout
+from tests.plan.scenarios import SCENARIOS
+
+P = VehicleParams()
+EPS = 0.1
+#: ADMM plans may end this far inside the margin eps: l >= eps - 0.1 = 0, the circles never enter the ellipse.
+CONSTRAINT_TOLERANCE = 0.1
+#: ADMM's cost (DESIGN defaults) may exceed IPOPT's on the same problem by these factors (measured: 2.2x on the
+#: crossing, 6.2x head-on, where the few dual iterations per linearisation resolve the conflict by braking, cheap in
+#: the input cost, while IPOPT swerves 0.16 m at full speed; see docs/performance.md).
+COST_FACTOR = {"crossing": 2.5, "head_on": 7.0}
+
+
+def all_pairs(n):
+    return np.array([[i, j] for i in range(n) for j in range(i + 1, n)])
+
+
+def min_l(X):
+    return float(pair_values(X, all_pairs(len(X)))[:, 1:].min())
+
+
+@pytest.fixture(scope="module")
+def solved():
+    out = {}
+    for name, (x0, U0, ref) in SCENARIOS.items():
+        out[name] = (ilqr.solve(x0, U0, ref, P), admm.solve(x0, U0, ref, np.zeros(len(x0), int), P))
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_uncoordinated_plans_violate_the_constraint(name, solved):
+    independent, _ = solved[name]
+    assert min_l(independent.X) < 0.0
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_admm_keeps_constraints_and_bounds(name, solved):
+    x0, _, _ = SCENARIOS[name]
+    _, res = solved[name]
+    assert res.status == ("converged",)
+    assert min_l(res.X) >= EPS - CONSTRAINT_TOLERANCE
+    assert (res.U >= P.u_lower - 1e-12).all() and (res.U <= P.u_upper + 1e-12).all()
+    assert np.allclose(res.X, rollout(x0, res.U, P))  # every plan is an exact rollout of bounded inputs
+
+
+@pytest.mark.parametrize("name", ["crossing", "head_on"])
+def test_admm_cost_against_ipopt(name, solved):
+    x0, U0, ref = SCENARIOS[name]
+    _, res = solved[name]
+    c = centralized.solve(x0, U0, ref, P)
+    assert c.status == "Solve_Succeeded"
+    assert min_l(c.X) >= EPS - 1e-6
+    assert res.cost.sum() <= COST_FACTOR[name] * c.cost.sum()
+    assert res.cost.sum() >= 0.99 * c.cost.sum()  # IPOPT reaches the better local optimum here
+
+
+def _linearised(name):
+    x0, U0, ref = SCENARIOS[name]
+    X = rollout(x0, U0, P)
+    s = admm.ADMMSettings()
+    pairs = admm.coupled_pairs(X, np.zeros(len(x0), int), s.couple_distance)
+    return admm.linearize(X, U0, ref, pairs, P, ilqr.TrackingWeights(), s), pairs
+
+
+def _qp_reference(lin, pairs):
+    """The linearised problem solved centrally by IPOPT (a convex QP)."""
+    import casadi as ca
+
+    n, T = lin.ku.shape[:2]
+    opti = ca.Opti()
+    dX = [opti.variable(4, T + 1) for _ in range(n)]
+    dU = [opti.variable(2, T) for _ in range(n)]
+    cost = 0
+    gu = ca.DM(np.array([[1, 0], [-1, 0], [0, 1], [0, -1]]))
+    for i in range(n):
+        opti.subject_to(dX[i][:, 0] == 0)
+        for t in range(T):
+            opti.subject_to(
+                dX[i][:, t + 1] == ca.mtimes(lin.A[i, t], dX[i][:, t]) + ca.mtimes(lin.B[i, t], dU[i][:, t])
+            )
+            u = dU[i][:, t]
+            cost += ca.dot(lin.lu[i, t], u) + 0.5 * ca.mtimes([u.T, lin.luu[i, t], u])
+            opti.subject_to(ca.mtimes(gu, u) + lin.ku[i, t] <= 0)
+            if np.abs(lin.Gr[i, t]).sum() > 0:
+                opti.subject_to(ca.mtimes(lin.Gr[i, t], dX[i][:, t + 1]) + lin.kr[i, t] <= 0)
+        for t in range(T + 1):
+            x = dX[i][:, t]
+            cost += ca.dot(lin.lx[i, t], x) + 0.5 * ca.mtimes([x.T, lin.lxx[i, t], x])
+    for k, (a, b) in enumerate(pairs):
+        for t in range(T):
+            if np.abs(lin.Ga[k, t]).sum() > 0:
+                opti.subject_to(
+                    ca.mtimes(lin.Ga[k, t], dX[a][:, t + 1]) + ca.mtimes(lin.Gb[k, t], dX[b][:, t + 1]) + lin.kp[k, t]
+                    <= 0
+                )
+    opti.minimize(cost)
+    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": 1e-10})
+    sol = opti.solve()
+    return np.stack([np.asarray(sol.value(dU[i])).reshape(2, T).T for i in range(n)])
+
+
+def test_inner_admm_converges_to_the_qp_solution():
+    lin, pairs = _linearised("crossing")
+    qp = _qp_reference(lin, pairs)
+    s = admm.ADMMSettings(rho=0.05)
+    st = admm.DualState.zeros(len(lin.A), len(pairs), lin.ku.shape[1])
+    factor, residual = None, []
+    for _ in range(3000):
+        _, dU, _, _, factor = admm.admm_iteration(lin, st, pairs, s, factor)
+        residual.append(np.abs(st.yp[:, 0] - st.yp[:, 1]).max())
+    assert np.abs(dU - qp).max() < 1e-3
+    assert residual[-1] < 1e-3 * residual[0]  # the consensus residual shrinks
+
+
+def test_decentralized_agents_equal_the_batched_form():
+    lin, pairs = _linearised("four_way")
+    assert len(pairs) == 6
+    s = admm.ADMMSettings()
+    st = admm.DualState.zeros(4, len(pairs), lin.ku.shape[1])
+    factor = None
+    for _ in range(25):
+        dX, dU, _, _, factor = admm.admm_iteration(lin, st, pairs, s, factor)
+    aX, aU = run_agents(make_agents(lin, pairs), 25, s)
+    assert np.allclose(aU, dU, atol=1e-12) and np.allclose(aX, dX, atol=1e-12)
+
+
+def test_an_agent_touches_only_its_rows():
+    lin, pairs = _linearised("four_way")
+    agents = make_agents(lin, pairs)
+    for agent in agents:
+        assert sorted(side.partner for side in agent.sides) == sorted(set(range(4)) - {agent.index})
+    agents_following = make_agents(*_linearised("following"))
+    assert [len(a.sides) for a in agents_following] == [1, 1]
+
+
+def test_a_batch_of_groups_equals_solving_each_alone():
+    xa, Ua, ra = SCENARIOS["crossing"]
+    xb, Ub, rb = SCENARIOS["following"]
+    xb = xb + np.array([500.0, 0, 0, 0])  # far away: a separate group
+    from lmmcodrive.plan.reference import RefWindow
+
+    rb = RefWindow(rb.xy + np.array([500.0, 0.0]), rb.yaw, rb.v)
+    ref = RefWindow(np.concatenate([ra.xy, rb.xy]), np.concatenate([ra.yaw, rb.yaw]), np.concatenate([ra.v, rb.v]))
+    both = admm.solve(np.concatenate([xa, xb]), np.concatenate([Ua, Ub]), ref, np.array([0, 0, 1, 1]), P)
+    alone_a = admm.solve(xa, Ua, ra, np.zeros(2, int), P)
+    alone_b = admm.solve(xb, Ub, rb, np.zeros(2, int), P)
+    assert np.allclose(both.X[:2], alone_a.X) and np.allclose(both.X[2:], alone_b.X)
+    assert both.outer_iterations == (alone_a.outer_iterations[0], alone_b.outer_iterations[0])
+
+
+def test_result_record():
+    x0, U0, ref = SCENARIOS["crossing"]
+    res = admm.solve(x0, U0, ref, np.zeros(2, int), P)
+    assert res.outer_iterations[0] >= admm.ADMMSettings().min_outer
+    assert res.admm_iterations == 2 * res.outer_iterations[0]
+    assert len(res.consensus_residual) == len(res.dual_residual) == res.admm_iterations
+    assert res.collision_penalty[0] < 0.05 * 2 and res.wall_time > 0 and res.pairs.tolist() == [[0, 1]]

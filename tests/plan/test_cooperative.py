@@ -1,0 +1,68 @@
+"""The cooperative planners behind the planner protocol: groups, singletons, batch vs process pool, IPOPT."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from lmmcodrive.config import ExperimentConfig, apply_overrides
+from lmmcodrive.plan.collision import pair_values
+from lmmcodrive.plan.planner import PlanningProblem, make_planner
+from lmmcodrive.plan.reference import RefWindow
+from tests.plan.scenarios import SCENARIOS
+
+
+def _two_groups_and_a_single() -> PlanningProblem:
+    xa, Ua, ra = SCENARIOS["crossing"]
+    xb, Ub, rb = SCENARIOS["following"]
+    shift = np.array([400.0, 0.0])
+    xb = xb + np.array([*shift, 0.0, 0.0])
+    rb = RefWindow(rb.xy + shift, rb.yaw, rb.v)
+    xs, Us, rs = SCENARIOS["head_on"]
+    xs, Us = xs[:1] + np.array([0.0, 300.0, 0.0, 0.0]), Us[:1]
+    rs = RefWindow(rs.xy[:1] + np.array([0.0, 300.0]), rs.yaw[:1], rs.v[:1])
+    ref = RefWindow(*(np.concatenate([getattr(r, f) for r in (ra, rb, rs)]) for f in ("xy", "yaw", "v")))
+    groups = (np.array([0, 1]), np.array([2, 3]), np.array([4]))
+    return PlanningProblem(np.concatenate([xa, xb, xs]), np.concatenate([Ua, Ub, Us]), ref, groups)
+
+
+def _config(**planner):
+    return apply_overrides(ExperimentConfig(), {"planner": planner})
+
+
+def test_admm_planner_solves_groups_and_plans_singletons_alone():
+    c = _config(name="admm")
+    planner = make_planner(c.planner, c.vehicle)
+    problem = _two_groups_and_a_single()
+    result = planner.plan(problem)
+    assert result.group_sizes == (2, 2, 1) and result.info["status"] == ["converged", "converged"]
+    for g in problem.groups[:2]:
+        assert pair_values(result.X[g], np.array([[0, 1]]))[:, 1:].min() >= 0.0
+    alone = make_planner(_config(name="independent").planner, c.vehicle)
+    single = alone.plan(
+        dataclasses.replace(
+            problem, x0=problem.x0[4:], U0=problem.U0[4:], ref=problem.ref.take(np.array([4])), groups=()
+        )
+    )
+    assert np.allclose(result.X[4], single.X[0])  # a singleton is the independent planner
+
+
+def test_process_pool_gives_the_batched_answer():
+    problem = _two_groups_and_a_single()
+    c = _config(name="admm")
+    batched = make_planner(c.planner, c.vehicle).plan(problem)
+    pooled_planner = make_planner(_config(name="admm", parallel="process", workers=2).planner, c.vehicle)
+    try:
+        pooled = pooled_planner.plan(problem)
+    finally:
+        pooled_planner.close()
+    assert np.allclose(batched.X, pooled.X) and np.allclose(batched.U, pooled.U)
+
+
+def test_centralized_planner_through_the_protocol():
+    x0, U0, ref = SCENARIOS["crossing"]
+    c = _config(name="centralized")
+    result = make_planner(c.planner, c.vehicle).plan(PlanningProblem(x0, U0, ref, (np.array([0, 1]),)))
+    assert result.info["status"] == ["Solve_Succeeded"]
+    assert pair_values(result.X, np.array([[0, 1]]))[:, 1:].min() >= 0.1 - 1e-6

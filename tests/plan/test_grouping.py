@@ -1,0 +1,61 @@
+"""Graph evolution rules against hand-computed cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lmmcodrive.errors import ConfigError
+from lmmcodrive.plan.grouping import AllTogether, ConditionalManhattan, Singletons, make_grouping, partition_from_lists
+
+
+def test_conditional_manhattan_hand_cases():
+    g = ConditionalManhattan(dt=0.1, horizon=15, margin=0.0)  # the paper's rule: reach = speed * 1.5 s
+    x = np.array(
+        [
+            [0.0, 0.0, 0.0, 10.0],  # 0: east at 10 m/s
+            [14.0, 0.0, 0.0, 2.0],  # 1: 14 m ahead, same heading: 14 < max(10, 2) * 1.5 = 15 -> linked to 0
+            [10.0, 10.0, np.pi / 2, 6.0],  # 2: crossing, |d| = 20 from 0 < (10 + 6) * 1.5 = 24 -> linked to 0
+            [100.0, 0.0, np.pi, 5.0],  # 3: far: alone
+            [16.0, 0.1, 0.3, 10.0],  # 4: 16.1 from 0 same way (0.3 < 45 deg): 16.1 >= 15 -> not linked to 0;
+            #    from 1: 2.1 < 15 -> linked to 1
+        ]
+    )
+    r = g.partition(x)
+    assert r.adjacency[0, 1] and r.adjacency[0, 2] and not r.adjacency[0, 4] and r.adjacency[1, 4]
+    assert not r.adjacency[3].any()
+    assert sorted(map(sorted, (g.tolist() for g in r.groups))) == [[0, 1, 2, 4], [3]]
+    assert r.sizes == (4, 1) and r.labels[3] != r.labels[0]
+
+
+def test_heading_threshold_is_45_degrees():
+    g = ConditionalManhattan(dt=0.1, horizon=15, margin=0.0)
+    for angle, linked in ((np.deg2rad(44), False), (np.deg2rad(46), True)):
+        x = np.array([[0.0, 0.0, 0.0, 5.0], [10.0, 0.0, angle, 5.0]])  # 10 > 5 * 1.5 but 10 < (5 + 5) * 1.5
+        assert g.partition(x).adjacency[0, 1] == linked
+
+
+def test_all_and_none():
+    x = np.zeros((4, 4))
+    assert AllTogether().partition(x).sizes == (4,)
+    assert Singletons().partition(x).sizes == (1, 1, 1, 1)
+
+
+def test_lists_merge_with_union_find():
+    r = partition_from_lists(6, [[0, 2], [2, 5], [3, 4]])
+    groups = sorted(sorted(g.tolist()) for g in r.groups)
+    assert groups == [[0, 2, 5], [1], [3, 4]]
+
+
+def test_registry():
+    assert make_grouping("manhattan", 0.1, 15).name == "manhattan"
+    with pytest.raises(ConfigError, match="unknown grouping"):
+        make_grouping("lmm-typo", 0.1, 15)
+
+
+def test_margin_links_slow_close_pairs():
+    x = np.array([[0.0, 0.0, 0.0, 3.0], [5.5, 0.0, 0.0, 3.0]])  # 5.5 m apart at 3 m/s: reach 4.5 m
+    assert not ConditionalManhattan(margin=0.0).partition(x).adjacency[0, 1]
+    assert ConditionalManhattan().partition(x).adjacency[0, 1]  # default margin 8.55 m
+    far = np.array([[0.0, 0.0, 0.0, 3.0], [14.0, 0.0, 0.0, 3.0]])
+    assert not ConditionalManhattan().partition(far).adjacency[0, 1]
