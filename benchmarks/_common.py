@@ -21,6 +21,18 @@ def shared_map(name: str) -> Path | None:
     return path if path.is_file() else None
 
 
+def builtin_and(*names: str) -> list[str]:
+    """``["gridtown", <path of each named CARLA map that is present>]``, saying which are skipped and why."""
+    maps = ["gridtown"]
+    for name in names:
+        path = shared_map(name)
+        if path is None:
+            print(f"skip {name}: not found in ../shared/maps (set LMMCODRIVE_TEST_MAPS)")
+        else:
+            maps.append(str(path))
+    return maps
+
+
 def best_of(fn: Callable[[], object], repeat: int = 5) -> float:
     """Smallest wall time of ``repeat`` calls [s]."""
     times = []

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from _common import percentile, print_table, shared_map, write_json
+from _common import builtin_and, percentile, print_table, write_json
 from lmmcodrive.config import ExperimentConfig, apply_overrides
 from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.experiment.episode import run_episode
@@ -49,12 +49,7 @@ def main() -> None:
     parser.add_argument("--episode", type=int, default=1)
     parser.add_argument("--out", help="JSON output path (default benchmarks/results/fleet.json)")
     args = parser.parse_args()
-    maps = ["gridtown"]
-    path = shared_map("Town10HD")
-    if path is None:
-        print("skip Town10HD: not found in ../shared/maps (set LMMCODRIVE_TEST_MAPS)")
-    else:
-        maps.append(str(path))
+    maps = builtin_and("Town10HD")
     results = [bench(m, args.episode) for m in maps]
     table = print_table(
         "Fleet: one episode, 10 CAVs, independent iLQR planner, DF dispatch",

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from _common import median, percentile, print_table, shared_map, write_json
+from _common import builtin_and, median, percentile, print_table, write_json
 from lmmcodrive.config import ExperimentConfig, apply_overrides
 from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.plan.planner import IndependentPlanner
@@ -84,12 +84,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=50)
     parser.add_argument("--out", help="JSON output path (default benchmarks/results/render.json)")
     args = parser.parse_args()
-    maps = ["gridtown"]
-    path = shared_map("Town10HD")
-    if path is None:
-        print("skip Town10HD: not found in ../shared/maps (set LMMCODRIVE_TEST_MAPS)")
-    else:
-        maps.append(str(path))
+    maps = builtin_and("Town10HD")
     results = [bench(m, args.frames) for m in maps]
     table = print_table(
         "BEV: ms per 1024x1024 frame, cached static layer vs from scratch (10 CAVs)",

@@ -105,6 +105,7 @@ class PlannerConfig:
         road_half_width: lateral room from the reference in the ADMM's road rows [m].
         penalty_per_vehicle, penalty_offset: a group stops once ``sum min(l - offset, 0)^2 < penalty_per_vehicle * n``
             (DESIGN §10: offset 0, 0.05 per vehicle).
+        keep_best: return each group's safest (then cheapest) outer iterate instead of the last one.
         parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool, one task per group);
             workers: pool size (0: the number of cores).
     """
@@ -133,6 +134,7 @@ class PlannerConfig:
     road_half_width: float = 1.75
     penalty_per_vehicle: float = 0.05
     penalty_offset: float = 0.0
+    keep_best: bool = False
     parallel: str = "batch"
     workers: int = 0
 

@@ -166,3 +166,12 @@ def test_result_record():
     assert res.admm_iterations == 2 * res.outer_iterations[0]
     assert len(res.consensus_residual) == len(res.dual_residual) == res.admm_iterations
     assert res.collision_penalty[0] < 0.05 * 2 and res.wall_time > 0 and res.pairs.tolist() == [[0, 1]]
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_keep_best_never_returns_a_less_safe_plan(name, solved):
+    x0, U0, ref = SCENARIOS[name]
+    _, last = solved[name]
+    best = admm.solve(x0, U0, ref, np.zeros(len(x0), int), P, s=admm.ADMMSettings(keep_best=True))
+    assert best.collision_penalty[0] <= last.collision_penalty[0] + 1e-12
+    assert min_l(best.X) >= EPS - CONSTRAINT_TOLERANCE

@@ -61,6 +61,7 @@ class ADMMSettings:
     tol: float = 1e-3
     penalty_per_vehicle: float = 0.05
     penalty_offset: float = 0.0
+    keep_best: bool = False
     alphas: tuple[float, ...] = (1.0, 0.5)
     activation: float = 0.5
     road_half_width: float = 1.75
@@ -327,6 +328,7 @@ def solve(
     cons_hist, dual_hist = [], []
     inner = 0
     alphas = np.asarray(s.alphas)
+    best = (X.copy(), U.copy(), penalty_g.copy(), Jg.copy())  # per group: the safest, then cheapest, iterate
     while active.any():
         lin = linearize(X, U, ref, pairs, p, w, s)
         st.reset_multipliers()
@@ -362,7 +364,18 @@ def solve(
         converged |= ok
         Jg = np.where(active, J_new, Jg)
         penalty_g = np.where(active, pen_new, penalty_g)
+        if s.keep_best:
+            improved = active & ((penalty_g < best[2] - 1e-12) | ((penalty_g <= best[2] + 1e-12) & (Jg < best[3])))
+            take = improved[labels][:, None, None]
+            best = (
+                np.where(take, X, best[0]),
+                np.where(take, U, best[1]),
+                np.where(improved, penalty_g, best[2]),
+                np.where(improved, Jg, best[3]),
+            )
         active &= ~(ok | (outer >= s.max_outer))
+    if s.keep_best:
+        X, U, penalty_g = best[0], best[1], best[2]
     status = tuple("converged" if c else "max_outer" for c in converged)
     return ADMMResult(
         X,

@@ -31,6 +31,7 @@ def admm_settings(config: PlannerConfig) -> admm.ADMMSettings:
         road_half_width=config.road_half_width,
         penalty_per_vehicle=config.penalty_per_vehicle,
         penalty_offset=config.penalty_offset,
+        keep_best=config.keep_best,
     )
 
 
