@@ -106,6 +106,9 @@ class PlannerConfig:
         penalty_per_vehicle, penalty_offset: a group stops once ``sum min(l - offset, 0)^2 < penalty_per_vehicle * n``
             (DESIGN §10: offset 0, 0.05 per vehicle).
         keep_best: return each group's safest (then cheapest) outer iterate instead of the last one.
+        priority: ``none`` (DESIGN: both vehicles of a pair share each constraint) or ``order`` (one vehicle of a
+            pair leads and ignores the pair's rows, the other yields: the one ahead when heading the same way,
+            else the faster; breaks symmetric deadlocks).
         parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool, one task per group);
             workers: pool size (0: the number of cores).
     """
@@ -135,6 +138,7 @@ class PlannerConfig:
     penalty_per_vehicle: float = 0.05
     penalty_offset: float = 0.0
     keep_best: bool = False
+    priority: str = "none"
     parallel: str = "batch"
     workers: int = 0
 

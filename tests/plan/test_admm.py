@@ -175,3 +175,27 @@ def test_keep_best_never_returns_a_less_safe_plan(name, solved):
     best = admm.solve(x0, U0, ref, np.zeros(len(x0), int), P, s=admm.ADMMSettings(keep_best=True))
     assert best.collision_penalty[0] <= last.collision_penalty[0] + 1e-12
     assert min_l(best.X) >= EPS - CONSTRAINT_TOLERANCE
+
+
+def test_priority_rule():
+    xa = np.array([[10.0, 0.0, 0.0, 3.0], [0.0, 0.0, 0.0, 9.0], [0.0, -5.0, np.pi / 2, 5.0], [0.0, 0, 0, 4.0]])
+    xb = np.array([[0.0, 0.0, 0.0, 9.0], [10.0, 0.0, 0.0, 3.0], [-5.0, 0.0, 0.0, 8.0], [9.0, 9.0, np.pi, 4.0]])
+    # ahead leads when heading the same way; else the faster; ties to a
+    assert admm.leaders(xa, xb).tolist() == [True, False, False, True]
+
+
+@pytest.mark.parametrize("name", ["crossing", "four_way", "head_on"])
+def test_priority_order_keeps_constraints(name):
+    x0, U0, ref = SCENARIOS[name]
+    res = admm.solve(x0, U0, ref, np.zeros(len(x0), int), P, s=admm.ADMMSettings(priority="order"))
+    assert min_l(res.X) >= EPS - CONSTRAINT_TOLERANCE
+
+
+def test_priority_can_make_a_cooperative_problem_infeasible():
+    """A fast car 10 m behind a slow one cannot brake hard enough alone (it would need 6.4 m/s^2, the bound is 5):
+    sharing the constraint, the slow car speeds up and both are safe; with the car ahead leading, they are not."""
+    x0, U0, ref = SCENARIOS["following"]
+    shared = admm.solve(x0, U0, ref, np.zeros(2, int), P)
+    ordered = admm.solve(x0, U0, ref, np.zeros(2, int), P, s=admm.ADMMSettings(priority="order"))
+    assert min_l(shared.X) >= EPS - CONSTRAINT_TOLERANCE and shared.X[1, -1, 3] > x0[1, 3]
+    assert min_l(ordered.X) < 0.0 and ordered.status == ("max_outer",)

@@ -62,6 +62,7 @@ class ADMMSettings:
     penalty_per_vehicle: float = 0.05
     penalty_offset: float = 0.0
     keep_best: bool = False
+    priority: str = "none"
     alphas: tuple[float, ...] = (1.0, 0.5)
     activation: float = 0.5
     road_half_width: float = 1.75
@@ -168,6 +169,15 @@ def coupled_pairs(X: np.ndarray, labels: np.ndarray, distance: float) -> np.ndar
     return np.column_stack((i[keep], j[keep])).astype(int)
 
 
+def leaders(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """For pairs of states ``(P, 4)``: True where a has priority over b. Heading the same way (within 45
+    degrees), the vehicle ahead leads; otherwise the faster one leads, ties to a (the lower index)."""
+    ha = np.stack((np.cos(xa[:, 2]), np.sin(xa[:, 2])), -1)
+    same_way = np.cos(xa[:, 2] - xb[:, 2]) > np.cos(np.pi / 4)
+    a_ahead = np.sum((xa[:, :2] - xb[:, :2]) * ha, -1) > 0
+    return np.where(same_way, a_ahead, xa[:, 3] >= xb[:, 3] - 0.1)
+
+
 def linearize(X, U, ref: RefWindow, pairs, p: VehicleParams, w: ilqr.TrackingWeights, s: ADMMSettings):
     """Dynamics, cost model and constraint rows around ``(X, U)``."""
     A, B = jacobians(X[:, :-1], U, p)
@@ -199,6 +209,10 @@ def linearize(X, U, ref: RefWindow, pairs, p: VehicleParams, w: ilqr.TrackingWei
         Ga = -np.concatenate([da1, db2], axis=-2) * on[..., None]
         Gb = -np.concatenate([db1, da2], axis=-2) * on[..., None]
         kp = (s.model.eps - lval) * on
+        if s.priority == "order":
+            a_leads = leaders(X[pairs[:, 0], 0], X[pairs[:, 1], 0])
+            Ga = Ga * ~a_leads[:, None, None, None]  # the leader ignores the pair's rows; the other yields
+            Gb = Gb * a_leads[:, None, None, None]
     else:
         Ga = Gb = np.zeros((0, T, 4, 4))
         kp = np.zeros((0, T, 4))

@@ -32,6 +32,7 @@ def admm_settings(config: PlannerConfig) -> admm.ADMMSettings:
         penalty_per_vehicle=config.penalty_per_vehicle,
         penalty_offset=config.penalty_offset,
         keep_best=config.keep_best,
+        priority=config.priority,
     )
 
 
