@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lmmcodrive.config import PlannerConfig
 from lmmcodrive.plan import ilqr
 from lmmcodrive.plan.collision import EllipseModel, ellipse_rows, pair_values
 from lmmcodrive.plan.dynamics import VehicleParams, jacobians, rollout_applied
@@ -49,23 +50,26 @@ from lmmcodrive.plan.reference import RefWindow
 _GU = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # input rows: +delta, -delta, +a, -a
 
 
+_DEFAULTS = PlannerConfig()  # the user-facing defaults (DESIGN §10) are defined once, in config.py
+
+
 @dataclass(frozen=True)
 class ADMMSettings:
-    """Parameters of the cooperative planner (DESIGN §10 defaults)."""
+    """Parameters of the cooperative planner; the shared ones default to ``PlannerConfig``'s (DESIGN §10)."""
 
-    sigma: float = 0.05
-    rho: float = 0.002
-    admm_iters: int = 2
-    min_outer: int = 5
-    max_outer: int = 200
-    tol: float = 1e-3
-    penalty_per_vehicle: float = 0.05
-    penalty_offset: float = 0.0
-    keep_best: bool = False
-    priority: str = "none"
+    sigma: float = _DEFAULTS.sigma
+    rho: float = _DEFAULTS.rho
+    admm_iters: int = _DEFAULTS.admm_iters
+    min_outer: int = _DEFAULTS.min_outer
+    max_outer: int = _DEFAULTS.max_outer
+    tol: float = _DEFAULTS.admm_tol
+    penalty_per_vehicle: float = _DEFAULTS.penalty_per_vehicle
+    penalty_offset: float = _DEFAULTS.penalty_offset
+    keep_best: bool = _DEFAULTS.keep_best
+    priority: str = _DEFAULTS.priority
     alphas: tuple[float, ...] = (1.0, 0.5)
     activation: float = 0.5
-    road_half_width: float = 1.75
+    road_half_width: float = _DEFAULTS.road_half_width
     road_activation: float = 0.5
     couple_distance: float = 15.0
     mu: float = 1e-6
