@@ -102,13 +102,12 @@ class PlannerConfig:
         grouping: graph evolution each round for cooperative planners: manhattan, all, none.
         grouping_margin: added to the Manhattan reach [m] (0: the paper's rule; see plan/grouping.py).
         sigma, rho, admm_iters, min_outer, max_outer, admm_tol: consensus ADMM parameters (DESIGN §10).
-        road_half_width: lateral room from the reference in the ADMM's road rows [m].
+        road_half_width: lateral room from the reference in the ADMM's road rows [m] (0.75: a 2 m car stays in
+            a 3.5 m lane).
+        slack_start: each ADMM outer iteration starts ``s`` at the rows' slack (true) or at 0 (DESIGN).
+        collision_margin: eps of the collision constraint ``l >= eps`` (DESIGN §10), for ADMM and IPOPT alike.
         penalty_per_vehicle, penalty_offset: a group stops once ``sum min(l - offset, 0)^2 < penalty_per_vehicle * n``
             (DESIGN §10: offset 0, 0.05 per vehicle).
-        keep_best: return each group's safest (then cheapest) outer iterate instead of the last one.
-        priority: ``none`` (DESIGN: both vehicles of a pair share each constraint) or ``order`` (one vehicle of a
-            pair leads and ignores the pair's rows, the other yields: the one ahead when heading the same way,
-            else the faster; breaks symmetric deadlocks).
         parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool, one task per group);
             workers: pool size (0: the number of cores).
     """
@@ -127,18 +126,18 @@ class PlannerConfig:
     window_back: int = 5
     window_size: int = 45
     grouping: str = "manhattan"
-    grouping_margin: float = 8.55
+    grouping_margin: float = 19.5
     sigma: float = 0.05
     rho: float = 0.002
     admm_iters: int = 2
     min_outer: int = 5
     max_outer: int = 200
+    slack_start: bool = True
     admm_tol: float = 1e-3
-    road_half_width: float = 1.75
+    road_half_width: float = 0.75
+    collision_margin: float = 0.2
     penalty_per_vehicle: float = 0.05
     penalty_offset: float = 0.0
-    keep_best: bool = False
-    priority: str = "none"
     parallel: str = "batch"
     workers: int = 0
 

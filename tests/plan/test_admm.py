@@ -8,18 +8,18 @@ import pytest
 
 from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.admm_agents import make_agents, run_agents
-from lmmcodrive.plan.collision import pair_values
+from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.dynamics import VehicleParams, rollout
 from tests.plan.scenarios import SCENARIOS
 
 P = VehicleParams()
-EPS = 0.1
-#: ADMM plans may end this far inside the margin eps: l >= eps - 0.1 = 0, the circles never enter the ellipse.
+EPS = EllipseModel().eps
+#: ADMM plans may end this far inside the margin eps: l >= eps - 0.1, the circles never enter the ellipse.
 CONSTRAINT_TOLERANCE = 0.1
-#: ADMM's cost (DESIGN defaults) may exceed IPOPT's on the same problem by these factors (measured: 2.2x on the
-#: crossing, 6.2x head-on, where the few dual iterations per linearisation resolve the conflict by braking, cheap in
-#: the input cost, while IPOPT swerves 0.16 m at full speed; see docs/performance.md).
-COST_FACTOR = {"crossing": 2.5, "head_on": 7.0}
+#: ADMM's cost may differ from IPOPT's on the same problem by this fraction: the issue's 10 % (measured 0.7 % on the
+#: crossing, 0.6 % head-on). The four-way crossing is symmetric, and the decentralized iteration keeps it so: all
+#: four cars brake alike (measured 1.93x IPOPT's cost), where IPOPT lets two cars go first.
+COST_TOLERANCE = {"crossing": 0.10, "head_on": 0.10, "four_way": 1.0}
 
 
 def all_pairs(n):
@@ -54,15 +54,16 @@ def test_admm_keeps_constraints_and_bounds(name, solved):
     assert np.allclose(res.X, rollout(x0, res.U, P))  # every plan is an exact rollout of bounded inputs
 
 
-@pytest.mark.parametrize("name", ["crossing", "head_on"])
+# "following" is left out: IPOPT stops at its iteration cap there (500 or 3000 per reference update, at a cost of
+# 44.59 against ADMM's 44.57), so it is no yardstick for that case.
+@pytest.mark.parametrize("name", sorted(COST_TOLERANCE))
 def test_admm_cost_against_ipopt(name, solved):
     x0, U0, ref = SCENARIOS[name]
     _, res = solved[name]
     c = centralized.solve(x0, U0, ref, P)
     assert c.status == "Solve_Succeeded"
     assert min_l(c.X) >= EPS - 1e-6
-    assert res.cost.sum() <= COST_FACTOR[name] * c.cost.sum()
-    assert res.cost.sum() >= 0.99 * c.cost.sum()  # IPOPT reaches the better local optimum here
+    assert abs(res.cost.sum() / c.cost.sum() - 1.0) <= COST_TOLERANCE[name]
 
 
 def _linearised(name):
@@ -91,7 +92,9 @@ def _qp_reference(lin, pairs):
             )
             u = dU[i][:, t]
             cost += ca.dot(lin.lu[i, t], u) + 0.5 * ca.mtimes([u.T, lin.luu[i, t], u])
-            opti.subject_to(ca.mtimes(gu, u) + lin.ku[i, t] <= 0)
+            on = np.flatnonzero(lin.ou[i, t])  # input rows active near their bounds only
+            if len(on):
+                opti.subject_to(ca.mtimes(gu[on.tolist(), :], u) + lin.ku[i, t, on] <= 0)
             if np.abs(lin.Gr[i, t]).sum() > 0:
                 opti.subject_to(ca.mtimes(lin.Gr[i, t], dX[i][:, t + 1]) + lin.kr[i, t] <= 0)
         for t in range(T + 1):
@@ -166,36 +169,3 @@ def test_result_record():
     assert res.admm_iterations == 2 * res.outer_iterations[0]
     assert len(res.consensus_residual) == len(res.dual_residual) == res.admm_iterations
     assert res.collision_penalty[0] < 0.05 * 2 and res.wall_time > 0 and res.pairs.tolist() == [[0, 1]]
-
-
-@pytest.mark.parametrize("name", sorted(SCENARIOS))
-def test_keep_best_never_returns_a_less_safe_plan(name, solved):
-    x0, U0, ref = SCENARIOS[name]
-    _, last = solved[name]
-    best = admm.solve(x0, U0, ref, np.zeros(len(x0), int), P, s=admm.ADMMSettings(keep_best=True))
-    assert best.collision_penalty[0] <= last.collision_penalty[0] + 1e-12
-    assert min_l(best.X) >= EPS - CONSTRAINT_TOLERANCE
-
-
-def test_priority_rule():
-    xa = np.array([[10.0, 0.0, 0.0, 3.0], [0.0, 0.0, 0.0, 9.0], [0.0, -5.0, np.pi / 2, 5.0], [0.0, 0, 0, 4.0]])
-    xb = np.array([[0.0, 0.0, 0.0, 9.0], [10.0, 0.0, 0.0, 3.0], [-5.0, 0.0, 0.0, 8.0], [9.0, 9.0, np.pi, 4.0]])
-    # ahead leads when heading the same way; else the faster; ties to a
-    assert admm.leaders(xa, xb).tolist() == [True, False, False, True]
-
-
-@pytest.mark.parametrize("name", ["crossing", "four_way", "head_on"])
-def test_priority_order_keeps_constraints(name):
-    x0, U0, ref = SCENARIOS[name]
-    res = admm.solve(x0, U0, ref, np.zeros(len(x0), int), P, s=admm.ADMMSettings(priority="order"))
-    assert min_l(res.X) >= EPS - CONSTRAINT_TOLERANCE
-
-
-def test_priority_can_make_a_cooperative_problem_infeasible():
-    """A fast car 10 m behind a slow one cannot brake hard enough alone (it would need 6.4 m/s^2, the bound is 5):
-    sharing the constraint, the slow car speeds up and both are safe; with the car ahead leading, they are not."""
-    x0, U0, ref = SCENARIOS["following"]
-    shared = admm.solve(x0, U0, ref, np.zeros(2, int), P)
-    ordered = admm.solve(x0, U0, ref, np.zeros(2, int), P, s=admm.ADMMSettings(priority="order"))
-    assert min_l(shared.X) >= EPS - CONSTRAINT_TOLERANCE and shared.X[1, -1, 3] > x0[1, 3]
-    assert min_l(ordered.X) < 0.0 and ordered.status == ("max_outer",)

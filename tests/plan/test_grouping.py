@@ -56,6 +56,6 @@ def test_registry():
 def test_margin_links_slow_close_pairs():
     x = np.array([[0.0, 0.0, 0.0, 3.0], [5.5, 0.0, 0.0, 3.0]])  # 5.5 m apart at 3 m/s: reach 4.5 m
     assert not ConditionalManhattan(margin=0.0).partition(x).adjacency[0, 1]
-    assert ConditionalManhattan().partition(x).adjacency[0, 1]  # default margin 8.55 m
-    far = np.array([[0.0, 0.0, 0.0, 3.0], [14.0, 0.0, 0.0, 3.0]])
+    assert ConditionalManhattan().partition(x).adjacency[0, 1]  # default margin 19.5 m
+    far = np.array([[0.0, 0.0, 0.0, 3.0], [25.0, 0.0, 0.0, 3.0]])
     assert not ConditionalManhattan().partition(far).adjacency[0, 1]

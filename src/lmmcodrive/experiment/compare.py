@@ -38,7 +38,6 @@ def validate(config: ExperimentConfig) -> None:
         (len(config.episode.episodes) > 0, "episode.episodes: name at least one episode"),
         (len(config.schedule.methods) > 0, "schedule.methods: name at least one method"),
         (config.planner.parallel in ("batch", "process"), "planner.parallel: must be 'batch' or 'process'"),
-        (config.planner.priority in ("none", "order"), "planner.priority: must be 'none' or 'order'"),
     ]
     for ok, message in checks:
         if not ok:

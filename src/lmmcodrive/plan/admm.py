@@ -4,10 +4,12 @@ Per outer iteration the group's nonlinear problem is linearised around the joint
 ``dx_{t+1} = A_t dx_t + B_t du_t`` (dx_0 = 0), the Gauss-Newton tracking model ``f_i`` of ``ilqr.quadratise``, and
 constraint rows ``G w + k <= 0`` in three kinds of blocks:
 
-- input rows (per vehicle, steps 0..T-1): ``+-delta``, ``+-a`` within their bounds;
+- input rows (per vehicle, steps 0..T-1): ``+-delta``, ``+-a`` within their bounds, active only within
+  ``input_activation`` of the bound;
 - state rows (per vehicle, steps 1..T): ``|n' (p - p_ref)| <= b``, the lateral offset from the reference stays in
   the lane (the paper's bounded region S), active only within ``road_activation`` of the bound; and ``-v <= 0``
-  where ``v < 1`` m/s (vehicles stop, they do not reverse; the rollouts clip ``a >= -v / dt`` to match);
+  where ``v < speed_activation`` and the vehicle brakes (vehicles stop, they do not reverse; the rollouts clip
+  ``a >= -v / dt`` to match);
 - pair rows (per coupled pair, steps 1..T): ``eps - l <= 0`` for a's two circles against b's ellipse and b's two
   circles against a's ellipse (``plan.collision``), active only where ``l < activation``.
 
@@ -27,7 +29,9 @@ holders of the block (none, or the pair partner) and ``c_b = 1 / (sigma + 2 rho 
 the projection is onto the non-negative orthant.) After ``admm_iters`` iterations the nonlinear model is rolled out
 with the last LQR feedback, ``u = clip(u_bar + K (x - x_bar) + alpha k)``, alpha in ``alphas``; all vehicles of a
 group take the alpha with the smallest collision penalty, then the smallest tracking cost. ``p, s`` reset every
-outer iteration, ``y, z`` warm-start. A group stops after at least ``min_outer`` outer iterations when its relative
+outer iteration (``s`` to the rows' slack with ``slack_start``, see ``DualState.reset_multipliers``), ``y, z``
+warm-start. Why rows are active near their bounds only, and why ``s`` starts at the slack: docs/architecture.md
+("Why grouped cars stopped"). A group stops after at least ``min_outer`` outer iterations when its relative
 cost change is below ``tol`` and its collision penalty ``sum min(l, 0)^2`` is below ``penalty_per_vehicle * n``.
 
 Several independent groups can be solved in one batch: pairs only join vehicles of the same group, and a group that
@@ -62,15 +66,16 @@ class ADMMSettings:
     admm_iters: int = _DEFAULTS.admm_iters
     min_outer: int = _DEFAULTS.min_outer
     max_outer: int = _DEFAULTS.max_outer
+    slack_start: bool = _DEFAULTS.slack_start
     tol: float = _DEFAULTS.admm_tol
     penalty_per_vehicle: float = _DEFAULTS.penalty_per_vehicle
     penalty_offset: float = _DEFAULTS.penalty_offset
-    keep_best: bool = _DEFAULTS.keep_best
-    priority: str = _DEFAULTS.priority
     alphas: tuple[float, ...] = (1.0, 0.5)
     activation: float = 0.5
     road_half_width: float = _DEFAULTS.road_half_width
     road_activation: float = 0.5
+    input_activation: tuple[float, float] = (0.05, 0.5)
+    speed_activation: float = 1.0
     couple_distance: float = 15.0
     mu: float = 1e-6
     model: EllipseModel = field(default_factory=EllipseModel)
@@ -114,6 +119,7 @@ class Linearization:
     lu: np.ndarray  # (N, T, 2)
     luu: np.ndarray  # (N, T, 2, 2)
     ku: np.ndarray  # (N, T, 4) input rows, steps 0..T-1
+    ou: np.ndarray  # (N, T, 4) 1 where an input row is active, else 0
     Gr: np.ndarray  # (N, T, 3, 4) state rows (road left, road right, speed), steps 1..T
     kr: np.ndarray  # (N, T, 3)
     Ga: np.ndarray  # (P, T, 4, 4) pair rows wrt the first vehicle, steps 1..T
@@ -153,11 +159,23 @@ class DualState:
             z((n_pairs, 2, T, 4)),
         )
 
-    def reset_multipliers(self) -> None:
-        self.su[:] = 0.0
-        self.sr[:] = 0.0
+    def reset_multipliers(self, lin: Linearization | None = None, slack: bool = True) -> None:
+        """Start an outer iteration: ``p = 0``; ``s = 0`` (DESIGN) or, with ``slack``, ``s`` at its fixed-point
+        value for a zero step: the row's slack ``min(k, 0)`` where its copy ``z`` is zero (split equally between
+        the two holders of a pair row), with ``y = z`` so that the first ``s`` update adds nothing.
+
+        With ``s = 0`` every row in the activation band acts, in the first dual iteration, as if it were tight:
+        the primal step is pulled towards the row's bound (inputs towards the middle of their box, cars in a
+        coupled pair towards each other until ``l = eps``); with two dual iterations per linearisation that bias
+        dominates the step. See docs/architecture.md."""
         self.pp[:] = 0.0
-        self.sp[:] = 0.0
+        if lin is None or not slack:
+            self.su[:] = self.sr[:] = self.sp[:] = 0.0
+            return
+        self.su = np.minimum(lin.ku, 0.0) * (self.zu == 0.0)
+        self.sr = np.minimum(lin.kr, 0.0) * (self.zr == 0.0)
+        self.sp = 0.5 * np.minimum(lin.kp, 0.0)[:, None] * (self.zp == 0.0)
+        self.yu, self.yr, self.yp = self.zu.copy(), self.zr.copy(), self.zp.copy()
 
 
 def coupled_pairs(X: np.ndarray, labels: np.ndarray, distance: float) -> np.ndarray:
@@ -173,15 +191,6 @@ def coupled_pairs(X: np.ndarray, labels: np.ndarray, distance: float) -> np.ndar
     return np.column_stack((i[keep], j[keep])).astype(int)
 
 
-def leaders(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
-    """For pairs of states ``(P, 4)``: True where a has priority over b. Heading the same way (within 45
-    degrees), the vehicle ahead leads; otherwise the faster one leads, ties to a (the lower index)."""
-    ha = np.stack((np.cos(xa[:, 2]), np.sin(xa[:, 2])), -1)
-    same_way = np.cos(xa[:, 2] - xb[:, 2]) > np.cos(np.pi / 4)
-    a_ahead = np.sum((xa[:, :2] - xb[:, :2]) * ha, -1) > 0
-    return np.where(same_way, a_ahead, xa[:, 3] >= xb[:, 3] - 0.1)
-
-
 def linearize(X, U, ref: RefWindow, pairs, p: VehicleParams, w: ilqr.TrackingWeights, s: ADMMSettings):
     """Dynamics, cost model and constraint rows around ``(X, U)``."""
     A, B = jacobians(X[:, :-1], U, p)
@@ -190,6 +199,9 @@ def linearize(X, U, ref: RefWindow, pairs, p: VehicleParams, w: ilqr.TrackingWei
     ku = np.stack(
         (U[..., 0] - p.steer_max, -U[..., 0] - p.steer_max, U[..., 1] - p.accel_max, p.accel_min - U[..., 1]), axis=-1
     )
+    margin = np.repeat(np.asarray(s.input_activation, dtype=float), 2)
+    ou = (ku > -margin).astype(float)  # an input row is active near its bound only (see the module docstring)
+    ku = ku * ou
     foot, yaw, _ = refs
     n = np.stack((-np.sin(yaw[:, 1:]), np.cos(yaw[:, 1:])), -1)  # (N, T, 2)
     lateral = np.sum(n * (X[:, 1:, :2] - foot[:, 1:]), -1)
@@ -198,7 +210,7 @@ def linearize(X, U, ref: RefWindow, pairs, p: VehicleParams, w: ilqr.TrackingWei
     Gr[..., 0, :2] = n
     Gr[..., 1, :2] = -n
     Gr[..., :2, :] *= active[..., None, None]
-    slow = X[:, 1:, 3] < 1.0
+    slow = (X[:, 1:, 3] < s.speed_activation) & (U[..., 1] < 0.0)  # stopping: keep v >= 0 in the linear model
     Gr[..., 2, 3] = -1.0 * slow
     kr = np.stack((lateral - s.road_half_width, -lateral - s.road_half_width, -X[:, 1:, 3]), -1)
     kr[..., :2] *= active[..., None]
@@ -213,14 +225,10 @@ def linearize(X, U, ref: RefWindow, pairs, p: VehicleParams, w: ilqr.TrackingWei
         Ga = -np.concatenate([da1, db2], axis=-2) * on[..., None]
         Gb = -np.concatenate([db1, da2], axis=-2) * on[..., None]
         kp = (s.model.eps - lval) * on
-        if s.priority == "order":
-            a_leads = leaders(X[pairs[:, 0], 0], X[pairs[:, 1], 0])
-            Ga = Ga * ~a_leads[:, None, None, None]  # the leader ignores the pair's rows; the other yields
-            Gb = Gb * a_leads[:, None, None, None]
     else:
         Ga = Gb = np.zeros((0, T, 4, 4))
         kp = np.zeros((0, T, 4))
-    return Linearization(A, B, lx, lxx, lu, luu, ku, Gr, kr, Ga, Gb, kp)
+    return Linearization(A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp)
 
 
 def lqr_step(lin: Linearization, index, aug, factor: ilqr.RiccatiFactor | None = None):
@@ -248,8 +256,9 @@ def own_terms(lin: Linearization, index, ru: np.ndarray, rr: np.ndarray, sigma: 
     """Augmented terms of a vehicle's own rows (c = 1 / sigma): contributions to lx, lxx, lu, luu."""
     c = 1.0 / sigma
     n, T = ru.shape[:2]
-    lu = c * np.einsum("ri,ntr->nti", _GU, ru)
-    luu = np.broadcast_to(c * _GU.T @ _GU, (n, T, 2, 2)).copy()
+    ou = lin.ou[index]
+    lu = c * np.einsum("ri,ntr->nti", _GU, ou * ru)
+    luu = c * np.einsum("ri,ntr,rj->ntij", _GU, ou, _GU)
     Gr = lin.Gr[index]
     lx = np.zeros((n, T + 1, 4))
     lxx = np.zeros((n, T + 1, 4, 4))
@@ -287,7 +296,7 @@ def admm_iteration(lin: Linearization, st: DualState, pairs: np.ndarray, s: ADMM
             np.add.at(lxx[:, 1:], pairs[:, side], plxx)
     dX, dU, K, k, factor = lqr_step(lin, np.arange(n), (lx, lxx, lu, luu), factor)
     # 5. y and z
-    st.yu = (1.0 / s.sigma) * (ru + np.einsum("ri,nti->ntr", _GU, dU))
+    st.yu = (1.0 / s.sigma) * (ru + lin.ou * np.einsum("ri,nti->ntr", _GU, dU))
     st.yr = (1.0 / s.sigma) * (rr + np.einsum("ntri,nti->ntr", lin.Gr, dX[:, 1:]))
     if len(pairs):
         ga = np.einsum("ptri,pti->ptr", lin.Ga, dX[pairs[:, 0], 1:])
@@ -346,10 +355,9 @@ def solve(
     cons_hist, dual_hist = [], []
     inner = 0
     alphas = np.asarray(s.alphas)
-    best = (X.copy(), U.copy(), penalty_g.copy(), Jg.copy())  # per group: the safest, then cheapest, iterate
     while active.any():
         lin = linearize(X, U, ref, pairs, p, w, s)
-        st.reset_multipliers()
+        st.reset_multipliers(lin, s.slack_start)
         factor = None
         for _ in range(s.admm_iters):
             zprev = (st.zu.copy(), st.zr.copy(), st.zp.copy())
@@ -362,13 +370,13 @@ def solve(
             dual_hist.append(s.sigma * dz)
         Xn, Un = ilqr.feedback_rollout(X, U, K, k, alphas, p)
         Jn = ilqr.tracking_cost(Xn, Un, ref, w)  # (nA, N)
-        Jn_g = _group_sums(Jn, labels, n_groups)
         pen = np.stack(
             [
                 _group_sums(_pair_penalty(Xn[a], group_pairs, s.model, s.penalty_offset), pair_group, n_groups)
                 for a in range(len(alphas))
             ]
         )  # (nA, G)
+        Jn_g = _group_sums(Jn, labels, n_groups)
         order = np.lexsort((Jn_g, np.round(pen, 12)), axis=0)[0]  # smallest penalty, then smallest cost
         pick = order[labels]
         upd = active[labels]
@@ -382,18 +390,7 @@ def solve(
         converged |= ok
         Jg = np.where(active, J_new, Jg)
         penalty_g = np.where(active, pen_new, penalty_g)
-        if s.keep_best:
-            improved = active & ((penalty_g < best[2] - 1e-12) | ((penalty_g <= best[2] + 1e-12) & (Jg < best[3])))
-            take = improved[labels][:, None, None]
-            best = (
-                np.where(take, X, best[0]),
-                np.where(take, U, best[1]),
-                np.where(improved, penalty_g, best[2]),
-                np.where(improved, Jg, best[3]),
-            )
         active &= ~(ok | (outer >= s.max_outer))
-    if s.keep_best:
-        X, U, penalty_g = best[0], best[1], best[2]
     status = tuple("converged" if c else "max_outer" for c in converged)
     return ADMMResult(
         X,

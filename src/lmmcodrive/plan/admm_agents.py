@@ -77,7 +77,7 @@ class VehicleAgent:
             lxx[:, 1:] += plxx
             rps.append(r)
         dX, dU, _, _, self.factor = lqr_step(self.lin, i, (lx, lxx, lu, luu), self.factor)
-        self.yu = (1.0 / s.sigma) * (ru + np.einsum("ri,ti->tr", _GU, dU[0]))
+        self.yu = (1.0 / s.sigma) * (ru + self.lin.ou[self.index] * np.einsum("ri,ti->tr", _GU, dU[0]))
         self.yr = (1.0 / s.sigma) * (rr + np.einsum("tri,ti->tr", self.lin.Gr[self.index], dX[0, 1:]))
         self.zu = np.maximum(0.0, self.yu + self.su / s.sigma)
         self.zr = np.maximum(0.0, self.yr + self.sr / s.sigma)

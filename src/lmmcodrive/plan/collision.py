@@ -26,7 +26,7 @@ class EllipseModel:
     circle_offsets: tuple[float, float] = (2.68, -0.28)
     semi_axes: tuple[float, float] = (3.0 + 1.275, 1.1 + 1.275)
     center_offset: float = 1.2
-    eps: float = 0.1
+    eps: float = 0.2  # DESIGN: 0.1, which lets the corners of 4.8 x 2.0 m boxes touch (docs/architecture.md)
 
 
 def ellipse_value(xa: np.ndarray, xb: np.ndarray, model: EllipseModel = EllipseModel()) -> np.ndarray:

@@ -17,6 +17,7 @@ import numpy as np
 
 from lmmcodrive.config import PlannerConfig, VehicleConfig
 from lmmcodrive.plan import admm, centralized, ilqr
+from lmmcodrive.plan.collision import EllipseModel
 from lmmcodrive.plan.planner import PlanningProblem, PlanResult, vehicle_params
 
 
@@ -27,12 +28,12 @@ def admm_settings(config: PlannerConfig) -> admm.ADMMSettings:
         admm_iters=config.admm_iters,
         min_outer=config.min_outer,
         max_outer=config.max_outer,
+        slack_start=config.slack_start,
         tol=config.admm_tol,
         road_half_width=config.road_half_width,
         penalty_per_vehicle=config.penalty_per_vehicle,
         penalty_offset=config.penalty_offset,
-        keep_best=config.keep_best,
-        priority=config.priority,
+        model=EllipseModel(eps=config.collision_margin),
     )
 
 
@@ -43,8 +44,8 @@ def _solve_admm_group(args):
 
 
 def _solve_central_group(args):
-    x0, U0, ref, p, w = args
-    res = centralized.solve(x0, U0, ref, p, w)
+    x0, U0, ref, p, w, model = args
+    res = centralized.solve(x0, U0, ref, p, w, model)
     return res.X, res.U, res.iterations, res.status, float("nan"), res.wall_time
 
 
@@ -157,7 +158,8 @@ class CentralizedPlanner(_GroupPlanner):
     name = "centralized"
 
     def _group_args(self, problem, g):
-        return (problem.x0[g], problem.U0[g], problem.ref.take(g), self.params, self.weights)
+        model = EllipseModel(eps=self.config.collision_margin)
+        return (problem.x0[g], problem.U0[g], problem.ref.take(g), self.params, self.weights, model)
 
     def _group_fn(self):
         return _solve_central_group

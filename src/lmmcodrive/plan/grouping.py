@@ -8,8 +8,10 @@ misses shows up as a collision in the simulator, which is what makes grouping qu
   when their headings differ by less than 45 degrees, and below ``(v_i + v_j) dt T_p`` otherwise, plus ``margin``.
   Departure: the paper's rule has no margin. Without one, slow cars close together are never linked (at 3 m/s the
   reach is 4.5 m, less than the 4.3 m semi-axis of the constraint ellipse alone), they meet in different groups,
-  and by the time they are linked their constraint is already violated. The default margin is the ellipse's full
-  length (2 x 4.275 m); ``margin = 0`` is the paper's rule.
+  and by the time they are linked their constraint is already violated. The default margin (19.5 m) is the
+  farthest rear-axle distance at which the constraint can be active (``l < 0.2`` up to 8.99 m apart, times sqrt(2):
+  a Manhattan distance exceeds the Euclidean by up to that factor) plus what two cars starting from rest cover in
+  the horizon at 3 m/s^2 (2 x 3.4 m), which the speed-based reach leaves out; ``margin = 0`` is the paper's rule.
 - ``all``: one group; ``none``: singletons (each vehicle plans alone: the independent planner).
 - ``partition_from_lists`` merges lists of ids at risk (an LMM's answer) with union-find into a partition.
 """
@@ -25,6 +27,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
+from lmmcodrive.config import PlannerConfig
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.geometry import wrap_to_pi
 
@@ -66,7 +69,7 @@ class ConditionalManhattan:
 
     name = "manhattan"
 
-    def __init__(self, dt: float = 0.1, horizon: int = 15, margin: float = 2 * 4.275) -> None:
+    def __init__(self, dt: float = 0.1, horizon: int = 15, margin: float = PlannerConfig().grouping_margin) -> None:
         self.span = dt * horizon
         self.margin = margin
 
