@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lmmcodrive.config import PlannerConfig
-from lmmcodrive.plan import ilqr
+from lmmcodrive.plan import ilqr, kernels
 from lmmcodrive.plan.collision import EllipseModel, ellipse_rows, pair_values
 from lmmcodrive.plan.dynamics import VehicleParams, jacobians, rollout_applied
 from lmmcodrive.plan.reference import RefWindow
@@ -242,14 +242,8 @@ def lqr_step(lin: Linearization, index, aug, factor: ilqr.RiccatiFactor | None =
     if factor is None:
         factor = ilqr.riccati_factor(A, B, lin.lxx[index] + aug[1], lin.luu[index] + aug[3], 1e-6)
     K, k = factor.K, ilqr.riccati_solve(factor, lx, lu)
-    n, T = k.shape[:2]
-    dX = np.zeros((n, T + 1, 4, 1))
-    dU = np.zeros((n, T, 2, 1))
-    kk = k[..., None]
-    for t in range(T):
-        dU[:, t] = K[:, t] @ dX[:, t] + kk[:, t]
-        dX[:, t + 1] = A[:, t] @ dX[:, t] + B[:, t] @ dU[:, t]
-    return dX[..., 0], dU[..., 0], K, k, factor
+    dX, dU = kernels.lqr_forward(factor.A, factor.B, K, k)
+    return dX, dU, K, k, factor
 
 
 def own_terms(lin: Linearization, index, ru: np.ndarray, rr: np.ndarray, sigma: float):
@@ -290,18 +284,13 @@ def admm_iteration(lin: Linearization, st: DualState, pairs: np.ndarray, s: ADMM
     lx, lxx, lu, luu = own_terms(lin, np.arange(n), ru, rr, s.sigma)
     cp = 1.0 / (s.sigma + 2.0 * s.rho)
     if len(pairs):
-        for side, G in ((0, lin.Ga), (1, lin.Gb)):
-            plx, plxx = pair_terms(G, rp[:, side], cp)
-            np.add.at(lx[:, 1:], pairs[:, side], plx)
-            np.add.at(lxx[:, 1:], pairs[:, side], plxx)
+        kernels.add_pair_terms(lin.Ga, lin.Gb, np.ascontiguousarray(rp), pairs, cp, lx, lxx)
     dX, dU, K, k, factor = lqr_step(lin, np.arange(n), (lx, lxx, lu, luu), factor)
     # 5. y and z
     st.yu = (1.0 / s.sigma) * (ru + lin.ou * np.einsum("ri,nti->ntr", _GU, dU))
     st.yr = (1.0 / s.sigma) * (rr + np.einsum("ntri,nti->ntr", lin.Gr, dX[:, 1:]))
     if len(pairs):
-        ga = np.einsum("ptri,pti->ptr", lin.Ga, dX[pairs[:, 0], 1:])
-        gb = np.einsum("ptri,pti->ptr", lin.Gb, dX[pairs[:, 1], 1:])
-        st.yp = cp * (rp + np.stack((ga, gb), axis=1))
+        st.yp = kernels.pair_copies(lin.Ga, lin.Gb, np.ascontiguousarray(rp), pairs, dX, cp)
     st.zu = np.maximum(0.0, st.yu + st.su / s.sigma)
     st.zr = np.maximum(0.0, st.yr + st.sr / s.sigma)
     st.zp = np.maximum(0.0, st.yp + st.sp / s.sigma)

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lmmcodrive.plan import kernels
+
 
 @dataclass(frozen=True)
 class EllipseModel:
@@ -29,59 +31,31 @@ class EllipseModel:
     eps: float = 0.2  # DESIGN: 0.1, which lets the corners of 4.8 x 2.0 m boxes touch (docs/architecture.md)
 
 
+def _flat(xa: np.ndarray, xb: np.ndarray):
+    shape = np.broadcast_shapes(xa.shape, xb.shape)
+    a = np.ascontiguousarray(np.broadcast_to(xa, shape), dtype=float).reshape(-1, 4)
+    b = np.ascontiguousarray(np.broadcast_to(xb, shape), dtype=float).reshape(-1, 4)
+    return a, b, shape[:-1]
+
+
 def ellipse_value(xa: np.ndarray, xb: np.ndarray, model: EllipseModel = EllipseModel()) -> np.ndarray:
     """``l`` for every circle of a against b's ellipse: ``xa, xb: (..., 4)`` -> ``(..., 2)`` (one per circle)."""
-    return ellipse_rows(xa, xb, model)[0]
+    a, b, lead = _flat(xa, xb)
+    d, inv = np.asarray(model.circle_offsets, float), 1.0 / np.asarray(model.semi_axes, float)
+    return kernels.ellipse_rows(a, b, d, inv, model.center_offset, False)[0].reshape(*lead, 2)
 
 
 def ellipse_rows(xa: np.ndarray, xb: np.ndarray, model: EllipseModel = EllipseModel()):
-    """Values and gradients of ``l``.
+    """Values and gradients of ``l`` (compiled, ``plan.kernels.ellipse_rows``).
 
     Returns:
         ``l: (..., 2)``; ``dla: (..., 2, 4)`` and ``dlb: (..., 2, 4)``, the gradients with respect to the states
         of a and b (only position and heading entries are non-zero).
     """
-    ta, tb = xa[..., 2], xb[..., 2]
-    ca, sa, cb, sb = np.cos(ta), np.sin(ta), np.cos(tb), np.sin(tb)
-    d = np.asarray(model.circle_offsets)
-    inv = 1.0 / np.asarray(model.semi_axes)
-    mb = xb[..., :2] + model.center_offset * np.stack((cb, sb), -1)
-    circles = xa[..., None, :2] + d[:, None] * np.stack((ca, sa), -1)[..., None, :]  # (..., 2, 2)
-    delta = circles - mb[..., None, :]
-    # rotate into b's frame: R = [[cb, sb], [-sb, cb]]
-    local = np.stack(
-        (
-            cb[..., None] * delta[..., 0] + sb[..., None] * delta[..., 1],
-            -sb[..., None] * delta[..., 0] + cb[..., None] * delta[..., 1],
-        ),
-        -1,
-    )
-    e = local * inv
-    norm = np.maximum(np.linalg.norm(e, axis=-1), 1e-9)
-    value = norm - 1.0
-    g = e / norm[..., None] * inv  # d l / d local
-    # d local / d delta = R ; so d l / d delta = g @ R
-    gd = np.stack(
-        (g[..., 0] * cb[..., None] - g[..., 1] * sb[..., None], g[..., 0] * sb[..., None] + g[..., 1] * cb[..., None]),
-        -1,
-    )
-    shape = (*value.shape, 4)
-    dla = np.zeros(shape)
-    dlb = np.zeros(shape)
-    dla[..., :2] = gd
-    dla[..., 2] = d * (gd[..., 0] * -sa[..., None] + gd[..., 1] * ca[..., None])
-    dlb[..., :2] = -gd
-    # through m_b (centre offset) and through the rotation R(theta_b)
-    dm = model.center_offset * (-gd[..., 0] * -sb[..., None] - gd[..., 1] * cb[..., None])
-    dR_local = np.stack(
-        (
-            -sb[..., None] * delta[..., 0] + cb[..., None] * delta[..., 1],
-            -cb[..., None] * delta[..., 0] - sb[..., None] * delta[..., 1],
-        ),
-        -1,
-    )
-    dlb[..., 2] = dm + np.sum(g * dR_local, axis=-1)
-    return value, dla, dlb
+    a, b, lead = _flat(xa, xb)
+    d, inv = np.asarray(model.circle_offsets, float), 1.0 / np.asarray(model.semi_axes, float)
+    value, dla, dlb = kernels.ellipse_rows(a, b, d, inv, model.center_offset, True)
+    return value.reshape(*lead, 2), dla.reshape(*lead, 2, 4), dlb.reshape(*lead, 2, 4)
 
 
 def pair_values(X: np.ndarray, pairs: np.ndarray, model: EllipseModel = EllipseModel()) -> np.ndarray:

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmmcodrive.plan.dynamics import VehicleParams, clip_inputs, jacobians, rollout_applied, step
+from lmmcodrive.plan import kernels
+from lmmcodrive.plan.dynamics import VehicleParams, jacobians, rollout_applied
 from lmmcodrive.plan.reference import RefWindow, nearest_on_window
 
 
@@ -101,93 +102,55 @@ def quadratise(X: np.ndarray, U: np.ndarray, refs, w: TrackingWeights):
 
 
 def backward_pass(A, B, lx, lxx, lu, luu, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Riccati recursion; returns ``K: (N, T, 2, 4)`` and ``k: (N, T, 2)``. ``mu: (N,)`` regularises ``Q_uu``."""
-    N, T = lu.shape[:2]
-    K = np.empty((N, T, 2, 4))
-    k = np.empty((N, T, 2))
-    Vx, Vxx = lx[:, T], lxx[:, T]
-    eye = np.eye(2) * mu[:, None, None]
-    for t in range(T - 1, -1, -1):
-        At, Bt = A[:, t], B[:, t]
-        Qx = lx[:, t] + np.einsum("nji,nj->ni", At, Vx)
-        Qu = lu[:, t] + np.einsum("nji,nj->ni", Bt, Vx)
-        VA = Vxx @ At
-        Qxx = lxx[:, t] + np.swapaxes(At, 1, 2) @ VA
-        Qux = np.swapaxes(Bt, 1, 2) @ VA
-        Quu = luu[:, t] + np.swapaxes(Bt, 1, 2) @ Vxx @ Bt
-        inv = _inv2(Quu + eye)
-        K[:, t] = -inv @ Qux
-        k[:, t] = -np.einsum("nij,nj->ni", inv, Qu)
-        KT = np.swapaxes(K[:, t], 1, 2)
-        Vx = Qx + np.einsum("nij,nj->ni", KT, np.einsum("nij,nj->ni", Quu, k[:, t]) + Qu)
-        Vx += np.einsum("nji,nj->ni", Qux, k[:, t])
-        Vxx = Qxx + KT @ Quu @ K[:, t] + KT @ Qux + np.swapaxes(Qux, 1, 2) @ K[:, t]
-        Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, 1, 2))
-    return K, k
+    """Riccati recursion; returns ``K: (N, T, 2, 4)`` and ``k: (N, T, 2)``. ``mu: (N,)`` regularises ``Q_uu``
+    (compiled, ``plan.kernels.backward_pass``)."""
+    c = np.ascontiguousarray
+    return kernels.backward_pass(c(A), c(B), c(lx), c(lxx), c(lu), c(luu), np.asarray(mu, dtype=float))
 
 
 @dataclass(frozen=True)
 class RiccatiFactor:
     """The matrix part of an LQR backward pass (depends on the Hessians only): feedback gains ``K: (N, T, 2, 4)``,
-    ``Q_uu^-1: (N, T, 2, 2)``, ``Q_xu: (N, T, 4, 2)`` and the stacked model ``[A B]' : (N, T, 6, 4)``."""
+    ``Q_uu^-1: (N, T, 2, 2)``, ``Q_xu: (N, T, 4, 2)`` and the model ``A: (N, T, 4, 4)``, ``B: (N, T, 4, 2)``."""
 
     K: np.ndarray
     inv_quu: np.ndarray
     qxu: np.ndarray
-    FT: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
 
 
 def riccati_factor(A, B, lxx, luu, mu: float = 0.0) -> RiccatiFactor:
-    """Matrix recursion of the LQR pass for Hessians ``lxx: (N, T+1, 4, 4)``, ``luu: (N, T, 2, 2)``."""
-    N, T = luu.shape[:2]
-    F = np.concatenate([A, B], axis=-1)  # (N, T, 4, 6)
-    FT = np.swapaxes(F, -1, -2)
-    K = np.empty((N, T, 2, 4))
-    inv_quu = np.empty((N, T, 2, 2))
-    qxu = np.empty((N, T, 4, 2))
-    Vxx = lxx[:, T]
-    reg = mu * np.eye(2)
-    for t in range(T - 1, -1, -1):
-        Q = FT[:, t] @ Vxx @ F[:, t]
-        Q[:, :4, :4] += lxx[:, t]
-        Q[:, 4:, 4:] += luu[:, t]
-        inv = _inv2(Q[:, 4:, 4:] + reg)
-        K[:, t] = -inv @ Q[:, 4:, :4]
-        inv_quu[:, t], qxu[:, t] = inv, Q[:, :4, 4:]
-        Vxx = Q[:, :4, :4] + qxu[:, t] @ K[:, t]
-        Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, 1, 2))
-    return RiccatiFactor(K, inv_quu, qxu, FT)
+    """Matrix recursion of the LQR pass for Hessians ``lxx: (N, T+1, 4, 4)``, ``luu: (N, T, 2, 2)`` (compiled,
+    ``plan.kernels``); ``mu`` regularises ``Q_uu`` before it is inverted."""
+    A, B = np.ascontiguousarray(A), np.ascontiguousarray(B)
+    mu_n = np.full(A.shape[0], float(mu))
+    K, inv_quu, qxu = kernels.riccati_factor(A, B, np.ascontiguousarray(lxx), np.ascontiguousarray(luu), mu_n)
+    return RiccatiFactor(K, inv_quu, qxu, A, B)
 
 
 def riccati_solve(factor: RiccatiFactor, lx: np.ndarray, lu: np.ndarray) -> np.ndarray:
     """Vector recursion: feed-forward terms ``k: (N, T, 2)`` for gradients ``lx: (N, T+1, 4)``, ``lu: (N, T, 2)``.
     Together with ``factor.K`` this is exactly ``backward_pass`` (with ``V_x = q_x + Q_xu k``)."""
-    T = lu.shape[1]
-    k = np.empty(lu.shape)
-    Vx = lx[:, T, :, None]
-    for t in range(T - 1, -1, -1):
-        q = factor.FT[:, t] @ Vx
-        kt = -factor.inv_quu[:, t] @ (q[:, 4:] + lu[:, t, :, None])
-        k[:, t] = kt[..., 0]
-        Vx = q[:, :4] + lx[:, t, :, None] + factor.qxu[:, t] @ kt
-    return k
+    return kernels.riccati_solve(
+        factor.A, factor.B, factor.inv_quu, factor.qxu, np.ascontiguousarray(lx), np.ascontiguousarray(lu)
+    )
 
 
 def feedback_rollout(X, U, K, k, alphas: np.ndarray, p: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
-    """Clipped closed-loop rollouts for every step size: ``(nA, N, T+1, 4)`` and ``(nA, N, T, 2)``."""
-    nA = len(alphas)
-    T = U.shape[1]
-    Xn = np.empty((nA, *X.shape))
-    Un = np.empty((nA, *U.shape))
-    Xn[:, :, 0] = X[:, 0]
-    a = alphas[:, None, None]
-    for t in range(T):
-        dx = Xn[:, :, t] - X[:, t]
-        dx[..., 2] = (dx[..., 2] + np.pi) % (2 * np.pi) - np.pi
-        u = U[:, t] + np.einsum("nij,anj->ani", K[:, t], dx) + a * k[:, t]
-        Un[:, :, t] = clip_inputs(u, Xn[:, :, t], p)
-        Xn[:, :, t + 1] = step(Xn[:, :, t], Un[:, :, t], p)
-    return Xn, Un
+    """Clipped closed-loop rollouts for every step size: ``(nA, N, T+1, 4)`` and ``(nA, N, T, 2)`` (compiled)."""
+    return kernels.feedback_rollout(
+        np.ascontiguousarray(X, dtype=float),
+        np.ascontiguousarray(U, dtype=float),
+        np.ascontiguousarray(K),
+        np.ascontiguousarray(k),
+        np.asarray(alphas, dtype=float),
+        p.dt,
+        p.wheelbase,
+        p.steer_max,
+        p.accel_min,
+        p.accel_max,
+    )
 
 
 def solve(

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lmmcodrive.plan import kernels
 from lmmcodrive.routing import Route
 
 
@@ -72,27 +73,10 @@ def nearest_on_window(points: np.ndarray, ref: RefWindow) -> tuple[np.ndarray, n
     Returns:
         ``foot: (..., N, P, 2)`` [m], ``yaw: (..., N, P)`` [rad] and ``v: (..., N, P)`` [m/s] of the reference there.
     """
-    W = ref.xy.shape[1]
-    d2 = np.sum((points[..., :, None, :] - ref.xy[:, None, :, :]) ** 2, axis=-1)  # (..., N, P, W)
-    i = np.argmin(d2, axis=-1)
-    lead = np.broadcast_to(np.arange(ref.xy.shape[0])[:, None], i.shape)
-    best = None
-    for lo in (np.maximum(i - 1, 0), i):  # the two polyline pieces that meet at the nearest vertex
-        hi = np.minimum(lo + 1, W - 1)
-        a, b = ref.xy[lead, lo], ref.xy[lead, hi]
-        ab = b - a
-        t = np.clip(np.sum((points - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-        foot = a + t[..., None] * ab
-        dist = np.sum((points - foot) ** 2, -1)
-        v = ref.v[lead, lo] + t * (ref.v[lead, hi] - ref.v[lead, lo])
-        cand = (dist, foot, ref.yaw[lead, lo], v)
-        if best is None:
-            best = cand
-        else:
-            closer = cand[0] < best[0]
-            best = tuple(
-                np.where(closer[..., None] if c.ndim > closer.ndim else closer, c, b_)
-                for c, b_ in zip(cand, best, strict=True)
-            )
-    _, foot, yaw, v = best
+    lead = points.shape[:-1]
+    n = ref.xy.shape[0]
+    owner = np.broadcast_to(np.arange(n)[:, None], (*lead[:-2], n, lead[-1])).reshape(-1)
+    flat = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
+    foot, yaw, v = kernels.nearest_on_polylines(flat, owner, ref.xy, ref.yaw, ref.v)
+    foot, yaw, v = foot.reshape(*lead, 2), yaw.reshape(lead), v.reshape(lead)
     return foot, yaw, v

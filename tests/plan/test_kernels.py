@@ -1,0 +1,250 @@
+"""The compiled kernels against the numpy implementations they replaced (kept here as the reference)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lmmcodrive.plan import ilqr
+from lmmcodrive.plan.collision import EllipseModel, ellipse_rows
+from lmmcodrive.plan.dynamics import VehicleParams, clip_inputs, jacobians, rollout, step
+from lmmcodrive.plan.reference import RefWindow, nearest_on_window
+
+P = VehicleParams()
+
+
+def _inv2(M):
+    a, b, c, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 0], M[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty_like(M)
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
+    return out
+
+
+# --- numpy reference implementations (the code before plan.kernels) ---
+
+
+def backward_pass_numpy(A, B, lx, lxx, lu, luu, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Riccati recursion; returns ``K: (N, T, 2, 4)`` and ``k: (N, T, 2)``. ``mu: (N,)`` regularises ``Q_uu``."""
+    N, T = lu.shape[:2]
+    K = np.empty((N, T, 2, 4))
+    k = np.empty((N, T, 2))
+    Vx, Vxx = lx[:, T], lxx[:, T]
+    eye = np.eye(2) * mu[:, None, None]
+    for t in range(T - 1, -1, -1):
+        At, Bt = A[:, t], B[:, t]
+        Qx = lx[:, t] + np.einsum("nji,nj->ni", At, Vx)
+        Qu = lu[:, t] + np.einsum("nji,nj->ni", Bt, Vx)
+        VA = Vxx @ At
+        Qxx = lxx[:, t] + np.swapaxes(At, 1, 2) @ VA
+        Qux = np.swapaxes(Bt, 1, 2) @ VA
+        Quu = luu[:, t] + np.swapaxes(Bt, 1, 2) @ Vxx @ Bt
+        inv = _inv2(Quu + eye)
+        K[:, t] = -inv @ Qux
+        k[:, t] = -np.einsum("nij,nj->ni", inv, Qu)
+        KT = np.swapaxes(K[:, t], 1, 2)
+        Vx = Qx + np.einsum("nij,nj->ni", KT, np.einsum("nij,nj->ni", Quu, k[:, t]) + Qu)
+        Vx += np.einsum("nji,nj->ni", Qux, k[:, t])
+        Vxx = Qxx + KT @ Quu @ K[:, t] + KT @ Qux + np.swapaxes(Qux, 1, 2) @ K[:, t]
+        Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, 1, 2))
+    return K, k
+
+
+def riccati_factor_numpy(A, B, lxx, luu, mu: float = 0.0):
+    """Matrix recursion of the LQR pass for Hessians ``lxx: (N, T+1, 4, 4)``, ``luu: (N, T, 2, 2)``."""
+    N, T = luu.shape[:2]
+    F = np.concatenate([A, B], axis=-1)  # (N, T, 4, 6)
+    FT = np.swapaxes(F, -1, -2)
+    K = np.empty((N, T, 2, 4))
+    inv_quu = np.empty((N, T, 2, 2))
+    qxu = np.empty((N, T, 4, 2))
+    Vxx = lxx[:, T]
+    reg = mu * np.eye(2)
+    for t in range(T - 1, -1, -1):
+        Q = FT[:, t] @ Vxx @ F[:, t]
+        Q[:, :4, :4] += lxx[:, t]
+        Q[:, 4:, 4:] += luu[:, t]
+        inv = _inv2(Q[:, 4:, 4:] + reg)
+        K[:, t] = -inv @ Q[:, 4:, :4]
+        inv_quu[:, t], qxu[:, t] = inv, Q[:, :4, 4:]
+        Vxx = Q[:, :4, :4] + qxu[:, t] @ K[:, t]
+        Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, 1, 2))
+    return K, inv_quu, qxu, FT
+
+
+def riccati_solve_numpy(factor, lx: np.ndarray, lu: np.ndarray) -> np.ndarray:
+    """Vector recursion: feed-forward terms ``k: (N, T, 2)`` for gradients ``lx: (N, T+1, 4)``, ``lu: (N, T, 2)``.
+    Together with ``factor.K`` this is exactly ``backward_pass`` (with ``V_x = q_x + Q_xu k``)."""
+    T = lu.shape[1]
+    k = np.empty(lu.shape)
+    Vx = lx[:, T, :, None]
+    for t in range(T - 1, -1, -1):
+        q = factor[3][:, t] @ Vx
+        kt = -factor[1][:, t] @ (q[:, 4:] + lu[:, t, :, None])
+        k[:, t] = kt[..., 0]
+        Vx = q[:, :4] + lx[:, t, :, None] + factor[2][:, t] @ kt
+    return k
+
+
+def feedback_rollout_numpy(X, U, K, k, alphas: np.ndarray, p: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """Clipped closed-loop rollouts for every step size: ``(nA, N, T+1, 4)`` and ``(nA, N, T, 2)``."""
+    nA = len(alphas)
+    T = U.shape[1]
+    Xn = np.empty((nA, *X.shape))
+    Un = np.empty((nA, *U.shape))
+    Xn[:, :, 0] = X[:, 0]
+    a = alphas[:, None, None]
+    for t in range(T):
+        dx = Xn[:, :, t] - X[:, t]
+        dx[..., 2] = (dx[..., 2] + np.pi) % (2 * np.pi) - np.pi
+        u = U[:, t] + np.einsum("nij,anj->ani", K[:, t], dx) + a * k[:, t]
+        Un[:, :, t] = clip_inputs(u, Xn[:, :, t], p)
+        Xn[:, :, t + 1] = step(Xn[:, :, t], Un[:, :, t], p)
+    return Xn, Un
+
+
+def ellipse_rows_numpy(xa: np.ndarray, xb: np.ndarray, model):
+    """Values and gradients of ``l``.
+
+    Returns:
+        ``l: (..., 2)``; ``dla: (..., 2, 4)`` and ``dlb: (..., 2, 4)``, the gradients with respect to the states
+        of a and b (only position and heading entries are non-zero).
+    """
+    ta, tb = xa[..., 2], xb[..., 2]
+    ca, sa, cb, sb = np.cos(ta), np.sin(ta), np.cos(tb), np.sin(tb)
+    d = np.asarray(model.circle_offsets)
+    inv = 1.0 / np.asarray(model.semi_axes)
+    mb = xb[..., :2] + model.center_offset * np.stack((cb, sb), -1)
+    circles = xa[..., None, :2] + d[:, None] * np.stack((ca, sa), -1)[..., None, :]  # (..., 2, 2)
+    delta = circles - mb[..., None, :]
+    # rotate into b's frame: R = [[cb, sb], [-sb, cb]]
+    local = np.stack(
+        (
+            cb[..., None] * delta[..., 0] + sb[..., None] * delta[..., 1],
+            -sb[..., None] * delta[..., 0] + cb[..., None] * delta[..., 1],
+        ),
+        -1,
+    )
+    e = local * inv
+    norm = np.maximum(np.linalg.norm(e, axis=-1), 1e-9)
+    value = norm - 1.0
+    g = e / norm[..., None] * inv  # d l / d local
+    # d local / d delta = R ; so d l / d delta = g @ R
+    gd = np.stack(
+        (g[..., 0] * cb[..., None] - g[..., 1] * sb[..., None], g[..., 0] * sb[..., None] + g[..., 1] * cb[..., None]),
+        -1,
+    )
+    shape = (*value.shape, 4)
+    dla = np.zeros(shape)
+    dlb = np.zeros(shape)
+    dla[..., :2] = gd
+    dla[..., 2] = d * (gd[..., 0] * -sa[..., None] + gd[..., 1] * ca[..., None])
+    dlb[..., :2] = -gd
+    # through m_b (centre offset) and through the rotation R(theta_b)
+    dm = model.center_offset * (-gd[..., 0] * -sb[..., None] - gd[..., 1] * cb[..., None])
+    dR_local = np.stack(
+        (
+            -sb[..., None] * delta[..., 0] + cb[..., None] * delta[..., 1],
+            -cb[..., None] * delta[..., 0] - sb[..., None] * delta[..., 1],
+        ),
+        -1,
+    )
+    dlb[..., 2] = dm + np.sum(g * dR_local, axis=-1)
+    return value, dla, dlb
+
+
+def nearest_numpy(points, ref):
+    W = ref.xy.shape[1]
+    d2 = np.sum((points[..., :, None, :] - ref.xy[:, None, :, :]) ** 2, axis=-1)  # (..., N, P, W)
+    i = np.argmin(d2, axis=-1)
+    lead = np.broadcast_to(np.arange(ref.xy.shape[0])[:, None], i.shape)
+    best = None
+    for lo in (np.maximum(i - 1, 0), i):  # the two polyline pieces that meet at the nearest vertex
+        hi = np.minimum(lo + 1, W - 1)
+        a, b = ref.xy[lead, lo], ref.xy[lead, hi]
+        ab = b - a
+        t = np.clip(np.sum((points - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
+        foot = a + t[..., None] * ab
+        dist = np.sum((points - foot) ** 2, -1)
+        v = ref.v[lead, lo] + t * (ref.v[lead, hi] - ref.v[lead, lo])
+        cand = (dist, foot, ref.yaw[lead, lo], v)
+        if best is None:
+            best = cand
+        else:
+            closer = cand[0] < best[0]
+            best = tuple(
+                np.where(closer[..., None] if c.ndim > closer.ndim else closer, c, b_)
+                for c, b_ in zip(cand, best, strict=True)
+            )
+    _, foot, yaw, v = best
+    return foot, yaw, v
+
+
+# --- comparisons ---
+
+
+@pytest.fixture
+def lq():
+    """A random but well-posed LQ problem for 5 vehicles: model at random states, PSD Hessians."""
+    rng = np.random.default_rng(3)
+    N, T = 5, 15
+    x = np.column_stack([rng.normal(0, 20, (N, 2)), rng.uniform(-3, 3, N), rng.uniform(0, 10, N)])
+    U = np.stack([rng.uniform(-0.5, 0.5, (N, T)), rng.uniform(-4, 2, (N, T))], -1)
+    X = rollout(x, U, P)
+    A, B = jacobians(X[:, :-1], U, P)
+    Mx = rng.normal(size=(N, T + 1, 4, 4))
+    lxx = Mx @ np.swapaxes(Mx, -1, -2) + 0.1 * np.eye(4)
+    Mu = rng.normal(size=(N, T, 2, 2))
+    luu = Mu @ np.swapaxes(Mu, -1, -2) + 0.1 * np.eye(2)
+    return X, U, A, B, rng.normal(size=(N, T + 1, 4)), lxx, rng.normal(size=(N, T, 2)), luu, rng
+
+
+def test_backward_pass(lq):
+    X, _U, A, B, lx, lxx, lu, luu, rng = lq
+    mu = rng.uniform(0, 1, len(X))
+    K, k = ilqr.backward_pass(A, B, lx, lxx, lu, luu, mu)
+    K0, k0 = backward_pass_numpy(A, B, lx, lxx, lu, luu, mu)
+    assert np.allclose(K, K0, rtol=1e-10, atol=1e-10) and np.allclose(k, k0, rtol=1e-10, atol=1e-10)
+
+
+def test_riccati_factor_and_solve(lq):
+    _X, _U, A, B, lx, lxx, lu, luu, _ = lq
+    f = ilqr.riccati_factor(A, B, lxx, luu, 1e-3)
+    f0 = riccati_factor_numpy(A, B, lxx, luu, 1e-3)
+    assert np.allclose(f.K, f0[0], atol=1e-10) and np.allclose(f.inv_quu, f0[1], atol=1e-10)
+    assert np.allclose(f.qxu, f0[2], atol=1e-10)
+    assert np.allclose(ilqr.riccati_solve(f, lx, lu), riccati_solve_numpy(f0, lx, lu), atol=1e-10)
+
+
+def test_feedback_rollout(lq):
+    X, U, A, B, lx, lxx, lu, luu, _ = lq
+    K, k = ilqr.backward_pass(A, B, lx, lxx, lu, luu, np.ones(len(X)))
+    alphas = np.array([1.0, 0.5, 0.1])
+    Xn, Un = ilqr.feedback_rollout(X, U, K, 3.0 * k, alphas, P)  # large steps: the clips are exercised
+    Xr, Ur = feedback_rollout_numpy(X, U, K, 3.0 * k, alphas, P)
+    assert np.allclose(Xn, Xr, atol=1e-10) and np.allclose(Un, Ur, atol=1e-12)
+    assert (np.abs(Un[..., 0]) >= P.steer_max - 1e-12).any() and (Xn[..., 3] >= -1e-12).all()
+
+
+def test_ellipse_rows():
+    rng = np.random.default_rng(4)
+    xa = np.column_stack([rng.normal(0, 5, (500, 2)), rng.uniform(-4, 4, 500), rng.uniform(0, 9, 500)])
+    xb = np.column_stack([rng.normal(0, 5, (500, 2)), rng.uniform(-4, 4, 500), rng.uniform(0, 9, 500)])
+    m = EllipseModel()
+    for got, want in zip(
+        ellipse_rows(xa.reshape(50, 10, 4), xb.reshape(50, 10, 4), m),
+        ellipse_rows_numpy(xa.reshape(50, 10, 4), xb.reshape(50, 10, 4), m),
+        strict=True,
+    ):
+        assert got.shape == want.shape and np.allclose(got, want, atol=1e-12)
+
+
+def test_nearest_on_window():
+    rng = np.random.default_rng(5)
+    s = np.linspace(0, 40, 45)
+    xy = np.stack([np.column_stack([s, 3 * np.sin(s / 7 + k)]) for k in range(3)])
+    yaw = np.arctan2(np.gradient(xy[..., 1], axis=1), np.gradient(xy[..., 0], axis=1))
+    ref = RefWindow(xy, yaw, rng.uniform(0, 10, (3, 45)))
+    pts = rng.uniform(-5, 45, (2, 3, 16, 2))
+    for got, want in zip(nearest_on_window(pts, ref), nearest_numpy(pts, ref), strict=True):
+        assert got.shape == want.shape and np.allclose(got, want, atol=1e-12)
