@@ -73,6 +73,7 @@ def part1(repeat: int, ipopt_max: int) -> list[dict]:
     rows = []
     for n in (2, 4, 8, 16):
         x0, U0, ref = junction(n)
+        admm.solve(x0, U0, ref, np.zeros(n, int), P)  # warm-up: loads the compiled kernels (plan.kernels)
         times, res = [], None
         for _ in range(repeat):
             t = time.perf_counter()
