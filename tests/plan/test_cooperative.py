@@ -70,8 +70,9 @@ def test_centralized_planner_through_the_protocol():
 
 def test_a_full_town10hd_episode_with_admm_and_manhattan_grouping_has_no_collision():
     """10 CAVs, DF dispatch, DESIGN's demand, episode 2, every default of the ADMM planner. Measured on the same
-    code: episodes 1, 3 and 4 had 1, 1 and 2 collisions (the 1.5 s horizon is shorter than the 2 s a car needs to
-    stop from 10 m/s, see docs/performance.md); the independent planner had 15-34 per episode."""
+    code: episodes 1 and 4 had 1 and 2 collisions (the 1.5 s horizon is shorter than the 2 s a car needs to stop
+    from 10 m/s), and episode 3 gridlocks after a collision at a junction (16 of 46 served); see
+    docs/performance.md. The independent planner had 15-34 collisions per episode."""
     from lmmcodrive.experiment.compare import build_scenario
     from lmmcodrive.experiment.episode import run_episode
     from lmmcodrive.schedule import make_dispatcher
