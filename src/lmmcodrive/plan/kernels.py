@@ -16,6 +16,42 @@ _JIT = {"cache": True, "nogil": True, "fastmath": False}
 
 
 @nb.njit(**_JIT)
+def _q_terms(V, At, Bt, lxx_t, luu_t, VA, VB, Qxx, Qux):
+    """One step of the matrix recursion: ``Q_xx = l_xx + A' V A`` and ``Q_ux = B' V A`` into ``Qxx``, ``Qux`` (with
+    ``VA``, ``VB`` as scratch); returns the entries of ``Q_uu = l_uu + B' V B``."""
+    for i in range(4):
+        for j in range(4):
+            s = 0.0
+            for m in range(4):
+                s += V[i, m] * At[m, j]
+            VA[i, j] = s
+        for j in range(2):
+            s = 0.0
+            for m in range(4):
+                s += V[i, m] * Bt[m, j]
+            VB[i, j] = s
+    for i in range(4):
+        for j in range(4):
+            s = lxx_t[i, j]
+            for m in range(4):
+                s += At[m, i] * VA[m, j]
+            Qxx[i, j] = s
+    for i in range(2):
+        for j in range(4):
+            s = 0.0
+            for m in range(4):
+                s += Bt[m, i] * VA[m, j]
+            Qux[i, j] = s
+    q00, q01, q10, q11 = luu_t[0, 0], luu_t[0, 1], luu_t[1, 0], luu_t[1, 1]
+    for m in range(4):
+        q00 += Bt[m, 0] * VB[m, 0]
+        q01 += Bt[m, 0] * VB[m, 1]
+        q10 += Bt[m, 1] * VB[m, 0]
+        q11 += Bt[m, 1] * VB[m, 1]
+    return q00, q01, q10, q11
+
+
+@nb.njit(**_JIT)
 def riccati_factor(A, B, lxx, luu, mu):
     """Matrix recursion for ``A: (N, T, 4, 4)``, ``B: (N, T, 4, 2)``, ``lxx: (N, T+1, 4, 4)``, ``luu: (N, T, 2, 2)``,
     ``mu: (N,)`` added to ``Q_uu`` before inverting. Returns ``K: (N, T, 2, 4)``, ``Q_uu^-1: (N, T, 2, 2)``,
@@ -33,38 +69,9 @@ def riccati_factor(A, B, lxx, luu, mu):
         V[:, :] = lxx[n, T]
         for t in range(T - 1, -1, -1):
             At, Bt = A[n, t], B[n, t]
-            for i in range(4):
-                for j in range(4):
-                    s = 0.0
-                    for m in range(4):
-                        s += V[i, m] * At[m, j]
-                    VA[i, j] = s
-                for j in range(2):
-                    s = 0.0
-                    for m in range(4):
-                        s += V[i, m] * Bt[m, j]
-                    VB[i, j] = s
-            for i in range(4):
-                for j in range(4):
-                    s = lxx[n, t, i, j]
-                    for m in range(4):
-                        s += At[m, i] * VA[m, j]
-                    Qxx[i, j] = s
-            for i in range(2):
-                for j in range(4):
-                    s = 0.0
-                    for m in range(4):
-                        s += Bt[m, i] * VA[m, j]
-                    Qux[i, j] = s
-            q00 = luu[n, t, 0, 0] + mu[n]
-            q01 = luu[n, t, 0, 1]
-            q10 = luu[n, t, 1, 0]
-            q11 = luu[n, t, 1, 1] + mu[n]
-            for m in range(4):
-                q00 += Bt[m, 0] * VB[m, 0]
-                q01 += Bt[m, 0] * VB[m, 1]
-                q10 += Bt[m, 1] * VB[m, 0]
-                q11 += Bt[m, 1] * VB[m, 1]
+            q00, q01, q10, q11 = _q_terms(V, At, Bt, lxx[n, t], luu[n, t], VA, VB, Qxx, Qux)
+            q00 += mu[n]
+            q11 += mu[n]
             det = q00 * q11 - q01 * q10
             i00, i01, i10, i11 = q11 / det, -q01 / det, -q10 / det, q00 / det
             inv_quu[n, t, 0, 0], inv_quu[n, t, 0, 1] = i00, i01
@@ -318,36 +325,7 @@ def backward_pass(A, B, lx, lxx, lu, luu, mu):
             for m in range(4):
                 qu0 += Bt[m, 0] * Vx[m]
                 qu1 += Bt[m, 1] * Vx[m]
-            for i in range(4):
-                for j in range(4):
-                    s = 0.0
-                    for m in range(4):
-                        s += Vxx[i, m] * At[m, j]
-                    VA[i, j] = s
-                for j in range(2):
-                    s = 0.0
-                    for m in range(4):
-                        s += Vxx[i, m] * Bt[m, j]
-                    VB[i, j] = s
-            for i in range(4):
-                for j in range(4):
-                    s = lxx[n, t, i, j]
-                    for m in range(4):
-                        s += At[m, i] * VA[m, j]
-                    Qxx[i, j] = s
-            for i in range(2):
-                for j in range(4):
-                    s = 0.0
-                    for m in range(4):
-                        s += Bt[m, i] * VA[m, j]
-                    Qux[i, j] = s
-            q00, q01 = luu[n, t, 0, 0], luu[n, t, 0, 1]
-            q10, q11 = luu[n, t, 1, 0], luu[n, t, 1, 1]
-            for m in range(4):
-                q00 += Bt[m, 0] * VB[m, 0]
-                q01 += Bt[m, 0] * VB[m, 1]
-                q10 += Bt[m, 1] * VB[m, 0]
-                q11 += Bt[m, 1] * VB[m, 1]
+            q00, q01, q10, q11 = _q_terms(Vxx, At, Bt, lxx[n, t], luu[n, t], VA, VB, Qxx, Qux)
             r00, r11 = q00 + mu[n], q11 + mu[n]
             det = r00 * r11 - q01 * q10
             i00, i01, i10, i11 = r11 / det, -q01 / det, -q10 / det, r00 / det
