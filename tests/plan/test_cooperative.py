@@ -70,7 +70,7 @@ def test_centralized_planner_through_the_protocol():
 
 def test_a_full_town10hd_episode_with_admm_and_manhattan_grouping_has_no_collision():
     """10 CAVs, DF dispatch, DESIGN's demand, episode 2, every default of the ADMM planner. Measured on the same
-    code: episodes 1 and 4 had 1 and 2 collisions (the 1.5 s horizon is shorter than the 2 s a car needs to stop
+    code: episodes 1 and 4 had 1 collision each (the 1.5 s horizon is shorter than the 2 s a car needs to stop
     from 10 m/s), and episode 3 gridlocks after a collision at a junction (16 of 46 served); see
     docs/performance.md. The independent planner had 15-34 collisions per episode."""
     from lmmcodrive.experiment.compare import build_scenario
