@@ -238,8 +238,8 @@ def lqr_step(lin: Linearization, index, aug, factor: ilqr.RiccatiFactor | None =
     The Hessians do not change between the ADMM iterations of one outer iteration (only ``r`` does), so a
     ``factor`` from the first iteration can be passed back in; then only the vector recursion runs."""
     lx, lu = lin.lx[index] + aug[0], lin.lu[index] + aug[2]
-    A, B = lin.A[index], lin.B[index]
     if factor is None:
+        A, B = lin.A[index], lin.B[index]
         factor = ilqr.riccati_factor(A, B, lin.lxx[index] + aug[1], lin.luu[index] + aug[3], 1e-6)
     K, k = factor.K, ilqr.riccati_solve(factor, lx, lu)
     dX, dU = kernels.lqr_forward(factor.A, factor.B, K, k)

@@ -74,14 +74,6 @@ def tracking_cost(X: np.ndarray, U: np.ndarray, ref: RefWindow, w: TrackingWeigh
     return evaluate(X, U, ref, w)[0]
 
 
-def _inv2(M: np.ndarray) -> np.ndarray:
-    a, b, c, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 0], M[..., 1, 1]
-    det = a * d - b * c
-    out = np.empty_like(M)
-    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
-    return out
-
-
 def quadratise(X: np.ndarray, U: np.ndarray, refs, w: TrackingWeights):
     """Gradient and Hessian of the stage costs at the references ``refs = (foot, yaw, v_ref)`` from ``evaluate``:
     ``lx: (N, T+1, 4)``, ``lxx: (N, T+1, 4, 4)``, ``lu: (N, T, 2)``, ``luu: (N, T, 2, 2)``."""

@@ -171,14 +171,13 @@ def feedback_rollout(X, U, K, k, alphas, dt, L, steer_max, accel_min, accel_max)
                 for i in range(4):
                     dx[i] = Xn[a, n, t, i] - X[n, t, i]
                 dx[2] = (dx[2] + np.pi) % (2.0 * np.pi) - np.pi
-                u = np.empty(2)
-                for i in range(2):
-                    s = U[n, t, i] + al * k[n, t, i]
-                    for m in range(4):
-                        s += K[n, t, i, m] * dx[m]
-                    u[i] = s
-                u0 = min(max(u[0], -steer_max), steer_max)
-                u1 = min(max(u[1], accel_min), accel_max)
+                u0 = U[n, t, 0] + al * k[n, t, 0]
+                u1 = U[n, t, 1] + al * k[n, t, 1]
+                for m in range(4):
+                    u0 += K[n, t, 0, m] * dx[m]
+                    u1 += K[n, t, 1, m] * dx[m]
+                u0 = min(max(u0, -steer_max), steer_max)
+                u1 = min(max(u1, accel_min), accel_max)
                 u1 = max(u1, -max(Xn[a, n, t, 3], 0.0) / dt)
                 Un[a, n, t, 0], Un[a, n, t, 1] = u0, u1
                 _step_into(Xn[a, n, t], u0, u1, dt, L, Xn[a, n, t + 1])
