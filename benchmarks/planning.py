@@ -2,8 +2,9 @@
 with Manhattan grouping.
 
 Part 1: groups of N = 2, 4, 8, 16 vehicles approaching one junction from four arms (8 m/s, staggered 10 m per
-vehicle on an arm): wall time per MPC solve (median, p90) of ADMM (DESIGN defaults) and of IPOPT on the same
-problem, their ratio, the cost ratio, the worst constraint value and the minimum centre distance.
+vehicle on an arm): wall time per MPC solve (median, p90) of ADMM (DESIGN defaults, no braking tails) and of IPOPT
+on the same problem, their ratio, the cost ratio, the worst constraint value and the minimum centre distance; and
+the ADMM's time with the braking-tail rows (``planner.tail_time = 2.4``), which IPOPT's problem does not have.
 Part 2: fleets of 10, 20, 50, 100 CAVs on Town04 and Town10HD, DF dispatch, Manhattan grouping, ADMM: time per
 MPC round (median, p90), group sizes, collisions over ``--rounds`` rounds; a least-squares fit of
 log(time) against log(fleet size) gives the scaling exponent.
@@ -38,6 +39,8 @@ from lmmcodrive.sim.demand import generate_requests
 from lmmcodrive.sim.world import World
 
 P = VehicleParams()
+SAME = admm.ADMMSettings(tail_time=0.0)  # DESIGN's problem, the one IPOPT solves
+TAILS = admm.ADMMSettings(tail_time=2.4)  # with the braking-tail rows (planner.tail_time)
 ARMS = [((-1, 0), (1, 0)), ((0, -1), (0, 1)), ((1, 0), (-1, 0)), ((0, 1), (0, -1))]  # (arm side, direction)
 
 
@@ -73,12 +76,17 @@ def part1(repeat: int, ipopt_max: int) -> list[dict]:
     rows = []
     for n in (2, 4, 8, 16):
         x0, U0, ref = junction(n)
-        admm.solve(x0, U0, ref, np.zeros(n, int), P)  # warm-up: loads the compiled kernels (plan.kernels)
+        admm.solve(x0, U0, ref, np.zeros(n, int), P, s=SAME)  # warm-up: loads the compiled kernels
         times, res = [], None
         for _ in range(repeat):
             t = time.perf_counter()
-            res = admm.solve(x0, U0, ref, np.zeros(n, int), P)
+            res = admm.solve(x0, U0, ref, np.zeros(n, int), P, s=SAME)
             times.append(time.perf_counter() - t)
+        tail_times, tailed = [], None
+        for _ in range(repeat):
+            t = time.perf_counter()
+            tailed = admm.solve(x0, U0, ref, np.zeros(n, int), P, s=TAILS)
+            tail_times.append(time.perf_counter() - t)
         indep = ilqr.solve(x0, U0, ref, P)
         row = {
             "N": n,
@@ -90,6 +98,10 @@ def part1(repeat: int, ipopt_max: int) -> list[dict]:
             "admm_min_l": quality(res.X)[0],
             "admm_min_dist": quality(res.X)[1],
             "independent_min_l": quality(indep.X)[0],
+            "tails_ms_median": 1000 * median(tail_times),
+            "tails_outer": tailed.outer_iterations[0],
+            "tails_status": tailed.status[0],
+            "tails_min_l": quality(tailed.X)[0],
         }
         if n <= ipopt_max:
             ctimes, c = [], None
@@ -169,7 +181,7 @@ def main() -> None:
     print("part 1: junction groups")
     p1 = part1(args.repeat, args.ipopt_max)
     t1 = print_table(
-        "Group solves: ADMM (DESIGN defaults) vs IPOPT on the same junction problem",
+        "Group solves: ADMM vs IPOPT on the same junction problem (DESIGN's, no braking tails); ADMM with tails",
         [
             "N",
             "ADMM ms median",
@@ -182,6 +194,9 @@ def main() -> None:
             "IPOPT min l",
             "uncoordinated min l",
             "ADMM min dist m",
+            "tails ms",
+            "tails outer",
+            "tails min l",
         ],
         [
             [
@@ -196,6 +211,9 @@ def main() -> None:
                 r.get("ipopt_min_l", "-"),
                 r["independent_min_l"],
                 r["admm_min_dist"],
+                r["tails_ms_median"],
+                r["tails_outer"],
+                r["tails_min_l"],
             ]
             for r in p1
         ],

@@ -106,6 +106,9 @@ class PlannerConfig:
             a 3.5 m lane).
         slack_start: each ADMM outer iteration starts ``s`` at the rows' slack (true) or at 0 (DESIGN).
         collision_margin: eps of the collision constraint ``l >= eps`` (DESIGN §10), for ADMM and IPOPT alike.
+        tail_time, tail_decel: ADMM braking tails: the collision rows also hold, every 0.3 s for ``tail_time``
+            seconds after the horizon, for the states every vehicle of a group would reach braking at
+            ``tail_decel`` [m/s^2] along its route (0 s: no tails, DESIGN). See docs/architecture.md.
         penalty_per_vehicle, penalty_offset: a group stops once ``sum min(l - offset, 0)^2 < penalty_per_vehicle * n``
             (DESIGN §10: offset 0, 0.05 per vehicle).
         parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool, one task per group);
@@ -136,6 +139,8 @@ class PlannerConfig:
     admm_tol: float = 1e-3
     road_half_width: float = 0.75
     collision_margin: float = 0.2
+    tail_time: float = 2.4
+    tail_decel: float = 5.0
     penalty_per_vehicle: float = 0.05
     penalty_offset: float = 0.0
     parallel: str = "batch"

@@ -30,28 +30,53 @@ def min_l(X):
     return float(pair_values(X, all_pairs(len(X)))[:, 1:].min())
 
 
+#: ADMM on DESIGN's problem (no braking tails): the problem IPOPT solves too.
+NO_TAILS = admm.ADMMSettings(tail_time=0.0)
+WITH_TAILS = admm.ADMMSettings(tail_time=2.4)
+
+
 @pytest.fixture(scope="module")
 def solved():
     out = {}
     for name, (x0, U0, ref) in SCENARIOS.items():
-        out[name] = (ilqr.solve(x0, U0, ref, P), admm.solve(x0, U0, ref, np.zeros(len(x0), int), P))
+        labels = np.zeros(len(x0), int)
+        out[name] = (
+            ilqr.solve(x0, U0, ref, P),
+            admm.solve(x0, U0, ref, labels, P, s=NO_TAILS),
+            admm.solve(x0, U0, ref, labels, P, s=WITH_TAILS),
+        )
     return out
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_uncoordinated_plans_violate_the_constraint(name, solved):
-    independent, _ = solved[name]
+    independent, _, _ = solved[name]
     assert min_l(independent.X) < 0.0
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
-def test_admm_keeps_constraints_and_bounds(name, solved):
+@pytest.mark.parametrize("tails", [False, True])
+def test_admm_keeps_constraints_and_bounds(name, tails, solved):
     x0, _, _ = SCENARIOS[name]
-    _, res = solved[name]
+    res = solved[name][2 if tails else 1]
     assert res.status == ("converged",)
     assert min_l(res.X) >= EPS - CONSTRAINT_TOLERANCE
     assert (res.U >= P.u_lower - 1e-12).all() and (res.U <= P.u_upper + 1e-12).all()
     assert np.allclose(res.X, rollout(x0, res.U, P))  # every plan is an exact rollout of bounded inputs
+
+
+def test_braking_tails_leave_every_car_a_safe_stop(solved):
+    """Four cars at 8 m/s into one junction: DESIGN's problem ends its 1.5 s with all four still driving in, and
+    braking from there (5 m/s^2 along their lanes) ends in a collision; with the tail rows it does not."""
+    _, _, ref = SCENARIOS["four_way"]
+    pairs = all_pairs(4)
+
+    def tail_l(res):
+        return float(pair_values(admm.braking_tails(res.X[:, -1], ref, WITH_TAILS)[0], pairs).min())
+
+    _, plain, tailed = solved["four_way"]
+    assert tail_l(plain) < 0.0
+    assert tail_l(tailed) >= EPS - CONSTRAINT_TOLERANCE
 
 
 # "following" is left out: IPOPT stops at its iteration cap there (500 or 3000 per reference update, at a cost of
@@ -59,7 +84,7 @@ def test_admm_keeps_constraints_and_bounds(name, solved):
 @pytest.mark.parametrize("name", sorted(COST_TOLERANCE))
 def test_admm_cost_against_ipopt(name, solved):
     x0, U0, ref = SCENARIOS[name]
-    _, res = solved[name]
+    _, res, _ = solved[name]
     c = centralized.solve(x0, U0, ref, P)
     assert c.status == "Solve_Succeeded"
     assert min_l(c.X) >= EPS - 1e-6
@@ -69,8 +94,9 @@ def test_admm_cost_against_ipopt(name, solved):
 def _linearised(name):
     x0, U0, ref = SCENARIOS[name]
     X = rollout(x0, U0, P)
-    s = admm.ADMMSettings()
-    pairs = admm.coupled_pairs(X, np.zeros(len(x0), int), s.couple_distance)
+    s = WITH_TAILS
+    E = admm.braking_tails(X[:, -1], ref, s)[0]
+    pairs = admm.coupled_pairs(X, np.zeros(len(x0), int), s.couple_distance, E)
     return admm.linearize(X, U0, ref, pairs, P, ilqr.TrackingWeights(), s), pairs
 
 
@@ -101,11 +127,10 @@ def _qp_reference(lin, pairs):
             x = dX[i][:, t]
             cost += ca.dot(lin.lx[i, t], x) + 0.5 * ca.mtimes([x.T, lin.lxx[i, t], x])
     for k, (a, b) in enumerate(pairs):
-        for t in range(T):
+        for t, x in enumerate(lin.row_state()):  # steps 1..T, then the braking-tail rows on state T
             if np.abs(lin.Ga[k, t]).sum() > 0:
                 opti.subject_to(
-                    ca.mtimes(lin.Ga[k, t], dX[a][:, t + 1]) + ca.mtimes(lin.Gb[k, t], dX[b][:, t + 1]) + lin.kp[k, t]
-                    <= 0
+                    ca.mtimes(lin.Ga[k, t], dX[a][:, x]) + ca.mtimes(lin.Gb[k, t], dX[b][:, x]) + lin.kp[k, t] <= 0
                 )
     opti.minimize(cost)
     opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": 1e-10})
@@ -115,13 +140,11 @@ def _qp_reference(lin, pairs):
 
 def test_inner_admm_converges_to_the_qp_solution():
     lin, pairs = _linearised("crossing")
+    assert np.abs(lin.kp[:, lin.ku.shape[1] :]).sum() > 0  # braking-tail rows take part
     qp = _qp_reference(lin, pairs)
     s = admm.ADMMSettings(rho=0.05)
-    st = admm.DualState.zeros(len(lin.A), len(pairs), lin.ku.shape[1])
-    factor, residual = None, []
-    for _ in range(3000):
-        _, dU, _, _, factor = admm.admm_iteration(lin, st, pairs, s, factor)
-        residual.append(np.abs(st.yp[:, 0] - st.yp[:, 1]).max())
+    st = admm.DualState.zeros(len(lin.A), len(pairs), lin.ku.shape[1], lin.kp.shape[1])
+    _, dU, _, _, residual, _ = admm.admm_iterations(lin, st, pairs, s, 3000)
     assert np.abs(dU - qp).max() < 1e-3
     assert residual[-1] < 1e-3 * residual[0]  # the consensus residual shrinks
 
@@ -130,10 +153,8 @@ def test_decentralized_agents_equal_the_batched_form():
     lin, pairs = _linearised("four_way")
     assert len(pairs) == 6
     s = admm.ADMMSettings()
-    st = admm.DualState.zeros(4, len(pairs), lin.ku.shape[1])
-    factor = None
-    for _ in range(25):
-        dX, dU, _, _, factor = admm.admm_iteration(lin, st, pairs, s, factor)
+    st = admm.DualState.zeros(4, len(pairs), lin.ku.shape[1], lin.kp.shape[1])
+    dX, dU, _, _, _, _ = admm.admm_iterations(lin, st, pairs, s, 25)
     aX, aU = run_agents(make_agents(lin, pairs), 25, s)
     assert np.allclose(aU, dU, atol=1e-12) and np.allclose(aX, dX, atol=1e-12)
 

@@ -5,8 +5,10 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from lmmcodrive.config import ExperimentConfig, apply_overrides
+from lmmcodrive.errors import ConfigError
 from lmmcodrive.plan.collision import pair_values
 from lmmcodrive.plan.planner import PlanningProblem, make_planner
 from lmmcodrive.plan.reference import RefWindow
@@ -89,3 +91,10 @@ def test_a_full_town10hd_episode_with_admm_and_manhattan_grouping_has_no_collisi
     assert m["collisions"] == 0
     assert m["served"] == m["requests"]  # and nobody waits for ever: every request is delivered
     assert max(r["max_group"] for r in result.rounds) >= 3  # the grouping did join cars
+
+
+def test_braking_tails_cannot_brake_harder_than_the_car():
+    config = _config(name="admm", tail_decel=6.0)
+    with pytest.raises(ConfigError, match=r"planner\.tail_decel"):
+        make_planner(config.planner, config.vehicle)
+    make_planner(_config(name="admm", tail_decel=6.0, tail_time=0.0).planner, config.vehicle)  # no tails: unused

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lmmcodrive.plan import ilqr
-from lmmcodrive.plan.collision import EllipseModel, ellipse_rows
+from lmmcodrive.plan import admm, ilqr
+from lmmcodrive.plan.collision import EllipseModel, ellipse_rows, pair_values
 from lmmcodrive.plan.dynamics import VehicleParams, clip_inputs, jacobians, rollout, step
 from lmmcodrive.plan.reference import RefWindow, nearest_on_window
 
@@ -180,6 +180,41 @@ def nearest_numpy(points, ref):
     return foot, yaw, v
 
 
+def linearize_numpy(X, U, ref, pairs, p, w, s):
+    """``admm.linearize`` without braking tails, as written in numpy before ``kernels.linearize``."""
+    A, B = jacobians(X[:, :-1], U, p)
+    _, refs = ilqr.evaluate(X, U, ref, w)
+    lx, lxx, lu, luu = ilqr.quadratise(X, U, refs, w)
+    ku = np.stack(
+        (U[..., 0] - p.steer_max, -U[..., 0] - p.steer_max, U[..., 1] - p.accel_max, p.accel_min - U[..., 1]), axis=-1
+    )
+    margin = np.repeat(np.asarray(s.input_activation, dtype=float), 2)
+    ou = (ku > -margin).astype(float)
+    ku = ku * ou
+    foot, yaw, _ = refs
+    n = np.stack((-np.sin(yaw[:, 1:]), np.cos(yaw[:, 1:])), -1)
+    lateral = np.sum(n * (X[:, 1:, :2] - foot[:, 1:]), -1)
+    active = np.abs(lateral) > s.road_half_width - s.road_activation
+    Gr = np.zeros((*lateral.shape, 3, 4))
+    Gr[..., 0, :2] = n
+    Gr[..., 1, :2] = -n
+    Gr[..., :2, :] *= active[..., None, None]
+    slow = (X[:, 1:, 3] < s.speed_activation) & (U[..., 1] < 0.0)
+    Gr[..., 2, 3] = -1.0 * slow
+    kr = np.stack((lateral - s.road_half_width, -lateral - s.road_half_width, -X[:, 1:, 3]), -1)
+    kr[..., :2] *= active[..., None]
+    kr[..., 2] *= slow
+    xa, xb = X[pairs[:, 0], 1:], X[pairs[:, 1], 1:]
+    l1, da1, db1 = ellipse_rows_numpy(xa, xb, s.model)
+    l2, da2, db2 = ellipse_rows_numpy(xb, xa, s.model)
+    lval = np.concatenate([l1, l2], -1)
+    on = lval < s.activation
+    Ga = -np.concatenate([da1, db2], axis=-2) * on[..., None]
+    Gb = -np.concatenate([db1, da2], axis=-2) * on[..., None]
+    kp = (s.model.eps - lval) * on
+    return A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp
+
+
 # --- comparisons ---
 
 
@@ -248,3 +283,70 @@ def test_nearest_on_window():
     pts = rng.uniform(-5, 45, (2, 3, 16, 2))
     for got, want in zip(nearest_on_window(pts, ref), nearest_numpy(pts, ref), strict=True):
         assert got.shape == want.shape and np.allclose(got, want, atol=1e-12)
+
+
+def _perturbed(name, seed):
+    from tests.plan.scenarios import SCENARIOS
+
+    x0, U0, ref = SCENARIOS[name]
+    rng = np.random.default_rng(seed)
+    U = np.stack([rng.uniform(-0.6, 0.6, U0.shape[:2]), rng.uniform(-5.0, 3.0, U0.shape[:2])], -1)
+    X = rollout(x0, U, P)
+    X[..., :2] += rng.normal(0.0, 0.5, X[..., :2].shape)  # off the reference: road rows become active
+    return X, U, ref
+
+
+@pytest.mark.parametrize("name", ["crossing", "four_way", "following", "head_on"])
+def test_linearize(name):
+    X, U, ref = _perturbed(name, 6)
+    s = admm.ADMMSettings(tail_time=0.0)
+    pairs = admm.coupled_pairs(X, np.zeros(len(X), int), s.couple_distance)
+    got = admm.linearize(X, U, ref, pairs, P, ilqr.TrackingWeights(), s).arrays()
+    want = linearize_numpy(X, U, ref, pairs, P, ilqr.TrackingWeights(), s)
+    for g, w in zip(got, want, strict=True):
+        assert g.shape == w.shape and np.allclose(g, w, atol=1e-12)
+    if name == "four_way":  # input, road and pair rows are all exercised
+        assert got[7].any() and got[8].any() and got[10].any()
+
+
+def test_braking_tail_on_a_straight_road():
+    from tests.plan.scenarios import SCENARIOS
+
+    _, _, ref = SCENARIOS["following"]  # straight along +x from (0, 0) and (10, 0)
+    s = admm.ADMMSettings(tail_time=2.4, tail_step=0.3, tail_decel=4.0)
+    xT = np.array([[20.0, 0.3, 0.05, 8.0], [26.0, -0.2, -0.03, 0.0]])
+    E, _ = admm.braking_tails(xT, ref, s)
+    tau = s.tail_taus
+    dist = np.where(tau < 2.0, 8.0 * tau - 2.0 * tau**2, 8.0)  # stops after 2 s, 8 m further on
+    assert np.allclose(E[0, :, 0], 20.0 + dist) and np.allclose(E[0, :, 1], 0.3)  # lateral offset kept
+    assert np.allclose(E[0, :, 3], np.maximum(8.0 - 4.0 * tau, 0.0)) and np.allclose(E[0, :, 2], 0.05)
+    assert np.allclose(E[1], xT[1])  # a stopped car stays where it is
+
+
+def test_braking_tail_jacobian_and_rows():
+    X, U, ref = _perturbed("four_way", 7)
+    s = admm.ADMMSettings(tail_time=2.4)
+    XT = X[:, -1]
+    E, J = admm.braking_tails(XT, ref, s)
+    h = 1e-6
+    for i in range(4):
+        d = np.zeros(4)
+        d[i] = h
+        fd = (admm.braking_tails(XT + d, ref, s)[0] - E) / h
+        assert np.allclose(fd, J[..., i], atol=1e-5)
+    # the tail rows of the linearisation: G = -dl/dx_T where active, k = eps - l
+    pairs = admm.coupled_pairs(X, np.zeros(4, int), s.couple_distance, E)
+    lin = admm.linearize(X, U, ref, pairs, P, ilqr.TrackingWeights(), s)
+    T = U.shape[1]
+    L0 = pair_values(E, pairs, s.model)
+    on = np.abs(lin.kp[:, T:]) > 0
+    assert on.any() and np.allclose(lin.kp[:, T:], (s.model.eps - L0) * on)
+    for v in range(4):
+        for i in range(4):
+            Xp = X.copy()
+            Xp[v, -1, i] += h
+            fd = -(pair_values(admm.braking_tails(Xp[:, -1], ref, s)[0], pairs, s.model) - L0) / h
+            for k, (a, b) in enumerate(pairs):
+                G = lin.Ga if a == v else lin.Gb if b == v else None
+                if G is not None:
+                    assert np.allclose(G[k, T:, :, i], fd[k] * on[k], atol=1e-4)

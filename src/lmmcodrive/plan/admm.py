@@ -11,7 +11,12 @@ constraint rows ``G w + k <= 0`` in three kinds of blocks:
   where ``v < speed_activation`` and the vehicle brakes (vehicles stop, they do not reverse; the rollouts clip
   ``a >= -v / dt`` to match);
 - pair rows (per coupled pair, steps 1..T): ``eps - l <= 0`` for a's two circles against b's ellipse and b's two
-  circles against a's ellipse (``plan.collision``), active only where ``l < activation``.
+  circles against a's ellipse (``plan.collision``), active only where ``l < activation``;
+- braking-tail rows (per coupled pair, with ``tail_time > 0``): the same rows for the states both vehicles would
+  reach ``tau = tail_step, 2 tail_step, ..`` seconds after the horizon braking at ``tail_decel`` along their
+  references (``braking_tails``), linearised onto the terminal states. A plan that keeps them leaves every car of
+  the group a way to stop without contact, which the next round can take (the 1.5 s horizon is shorter than the
+  2 s a car needs to stop from 10 m/s). A tail row counts only while its ``l`` falls along the tail.
 
 The linearised problem ``min sum_i f_i(w_i) s.t. sum_i (G_i w_i + k_i) <= 0`` is solved through its dual. Each
 vehicle keeps copies ``y, z`` and multipliers ``p, s`` of the rows it appears in only (its own rows, and the rows of
@@ -34,6 +39,10 @@ warm-start. Why rows are active near their bounds only, and why ``s`` starts at 
 ("Why grouped cars stopped"). A group stops after at least ``min_outer`` outer iterations when its relative
 cost change is below ``tol`` and its collision penalty ``sum min(l, 0)^2`` is below ``penalty_per_vehicle * n``.
 
+Each outer iteration is three compiled calls (``plan.kernels``: ``linearize``, ``admm_inner`` for the
+``admm_iters`` iterations, ``pair_penalty`` for the line search) plus the rollouts; ``plan.admm_agents`` keeps
+the same iteration written per vehicle in numpy, with explicit messages, and a test checks that both agree.
+
 Several independent groups can be solved in one batch: pairs only join vehicles of the same group, and a group that
 has converged is frozen while the others continue, so the answer per group is the same as solving it alone.
 """
@@ -41,18 +50,15 @@ has converged is frozen while the others continue, so the answer per group is th
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 from lmmcodrive.config import PlannerConfig
 from lmmcodrive.plan import ilqr, kernels
-from lmmcodrive.plan.collision import EllipseModel, ellipse_rows, pair_values
-from lmmcodrive.plan.dynamics import VehicleParams, jacobians, rollout_applied
-from lmmcodrive.plan.reference import RefWindow
-
-_GU = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # input rows: +delta, -delta, +a, -a
-
+from lmmcodrive.plan.collision import EllipseModel
+from lmmcodrive.plan.dynamics import VehicleParams, rollout_applied
+from lmmcodrive.plan.reference import RefWindow, nearest_on_window
 
 _DEFAULTS = PlannerConfig()  # the user-facing defaults (DESIGN §10) are defined once, in config.py
 
@@ -78,7 +84,17 @@ class ADMMSettings:
     speed_activation: float = 1.0
     couple_distance: float = 15.0
     mu: float = 1e-6
+    tail_time: float = _DEFAULTS.tail_time
+    tail_step: float = 0.3
+    tail_decel: float = _DEFAULTS.tail_decel
     model: EllipseModel = field(default_factory=EllipseModel)
+
+    @property
+    def tail_taus(self) -> np.ndarray:
+        """Times after the horizon's end at which the braking tails are constrained [s] (empty: no tails)."""
+        if self.tail_time <= 0.0:
+            return np.zeros(0)
+        return np.arange(1, int(np.ceil(self.tail_time / self.tail_step - 1e-9)) + 1) * self.tail_step
 
 
 @dataclass(frozen=True)
@@ -122,14 +138,22 @@ class Linearization:
     ou: np.ndarray  # (N, T, 4) 1 where an input row is active, else 0
     Gr: np.ndarray  # (N, T, 3, 4) state rows (road left, road right, speed), steps 1..T
     kr: np.ndarray  # (N, T, 3)
-    Ga: np.ndarray  # (P, T, 4, 4) pair rows wrt the first vehicle, steps 1..T
-    Gb: np.ndarray  # (P, T, 4, 4) wrt the second
-    kp: np.ndarray  # (P, T, 4)
+    Ga: np.ndarray  # (P, R, 4, 4) pair rows wrt the first vehicle: steps 1..T, then R - T tail rows (on state T)
+    Gb: np.ndarray  # (P, R, 4, 4) wrt the second
+    kp: np.ndarray  # (P, R, 4)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        return tuple(getattr(self, f.name) for f in fields(self))
+
+    def row_state(self) -> np.ndarray:
+        """The state index ``(R,)`` each pair-row step constrains (tail rows constrain state T)."""
+        T = self.ku.shape[1]
+        return np.minimum(np.arange(1, self.kp.shape[1] + 1), T)
 
 
 @dataclass
 class DualState:
-    """Per-row copies: own rows ``(N, T, 4)`` inputs and ``(N, T, 3)`` state; pair rows ``(P, 2, T, 4)``, side 0
+    """Per-row copies: own rows ``(N, T, 4)`` inputs and ``(N, T, 3)`` state; pair rows ``(P, 2, R, 4)``, side 0
     held by ``pairs[:, 0]`` and side 1 by ``pairs[:, 1]``."""
 
     yu: np.ndarray
@@ -144,7 +168,9 @@ class DualState:
     sp: np.ndarray
 
     @classmethod
-    def zeros(cls, n: int, n_pairs: int, T: int) -> DualState:
+    def zeros(cls, n: int, n_pairs: int, T: int, R: int | None = None) -> DualState:
+        """All zero; ``R`` pair-row steps (default ``T``: no tail rows)."""
+        R = T if R is None else R
         z = np.zeros
         return cls(
             z((n, T, 4)),
@@ -153,11 +179,14 @@ class DualState:
             z((n, T, 3)),
             z((n, T, 3)),
             z((n, T, 3)),
-            z((n_pairs, 2, T, 4)),
-            z((n_pairs, 2, T, 4)),
-            z((n_pairs, 2, T, 4)),
-            z((n_pairs, 2, T, 4)),
+            z((n_pairs, 2, R, 4)),
+            z((n_pairs, 2, R, 4)),
+            z((n_pairs, 2, R, 4)),
+            z((n_pairs, 2, R, 4)),
         )
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        return tuple(getattr(self, f.name) for f in fields(self))
 
     def reset_multipliers(self, lin: Linearization | None = None, slack: bool = True) -> None:
         """Start an outer iteration: ``p = 0``; ``s = 0`` (DESIGN) or, with ``slack``, ``s`` at its fixed-point
@@ -178,123 +207,70 @@ class DualState:
         self.yu, self.yr, self.yp = self.zu.copy(), self.zr.copy(), self.zp.copy()
 
 
-def coupled_pairs(X: np.ndarray, labels: np.ndarray, distance: float) -> np.ndarray:
-    """Pairs ``(P, 2)`` (i < j) of the same group whose trajectories come within ``distance`` [m] at a common step."""
+def braking_tails(XT: np.ndarray, ref: RefWindow, s: ADMMSettings) -> tuple[np.ndarray, np.ndarray]:
+    """Braking tails of terminal states ``XT: (..., N, 4)``: the states ``s.tail_taus`` after the horizon's end
+    if every vehicle braked at ``s.tail_decel`` along its reference from there, ``E: (..., N, J, 4)``, and their
+    Jacobians with respect to the terminal state ``(..., N, J, 4, 4)`` (``plan.kernels.tail_states``)."""
+    taus = s.tail_taus
+    lead = XT.shape[:-1]
+    owner = np.broadcast_to(np.arange(ref.xy.shape[0]), lead).reshape(-1)
+    flat = np.ascontiguousarray(XT, dtype=float).reshape(-1, 4)
+    E, J = kernels.tail_states(flat, owner, ref.xy, ref.yaw, taus, s.tail_decel)
+    return E.reshape(*lead, len(taus), 4), J.reshape(*lead, len(taus), 4, 4)
+
+
+def coupled_pairs(X: np.ndarray, labels: np.ndarray, distance: float, E: np.ndarray | None = None) -> np.ndarray:
+    """Pairs ``(P, 2)`` (i < j) of the same group whose trajectories (and braking tails ``E: (N, J, 4)``, if
+    given) come within ``distance`` [m] at a common step."""
     n = len(X)
     i, j = np.triu_indices(n, k=1)
     same = labels[i] == labels[j]
     i, j = i[same], j[same]
     if len(i) == 0:
         return np.zeros((0, 2), dtype=int)
-    gap = np.linalg.norm(X[i, :, :2] - X[j, :, :2], axis=-1).min(axis=1)
+    Y = X if E is None else np.concatenate([X, E], axis=1)
+    gap = np.linalg.norm(Y[i, :, :2] - Y[j, :, :2], axis=-1).min(axis=1)
     keep = gap < distance
     return np.column_stack((i[keep], j[keep])).astype(int)
 
 
+def _ellipse_params(s: ADMMSettings) -> np.ndarray:
+    m = s.model
+    inv = (1.0 / m.semi_axes[0], 1.0 / m.semi_axes[1])
+    return np.array([*m.circle_offsets, *inv, m.center_offset, m.eps, s.activation])
+
+
 def linearize(X, U, ref: RefWindow, pairs, p: VehicleParams, w: ilqr.TrackingWeights, s: ADMMSettings):
-    """Dynamics, cost model and constraint rows around ``(X, U)``."""
-    A, B = jacobians(X[:, :-1], U, p)
-    _, refs = ilqr.evaluate(X, U, ref, w)
-    lx, lxx, lu, luu = ilqr.quadratise(X, U, refs, w)
-    ku = np.stack(
-        (U[..., 0] - p.steer_max, -U[..., 0] - p.steer_max, U[..., 1] - p.accel_max, p.accel_min - U[..., 1]), axis=-1
+    """Dynamics, cost model and constraint rows around ``(X, U)`` (compiled, ``plan.kernels.linearize``), with
+    the pair rows of the braking tails of ``X``'s terminal states when ``s.tail_time > 0``."""
+    foot, yaw, vref = nearest_on_window(X[..., :2], ref)
+    E, JE = braking_tails(X[:, -1], ref, s)
+    arrays = kernels.linearize(
+        np.ascontiguousarray(X, dtype=float),
+        np.ascontiguousarray(U, dtype=float),
+        foot,
+        yaw,
+        vref,
+        np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2),
+        E,
+        JE,
+        p.dt,
+        p.wheelbase,
+        np.array([p.steer_max, p.accel_min, p.accel_max, *s.input_activation], dtype=float),
+        np.asarray(w.q, dtype=float),
+        np.asarray(w.r, dtype=float),
+        np.array([s.road_half_width, s.road_activation, s.speed_activation]),
+        _ellipse_params(s),
     )
-    margin = np.repeat(np.asarray(s.input_activation, dtype=float), 2)
-    ou = (ku > -margin).astype(float)  # an input row is active near its bound only (see the module docstring)
-    ku = ku * ou
-    foot, yaw, _ = refs
-    n = np.stack((-np.sin(yaw[:, 1:]), np.cos(yaw[:, 1:])), -1)  # (N, T, 2)
-    lateral = np.sum(n * (X[:, 1:, :2] - foot[:, 1:]), -1)
-    active = np.abs(lateral) > s.road_half_width - s.road_activation
-    Gr = np.zeros((*lateral.shape, 3, 4))
-    Gr[..., 0, :2] = n
-    Gr[..., 1, :2] = -n
-    Gr[..., :2, :] *= active[..., None, None]
-    slow = (X[:, 1:, 3] < s.speed_activation) & (U[..., 1] < 0.0)  # stopping: keep v >= 0 in the linear model
-    Gr[..., 2, 3] = -1.0 * slow
-    kr = np.stack((lateral - s.road_half_width, -lateral - s.road_half_width, -X[:, 1:, 3]), -1)
-    kr[..., :2] *= active[..., None]
-    kr[..., 2] *= slow
-    T = U.shape[1]
-    if len(pairs):
-        xa, xb = X[pairs[:, 0], 1:], X[pairs[:, 1], 1:]
-        l1, da1, db1 = ellipse_rows(xa, xb, s.model)  # a's circles vs b's ellipse
-        l2, da2, db2 = ellipse_rows(xb, xa, s.model)  # b's circles vs a's ellipse
-        lval = np.concatenate([l1, l2], -1)
-        on = lval < s.activation
-        Ga = -np.concatenate([da1, db2], axis=-2) * on[..., None]
-        Gb = -np.concatenate([db1, da2], axis=-2) * on[..., None]
-        kp = (s.model.eps - lval) * on
-    else:
-        Ga = Gb = np.zeros((0, T, 4, 4))
-        kp = np.zeros((0, T, 4))
-    return Linearization(A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp)
+    return Linearization(*arrays)
 
 
-def lqr_step(lin: Linearization, index, aug, factor: ilqr.RiccatiFactor | None = None):
-    """Primal step for the vehicles ``index``: LQR on the cost model plus the augmented row terms
-    ``aug = (lx_add, lxx_add, lu_add, luu_add)``; returns ``dX: (n, T+1, 4)``, ``dU: (n, T, 2)``, ``K``, ``k``.
-
-    The Hessians do not change between the ADMM iterations of one outer iteration (only ``r`` does), so a
-    ``factor`` from the first iteration can be passed back in; then only the vector recursion runs."""
-    lx, lu = lin.lx[index] + aug[0], lin.lu[index] + aug[2]
-    if factor is None:
-        A, B = lin.A[index], lin.B[index]
-        factor = ilqr.riccati_factor(A, B, lin.lxx[index] + aug[1], lin.luu[index] + aug[3], 1e-6)
-    K, k = factor.K, ilqr.riccati_solve(factor, lx, lu)
-    dX, dU = kernels.lqr_forward(factor.A, factor.B, K, k)
-    return dX, dU, K, k, factor
-
-
-def own_terms(lin: Linearization, index, ru: np.ndarray, rr: np.ndarray, sigma: float):
-    """Augmented terms of a vehicle's own rows (c = 1 / sigma): contributions to lx, lxx, lu, luu."""
-    c = 1.0 / sigma
-    n, T = ru.shape[:2]
-    ou = lin.ou[index]
-    lu = c * np.einsum("ri,ntr->nti", _GU, ou * ru)
-    luu = c * np.einsum("ri,ntr,rj->ntij", _GU, ou, _GU)
-    Gr = lin.Gr[index]
-    lx = np.zeros((n, T + 1, 4))
-    lxx = np.zeros((n, T + 1, 4, 4))
-    lx[:, 1:] = c * np.einsum("ntri,ntr->nti", Gr, rr)
-    lxx[:, 1:] = c * np.einsum("ntri,ntrj->ntij", Gr, Gr)
-    return lx, lxx, lu, luu
-
-
-def pair_terms(G: np.ndarray, r: np.ndarray, c: float):
-    """Augmented terms of one side of pair rows: ``G: (P, T, 4, 4)``, ``r: (P, T, 4)`` -> lx (P, T, 4), lxx."""
-    return c * np.einsum("ptri,ptr->pti", G, r), c * np.einsum("ptri,ptrj->ptij", G, G)
-
-
-def admm_iteration(lin: Linearization, st: DualState, pairs: np.ndarray, s: ADMMSettings, factor=None):
-    """One ADMM iteration of every vehicle (batched); returns ``(dX, dU, K, k, factor)`` of the primal step (pass
-    ``factor`` back in for the next iteration of the same linearisation)."""
-    n = lin.A.shape[0]
-    # 2. multipliers (pair rows: the partner's copy is the other side)
-    other = st.yp[:, ::-1]
-    st.pp += s.rho * (st.yp - other)
-    st.sp += s.sigma * (st.yp - st.zp)
-    st.su += s.sigma * (st.yu - st.zu)
-    st.sr += s.sigma * (st.yr - st.zr)
-    # 3. r
-    rp = s.sigma * st.zp + s.rho * (st.yp + other) - st.pp - st.sp + 0.5 * lin.kp[:, None]
-    ru = s.sigma * st.zu - st.su + lin.ku
-    rr = s.sigma * st.zr - st.sr + lin.kr
-    # 4. primal: own rows plus the pair rows each vehicle holds, scattered onto vehicles
-    lx, lxx, lu, luu = own_terms(lin, np.arange(n), ru, rr, s.sigma)
-    cp = 1.0 / (s.sigma + 2.0 * s.rho)
-    if len(pairs):
-        kernels.add_pair_terms(lin.Ga, lin.Gb, np.ascontiguousarray(rp), pairs, cp, lx, lxx)
-    dX, dU, K, k, factor = lqr_step(lin, np.arange(n), (lx, lxx, lu, luu), factor)
-    # 5. y and z
-    st.yu = (1.0 / s.sigma) * (ru + lin.ou * np.einsum("ri,nti->ntr", _GU, dU))
-    st.yr = (1.0 / s.sigma) * (rr + np.einsum("ntri,nti->ntr", lin.Gr, dX[:, 1:]))
-    if len(pairs):
-        st.yp = kernels.pair_copies(lin.Ga, lin.Gb, np.ascontiguousarray(rp), pairs, dX, cp)
-    st.zu = np.maximum(0.0, st.yu + st.su / s.sigma)
-    st.zr = np.maximum(0.0, st.yr + st.sr / s.sigma)
-    st.zp = np.maximum(0.0, st.yp + st.sp / s.sigma)
-    return dX, dU, K, k, factor
+def admm_iterations(lin: Linearization, st: DualState, pairs: np.ndarray, s: ADMMSettings, iters: int):
+    """``iters`` ADMM iterations of every vehicle (steps 2-5, batched and compiled: ``plan.kernels.admm_inner``);
+    ``st`` is updated in place. Returns the last primal step ``dX: (N, T+1, 4)``, ``dU: (N, T, 2)``, its LQR
+    feedback ``K, k``, and the consensus and dual residuals of every iteration."""
+    pairs = np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2)
+    return kernels.admm_inner(lin.arrays(), pairs, st.arrays(), s.sigma, s.rho, s.mu, iters)
 
 
 def _group_sums(values: np.ndarray, labels: np.ndarray, n_groups: int) -> np.ndarray:
@@ -307,11 +283,14 @@ def _group_sums(values: np.ndarray, labels: np.ndarray, n_groups: int) -> np.nda
     return out
 
 
-def _pair_penalty(X: np.ndarray, pairs: np.ndarray, model: EllipseModel, offset: float = 0.0) -> np.ndarray:
-    """Penalty ``sum min(l - offset, 0)^2`` per pair ``(P,)`` over steps 1..T."""
-    if len(pairs) == 0:
-        return np.zeros(0)
-    return np.sum(np.minimum(pair_values(X, pairs, model)[:, 1:] - offset, 0.0) ** 2, axis=(1, 2))
+def pair_penalty(X: np.ndarray, ref: RefWindow, pairs: np.ndarray, s: ADMMSettings) -> np.ndarray:
+    """Penalty ``sum min(l - penalty_offset, 0)^2`` per pair over steps 1..T and the braking tails, for
+    ``X: (N, T+1, 4)`` -> ``(P,)`` or candidates ``(nA, N, T+1, 4)`` -> ``(nA, P)``."""
+    batch = X[None] if X.ndim == 3 else X
+    E, _ = braking_tails(batch[:, :, -1], ref, s)
+    pairs = np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2)
+    out = kernels.pair_penalty(np.ascontiguousarray(batch, dtype=float), E, pairs, _ellipse_params(s), s.penalty_offset)
+    return out[0] if X.ndim == 3 else out
 
 
 def solve(
@@ -329,42 +308,31 @@ def solve(
     _, labels = np.unique(labels, return_inverse=True)
     n_groups = int(labels.max()) + 1 if len(labels) else 0
     X, U = rollout_applied(x0, U0, p)
-    pairs = coupled_pairs(X, labels, s.couple_distance)
+    pairs = coupled_pairs(X, labels, s.couple_distance, braking_tails(X[:, -1], ref, s)[0])
     i, j = np.triu_indices(len(x0), k=1)
     group_pairs = np.column_stack((i, j))[labels[i] == labels[j]].astype(int)
     pair_group = labels[group_pairs[:, 0]] if len(group_pairs) else np.zeros(0, dtype=int)
     size = np.bincount(labels, minlength=n_groups)
-    st = DualState.zeros(len(x0), len(pairs), U.shape[1])
+    st = DualState.zeros(len(x0), len(pairs), U.shape[1], U.shape[1] + len(s.tail_taus))
     J = ilqr.tracking_cost(X, U, ref, w)
     Jg = _group_sums(J, labels, n_groups)
     active = np.ones(n_groups, dtype=bool)
     converged = np.zeros(n_groups, dtype=bool)
     outer = np.zeros(n_groups, dtype=int)
-    penalty_g = _group_sums(_pair_penalty(X, group_pairs, s.model, s.penalty_offset), pair_group, n_groups)
+    penalty_g = _group_sums(pair_penalty(X, ref, group_pairs, s), pair_group, n_groups)
     cons_hist, dual_hist = [], []
     inner = 0
     alphas = np.asarray(s.alphas)
     while active.any():
         lin = linearize(X, U, ref, pairs, p, w, s)
         st.reset_multipliers(lin, s.slack_start)
-        factor = None
-        for _ in range(s.admm_iters):
-            zprev = (st.zu.copy(), st.zr.copy(), st.zp.copy())
-            _, _, K, k, factor = admm_iteration(lin, st, pairs, s, factor)
-            inner += 1
-            cons_hist.append(float(np.abs(st.yp[:, 0] - st.yp[:, 1]).max()) if len(pairs) else 0.0)
-            dz = max(
-                float(np.abs(a - b).max()) if a.size else 0.0 for a, b in zip((st.zu, st.zr, st.zp), zprev, strict=True)
-            )
-            dual_hist.append(s.sigma * dz)
+        _, _, K, k, cons, dual = admm_iterations(lin, st, pairs, s, s.admm_iters)
+        inner += s.admm_iters
+        cons_hist.extend(cons)
+        dual_hist.extend(dual)
         Xn, Un = ilqr.feedback_rollout(X, U, K, k, alphas, p)
         Jn = ilqr.tracking_cost(Xn, Un, ref, w)  # (nA, N)
-        pen = np.stack(
-            [
-                _group_sums(_pair_penalty(Xn[a], group_pairs, s.model, s.penalty_offset), pair_group, n_groups)
-                for a in range(len(alphas))
-            ]
-        )  # (nA, G)
+        pen = _group_sums(pair_penalty(Xn, ref, group_pairs, s), pair_group, n_groups)  # (nA, G)
         Jn_g = _group_sums(Jn, labels, n_groups)
         order = np.lexsort((Jn_g, np.round(pen, 12)), axis=0)[0]  # smallest penalty, then smallest cost
         pick = order[labels]

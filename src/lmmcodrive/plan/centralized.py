@@ -6,6 +6,8 @@ for both orders of every pair of the group (written as ``||e||^2 >= (1 + eps)^2`
 depends on the solution, so it is fixed from the current iterate, the NLP is solved, the references are recomputed
 from the solution, and this repeats ``ref_updates`` times (the fixed point is the problem the ADMM outer loop
 converges to). The position error is measured along the path normal, as in the ADMM's Gauss-Newton model.
+The ADMM's optional braking-tail rows (``planner.tail_time``) are not part of this problem; comparisons of the two
+solvers (tests, ``benchmarks/planning.py``) run the ADMM without them.
 """
 
 from __future__ import annotations

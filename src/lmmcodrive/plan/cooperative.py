@@ -16,12 +16,19 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from lmmcodrive.config import PlannerConfig, VehicleConfig
+from lmmcodrive.errors import ConfigError
 from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.collision import EllipseModel
 from lmmcodrive.plan.planner import PlanningProblem, PlanResult, vehicle_params
 
 
-def admm_settings(config: PlannerConfig) -> admm.ADMMSettings:
+def admm_settings(config: PlannerConfig, vehicle: VehicleConfig | None = None) -> admm.ADMMSettings:
+    vehicle = vehicle or VehicleConfig()
+    if config.tail_time > 0 and not 0 < config.tail_decel <= -vehicle.accel_min:
+        raise ConfigError(
+            f"planner.tail_decel: must be in (0, {-vehicle.accel_min:g}] (the braking limit, -vehicle.accel_min) "
+            f"with braking tails on, got {config.tail_decel:g}"
+        )
     return admm.ADMMSettings(
         sigma=config.sigma,
         rho=config.rho,
@@ -33,6 +40,8 @@ def admm_settings(config: PlannerConfig) -> admm.ADMMSettings:
         road_half_width=config.road_half_width,
         penalty_per_vehicle=config.penalty_per_vehicle,
         penalty_offset=config.penalty_offset,
+        tail_time=config.tail_time,
+        tail_decel=config.tail_decel,
         model=EllipseModel(eps=config.collision_margin),
     )
 
@@ -119,7 +128,7 @@ class ADMMPlanner(_GroupPlanner):
 
     def __init__(self, planner: PlannerConfig, vehicle: VehicleConfig) -> None:
         super().__init__(planner, vehicle)
-        self.settings = admm_settings(planner)
+        self.settings = admm_settings(planner, vehicle)
 
     def _group_args(self, problem, g):
         return (problem.x0[g], problem.U0[g], problem.ref.take(g), self.params, self.weights, self.settings)

@@ -1,10 +1,12 @@
-"""Compiled inner loops (numba): the LQR matrix and vector recursions, the LQR forward pass and the clipped
-closed-loop rollout.
+"""Compiled inner loops (numba): the LQR matrix and vector recursions, the LQR forward pass, the clipped
+closed-loop rollout, and the ADMM outer iteration (linearisation, the dual iterations, the collision penalty and
+the braking tails).
 
 These are the per-step loops of the iLQR and ADMM solvers. Written with numpy, each step of each loop is a handful
 of calls on arrays of 4 x 4 matrices, and Python's call overhead, not arithmetic, set the solvers' speed. The
-functions here take the same stacked arrays (vehicles first, then time) and return the same results; the callers in
-``ilqr`` and ``admm`` keep their signatures. Compiled on first use and cached on disk (``cache=True``).
+functions here take the same stacked arrays (vehicles first, then time) and return the same results as the numpy
+versions kept in ``tests/plan/test_kernels.py`` (and, for the dual iterations, ``plan.admm_agents``). Compiled on
+first use and cached on disk (``cache=True``).
 """
 
 from __future__ import annotations
@@ -185,6 +187,30 @@ def feedback_rollout(X, U, K, k, alphas, dt, L, steer_max, accel_min, accel_max)
 
 
 @nb.njit(**_JIT)
+def _nearest_piece(px, py, xy):
+    """The piece ``lo`` of polyline ``xy: (W, 2)`` nearest to ``(px, py)`` among the two meeting at the nearest
+    vertex, the fraction ``t`` along it and the foot ``(fx, fy)``; the earlier piece wins ties."""
+    W = xy.shape[0]
+    best, bi = np.inf, 0
+    for w in range(W):
+        d = (px - xy[w, 0]) ** 2 + (py - xy[w, 1]) ** 2
+        if d < best:
+            best, bi = d, w
+    bd, blo, bt, bx_, by_ = np.inf, 0, 0.0, 0.0, 0.0
+    for lo in (max(bi - 1, 0), bi):
+        hi = min(lo + 1, W - 1)
+        ax, ay = xy[lo, 0], xy[lo, 1]
+        bx, by = xy[hi, 0] - ax, xy[hi, 1] - ay
+        t = ((px - ax) * bx + (py - ay) * by) / max(bx * bx + by * by, 1e-12)
+        t = min(max(t, 0.0), 1.0)
+        fx, fy = ax + t * bx, ay + t * by
+        d = (px - fx) ** 2 + (py - fy) ** 2
+        if d < bd:
+            bd, blo, bt, bx_, by_ = d, lo, t, fx, fy
+    return blo, bt, bx_, by_
+
+
+@nb.njit(**_JIT)
 def nearest_on_polylines(points, owner, xy, yaw, v):
     """For points ``(M, 2)`` on windows ``owner: (M,)`` of polylines ``xy: (N, W, 2)`` (with ``yaw, v: (N, W)``):
     the foot of the perpendicular on the two pieces meeting at the nearest vertex, and the piece's yaw and the
@@ -196,27 +222,40 @@ def nearest_on_polylines(points, owner, xy, yaw, v):
     fv = np.empty(M)
     for m in range(M):
         n = owner[m]
-        px, py = points[m, 0], points[m, 1]
-        best, bi = np.inf, 0
-        for w in range(W):
-            d = (px - xy[n, w, 0]) ** 2 + (py - xy[n, w, 1]) ** 2
-            if d < best:
-                best, bi = d, w
-        bd = np.inf
-        for lo in (max(bi - 1, 0), bi):
-            hi = min(lo + 1, W - 1)
-            ax, ay = xy[n, lo, 0], xy[n, lo, 1]
-            bx, by = xy[n, hi, 0] - ax, xy[n, hi, 1] - ay
-            t = ((px - ax) * bx + (py - ay) * by) / max(bx * bx + by * by, 1e-12)
-            t = min(max(t, 0.0), 1.0)
-            fx, fy = ax + t * bx, ay + t * by
-            d = (px - fx) ** 2 + (py - fy) ** 2
-            if d < bd:  # strictly closer: the earlier piece wins ties
-                bd = d
-                foot[m, 0], foot[m, 1] = fx, fy
-                fyaw[m] = yaw[n, lo]
-                fv[m] = v[n, lo] + t * (v[n, hi] - v[n, lo])
+        lo, t, fx, fy = _nearest_piece(points[m, 0], points[m, 1], xy[n])
+        hi = min(lo + 1, W - 1)
+        foot[m, 0], foot[m, 1] = fx, fy
+        fyaw[m] = yaw[n, lo]
+        fv[m] = v[n, lo] + t * (v[n, hi] - v[n, lo])
     return foot, fyaw, fv
+
+
+@nb.njit(**_JIT)
+def _ellipse_into(xa, xb, d, inv, center_offset, gradients, value, dla, dlb):
+    """``l`` of a's two circles against b's ellipse for single states ``xa, xb: (4,)`` into ``value: (2,)`` and,
+    if ``gradients``, the gradients into ``dla, dlb: (2, 4)`` (only position and heading entries are written)."""
+    ca, sa = np.cos(xa[2]), np.sin(xa[2])
+    cb, sb = np.cos(xb[2]), np.sin(xb[2])
+    mx = xb[0] + center_offset * cb
+    my = xb[1] + center_offset * sb
+    for c in range(2):
+        dx = xa[0] + d[c] * ca - mx
+        dy = xa[1] + d[c] * sa - my
+        lx = cb * dx + sb * dy
+        ly = -sb * dx + cb * dy
+        ex, ey = lx * inv[0], ly * inv[1]
+        norm = max(np.sqrt(ex * ex + ey * ey), 1e-9)
+        value[c] = norm - 1.0
+        if gradients:
+            gx, gy = ex / norm * inv[0], ey / norm * inv[1]
+            gdx = gx * cb - gy * sb
+            gdy = gx * sb + gy * cb
+            dla[c, 0], dla[c, 1] = gdx, gdy
+            dla[c, 2] = d[c] * (-gdx * sa + gdy * ca)
+            dlb[c, 0], dlb[c, 1] = -gdx, -gdy
+            dm = center_offset * (gdx * sb - gdy * cb)
+            dr = gx * (-sb * dx + cb * dy) + gy * (-cb * dx - sb * dy)
+            dlb[c, 2] = dm + dr
 
 
 @nb.njit(**_JIT)
@@ -229,70 +268,14 @@ def ellipse_rows(xa, xb, d, inv, center_offset, gradients):
     G = M if gradients else 0
     dla = np.zeros((G, 2, 4))
     dlb = np.zeros((G, 2, 4))
+    scratch_a = np.zeros((2, 4))
+    scratch_b = np.zeros((2, 4))
     for m in range(M):
-        ca, sa = np.cos(xa[m, 2]), np.sin(xa[m, 2])
-        cb, sb = np.cos(xb[m, 2]), np.sin(xb[m, 2])
-        mx = xb[m, 0] + center_offset * cb
-        my = xb[m, 1] + center_offset * sb
-        for c in range(2):
-            dx = xa[m, 0] + d[c] * ca - mx
-            dy = xa[m, 1] + d[c] * sa - my
-            lx = cb * dx + sb * dy
-            ly = -sb * dx + cb * dy
-            ex, ey = lx * inv[0], ly * inv[1]
-            norm = max(np.sqrt(ex * ex + ey * ey), 1e-9)
-            value[m, c] = norm - 1.0
-            if gradients:
-                gx, gy = ex / norm * inv[0], ey / norm * inv[1]
-                gdx = gx * cb - gy * sb
-                gdy = gx * sb + gy * cb
-                dla[m, c, 0], dla[m, c, 1] = gdx, gdy
-                dla[m, c, 2] = d[c] * (-gdx * sa + gdy * ca)
-                dlb[m, c, 0], dlb[m, c, 1] = -gdx, -gdy
-                dm = center_offset * (gdx * sb - gdy * cb)
-                dr = gx * (-sb * dx + cb * dy) + gy * (-cb * dx - sb * dy)
-                dlb[m, c, 2] = dm + dr
+        if gradients:
+            _ellipse_into(xa[m], xb[m], d, inv, center_offset, True, value[m], dla[m], dlb[m])
+        else:
+            _ellipse_into(xa[m], xb[m], d, inv, center_offset, False, value[m], scratch_a, scratch_b)
     return value, dla, dlb
-
-
-@nb.njit(**_JIT)
-def add_pair_terms(Ga, Gb, rp, pairs, c, lx, lxx):
-    """Add every pair side's augmented terms to its holder: ``c G' r`` to ``lx[:, 1:]`` and ``c G' G`` to
-    ``lxx[:, 1:]`` (``Ga, Gb: (P, T, 4, 4)``, ``rp: (P, 2, T, 4)``, ``pairs: (P, 2)``), in place."""
-    P, T = Ga.shape[0], Ga.shape[1]
-    for p in range(P):
-        for side in range(2):
-            G = Ga[p] if side == 0 else Gb[p]
-            n = pairs[p, side]
-            for t in range(T):
-                for i in range(4):
-                    s = 0.0
-                    for r in range(4):
-                        s += G[t, r, i] * rp[p, side, t, r]
-                    lx[n, t + 1, i] += c * s
-                    for j in range(4):
-                        s = 0.0
-                        for r in range(4):
-                            s += G[t, r, i] * G[t, r, j]
-                        lxx[n, t + 1, i, j] += c * s
-
-
-@nb.njit(**_JIT)
-def pair_copies(Ga, Gb, rp, pairs, dX, c):
-    """The pair rows' new copies ``y = c (r + G dx)``: ``(P, 2, T, 4)``."""
-    P, T = Ga.shape[0], Ga.shape[1]
-    y = np.empty((P, 2, T, 4))
-    for p in range(P):
-        for side in range(2):
-            G = Ga[p] if side == 0 else Gb[p]
-            n = pairs[p, side]
-            for t in range(T):
-                for r in range(4):
-                    s = rp[p, side, t, r]
-                    for i in range(4):
-                        s += G[t, r, i] * dX[n, t + 1, i]
-                    y[p, side, t, r] = c * s
-    return y
 
 
 @nb.njit(**_JIT)
@@ -352,3 +335,356 @@ def backward_pass(A, B, lx, lxx, lu, luu, mu):
                 for j in range(4):
                     Vxx[i, j] = 0.5 * (nV[i, j] + nV[j, i])
     return K, k
+
+
+@nb.njit(**_JIT)
+def _jacobian_into(x, delta, dt, L, A, B):
+    """``A = df/dx`` and ``B = df/du`` of the exact-arc model (``plan.dynamics.jacobians``) at one state."""
+    v = x[3]
+    sd, cd = np.sin(delta), np.cos(delta)
+    q = np.sqrt(max(L * L - (dt * v * sd) ** 2, 1e-9))
+    b = L + dt * v * cd - q
+    ct, st = np.cos(x[2]), np.sin(x[2])
+    db_dv = dt * cd + dt * dt * v * sd * sd / q
+    db_dd = -dt * v * sd + dt * dt * v * v * sd * cd / q
+    A[:, :] = 0.0
+    for i in range(4):
+        A[i, i] = 1.0
+    A[0, 2] = -b * st
+    A[1, 2] = b * ct
+    A[0, 3] = db_dv * ct
+    A[1, 3] = db_dv * st
+    A[2, 3] = dt * sd / q
+    B[:, :] = 0.0
+    B[0, 0] = db_dd * ct
+    B[1, 0] = db_dd * st
+    B[2, 0] = dt * v * cd / q
+    B[3, 1] = dt
+
+
+@nb.njit(**_JIT)
+def tail_states(xT, owner, xy, yaw, taus, decel):
+    """Braking tails: for terminal states ``xT: (M, 4)`` on windows ``owner: (M,)`` of polylines ``xy: (N, W, 2)``
+    (piece yaws ``yaw: (N, W)``), the states ``E: (M, J, 4)`` reached ``taus: (J,)`` seconds later by braking at
+    ``decel`` along the window, keeping the lateral offset and the heading error, and their Jacobians
+    ``dE/dxT: (M, J, 4, 4)`` (curvature neglected: position moves along the path with distance, across it with
+    the offset). Past the window's end the tail goes straight on."""
+    M, nJ = xT.shape[0], taus.shape[0]
+    W = xy.shape[1]
+    E = np.empty((M, nJ, 4))
+    Jac = np.zeros((M, nJ, 4, 4))
+    for m in range(M):
+        n = owner[m]
+        px, py, th, v = xT[m, 0], xT[m, 1], xT[m, 2], max(xT[m, 3], 0.0)
+        lo, t, fx, fy = _nearest_piece(px, py, xy[n])
+        psi0 = yaw[n, lo]
+        c0, s0 = np.cos(psi0), np.sin(psi0)
+        lat = -s0 * (px - fx) + c0 * (py - fy)
+        for j in range(nJ):
+            tau = taus[j]
+            if v > decel * tau:
+                dist, ddist, vj, dvj = v * tau - 0.5 * decel * tau * tau, tau, v - decel * tau, 1.0
+            else:
+                dist, ddist, vj, dvj = v * v / (2.0 * decel), v / decel, 0.0, 0.0
+            piece, frac, rem = lo, t, dist
+            while True:
+                hi = min(piece + 1, W - 1)
+                seg = np.sqrt((xy[n, hi, 0] - xy[n, piece, 0]) ** 2 + (xy[n, hi, 1] - xy[n, piece, 1]) ** 2)
+                avail = (1.0 - frac) * seg
+                if rem <= avail or hi == W - 1:
+                    break
+                rem -= avail
+                piece, frac = piece + 1, 0.0
+            hi = min(piece + 1, W - 1)
+            vx, vy = xy[n, hi, 0] - xy[n, piece, 0], xy[n, hi, 1] - xy[n, piece, 1]
+            seg = np.sqrt(vx * vx + vy * vy)
+            psi = yaw[n, piece]
+            cj, sj = np.cos(psi), np.sin(psi)
+            ux, uy = (vx / seg, vy / seg) if seg > 1e-9 else (cj, sj)
+            bx = xy[n, piece, 0] + frac * vx + rem * ux
+            by = xy[n, piece, 1] + frac * vy + rem * uy
+            E[m, j, 0] = bx - lat * sj
+            E[m, j, 1] = by + lat * cj
+            E[m, j, 2] = th + (psi - psi0)
+            E[m, j, 3] = vj
+            # d position / d p = t_j t_0' + n_j n_0';  d position / d v = dist'(v) t_j;  heading and speed
+            Jac[m, j, 0, 0] = cj * c0 + sj * s0
+            Jac[m, j, 0, 1] = cj * s0 - sj * c0
+            Jac[m, j, 1, 0] = sj * c0 - cj * s0
+            Jac[m, j, 1, 1] = sj * s0 + cj * c0
+            Jac[m, j, 0, 3] = ddist * cj
+            Jac[m, j, 1, 3] = ddist * sj
+            Jac[m, j, 2, 2] = 1.0
+            Jac[m, j, 3, 3] = dvj
+    return E, Jac
+
+
+@nb.njit(**_JIT)
+def linearize(X, U, foot, yaw, vref, pairs, E, JE, dt, L, limits, q, r, road, ellipse):
+    """Every array of one outer iteration's linearisation (``admm.Linearization``), in one pass.
+
+    ``X: (N, T+1, 4)``, ``U: (N, T, 2)``; ``foot, yaw, vref`` the references at every state (``ilqr.evaluate``);
+    ``pairs: (P, 2)``; ``E: (N, J, 4)``, ``JE: (N, J, 4, 4)`` the braking tails (J may be 0);
+    ``limits = (steer_max, accel_min, accel_max, steer_margin, accel_margin)``; ``q: (4,)``, ``r: (2,)`` the
+    tracking weights; ``road = (half_width, activation, speed_activation)``;
+    ``ellipse = (d0, d1, 1/a, 1/b, center_offset, eps, activation)``. Pair rows ``R = T + J`` per pair: steps
+    1..T, then the tail states (rows on state T through ``JE``). A tail row is active only while its ``l`` falls
+    from step T on: beyond its minimum a tail has passed through the other car's, and the linearisation there
+    points the wrong way (from a rollout in which two cars pass through each other it would ask for more speed)."""
+    N, T = U.shape[0], U.shape[1]
+    P, nJ = pairs.shape[0], E.shape[1]
+    R = T + nJ
+    A = np.empty((N, T, 4, 4))
+    B = np.empty((N, T, 4, 2))
+    lx = np.zeros((N, T + 1, 4))
+    lxx = np.zeros((N, T + 1, 4, 4))
+    lu = np.empty((N, T, 2))
+    luu = np.zeros((N, T, 2, 2))
+    ku = np.empty((N, T, 4))
+    ou = np.empty((N, T, 4))
+    Gr = np.zeros((N, T, 3, 4))
+    kr = np.zeros((N, T, 3))
+    steer_max, accel_min, accel_max, m_steer, m_accel = limits
+    half, road_act, speed_act = road
+    for n in range(N):
+        for t in range(T):
+            _jacobian_into(X[n, t], U[n, t, 0], dt, L, A[n, t], B[n, t])
+            d_, a_ = U[n, t, 0], U[n, t, 1]
+            lu[n, t, 0], lu[n, t, 1] = 2.0 * r[0] * d_, 2.0 * r[1] * a_
+            luu[n, t, 0, 0], luu[n, t, 1, 1] = 2.0 * r[0], 2.0 * r[1]
+            vals = (d_ - steer_max, -d_ - steer_max, a_ - accel_max, accel_min - a_)
+            for i in range(4):
+                margin = m_steer if i < 2 else m_accel
+                on = 1.0 if vals[i] > -margin else 0.0
+                ou[n, t, i] = on
+                ku[n, t, i] = vals[i] * on
+        for t in range(T + 1):
+            nx, ny = -np.sin(yaw[n, t]), np.cos(yaw[n, t])
+            ex, ey = X[n, t, 0] - foot[n, t, 0], X[n, t, 1] - foot[n, t, 1]
+            lx[n, t, 0], lx[n, t, 1] = 2.0 * q[0] * ex, 2.0 * q[0] * ey
+            lx[n, t, 3] = 2.0 * q[3] * (X[n, t, 3] - vref[n, t])
+            lxx[n, t, 0, 0], lxx[n, t, 0, 1] = 2.0 * q[0] * nx * nx, 2.0 * q[0] * nx * ny
+            lxx[n, t, 1, 0], lxx[n, t, 1, 1] = 2.0 * q[0] * ny * nx, 2.0 * q[0] * ny * ny
+            lxx[n, t, 2, 2], lxx[n, t, 3, 3] = 2.0 * q[2], 2.0 * q[3]
+            if t == 0:
+                continue
+            lateral = nx * ex + ny * ey
+            if abs(lateral) > half - road_act:
+                Gr[n, t - 1, 0, 0], Gr[n, t - 1, 0, 1] = nx, ny
+                Gr[n, t - 1, 1, 0], Gr[n, t - 1, 1, 1] = -nx, -ny
+                kr[n, t - 1, 0], kr[n, t - 1, 1] = lateral - half, -lateral - half
+            if X[n, t, 3] < speed_act and U[n, t - 1, 1] < 0.0:  # stopping: keep v >= 0 in the linear model
+                Gr[n, t - 1, 2, 3] = -1.0
+                kr[n, t - 1, 2] = -X[n, t, 3]
+    Ga = np.zeros((P, R, 4, 4))
+    Gb = np.zeros((P, R, 4, 4))
+    kp = np.zeros((P, R, 4))
+    d = np.array([ellipse[0], ellipse[1]])
+    inv = np.array([ellipse[2], ellipse[3]])
+    co, eps, act = ellipse[4], ellipse[5], ellipse[6]
+    v1, v2 = np.empty(2), np.empty(2)
+    da1, db1 = np.zeros((2, 4)), np.zeros((2, 4))
+    da2, db2 = np.zeros((2, 4)), np.zeros((2, 4))
+    ga, gb = np.zeros((4, 4)), np.zeros((4, 4))
+    prev = np.empty(4)
+    closing = np.empty(4, dtype=np.bool_)
+    for p in range(P):
+        a, b = pairs[p, 0], pairs[p, 1]
+        closing[:] = True
+        for rr in range(R):
+            if rr < T:
+                xa, xb = X[a, rr + 1], X[b, rr + 1]
+            else:
+                xa, xb = E[a, rr - T], E[b, rr - T]
+            _ellipse_into(xa, xb, d, inv, co, True, v1, da1, db1)  # a's circles against b's ellipse
+            _ellipse_into(xb, xa, d, inv, co, True, v2, da2, db2)  # b's circles against a's ellipse
+            for c in range(2):
+                for i in range(4):
+                    ga[c, i], gb[c, i] = -da1[c, i], -db1[c, i]
+                    ga[2 + c, i], gb[2 + c, i] = -db2[c, i], -da2[c, i]
+            for row in range(4):
+                val = v1[row] if row < 2 else v2[row - 2]
+                if rr >= T:  # a tail row counts while l still falls along the tail (the approach, not beyond)
+                    closing[row] = closing[row] and val < prev[row]
+                prev[row] = val
+                if val >= act or not closing[row]:
+                    continue
+                kp[p, rr, row] = eps - val
+                for i in range(4):
+                    if rr < T:
+                        Ga[p, rr, row, i], Gb[p, rr, row, i] = ga[row, i], gb[row, i]
+                    else:  # a tail row: through the tail's Jacobian onto the terminal state
+                        sa, sb = 0.0, 0.0
+                        for m in range(4):
+                            sa += ga[row, m] * JE[a, rr - T, m, i]
+                            sb += gb[row, m] * JE[b, rr - T, m, i]
+                        Ga[p, rr, row, i], Gb[p, rr, row, i] = sa, sb
+    return A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp
+
+
+@nb.njit(**_JIT)
+def admm_inner(lin, pairs, dual, sigma, rho, mu, iters):
+    """``iters`` ADMM iterations (steps 2-5 of ``plan.admm``) of every vehicle, batched; the copies and multipliers
+    ``dual = (yu, zu, su, yr, zr, sr, yp, zp, pp, sp)`` are updated in place. The augmented Hessians do not change
+    between iterations, so the Riccati matrix recursion runs once. Returns the last primal step ``dX, dU``, its
+    feedback ``K, k`` and, per iteration, the consensus residual ``max |y_a - y_b|`` over pair rows and the dual
+    residual ``sigma max |z - z_prev|``."""
+    A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp = lin
+    yu, zu, su, yr, zr, sr, yp, zp, pp, sp = dual
+    N, T = lu.shape[0], lu.shape[1]
+    P, R = Ga.shape[0], Ga.shape[1]
+    c = 1.0 / sigma
+    cp = 1.0 / (sigma + 2.0 * rho)
+    lxx_a = lxx.copy()
+    luu_a = luu.copy()
+    for n in range(N):
+        for t in range(T):
+            luu_a[n, t, 0, 0] += c * (ou[n, t, 0] + ou[n, t, 1])
+            luu_a[n, t, 1, 1] += c * (ou[n, t, 2] + ou[n, t, 3])
+            for i in range(4):
+                for j in range(4):
+                    s = 0.0
+                    for row in range(3):
+                        s += Gr[n, t, row, i] * Gr[n, t, row, j]
+                    lxx_a[n, t + 1, i, j] += c * s
+    for p in range(P):
+        for side in range(2):
+            G = Ga[p] if side == 0 else Gb[p]
+            n = pairs[p, side]
+            for rr in range(R):
+                st = min(rr + 1, T)
+                for i in range(4):
+                    for j in range(4):
+                        s = 0.0
+                        for row in range(4):
+                            s += G[rr, row, i] * G[rr, row, j]
+                        lxx_a[n, st, i, j] += cp * s
+    K, inv_quu, qxu = riccati_factor(A, B, lxx_a, luu_a, np.full(N, mu))
+    lx_a = np.empty_like(lx)
+    lu_a = np.empty_like(lu)
+    ru = np.empty_like(ku)
+    rr_ = np.empty_like(kr)
+    rp = np.empty((P, 2, R, 4))
+    cons = np.zeros(iters)
+    dres = np.zeros(iters)
+    k = np.zeros((N, T, 2))
+    dX = np.zeros((N, T + 1, 4))
+    dU = np.zeros((N, T, 2))
+    for it in range(iters):
+        # 2-3. multipliers and r (pair rows: the partner's copy is the other side)
+        for p in range(P):
+            for rr in range(R):
+                for row in range(4):
+                    y0, y1 = yp[p, 0, rr, row], yp[p, 1, rr, row]
+                    pp[p, 0, rr, row] += rho * (y0 - y1)
+                    pp[p, 1, rr, row] += rho * (y1 - y0)
+                    for side in range(2):
+                        sp[p, side, rr, row] += sigma * (yp[p, side, rr, row] - zp[p, side, rr, row])
+                        rp[p, side, rr, row] = (
+                            sigma * zp[p, side, rr, row]
+                            + rho * (y0 + y1)
+                            - pp[p, side, rr, row]
+                            - sp[p, side, rr, row]
+                            + 0.5 * kp[p, rr, row]
+                        )
+        for n in range(N):
+            for t in range(T):
+                for i in range(4):
+                    su[n, t, i] += sigma * (yu[n, t, i] - zu[n, t, i])
+                    ru[n, t, i] = sigma * zu[n, t, i] - su[n, t, i] + ku[n, t, i]
+                for i in range(3):
+                    sr[n, t, i] += sigma * (yr[n, t, i] - zr[n, t, i])
+                    rr_[n, t, i] = sigma * zr[n, t, i] - sr[n, t, i] + kr[n, t, i]
+        # 4. primal step: own rows and the pair rows each vehicle holds, then one LQR vector pass
+        lx_a[:] = lx
+        for n in range(N):
+            for t in range(T):
+                o = ou[n, t]
+                lu_a[n, t, 0] = lu[n, t, 0] + c * (o[0] * ru[n, t, 0] - o[1] * ru[n, t, 1])
+                lu_a[n, t, 1] = lu[n, t, 1] + c * (o[2] * ru[n, t, 2] - o[3] * ru[n, t, 3])
+                for i in range(4):
+                    s = 0.0
+                    for row in range(3):
+                        s += Gr[n, t, row, i] * rr_[n, t, row]
+                    lx_a[n, t + 1, i] += c * s
+        for p in range(P):
+            for side in range(2):
+                G = Ga[p] if side == 0 else Gb[p]
+                n = pairs[p, side]
+                for rr in range(R):
+                    st = min(rr + 1, T)
+                    for i in range(4):
+                        s = 0.0
+                        for row in range(4):
+                            s += G[rr, row, i] * rp[p, side, rr, row]
+                        lx_a[n, st, i] += cp * s
+        k = riccati_solve(A, B, inv_quu, qxu, lx_a, lu_a)
+        dX, dU = lqr_forward(A, B, K, k)
+        # 5. copies and their projections
+        dz = 0.0
+        for n in range(N):
+            for t in range(T):
+                g = (dU[n, t, 0], -dU[n, t, 0], dU[n, t, 1], -dU[n, t, 1])
+                for i in range(4):
+                    yu[n, t, i] = c * (ru[n, t, i] + ou[n, t, i] * g[i])
+                    z = max(0.0, yu[n, t, i] + su[n, t, i] / sigma)
+                    dz = max(dz, abs(z - zu[n, t, i]))
+                    zu[n, t, i] = z
+                for row in range(3):
+                    s = rr_[n, t, row]
+                    for i in range(4):
+                        s += Gr[n, t, row, i] * dX[n, t + 1, i]
+                    yr[n, t, row] = c * s
+                    z = max(0.0, yr[n, t, row] + sr[n, t, row] / sigma)
+                    dz = max(dz, abs(z - zr[n, t, row]))
+                    zr[n, t, row] = z
+        gap = 0.0
+        for p in range(P):
+            for side in range(2):
+                G = Ga[p] if side == 0 else Gb[p]
+                n = pairs[p, side]
+                for rr in range(R):
+                    st = min(rr + 1, T)
+                    for row in range(4):
+                        s = rp[p, side, rr, row]
+                        for i in range(4):
+                            s += G[rr, row, i] * dX[n, st, i]
+                        yp[p, side, rr, row] = cp * s
+                        z = max(0.0, yp[p, side, rr, row] + sp[p, side, rr, row] / sigma)
+                        dz = max(dz, abs(z - zp[p, side, rr, row]))
+                        zp[p, side, rr, row] = z
+            for rr in range(R):
+                for row in range(4):
+                    gap = max(gap, abs(yp[p, 0, rr, row] - yp[p, 1, rr, row]))
+        cons[it] = gap
+        dres[it] = sigma * dz
+    return dX, dU, K, k, cons, dres
+
+
+@nb.njit(**_JIT)
+def pair_penalty(X, E, pairs, ellipse, offset):
+    """``sum min(l - offset, 0)^2`` per candidate and pair ``(nA, P)`` over steps 1..T and the tail states, for
+    ``X: (nA, N, T+1, 4)``, ``E: (nA, N, J, 4)``; ``ellipse`` as in ``linearize``."""
+    nA, T = X.shape[0], X.shape[2] - 1
+    P, nJ = pairs.shape[0], E.shape[2]
+    d = np.array([ellipse[0], ellipse[1]])
+    inv = np.array([ellipse[2], ellipse[3]])
+    co = ellipse[4]
+    out = np.zeros((nA, P))
+    v1, v2 = np.empty(2), np.empty(2)
+    scratch_a, scratch_b = np.zeros((2, 4)), np.zeros((2, 4))
+    for al in range(nA):
+        for p in range(P):
+            a, b = pairs[p, 0], pairs[p, 1]
+            s = 0.0
+            for rr in range(T + nJ):
+                if rr < T:
+                    xa, xb = X[al, a, rr + 1], X[al, b, rr + 1]
+                else:
+                    xa, xb = E[al, a, rr - T], E[al, b, rr - T]
+                _ellipse_into(xa, xb, d, inv, co, False, v1, scratch_a, scratch_b)
+                _ellipse_into(xb, xa, d, inv, co, False, v2, scratch_a, scratch_b)
+                for c in range(2):
+                    s += min(v1[c] - offset, 0.0) ** 2 + min(v2[c] - offset, 0.0) ** 2
+            out[al, p] = s
+    return out
