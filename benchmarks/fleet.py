@@ -1,5 +1,5 @@
-"""Fleet benchmark: one episode with 10 CAVs (requests for 200 s, run until delivered or the cap), independent
-planner, DF dispatch, on the built-in town and Town10HD.
+"""Fleet benchmark: one episode with 10 CAVs (requests for 200 s, run until delivered or the cap), DF dispatch, on
+the built-in town and Town10HD, with the independent iLQR planner and with ADMM + Manhattan grouping.
 
 Reports simulated seconds per wall second (the ratio to real time) and planner time per MPC round (median, p90),
 and what share of the wall time the planner takes. Goal (issue: fleet): at least 20x faster than real time.
@@ -20,8 +20,8 @@ from lmmcodrive.plan.planner import make_planner
 from lmmcodrive.schedule import make_dispatcher
 
 
-def bench(map_name: str, episode: int) -> dict:
-    config = apply_overrides(ExperimentConfig(), {"map": {"name": map_name}})
+def bench(map_name: str, episode: int, planner: str) -> dict:
+    config = apply_overrides(ExperimentConfig(), {"map": {"name": map_name}, "planner": {"name": planner}})
     scenario = build_scenario(config)
     t = time.perf_counter()
     result = run_episode(scenario, config, make_dispatcher("df"), make_planner(config.planner, config.vehicle), episode)
@@ -30,6 +30,7 @@ def bench(map_name: str, episode: int) -> dict:
     m = result.metrics
     return {
         "map": scenario.network.name,
+        "planner": planner,
         "episode": episode,
         "sim_s": m["sim_time_s"],
         "wall_s": wall,
@@ -50,11 +51,12 @@ def main() -> None:
     parser.add_argument("--out", help="JSON output path (default benchmarks/results/fleet.json)")
     args = parser.parse_args()
     maps = builtin_and("Town10HD")
-    results = [bench(m, args.episode) for m in maps]
+    results = [bench(m, args.episode, planner) for m in maps for planner in ("independent", "admm")]
     table = print_table(
-        "Fleet: one episode, 10 CAVs, independent iLQR planner, DF dispatch",
+        "Fleet: one episode, 10 CAVs, DF dispatch",
         [
             "map",
+            "planner",
             "sim s",
             "wall s",
             "x real time",
@@ -67,6 +69,7 @@ def main() -> None:
         [
             [
                 r["map"],
+                r["planner"],
                 r["sim_s"],
                 r["wall_s"],
                 r["realtime_factor"],

@@ -52,9 +52,7 @@ def _add_experiment(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="seconds during which requests arrive (default 200)")
     p.add_argument("--time-cap", type=float, metavar="S", help="longest episode in simulated seconds (default 600)")
     p.add_argument("--idle-policy", choices=["cruise", "park"], help="what free vehicles do (default cruise)")
-    p.add_argument(
-        "--planner", choices=["independent", "admm", "centralized"], help="motion planner (default independent)"
-    )
+    p.add_argument("--planner", choices=["independent", "admm", "centralized"], help="motion planner (default admm)")
     p.add_argument(
         "--grouping",
         choices=["manhattan", "all", "none"],

@@ -92,7 +92,8 @@ class PlannerConfig:
     """Motion planning (MPC).
 
     Attributes:
-        name: ``independent`` (each vehicle plans alone with iLQR).
+        name: ``admm`` (groups at collision risk plan together with consensus ADMM, singletons with iLQR),
+            ``independent`` (each vehicle plans alone with iLQR) or ``centralized`` (IPOPT per group, slow).
         horizon: planning horizon T_p [steps]; execute: executed steps T_e per MPC round.
         v_ref: target speed of vehicles with a task [m/s]; v_cruise: of free cruising vehicles [m/s].
         a_lat: lateral acceleration allowed in curves [m/s^2]; a_dec: braking used by the speed profile [m/s^2].
@@ -115,7 +116,7 @@ class PlannerConfig:
             workers: pool size (0: the number of cores).
     """
 
-    name: str = "independent"
+    name: str = "admm"
     horizon: int = 15
     execute: int = 10
     v_ref: float = 10.0

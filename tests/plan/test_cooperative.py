@@ -70,11 +70,11 @@ def test_centralized_planner_through_the_protocol():
     assert pair_values(result.X, np.array([[0, 1]]))[:, 1:].min() >= 0.1 - 1e-6
 
 
-def test_a_full_town10hd_episode_with_admm_and_manhattan_grouping_has_no_collision():
-    """10 CAVs, DF dispatch, DESIGN's demand, episode 2, every default of the ADMM planner. Measured on the same
-    code: episodes 1 and 4 had 1 collision each (the 1.5 s horizon is shorter than the 2 s a car needs to stop
-    from 10 m/s), and episode 3 gridlocks after a collision at a junction (16 of 46 served); see
-    docs/performance.md. The independent planner had 15-34 collisions per episode."""
+@pytest.mark.parametrize("episode", [1, 2, 3, 4])
+def test_a_full_town10hd_episode_with_admm_and_manhattan_grouping_has_no_collision(episode):
+    """10 CAVs, DF dispatch, DESIGN's demand, every default of the ADMM planner (braking tails included). Without
+    the tails (``planner.tail_time: 0``) the same episodes had 1, 0, 7 and 0 collisions and episode 3 jammed (15 of
+    46 delivered; docs/performance.md); the independent planner has 15-34 collisions per episode."""
     from lmmcodrive.experiment.compare import build_scenario
     from lmmcodrive.experiment.episode import run_episode
     from lmmcodrive.schedule import make_dispatcher
@@ -86,7 +86,7 @@ def test_a_full_town10hd_episode_with_admm_and_manhattan_grouping_has_no_collisi
     assert config.fleet.vehicles == 10 and config.planner.grouping == "manhattan"
     scenario = build_scenario(config)
     planner = make_planner(config.planner, config.vehicle)
-    result = run_episode(scenario, config, make_dispatcher("df"), planner, 2)
+    result = run_episode(scenario, config, make_dispatcher("df"), planner, episode)
     m = result.metrics
     assert m["collisions"] == 0
     assert m["served"] == m["requests"]  # and nobody waits for ever: every request is delivered

@@ -44,7 +44,8 @@ Each outer iteration is three compiled calls (``plan.kernels``: ``linearize``, `
 the same iteration written per vehicle in numpy, with explicit messages, and a test checks that both agree.
 
 Several independent groups can be solved in one batch: pairs only join vehicles of the same group, and a group that
-has converged is frozen while the others continue, so the answer per group is the same as solving it alone.
+has stopped leaves the batch while the others continue, so the answer per group is the same as solving it alone
+and costs what it would alone.
 """
 
 from __future__ import annotations
@@ -188,6 +189,12 @@ class DualState:
     def arrays(self) -> tuple[np.ndarray, ...]:
         return tuple(getattr(self, f.name) for f in fields(self))
 
+    def take(self, vehicles: np.ndarray, pairs: np.ndarray) -> DualState:
+        """The state of a subset: boolean masks over vehicles and pairs."""
+        own = (self.yu, self.zu, self.su, self.yr, self.zr, self.sr)
+        shared = (self.yp, self.zp, self.pp, self.sp)
+        return DualState(*(a[vehicles] for a in own), *(a[pairs] for a in shared))
+
     def reset_multipliers(self, lin: Linearization | None = None, slack: bool = True) -> None:
         """Start an outer iteration: ``p = 0``; ``s = 0`` (DESIGN) or, with ``slack``, ``s`` at its fixed-point
         value for a zero step: the row's slack ``min(k, 0)`` where its copy ``z`` is zero (split equally between
@@ -309,20 +316,22 @@ def solve(
     n_groups = int(labels.max()) + 1 if len(labels) else 0
     X, U = rollout_applied(x0, U0, p)
     pairs = coupled_pairs(X, labels, s.couple_distance, braking_tails(X[:, -1], ref, s)[0])
+    all_pairs = pairs
     i, j = np.triu_indices(len(x0), k=1)
     group_pairs = np.column_stack((i, j))[labels[i] == labels[j]].astype(int)
-    pair_group = labels[group_pairs[:, 0]] if len(group_pairs) else np.zeros(0, dtype=int)
     size = np.bincount(labels, minlength=n_groups)
     st = DualState.zeros(len(x0), len(pairs), U.shape[1], U.shape[1] + len(s.tail_taus))
-    J = ilqr.tracking_cost(X, U, ref, w)
-    Jg = _group_sums(J, labels, n_groups)
+    Jg = _group_sums(ilqr.tracking_cost(X, U, ref, w), labels, n_groups)
     active = np.ones(n_groups, dtype=bool)
     converged = np.zeros(n_groups, dtype=bool)
     outer = np.zeros(n_groups, dtype=int)
-    penalty_g = _group_sums(pair_penalty(X, ref, group_pairs, s), pair_group, n_groups)
+    penalty_g = _group_sums(pair_penalty(X, ref, group_pairs, s), labels[group_pairs[:, 0]], n_groups)
     cons_hist, dual_hist = [], []
     inner = 0
     alphas = np.asarray(s.alphas)
+    # The working set: the vehicles of groups still iterating (a group that stops is retired from it, so the
+    # others' iterations cost what they would alone). ``work`` maps working rows to the caller's vehicles.
+    X_out, U_out, full_ref, work = X.copy(), U.copy(), ref, np.arange(len(x0))
     while active.any():
         lin = linearize(X, U, ref, pairs, p, w, s)
         st.reset_multipliers(lin, s.slack_start)
@@ -331,14 +340,12 @@ def solve(
         cons_hist.extend(cons)
         dual_hist.extend(dual)
         Xn, Un = ilqr.feedback_rollout(X, U, K, k, alphas, p)
-        Jn = ilqr.tracking_cost(Xn, Un, ref, w)  # (nA, N)
-        pen = _group_sums(pair_penalty(Xn, ref, group_pairs, s), pair_group, n_groups)  # (nA, G)
-        Jn_g = _group_sums(Jn, labels, n_groups)
+        Jn_g = _group_sums(ilqr.tracking_cost(Xn, Un, ref, w), labels, n_groups)  # (nA, G)
+        pen = _group_sums(pair_penalty(Xn, ref, group_pairs, s), labels[group_pairs[:, 0]], n_groups)
         order = np.lexsort((Jn_g, np.round(pen, 12)), axis=0)[0]  # smallest penalty, then smallest cost
         pick = order[labels]
-        upd = active[labels]
-        X = np.where(upd[:, None, None], Xn[pick, np.arange(len(x0))], X)
-        U = np.where(upd[:, None, None], Un[pick, np.arange(len(x0))], U)
+        X = Xn[pick, np.arange(len(X))]
+        U = Un[pick, np.arange(len(U))]
         J_new = Jn_g[order, np.arange(n_groups)]
         pen_new = pen[order, np.arange(n_groups)]
         rel = np.abs(Jg - J_new) / np.maximum(np.abs(Jg), 1e-9)
@@ -348,17 +355,27 @@ def solve(
         Jg = np.where(active, J_new, Jg)
         penalty_g = np.where(active, pen_new, penalty_g)
         active &= ~(ok | (outer >= s.max_outer))
+        keep = active[labels]
+        if not keep.all():  # retire the groups that stopped
+            X_out[work[~keep]], U_out[work[~keep]] = X[~keep], U[~keep]
+            remap = np.cumsum(keep) - 1
+            pair_keep = keep[pairs[:, 0]]
+            st = st.take(keep, pair_keep)
+            pairs = remap[pairs[pair_keep]].reshape(-1, 2)
+            group_pairs = remap[group_pairs[keep[group_pairs[:, 0]]]].reshape(-1, 2)
+            X, U, labels, work = X[keep], U[keep], labels[keep], work[keep]
+            ref = ref.take(np.flatnonzero(keep))
     status = tuple("converged" if c else "max_outer" for c in converged)
     return ADMMResult(
-        X,
-        U,
+        X_out,
+        U_out,
         status,
         tuple(int(o) for o in outer),
         inner,
         np.asarray(cons_hist),
         np.asarray(dual_hist),
         penalty_g,
-        ilqr.tracking_cost(X, U, ref, w),
-        pairs,
+        ilqr.tracking_cost(X_out, U_out, full_ref, w),
+        all_pairs,
         time.perf_counter() - t_start,
     )
