@@ -26,7 +26,7 @@ def bench(map_name: str, episode: int, planner: str) -> dict:
     t = time.perf_counter()
     result = run_episode(scenario, config, make_dispatcher("df"), make_planner(config.planner, config.vehicle), episode)
     wall = time.perf_counter() - t
-    planner = [r["planner_s"] * 1000 for r in result.rounds]
+    planner_ms = [r["planner_s"] * 1000 for r in result.rounds]
     m = result.metrics
     return {
         "map": scenario.network.name,
@@ -35,9 +35,9 @@ def bench(map_name: str, episode: int, planner: str) -> dict:
         "sim_s": m["sim_time_s"],
         "wall_s": wall,
         "realtime_factor": m["sim_time_s"] / wall,
-        "planner_ms_median": percentile(planner, 50),
-        "planner_ms_p90": percentile(planner, 90),
-        "planner_share": sum(planner) / 1000 / wall,
+        "planner_ms_median": percentile(planner_ms, 50),
+        "planner_ms_p90": percentile(planner_ms, 90),
+        "planner_share": sum(planner_ms) / 1000 / wall,
         "served": m["served"],
         "requests": m["requests"],
         "collisions": m["collisions"],
