@@ -10,16 +10,16 @@ from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.admm_agents import make_agents, run_agents
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.dynamics import VehicleParams, rollout
+from lmmcodrive.plan.reference import nearest_on_window
 from tests.plan.scenarios import SCENARIOS
 
 P = VehicleParams()
 EPS = EllipseModel().eps
 #: ADMM plans may end this far inside the margin eps: l >= eps - 0.1, the circles never enter the ellipse.
 CONSTRAINT_TOLERANCE = 0.1
-#: ADMM's cost may differ from IPOPT's on the same problem by this fraction: the issue's 10 % (measured 0.7 % on the
-#: crossing, 0.6 % head-on). The four-way crossing is symmetric, and the decentralized iteration keeps it so: all
-#: four cars brake alike (measured 1.93x IPOPT's cost), where IPOPT lets two cars go first.
-COST_TOLERANCE = {"crossing": 0.10, "head_on": 0.10, "four_way": 1.0}
+#: ADMM's cost may differ from IPOPT's on the same problem (lane bound included) by the issue's 10 %; measured:
+#: crossing 0.962 (ADMM ends 0.05 inside eps), head-on 0.994, four-way 1.079.
+COST_TOLERANCE = {"crossing": 0.10, "head_on": 0.10, "four_way": 0.10}
 
 
 def all_pairs(n):
@@ -79,8 +79,8 @@ def test_braking_tails_leave_every_car_a_safe_stop(solved):
     assert tail_l(tailed) >= EPS - CONSTRAINT_TOLERANCE
 
 
-# "following" is left out: IPOPT stops at its iteration cap there (500 or 3000 per reference update, at a cost of
-# 44.59 against ADMM's 44.57), so it is no yardstick for that case.
+# "following" is left out: IPOPT stops at its iteration cap there (500 per reference update; cost 68.0 against
+# ADMM's 53.3), so it is no yardstick for that case.
 @pytest.mark.parametrize("name", sorted(COST_TOLERANCE))
 def test_admm_cost_against_ipopt(name, solved):
     x0, U0, ref = SCENARIOS[name]
@@ -88,7 +88,14 @@ def test_admm_cost_against_ipopt(name, solved):
     c = centralized.solve(x0, U0, ref, P)
     assert c.status == "Solve_Succeeded"
     assert min_l(c.X) >= EPS - 1e-6
+    assert np.abs(lateral(c.X, ref)).max() <= admm.ADMMSettings().road_half_width + 1e-3  # the same lane bound
     assert abs(res.cost.sum() / c.cost.sum() - 1.0) <= COST_TOLERANCE[name]
+
+
+def lateral(X, ref):
+    """Offset of every state from its nearest reference point [m], positive to the left."""
+    foot, yaw, _ = nearest_on_window(X[..., :2], ref)
+    return np.sum(np.stack((-np.sin(yaw), np.cos(yaw)), -1) * (X[..., :2] - foot), -1)
 
 
 def _linearised(name):

@@ -6,8 +6,9 @@ for both orders of every pair of the group (written as ``||e||^2 >= (1 + eps)^2`
 depends on the solution, so it is fixed from the current iterate, the NLP is solved, the references are recomputed
 from the solution, and this repeats ``ref_updates`` times (the fixed point is the problem the ADMM outer loop
 converges to). The position error is measured along the path normal, as in the ADMM's Gauss-Newton model.
-The ADMM's optional braking-tail rows (``planner.tail_time``) are not part of this problem; comparisons of the two
-solvers (tests, ``benchmarks/planning.py``) run the ADMM without them.
+The lateral offset from the reference is bounded by ``road_half_width`` as in the ADMM's road rows (the lane; with
+the references fixed per update like the cost's). The ADMM's braking-tail rows (``planner.tail_time``) are not part
+of this problem; comparisons of the two solvers (tests, ``benchmarks/planning.py``) run the ADMM without them.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lmmcodrive.config import PlannerConfig
 from lmmcodrive.plan import ilqr
 from lmmcodrive.plan.collision import EllipseModel
 from lmmcodrive.plan.dynamics import VehicleParams, rollout_applied
@@ -65,8 +67,11 @@ def solve(
     model: EllipseModel = EllipseModel(),
     ref_updates: int = 3,
     max_iter: int = 500,
+    road_half_width: float | None = PlannerConfig().road_half_width,
 ) -> CentralizedResult:
-    """Solve jointly for all vehicles of one group, starting from ``U0`` (warm start)."""
+    """Solve jointly for all vehicles of one group, starting from ``U0`` (warm start). ``road_half_width`` [m]
+    bounds each vehicle's lateral offset from its reference, as the ADMM's road rows do (None: unbounded); a
+    vehicle that starts farther out keeps its initial offset as its bound."""
     import casadi as ca
 
     t0 = time.perf_counter()
@@ -76,6 +81,8 @@ def solve(
     q, r = np.asarray(w.q), np.asarray(w.r)
     for _ in range(ref_updates):
         foot, yaw, v_ref = nearest_on_window(X[..., :2], ref)
+        normal = np.stack((-np.sin(yaw), np.cos(yaw)), -1)
+        start = np.abs(np.sum(normal[:, 0] * (x0[:, :2] - foot[:, 0]), -1))
         opti = ca.Opti()
         Xs = [opti.variable(4, T + 1) for _ in range(n)]
         Us = [opti.variable(2, T) for _ in range(n)]
@@ -91,6 +98,8 @@ def solve(
                 nx, ny = -np.sin(yaw[i, t]), np.cos(yaw[i, t])
                 lat = nx * (Xs[i][0, t] - foot[i, t, 0]) + ny * (Xs[i][1, t] - foot[i, t, 1])
                 cost += q[0] * lat**2 + q[3] * (Xs[i][3, t] - v_ref[i, t]) ** 2
+                if road_half_width is not None and t > 0:
+                    opti.subject_to(opti.bounded(-max(road_half_width, start[i]), lat, max(road_half_width, start[i])))
                 if t < T:
                     cost += r[0] * Us[i][0, t] ** 2 + r[1] * Us[i][1, t] ** 2
             opti.set_initial(Xs[i], X[i].T)

@@ -53,8 +53,8 @@ def _solve_admm_group(args):
 
 
 def _solve_central_group(args):
-    x0, U0, ref, p, w, model = args
-    res = centralized.solve(x0, U0, ref, p, w, model)
+    x0, U0, ref, p, w, model, road = args
+    res = centralized.solve(x0, U0, ref, p, w, model, road_half_width=road)
     return res.X, res.U, res.iterations, res.status, float("nan"), res.wall_time
 
 
@@ -168,7 +168,8 @@ class CentralizedPlanner(_GroupPlanner):
 
     def _group_args(self, problem, g):
         model = EllipseModel(eps=self.config.collision_margin)
-        return (problem.x0[g], problem.U0[g], problem.ref.take(g), self.params, self.weights, model)
+        road = self.config.road_half_width
+        return (problem.x0[g], problem.U0[g], problem.ref.take(g), self.params, self.weights, model, road)
 
     def _group_fn(self):
         return _solve_central_group
