@@ -190,6 +190,24 @@ def test_a_batch_of_groups_equals_solving_each_alone():
     assert both.outer_iterations == (alone_a.outer_iterations[0], alone_b.outer_iterations[0])
 
 
+def test_uncoupled_parts_of_one_group_are_solved_as_separate_problems():
+    """Two pairs far apart in one group share no row: the group's plan is each pair's plan alone, and its record
+    gathers both (converged when both are, the larger iteration count)."""
+    xa, Ua, ra = SCENARIOS["crossing"]
+    xb, Ub, rb = SCENARIOS["following"]
+    from lmmcodrive.plan.reference import RefWindow
+
+    xb = xb + np.array([500.0, 0, 0, 0])
+    rb = RefWindow(rb.xy + np.array([500.0, 0.0]), rb.yaw, rb.v)
+    ref = RefWindow(np.concatenate([ra.xy, rb.xy]), np.concatenate([ra.yaw, rb.yaw]), np.concatenate([ra.v, rb.v]))
+    one = admm.solve(np.concatenate([xa, xb]), np.concatenate([Ua, Ub]), ref, np.zeros(4, int), P)
+    alone_a = admm.solve(xa, Ua, ra, np.zeros(2, int), P)
+    alone_b = admm.solve(xb, Ub, rb, np.zeros(2, int), P)
+    assert np.allclose(one.X[:2], alone_a.X) and np.allclose(one.X[2:], alone_b.X)
+    assert one.outer_iterations == (max(alone_a.outer_iterations[0], alone_b.outer_iterations[0]),)
+    assert one.status == ("converged",) and one.pairs.tolist() == [[0, 1], [2, 3]]
+
+
 def test_result_record():
     x0, U0, ref = SCENARIOS["crossing"]
     res = admm.solve(x0, U0, ref, np.zeros(2, int), P)

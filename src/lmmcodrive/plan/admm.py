@@ -45,7 +45,9 @@ the same iteration written per vehicle in numpy, with explicit messages, and a t
 
 Several independent groups can be solved in one batch: pairs only join vehicles of the same group, and a group that
 has stopped leaves the batch while the others continue, so the answer per group is the same as solving it alone
-and costs what it would alone.
+and costs what it would alone. Within a group, vehicles that no chain of coupled pairs joins share no row, so
+each connected component of the pair graph is solved as its own problem (own step size and stopping rule); the
+result reports per group (converged when all its components are, their largest iteration count).
 """
 
 from __future__ import annotations
@@ -280,6 +282,25 @@ def admm_iterations(lin: Linearization, st: DualState, pairs: np.ndarray, s: ADM
     return kernels.admm_inner(lin.arrays(), pairs, st.arrays(), s.sigma, s.rho, s.mu, iters)
 
 
+def _components(n: int, pairs: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of ``n`` vertices joined by ``pairs`` (union-find): their number and a label per
+    vertex, numbered in order of their smallest vertex."""
+    parent = list(range(n))
+
+    def root(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for a, b in pairs.tolist():
+        ra, rb = root(a), root(b)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    _, labels = np.unique([root(a) for a in range(n)], return_inverse=True)
+    return int(labels.max()) + 1 if n else 0, labels
+
+
 def _group_sums(values: np.ndarray, labels: np.ndarray, n_groups: int) -> np.ndarray:
     out = np.zeros((values.shape[0], n_groups)) if values.ndim == 2 else np.zeros(n_groups)
     if values.ndim == 2:
@@ -311,12 +332,16 @@ def solve(
 ) -> ADMMResult:
     """Plan the vehicles ``x0: (N, 4)`` in the groups given by ``labels: (N,)`` from inputs ``U0: (N, T, 2)``."""
     t_start = time.perf_counter()
-    labels = np.asarray(labels)
-    _, labels = np.unique(labels, return_inverse=True)
-    n_groups = int(labels.max()) + 1 if len(labels) else 0
+    _, groups = np.unique(np.asarray(labels), return_inverse=True)
+    n_in = int(groups.max()) + 1 if len(groups) else 0
     X, U = rollout_applied(x0, U0, p)
-    pairs = coupled_pairs(X, labels, s.couple_distance, braking_tails(X[:, -1], ref, s)[0])
+    pairs = coupled_pairs(X, groups, s.couple_distance, braking_tails(X[:, -1], ref, s)[0])
     all_pairs = pairs
+    # Vehicles of a group that no chain of coupled pairs joins share no row: each connected component of the
+    # pair graph is its own problem (own line search, own stopping rule), and the group's result gathers them.
+    n_groups, labels = _components(len(x0), pairs)
+    group_of = np.zeros(n_groups, dtype=int)
+    group_of[labels] = groups
     i, j = np.triu_indices(len(x0), k=1)
     group_pairs = np.column_stack((i, j))[labels[i] == labels[j]].astype(int)
     size = np.bincount(labels, minlength=n_groups)
@@ -365,16 +390,19 @@ def solve(
             group_pairs = remap[group_pairs[keep[group_pairs[:, 0]]]].reshape(-1, 2)
             X, U, labels, work = X[keep], U[keep], labels[keep], work[keep]
             ref = ref.take(np.flatnonzero(keep))
-    status = tuple("converged" if c else "max_outer" for c in converged)
+    done = np.ones(n_in, dtype=bool)
+    np.logical_and.at(done, group_of, converged)
+    outer_in = np.zeros(n_in, dtype=int)
+    np.maximum.at(outer_in, group_of, outer)
     return ADMMResult(
         X_out,
         U_out,
-        status,
-        tuple(int(o) for o in outer),
+        tuple("converged" if c else "max_outer" for c in done),
+        tuple(int(o) for o in outer_in),
         inner,
         np.asarray(cons_hist),
         np.asarray(dual_hist),
-        penalty_g,
+        _group_sums(penalty_g, group_of, n_in),
         ilqr.tracking_cost(X_out, U_out, full_ref, w),
         all_pairs,
         time.perf_counter() - t_start,
