@@ -6,8 +6,9 @@ vehicle on an arm): wall time per MPC solve (median, p90) of ADMM (DESIGN defaul
 on the same problem, their ratio, the cost ratio, the worst constraint value and the minimum centre distance; and
 the ADMM's time with the braking-tail rows (``planner.tail_time = 2.4``), which IPOPT's problem does not have.
 Part 2: fleets of 10, 20, 50, 100 CAVs on Town04 and Town10HD, DF dispatch, Manhattan grouping, ADMM: time per
-MPC round (median, p90), group sizes, collisions over ``--rounds`` rounds; a least-squares fit of
-log(time) against log(fleet size) gives the scaling exponent.
+MPC round (median, p90), group sizes, the coupled pairs per round (the interactions the ADMM works on), the wall
+time per car plus coupled pair, collisions over ``--rounds`` rounds; a least-squares fit of log(time) against
+log(fleet size) gives the scaling exponent.
 
 Goals (issue: cooperative planning): a group of 4 in <= 20 ms median and a 10-CAV round in <= 50 ms on one core;
 >= 20x faster than IPOPT at equal safety and cost within 10%; time per round growing no faster than linearly.
@@ -29,7 +30,7 @@ from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.maps.network import LanePoint
 from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.collision import pair_values
-from lmmcodrive.plan.dynamics import VehicleParams
+from lmmcodrive.plan.dynamics import VehicleParams, rollout_applied
 from lmmcodrive.plan.grouping import ConditionalManhattan
 from lmmcodrive.plan.planner import make_planner
 from lmmcodrive.plan.reference import make_window, stack_windows
@@ -127,6 +128,18 @@ def part1(repeat: int, ipopt_max: int) -> list[dict]:
     return rows
 
 
+def _coupled_pairs(problem, groups, s: admm.ADMMSettings) -> int:
+    """The pairs the ADMM couples this round (untimed): pairs of a group within 15 m on the warm start's rollout
+    or braking tails, as in ``admm.solve``."""
+    total = 0
+    for g in groups:
+        if len(g) > 1:
+            X, _ = rollout_applied(problem.x0[g], problem.U0[g], P)
+            E = admm.braking_tails(X[:, -1], problem.ref.take(np.asarray(g)), s)[0]
+            total += len(admm.coupled_pairs(X, np.zeros(len(g), int), s.couple_distance, E))
+    return total
+
+
 def part2(map_path: str, fleet: int, rounds: int) -> dict:
     config = apply_overrides(
         ExperimentConfig(),
@@ -144,7 +157,8 @@ def part2(map_path: str, fleet: int, rounds: int) -> dict:
     )
     planner = make_planner(config.planner, config.vehicle)
     grouping = ConditionalManhattan(config.vehicle.dt, config.planner.horizon)
-    times, sizes = [], []
+    times, sizes, n_pairs = [], [], []
+    settings = admm.ADMMSettings()
     for k in range(rounds):
         world.release_requests()
         if k % 10 == 0:
@@ -155,6 +169,7 @@ def part2(map_path: str, fleet: int, rounds: int) -> dict:
         result = planner.plan(dataclasses.replace(problem, groups=groups))
         times.append(time.perf_counter() - t)
         sizes += [len(g) for g in groups]
+        n_pairs.append(_coupled_pairs(problem, groups, settings))
         world.execute(result)
     sizes = np.array(sizes)
     return {
@@ -165,6 +180,8 @@ def part2(map_path: str, fleet: int, rounds: int) -> dict:
         "mean_group": float(sizes.mean()),
         "max_group": int(sizes.max()),
         "share_in_groups": float((sizes[sizes > 1]).sum() / sizes.sum()),
+        "coupled_pairs_mean": float(np.mean(n_pairs)),
+        "us_per_pair_car": 1e6 * float(np.sum(times)) / float(np.sum(n_pairs) + rounds * fleet),
         "collisions": len(world.collisions.events),
         "rounds": rounds,
     }
@@ -236,7 +253,19 @@ def main() -> None:
             fits[name] = float(slope)
     t2 = print_table(
         "Fleets: ADMM with Manhattan grouping, time per MPC round",
-        ["map", "CAVs", "round ms median", "p90", "mean group", "max group", "share in groups", "collisions", "rounds"],
+        [
+            "map",
+            "CAVs",
+            "round ms median",
+            "p90",
+            "mean group",
+            "max group",
+            "share in groups",
+            "coupled pairs",
+            "us per (car + pair)",
+            "collisions",
+            "rounds",
+        ],
         [
             [
                 r["map"],
@@ -246,6 +275,8 @@ def main() -> None:
                 r["mean_group"],
                 r["max_group"],
                 r["share_in_groups"],
+                r["coupled_pairs_mean"],
+                r["us_per_pair_car"],
                 r["collisions"],
                 r["rounds"],
             ]
