@@ -145,11 +145,17 @@ def lqr_forward(A, B, K, k):
 
 
 @nb.njit(**_JIT)
+def _arc_terms(v, delta, dt, L):
+    """``sin(delta), cos(delta), q, b`` of the exact-arc model (``plan.dynamics``) at speed ``v``."""
+    sd, cd = np.sin(delta), np.cos(delta)
+    q = np.sqrt(max(L * L - (dt * v * sd) ** 2, 1e-9))
+    return sd, cd, q, L + dt * v * cd - q
+
+
+@nb.njit(**_JIT)
 def _step_into(x, u0, u1, dt, L, out):
     v = x[3]
-    sd, cd = np.sin(u0), np.cos(u0)
-    q = np.sqrt(max(L * L - (dt * v * sd) ** 2, 1e-9))
-    b = L + dt * v * cd - q
+    sd, _, _, b = _arc_terms(v, u0, dt, L)
     out[0] = x[0] + b * np.cos(x[2])
     out[1] = x[1] + b * np.sin(x[2])
     out[2] = x[2] + np.arcsin(min(max(dt * v * sd / L, -1.0), 1.0))
@@ -341,9 +347,7 @@ def backward_pass(A, B, lx, lxx, lu, luu, mu):
 def _jacobian_into(x, delta, dt, L, A, B):
     """``A = df/dx`` and ``B = df/du`` of the exact-arc model (``plan.dynamics.jacobians``) at one state."""
     v = x[3]
-    sd, cd = np.sin(delta), np.cos(delta)
-    q = np.sqrt(max(L * L - (dt * v * sd) ** 2, 1e-9))
-    b = L + dt * v * cd - q
+    sd, cd, q, b = _arc_terms(v, delta, dt, L)
     ct, st = np.cos(x[2]), np.sin(x[2])
     db_dv = dt * cd + dt * dt * v * sd * sd / q
     db_dd = -dt * v * sd + dt * dt * v * v * sd * cd / q
