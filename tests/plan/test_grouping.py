@@ -59,3 +59,22 @@ def test_margin_links_slow_close_pairs():
     assert ConditionalManhattan().partition(x).adjacency[0, 1]  # default margin 19.5 m
     far = np.array([[0.0, 0.0, 0.0, 3.0], [25.0, 0.0, 0.0, 3.0]])
     assert not ConditionalManhattan().partition(far).adjacency[0, 1]
+
+
+def test_components_against_scipy_on_random_graphs():
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from lmmcodrive.plan.grouping import components
+
+    rng = np.random.default_rng(8)
+    for n in (0, 1, 5, 30):
+        pairs = rng.integers(0, max(n, 1), (n, 2)) if n else np.zeros((0, 2), int)
+        count, labels = components(n, pairs)
+        if n == 0:
+            assert count == 0 and len(labels) == 0
+            continue
+        want_count, want = connected_components(
+            coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)), directed=False
+        )
+        assert count == want_count and np.array_equal(labels, want)  # both number by smallest vertex

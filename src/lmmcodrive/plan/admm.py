@@ -61,6 +61,7 @@ from lmmcodrive.config import PlannerConfig
 from lmmcodrive.plan import ilqr, kernels
 from lmmcodrive.plan.collision import EllipseModel
 from lmmcodrive.plan.dynamics import VehicleParams, rollout_applied
+from lmmcodrive.plan.grouping import components
 from lmmcodrive.plan.reference import RefWindow, nearest_on_window
 
 _DEFAULTS = PlannerConfig()  # the user-facing defaults (DESIGN §10) are defined once, in config.py
@@ -110,7 +111,8 @@ class ADMMResult:
         outer_iterations: per group; admm_iterations: total inner iterations run.
         consensus_residual, dual_residual: per inner iteration, max |y_i - y_j| over pair rows and
             sigma * max |z - z_prev|.
-        collision_penalty: per group, final ``sum min(l, 0)^2``; cost: per vehicle tracking cost.
+        collision_penalty: per group, final ``sum min(l - penalty_offset, 0)^2`` over steps 1..T and the braking
+            tails of its coupled components (``pair_penalty``); cost: per vehicle tracking cost.
         pairs: the coupled pairs ``(P, 2)``; wall_time [s].
     """
 
@@ -197,7 +199,7 @@ class DualState:
         shared = (self.yp, self.zp, self.pp, self.sp)
         return DualState(*(a[vehicles] for a in own), *(a[pairs] for a in shared))
 
-    def reset_multipliers(self, lin: Linearization | None = None, slack: bool = True) -> None:
+    def reset_multipliers(self, lin: Linearization, slack: bool = True) -> None:
         """Start an outer iteration: ``p = 0``; ``s = 0`` (DESIGN) or, with ``slack``, ``s`` at its fixed-point
         value for a zero step: the row's slack ``min(k, 0)`` where its copy ``z`` is zero (split equally between
         the two holders of a pair row), with ``y = z`` so that the first ``s`` update adds nothing.
@@ -207,7 +209,7 @@ class DualState:
         coupled pair towards each other until ``l = eps``); with two dual iterations per linearisation that bias
         dominates the step. See docs/architecture.md."""
         self.pp[:] = 0.0
-        if lin is None or not slack:
+        if not slack:
             self.su[:] = self.sr[:] = self.sp[:] = 0.0
             return
         self.su = np.minimum(lin.ku, 0.0) * (self.zu == 0.0)
@@ -282,32 +284,10 @@ def admm_iterations(lin: Linearization, st: DualState, pairs: np.ndarray, s: ADM
     return kernels.admm_inner(lin.arrays(), pairs, st.arrays(), s.sigma, s.rho, s.mu, iters)
 
 
-def _components(n: int, pairs: np.ndarray) -> tuple[int, np.ndarray]:
-    """Connected components of ``n`` vertices joined by ``pairs`` (union-find): their number and a label per
-    vertex, numbered in order of their smallest vertex."""
-    parent = list(range(n))
-
-    def root(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    for a, b in pairs.tolist():
-        ra, rb = root(a), root(b)
-        if ra != rb:
-            parent[max(ra, rb)] = min(ra, rb)
-    _, labels = np.unique([root(a) for a in range(n)], return_inverse=True)
-    return int(labels.max()) + 1 if n else 0, labels
-
-
 def _group_sums(values: np.ndarray, labels: np.ndarray, n_groups: int) -> np.ndarray:
-    out = np.zeros((values.shape[0], n_groups)) if values.ndim == 2 else np.zeros(n_groups)
-    if values.ndim == 2:
-        for a in range(values.shape[0]):
-            np.add.at(out[a], labels, values[a])
-    else:
-        np.add.at(out, labels, values)
+    """Sums over the last axis of ``values`` by ``labels``: ``(..., M)`` -> ``(..., n_groups)``."""
+    out = np.zeros((*values.shape[:-1], n_groups))
+    np.add.at(np.moveaxis(out, -1, 0), labels, np.moveaxis(values, -1, 0))
     return out
 
 
@@ -339,7 +319,7 @@ def solve(
     all_pairs = pairs
     # Vehicles of a group that no chain of coupled pairs joins share no row: each connected component of the
     # pair graph is its own problem (own line search, own stopping rule), and the group's result gathers them.
-    n_groups, labels = _components(len(x0), pairs)
+    n_groups, labels = components(len(x0), pairs)
     group_of = np.zeros(n_groups, dtype=int)
     group_of[labels] = groups
     i, j = np.triu_indices(len(x0), k=1)

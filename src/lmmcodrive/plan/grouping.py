@@ -24,8 +24,6 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 
 from lmmcodrive.config import PlannerConfig
 from lmmcodrive.errors import ConfigError
@@ -45,12 +43,32 @@ class GroupingResult:
         return tuple(len(g) for g in self.groups)
 
 
+def components(n: int, pairs: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of ``n`` vertices joined by ``pairs: (P, 2)`` (union-find): their number and a label
+    per vertex, numbered in order of their smallest vertex. A few microseconds for a handful of vehicles, where
+    scipy's ``connected_components`` costs a third of a millisecond per call."""
+    parent = list(range(n))
+
+    def root(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for a, b in np.asarray(pairs, dtype=int).reshape(-1, 2).tolist():
+        ra, rb = root(a), root(b)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    _, labels = np.unique([root(a) for a in range(n)], return_inverse=True)
+    return (int(labels.max()) + 1 if n else 0), labels.astype(int)
+
+
 def from_adjacency(adjacency: np.ndarray) -> GroupingResult:
     """Connected components of a symmetric boolean adjacency matrix."""
     n = len(adjacency)
     if n == 0:
         return GroupingResult(np.zeros(0, dtype=int), (), adjacency)
-    _, labels = connected_components(csr_matrix(adjacency), directed=False)
+    _, labels = components(n, np.argwhere(np.triu(adjacency, 1)))
     groups = sorted((np.flatnonzero(labels == g) for g in np.unique(labels)), key=lambda g: (-len(g), g[0]))
     relabel = np.empty(n, dtype=int)
     for k, g in enumerate(groups):
@@ -122,7 +140,7 @@ GROUPINGS = {
 }
 
 
-def make_grouping(name: str, dt: float, horizon: int, margin: float = 2 * 4.275) -> Grouping:
+def make_grouping(name: str, dt: float, horizon: int, margin: float = PlannerConfig().grouping_margin) -> Grouping:
     try:
         return GROUPINGS[name](dt, horizon, margin)
     except KeyError:
