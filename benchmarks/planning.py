@@ -30,7 +30,7 @@ from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.maps.network import LanePoint
 from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.collision import pair_values
-from lmmcodrive.plan.dynamics import VehicleParams, rollout_applied
+from lmmcodrive.plan.dynamics import VehicleParams
 from lmmcodrive.plan.grouping import ConditionalManhattan
 from lmmcodrive.plan.planner import make_planner
 from lmmcodrive.plan.reference import make_window, stack_windows
@@ -41,7 +41,7 @@ from lmmcodrive.sim.world import World
 
 P = VehicleParams()
 SAME = admm.ADMMSettings(tail_time=0.0)  # DESIGN's problem, the one IPOPT solves
-TAILS = admm.ADMMSettings(tail_time=2.4)  # with the braking-tail rows (planner.tail_time)
+TAILS = admm.ADMMSettings()  # the MPC's defaults: with the braking-tail rows (planner.tail_time)
 ARMS = [((-1, 0), (1, 0)), ((0, -1), (0, 1)), ((1, 0), (-1, 0)), ((0, 1), (0, -1))]  # (arm side, direction)
 
 
@@ -128,18 +128,6 @@ def part1(repeat: int, ipopt_max: int) -> list[dict]:
     return rows
 
 
-def _coupled_pairs(problem, groups, s: admm.ADMMSettings) -> int:
-    """The pairs the ADMM couples this round (untimed): pairs of a group within 15 m on the warm start's rollout
-    or braking tails, as in ``admm.solve``."""
-    total = 0
-    for g in groups:
-        if len(g) > 1:
-            X, _ = rollout_applied(problem.x0[g], problem.U0[g], P)
-            E = admm.braking_tails(X[:, -1], problem.ref.take(np.asarray(g)), s)[0]
-            total += len(admm.coupled_pairs(X, np.zeros(len(g), int), s.couple_distance, E))
-    return total
-
-
 def part2(map_path: str, fleet: int, rounds: int) -> dict:
     config = apply_overrides(
         ExperimentConfig(),
@@ -158,7 +146,6 @@ def part2(map_path: str, fleet: int, rounds: int) -> dict:
     planner = make_planner(config.planner, config.vehicle)
     grouping = ConditionalManhattan(config.vehicle.dt, config.planner.horizon)
     times, sizes, n_pairs = [], [], []
-    settings = admm.ADMMSettings()
     for k in range(rounds):
         world.release_requests()
         if k % 10 == 0:
@@ -169,7 +156,7 @@ def part2(map_path: str, fleet: int, rounds: int) -> dict:
         result = planner.plan(dataclasses.replace(problem, groups=groups))
         times.append(time.perf_counter() - t)
         sizes += [len(g) for g in groups]
-        n_pairs.append(_coupled_pairs(problem, groups, settings))
+        n_pairs.append(result.info["coupled_pairs"])
         world.execute(result)
     sizes = np.array(sizes)
     return {

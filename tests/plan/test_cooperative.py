@@ -39,6 +39,7 @@ def test_admm_planner_solves_groups_and_plans_singletons_alone():
     problem = _two_groups_and_a_single()
     result = planner.plan(problem)
     assert result.group_sizes == (2, 2, 1) and result.info["status"] == ["converged", "converged"]
+    assert result.info["coupled_pairs"] == 2  # one pair in each group of two
     for g in problem.groups[:2]:
         assert pair_values(result.X[g], np.array([[0, 1]]))[:, 1:].min() >= 0.0
     alone = make_planner(_config(name="independent").planner, c.vehicle)
@@ -60,6 +61,7 @@ def test_process_pool_gives_the_batched_answer():
     finally:
         pooled_planner.close()
     assert np.allclose(batched.X, pooled.X) and np.allclose(batched.U, pooled.U)
+    assert batched.info["coupled_pairs"] == pooled.info["coupled_pairs"] == 2
 
 
 def test_centralized_planner_through_the_protocol():

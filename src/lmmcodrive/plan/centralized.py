@@ -81,8 +81,8 @@ def solve(
     q, r = np.asarray(w.q), np.asarray(w.r)
     for _ in range(ref_updates):
         foot, yaw, v_ref = nearest_on_window(X[..., :2], ref)
-        normal = np.stack((-np.sin(yaw), np.cos(yaw)), -1)
-        start = np.abs(np.sum(normal[:, 0] * (x0[:, :2] - foot[:, 0]), -1))
+        normal0 = np.stack((-np.sin(yaw[:, 0]), np.cos(yaw[:, 0])), -1)
+        start = np.abs(np.sum(normal0 * (x0[:, :2] - foot[:, 0]), -1))  # each vehicle's offset at the start
         opti = ca.Opti()
         Xs = [opti.variable(4, T + 1) for _ in range(n)]
         Us = [opti.variable(2, T) for _ in range(n)]

@@ -62,10 +62,3 @@ def pair_values(X: np.ndarray, pairs: np.ndarray, model: EllipseModel = EllipseM
     """``l`` for both orders and both circles: ``X: (N, T+1, 4)``, ``pairs: (P, 2)`` -> ``(P, T+1, 4)``."""
     a, b = X[pairs[:, 0]], X[pairs[:, 1]]
     return np.concatenate([ellipse_value(a, b, model), ellipse_value(b, a, model)], axis=-1)
-
-
-def collision_penalty(X: np.ndarray, pairs: np.ndarray, model: EllipseModel = EllipseModel()) -> float:
-    """``sum min(l, 0)^2`` over pairs, steps 1..T, both orders and circles (DESIGN §10 stopping rule)."""
-    if len(pairs) == 0:
-        return 0.0
-    return float(np.sum(np.minimum(pair_values(X, pairs, model)[:, 1:], 0.0) ** 2))

@@ -49,13 +49,13 @@ def admm_settings(config: PlannerConfig, vehicle: VehicleConfig | None = None) -
 def _solve_admm_group(args):
     x0, U0, ref, p, w, s = args
     res = admm.solve(x0, U0, ref, np.zeros(len(x0), dtype=int), p, w, s)
-    return res.X, res.U, res.outer_iterations[0], res.status[0], float(res.collision_penalty[0]), res.wall_time
+    return res.X, res.U, res.outer_iterations[0], res.status[0], len(res.pairs), res.wall_time
 
 
 def _solve_central_group(args):
     x0, U0, ref, p, w, model, road = args
     res = centralized.solve(x0, U0, ref, p, w, model, road_half_width=road)
-    return res.X, res.U, res.iterations, res.status, float("nan"), res.wall_time
+    return res.X, res.U, res.iterations, res.status, len(x0) * (len(x0) - 1) // 2, res.wall_time  # every pair
 
 
 class _GroupPlanner:
@@ -75,7 +75,7 @@ class _GroupPlanner:
         raise NotImplementedError
 
     def _batched(self, problem: PlanningProblem, multi: list[np.ndarray]):
-        """Solve all multi-vehicle groups; returns per-group (X, U, iterations, status, penalty, seconds)."""
+        """Solve all multi-vehicle groups; returns per-group (X, U, iterations, status, coupled pairs, seconds)."""
         fn = self._group_fn()
         tasks = [self._group_args(problem, g) for g in multi]
         workers = self.config.workers or os.cpu_count() or 1
@@ -93,7 +93,8 @@ class _GroupPlanner:
         U = np.empty_like(problem.U0)
         singles = np.array([int(g[0]) for g in groups if len(g) == 1], dtype=int)
         multi = [np.asarray(g, dtype=int) for g in groups if len(g) > 1]
-        iterations, info = 0, {"group_sizes": [len(g) for g in groups], "status": [], "group_seconds": []}
+        info = {"group_sizes": [len(g) for g in groups], "status": [], "group_seconds": [], "coupled_pairs": 0}
+        iterations = 0
         if len(singles):
             res = ilqr.solve(
                 problem.x0[singles],
@@ -105,9 +106,10 @@ class _GroupPlanner:
             )
             X[singles], U[singles] = res.X, res.U
             iterations = res.iterations
-        for g, (Xg, Ug, it, status, _, secs) in zip(multi, self._solve_groups(problem, multi), strict=True):
+        for g, (Xg, Ug, it, status, n_pairs, secs) in zip(multi, self._solve_groups(problem, multi), strict=True):
             X[g], U[g] = Xg, Ug
             iterations = max(iterations, int(it))
+            info["coupled_pairs"] += int(n_pairs)
             info["status"].append(status)
             info["group_seconds"].append(secs)
         return PlanResult(X, U, iterations, time.perf_counter() - t0, tuple(len(g) for g in groups), info)
@@ -144,19 +146,12 @@ class ADMMPlanner(_GroupPlanner):
         res = admm.solve(
             problem.x0[idx], problem.U0[idx], problem.ref.take(idx), labels, self.params, self.weights, self.settings
         )
+        pair_group = labels[res.pairs[:, 0]]
         out, start = [], 0
         for k, g in enumerate(multi):
             sl = slice(start, start + len(g))
-            out.append(
-                (
-                    res.X[sl],
-                    res.U[sl],
-                    res.outer_iterations[k],
-                    res.status[k],
-                    float(res.collision_penalty[k]),
-                    res.wall_time,
-                )
-            )
+            n_pairs = int(np.sum(pair_group == k))
+            out.append((res.X[sl], res.U[sl], res.outer_iterations[k], res.status[k], n_pairs, res.wall_time))
             start += len(g)
         return out
 
