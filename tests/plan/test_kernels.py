@@ -350,3 +350,20 @@ def test_braking_tail_jacobian_and_rows():
                 G = lin.Ga if a == v else lin.Gb if b == v else None
                 if G is not None:
                     assert np.allclose(G[k, T:, :, i], fd[k] * on[k], atol=1e-4)
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.1, -0.5])
+def test_pair_penalty(offset):
+    """The compiled penalty, which skips states too far apart to matter, equals the sum over every row."""
+    X, _, ref = _perturbed("four_way", 8)
+    X = np.stack([X, X + np.array([1.5, -2.0, 0.1, 0.0])])  # two candidates; the second moves some pairs apart
+    X[1, :2, :, :2] += 6.0
+    s = admm.ADMMSettings(tail_time=2.4, penalty_offset=offset)
+    pairs = np.array([[a, b] for a in range(4) for b in range(a + 1, 4)])
+    got = admm.pair_penalty(X, ref, pairs, s)
+    E, _ = admm.braking_tails(X[:, :, -1], ref, s)
+    for c in range(2):
+        L = pair_values(np.concatenate([X[c, :, 1:], E[c]], axis=1), pairs, s.model)
+        want = (np.minimum(L - offset, 0.0) ** 2).sum(axis=(1, 2))
+        assert np.allclose(got[c], want, atol=1e-12)
+    assert (got > 0).any() and (got == 0).any()  # both near and far pairs are exercised

@@ -677,6 +677,10 @@ def pair_penalty(X, E, pairs, ellipse, offset):
     out = np.zeros((nA, P))
     v1, v2 = np.empty(2), np.empty(2)
     scratch_a, scratch_b = np.zeros((2, 4)), np.zeros((2, 4))
+    # l >= |c_a - m_b| / semi_major - 1 and |c_a - m_b| >= |p_a - p_b| - max|d| - |center_offset|: states farther
+    # apart than ``reach`` have l >= offset in both orders and add nothing (exact; most pairs of a large group).
+    reach = (1.0 + offset) / min(inv[0], inv[1]) + max(abs(d[0]), abs(d[1])) + abs(co)
+    reach2 = reach * reach if reach > 0.0 else 0.0
     for al in range(nA):
         for p in range(P):
             a, b = pairs[p, 0], pairs[p, 1]
@@ -686,6 +690,9 @@ def pair_penalty(X, E, pairs, ellipse, offset):
                     xa, xb = X[al, a, rr + 1], X[al, b, rr + 1]
                 else:
                     xa, xb = E[al, a, rr - T], E[al, b, rr - T]
+                dx, dy = xa[0] - xb[0], xa[1] - xb[1]
+                if dx * dx + dy * dy > reach2:
+                    continue
                 _ellipse_into(xa, xb, d, inv, co, False, v1, scratch_a, scratch_b)
                 _ellipse_into(xb, xa, d, inv, co, False, v2, scratch_a, scratch_b)
                 for c in range(2):
