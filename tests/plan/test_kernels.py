@@ -353,17 +353,28 @@ def test_braking_tail_jacobian_and_rows():
 
 
 @pytest.mark.parametrize("offset", [0.0, 0.1, -0.5])
-def test_pair_penalty(offset):
-    """The compiled penalty, which skips states too far apart to matter, equals the sum over every row."""
+def test_score(offset):
+    """The line search's compiled evaluation equals tracking cost, references, braking tails and the collision
+    penalty computed separately; its penalty, which skips states too far apart to matter, equals the sum over
+    every row."""
     X, _, ref = _perturbed("four_way", 8)
+    U = np.random.default_rng(9).uniform(-0.5, 0.5, (2, 4, X.shape[1] - 1, 2))
     X = np.stack([X, X + np.array([1.5, -2.0, 0.1, 0.0])])  # two candidates; the second moves some pairs apart
     X[1, :2, :, :2] += 6.0
     s = admm.ADMMSettings(tail_time=2.4, penalty_offset=offset)
+    labels = np.array([0, 1, 0, 1])
     pairs = np.array([[a, b] for a in range(4) for b in range(a + 1, 4)])
-    got = admm.pair_penalty(X, ref, pairs, s)
-    E, _ = admm.braking_tails(X[:, :, -1], ref, s)
+    sc = admm.score(X, U, ref, labels, pairs, 2, ilqr.TrackingWeights(), s)
+    cost, refs = ilqr.evaluate(X, U, ref, ilqr.TrackingWeights())
+    E, JE = admm.braking_tails(X[:, :, -1], ref, s)
+    assert np.allclose(sc.cost, cost, atol=1e-9)
+    assert np.allclose(sc.group_cost, np.stack([cost[:, labels == g].sum(1) for g in (0, 1)], 1), atol=1e-9)
+    for got, want in zip((*sc.refs, *sc.tails), (*refs, E, JE), strict=True):
+        assert got.shape == want.shape and np.allclose(got, want, atol=1e-12)
     for c in range(2):
         L = pair_values(np.concatenate([X[c, :, 1:], E[c]], axis=1), pairs, s.model)
-        want = (np.minimum(L - offset, 0.0) ** 2).sum(axis=(1, 2))
-        assert np.allclose(got[c], want, atol=1e-12)
-    assert (got > 0).any() and (got == 0).any()  # both near and far pairs are exercised
+        per_pair = (np.minimum(L - offset, 0.0) ** 2).sum(axis=(1, 2))
+        want = [per_pair[labels[pairs[:, 0]] == g].sum() for g in (0, 1)]
+        assert np.allclose(sc.group_penalty[c], want, atol=1e-12)
+        if c == 0:
+            assert (per_pair > 0).any() and (per_pair == 0).any()  # near and far pairs are both exercised

@@ -40,8 +40,10 @@ warm-start. Why rows are active near their bounds only, and why ``s`` starts at 
 cost change is below ``tol`` and its collision penalty ``sum min(l, 0)^2`` is below ``penalty_per_vehicle * n``.
 
 Each outer iteration is three compiled calls (``plan.kernels``: ``linearize``, ``admm_inner`` for the
-``admm_iters`` iterations, ``pair_penalty`` for the line search) plus the rollouts; ``plan.admm_agents`` keeps
-the same iteration written per vehicle in numpy, with explicit messages, and a test checks that both agree.
+``admm_iters`` iterations, ``score_candidates`` for the line search: the candidates' tracking cost, collision
+penalty, and the references and braking tails the next linearisation reuses) plus the rollouts;
+``plan.admm_agents`` keeps the same iteration written per vehicle in numpy, with explicit messages, and a test
+checks that both agree.
 
 Several independent groups can be solved in one batch: pairs only join vehicles of the same group, and a group that
 has stopped leaves the batch while the others continue, so the answer per group is the same as solving it alone
@@ -54,6 +56,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, fields
+from functools import cached_property
 
 import numpy as np
 
@@ -93,7 +96,7 @@ class ADMMSettings:
     tail_decel: float = _DEFAULTS.tail_decel
     model: EllipseModel = field(default_factory=EllipseModel)
 
-    @property
+    @cached_property
     def tail_taus(self) -> np.ndarray:
         """Times after the horizon's end at which the braking tails are constrained [s] (empty: no tails)."""
         if self.tail_time <= 0.0:
@@ -112,7 +115,7 @@ class ADMMResult:
         consensus_residual, dual_residual: per inner iteration, max |y_i - y_j| over pair rows and
             sigma * max |z - z_prev|.
         collision_penalty: per group, final ``sum min(l - penalty_offset, 0)^2`` over steps 1..T and the braking
-            tails of its coupled components (``pair_penalty``); cost: per vehicle tracking cost.
+            tails of every pair of its coupled components (``score``); cost: per vehicle tracking cost.
         pairs: the coupled pairs ``(P, 2)``; wall_time [s].
     """
 
@@ -251,11 +254,14 @@ def _ellipse_params(s: ADMMSettings) -> np.ndarray:
     return np.array([*m.circle_offsets, *inv, m.center_offset, m.eps, s.activation])
 
 
-def linearize(X, U, ref: RefWindow, pairs, p: VehicleParams, w: ilqr.TrackingWeights, s: ADMMSettings):
+def linearize(
+    X, U, ref: RefWindow, pairs, p: VehicleParams, w: ilqr.TrackingWeights, s: ADMMSettings, refs=None, tails=None
+):
     """Dynamics, cost model and constraint rows around ``(X, U)`` (compiled, ``plan.kernels.linearize``), with
-    the pair rows of the braking tails of ``X``'s terminal states when ``s.tail_time > 0``."""
-    foot, yaw, vref = nearest_on_window(X[..., :2], ref)
-    E, JE = braking_tails(X[:, -1], ref, s)
+    the pair rows of the braking tails of ``X``'s terminal states when ``s.tail_time > 0``. ``refs = (foot, yaw,
+    v_ref)`` at every state and ``tails = (E, dE/dx_T)``, when given, are those of ``X`` (from ``score``)."""
+    foot, yaw, vref = nearest_on_window(X[..., :2], ref) if refs is None else refs
+    E, JE = braking_tails(X[:, -1], ref, s) if tails is None else tails
     arrays = kernels.linearize(
         np.ascontiguousarray(X, dtype=float),
         np.ascontiguousarray(U, dtype=float),
@@ -284,21 +290,55 @@ def admm_iterations(lin: Linearization, st: DualState, pairs: np.ndarray, s: ADM
     return kernels.admm_inner(lin.arrays(), pairs, st.arrays(), s.sigma, s.rho, s.mu, iters)
 
 
+@dataclass(frozen=True)
+class Scores:
+    """Candidates ``(nA, ...)`` as the line search sees them (``score``): tracking cost per vehicle ``cost``, its
+    sums per group ``group_cost`` and the collision penalty per group ``group_penalty`` ``(nA, G)``; the
+    references at every state ``refs = (foot, yaw, v_ref)`` and the braking tails ``tails = (E, dE/dx_T)``."""
+
+    cost: np.ndarray
+    group_cost: np.ndarray
+    group_penalty: np.ndarray
+    refs: tuple[np.ndarray, np.ndarray, np.ndarray]
+    tails: tuple[np.ndarray, np.ndarray]
+
+    def pick(self, choice: np.ndarray) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
+        """The references and tails of candidate ``choice[i]`` for each vehicle ``i``."""
+        rows = np.arange(len(choice))
+        return tuple(a[choice, rows] for a in self.refs), tuple(a[choice, rows] for a in self.tails)
+
+
+def score(X, U, ref: RefWindow, labels, pairs, n_groups: int, w: ilqr.TrackingWeights, s: ADMMSettings) -> Scores:
+    """Tracking cost, collision penalty (``kernels.pair_penalty`` of ``pairs``, by the group of their first vehicle) and
+    the data the next linearisation needs, of candidates ``X: (nA, N, T+1, 4)``, ``U: (nA, N, T, 2)`` in groups
+    ``labels: (N,)`` (compiled, ``plan.kernels.score_candidates``)."""
+    pairs = np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2)
+    labels = np.asarray(labels, dtype=np.int64)
+    cost, cost_g, pen_g, foot, yaw, v, E, JE = kernels.score_candidates(
+        np.ascontiguousarray(X, dtype=float),
+        np.ascontiguousarray(U, dtype=float),
+        ref.xy,
+        ref.yaw,
+        ref.v,
+        np.asarray(w.q, dtype=float),
+        np.asarray(w.r, dtype=float),
+        s.tail_taus,
+        s.tail_decel,
+        labels,
+        pairs,
+        labels[pairs[:, 0]],
+        n_groups,
+        _ellipse_params(s),
+        s.penalty_offset,
+    )
+    return Scores(cost, cost_g, pen_g, (foot, yaw, v), (E, JE))
+
+
 def _group_sums(values: np.ndarray, labels: np.ndarray, n_groups: int) -> np.ndarray:
     """Sums over the last axis of ``values`` by ``labels``: ``(..., M)`` -> ``(..., n_groups)``."""
     out = np.zeros((*values.shape[:-1], n_groups))
     np.add.at(np.moveaxis(out, -1, 0), labels, np.moveaxis(values, -1, 0))
     return out
-
-
-def pair_penalty(X: np.ndarray, ref: RefWindow, pairs: np.ndarray, s: ADMMSettings) -> np.ndarray:
-    """Penalty ``sum min(l - penalty_offset, 0)^2`` per pair over steps 1..T and the braking tails, for
-    ``X: (N, T+1, 4)`` -> ``(P,)`` or candidates ``(nA, N, T+1, 4)`` -> ``(nA, P)``."""
-    batch = X[None] if X.ndim == 3 else X
-    E, _ = braking_tails(batch[:, :, -1], ref, s)
-    pairs = np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2)
-    out = kernels.pair_penalty(np.ascontiguousarray(batch, dtype=float), E, pairs, _ellipse_params(s), s.penalty_offset)
-    return out[0] if X.ndim == 3 else out
 
 
 def solve(
@@ -326,11 +366,12 @@ def solve(
     group_pairs = np.column_stack((i, j))[labels[i] == labels[j]].astype(int)
     size = np.bincount(labels, minlength=n_groups)
     st = DualState.zeros(len(x0), len(pairs), U.shape[1], U.shape[1] + len(s.tail_taus))
-    Jg = _group_sums(ilqr.tracking_cost(X, U, ref, w), labels, n_groups)
+    sc = score(X[None], U[None], ref, labels, group_pairs, n_groups, w, s)
+    Jg, penalty_g = sc.group_cost[0], sc.group_penalty[0]
+    refs, tails = sc.pick(np.zeros(len(x0), dtype=int))
     active = np.ones(n_groups, dtype=bool)
     converged = np.zeros(n_groups, dtype=bool)
     outer = np.zeros(n_groups, dtype=int)
-    penalty_g = _group_sums(pair_penalty(X, ref, group_pairs, s), labels[group_pairs[:, 0]], n_groups)
     cons_hist, dual_hist = [], []
     inner = 0
     alphas = np.asarray(s.alphas)
@@ -338,19 +379,20 @@ def solve(
     # others' iterations cost what they would alone). ``work`` maps working rows to the caller's vehicles.
     X_out, U_out, full_ref, work = X.copy(), U.copy(), ref, np.arange(len(x0))
     while active.any():
-        lin = linearize(X, U, ref, pairs, p, w, s)
+        lin = linearize(X, U, ref, pairs, p, w, s, refs, tails)
         st.reset_multipliers(lin, s.slack_start)
         _, _, K, k, cons, dual = admm_iterations(lin, st, pairs, s, s.admm_iters)
         inner += s.admm_iters
         cons_hist.extend(cons)
         dual_hist.extend(dual)
         Xn, Un = ilqr.feedback_rollout(X, U, K, k, alphas, p)
-        Jn_g = _group_sums(ilqr.tracking_cost(Xn, Un, ref, w), labels, n_groups)  # (nA, G)
-        pen = _group_sums(pair_penalty(Xn, ref, group_pairs, s), labels[group_pairs[:, 0]], n_groups)
+        sc = score(Xn, Un, ref, labels, group_pairs, n_groups, w, s)
+        Jn_g, pen = sc.group_cost, sc.group_penalty  # (nA, G)
         order = np.lexsort((Jn_g, np.round(pen, 12)), axis=0)[0]  # smallest penalty, then smallest cost
         pick = order[labels]
         X = Xn[pick, np.arange(len(X))]
         U = Un[pick, np.arange(len(U))]
+        refs, tails = sc.pick(pick)
         J_new = Jn_g[order, np.arange(n_groups)]
         pen_new = pen[order, np.arange(n_groups)]
         rel = np.abs(Jg - J_new) / np.maximum(np.abs(Jg), 1e-9)
@@ -369,6 +411,7 @@ def solve(
             pairs = remap[pairs[pair_keep]].reshape(-1, 2)
             group_pairs = remap[group_pairs[keep[group_pairs[:, 0]]]].reshape(-1, 2)
             X, U, labels, work = X[keep], U[keep], labels[keep], work[keep]
+            refs, tails = tuple(a[keep] for a in refs), tuple(a[keep] for a in tails)
             ref = ref.take(np.flatnonzero(keep))
     done = np.ones(n_in, dtype=bool)
     np.logical_and.at(done, group_of, converged)

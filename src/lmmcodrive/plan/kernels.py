@@ -492,6 +492,9 @@ def linearize(X, U, foot, yaw, vref, pairs, E, JE, dt, L, limits, q, r, road, el
     ga, gb = np.zeros((4, 4)), np.zeros((4, 4))
     prev = np.empty(4)
     closing = np.empty(4, dtype=np.bool_)
+    # States farther apart than ``reach`` have l >= act in both orders (see ``pair_penalty``): no row, and before
+    # step T (where the tails' ``closing`` test starts) nothing to compute.
+    reach = (1.0 + act) / min(inv[0], inv[1]) + max(abs(d[0]), abs(d[1])) + abs(co)
     for p in range(P):
         a, b = pairs[p, 0], pairs[p, 1]
         closing[:] = True
@@ -500,6 +503,8 @@ def linearize(X, U, foot, yaw, vref, pairs, E, JE, dt, L, limits, q, r, road, el
                 xa, xb = X[a, rr + 1], X[b, rr + 1]
             else:
                 xa, xb = E[a, rr - T], E[b, rr - T]
+            if rr < T - 1 and (xa[0] - xb[0]) ** 2 + (xa[1] - xb[1]) ** 2 > reach * reach:
+                continue
             _ellipse_into(xa, xb, d, inv, co, True, v1, da1, db1)  # a's circles against b's ellipse
             _ellipse_into(xb, xa, d, inv, co, True, v2, da2, db2)  # b's circles against a's ellipse
             for c in range(2):
@@ -699,3 +704,47 @@ def pair_penalty(X, E, pairs, ellipse, offset):
                     s += min(v1[c] - offset, 0.0) ** 2 + min(v2[c] - offset, 0.0) ** 2
             out[al, p] = s
     return out
+
+
+@nb.njit(**_JIT)
+def score_candidates(X, U, xy, yaw, v, q, r, taus, decel, labels, pairs, pair_labels, n_groups, ellipse, offset):
+    """The line search's evaluation of candidate trajectories ``X: (nA, N, T+1, 4)``, ``U: (nA, N, T, 2)`` in one
+    pass: the references at every state (``nearest_on_polylines``), the tracking cost (``ilqr.evaluate``), the
+    braking tails (``tail_states``) and the collision penalty of ``pairs`` (``pair_penalty``), summed per group
+    (``labels: (N,)``, ``pair_labels: (P,)``). Returns the cost ``(nA, N)``, its group sums ``(nA, G)``, the
+    penalty's group sums ``(nA, G)``, the references ``foot (nA, N, T+1, 2)``, ``yaw``, ``v (nA, N, T+1)`` and the
+    tails ``E (nA, N, J, 4)``, ``dE/dx_T (nA, N, J, 4, 4)``, which the next linearisation reuses."""
+    nA, N, T1 = X.shape[0], X.shape[1], X.shape[2]
+    W, nJ = xy.shape[1], taus.shape[0]
+    cost = np.zeros((nA, N))
+    cost_g = np.zeros((nA, n_groups))
+    pen_g = np.zeros((nA, n_groups))
+    foot = np.empty((nA, N, T1, 2))
+    fyaw = np.empty((nA, N, T1))
+    fv = np.empty((nA, N, T1))
+    E = np.empty((nA, N, nJ, 4))
+    JE = np.empty((nA, N, nJ, 4, 4))
+    owner = np.arange(N)
+    for al in range(nA):
+        for n in range(N):
+            pos, speed, inputs = 0.0, 0.0, 0.0
+            for t in range(T1):
+                px, py = X[al, n, t, 0], X[al, n, t, 1]
+                lo, tt, fx, fy = _nearest_piece(px, py, xy[n])
+                hi = min(lo + 1, W - 1)
+                foot[al, n, t, 0], foot[al, n, t, 1] = fx, fy
+                fyaw[al, n, t] = yaw[n, lo]
+                fv[al, n, t] = v[n, lo] + tt * (v[n, hi] - v[n, lo])
+                pos += q[0] * ((px - fx) ** 2 + (py - fy) ** 2)  # q[0] == q[1]: lateral distance squared
+                speed += q[3] * (X[al, n, t, 3] - fv[al, n, t]) ** 2
+            for t in range(T1 - 1):
+                inputs += r[0] * U[al, n, t, 0] ** 2 + r[1] * U[al, n, t, 1] ** 2
+            cost[al, n] = pos + speed + inputs
+            cost_g[al, labels[n]] += cost[al, n]
+        if nJ > 0:
+            E[al], JE[al] = tail_states(X[al, :, T1 - 1].copy(), owner, xy, yaw, taus, decel)
+    pen = pair_penalty(X, E, pairs, ellipse, offset)
+    for al in range(nA):
+        for p in range(pairs.shape[0]):
+            pen_g[al, pair_labels[p]] += pen[al, p]
+    return cost, cost_g, pen_g, foot, fyaw, fv, E, JE
