@@ -9,6 +9,9 @@ Part 2: fleets of 10, 20, 50, 100 CAVs on Town04 and Town10HD, DF dispatch, Manh
 MPC round (median, p90), group sizes, the coupled pairs per round (the interactions the ADMM works on), the wall
 time per car plus coupled pair, collisions over ``--rounds`` rounds; a least-squares fit of log(time) against
 log(fleet size) gives the scaling exponent.
+Part 3 (on a machine with more than one core): the largest fleet again with ``planner.parallel = "process"`` (one
+pool task per group, a worker per core) against the batched solve of part 2, and whether both end in the same
+states.
 
 Goals (issue: cooperative planning): a group of 4 in <= 20 ms median and a 10-CAV round in <= 50 ms on one core;
 >= 20x faster than IPOPT at equal safety and cost within 10%; time per round growing no faster than linearly.
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import time
 
 import numpy as np
@@ -128,12 +132,12 @@ def part1(repeat: int, ipopt_max: int) -> list[dict]:
     return rows
 
 
-def part2(map_path: str, fleet: int, rounds: int) -> dict:
+def part2(map_path: str, fleet: int, rounds: int, parallel: str = "batch") -> dict:
     config = apply_overrides(
         ExperimentConfig(),
         {
             "map": {"name": map_path},
-            "planner": {"name": "admm"},
+            "planner": {"name": "admm", "parallel": parallel},
             "fleet": {"vehicles": fleet, "spawn_separation": 6.0},
             "demand": {"initial_requests": max(10, fleet // 2)},
         },
@@ -158,10 +162,14 @@ def part2(map_path: str, fleet: int, rounds: int) -> dict:
         sizes += [len(g) for g in groups]
         n_pairs.append(result.info["coupled_pairs"])
         world.execute(result)
+    planner.close()
     sizes = np.array(sizes)
     return {
         "map": sc.network.name,
         "fleet": fleet,
+        "parallel": parallel,
+        "workers": os.cpu_count() if parallel == "process" else 1,
+        "X_checksum": float(np.sum(world.x)),
         "round_ms_median": 1000 * median(times),
         "round_ms_p90": 1000 * percentile(times, 90),
         "mean_group": float(sizes.mean()),
@@ -223,7 +231,7 @@ def main() -> None:
         ],
     )
     fleets = [int(f) for f in args.fleets.split(",")]
-    p2 = []
+    p2, p3 = [], []
     for name in ("Town10HD", "Town04"):
         path = shared_map(name)
         if path is None:
@@ -232,6 +240,9 @@ def main() -> None:
         for fleet in fleets:
             print(f"part 2: {name}, {fleet} CAVs")
             p2.append(part2(str(path), fleet, args.rounds))
+        if (os.cpu_count() or 1) > 1:
+            print(f"part 3: {name}, {max(fleets)} CAVs, process pool")
+            p3.append(part2(str(path), max(fleets), args.rounds, "process"))
     fits = {}
     for name in {r["map"] for r in p2}:
         rs = [r for r in p2 if r["map"] == name]
@@ -272,7 +283,21 @@ def main() -> None:
     )
     for name, slope in fits.items():
         print(f"scaling exponent on {name}: time per round ~ CAVs^{slope:.2f}")
-    write_json("planning", {"groups": p1, "fleets": p2, "scaling_exponent": fits, "tables": [t1, t2]}, args.out)
+    rows3 = []
+    for r in p3:
+        base = next(b for b in p2 if b["map"] == r["map"] and b["fleet"] == r["fleet"])
+        same = "yes" if base["X_checksum"] == r["X_checksum"] and base["collisions"] == r["collisions"] else "no"
+        ratio = base["round_ms_median"] / r["round_ms_median"]
+        rows3.append([r["map"], r["fleet"], r["workers"], base["round_ms_median"], r["round_ms_median"], ratio, same])
+    t3 = print_table(
+        "Groups in one batched solve (one core) vs a process pool (one task per group)",
+        ["map", "CAVs", "workers", "batch ms median", "pool ms median", "speedup", "same final states"],
+        rows3,
+    )
+    tables = [t1, t2, t3]
+    write_json(
+        "planning", {"groups": p1, "fleets": p2, "pool": p3, "scaling_exponent": fits, "tables": tables}, args.out
+    )
 
 
 if __name__ == "__main__":

@@ -112,7 +112,8 @@ class PlannerConfig:
             ``tail_decel`` [m/s^2] along its route (0 s: no tails, DESIGN). See docs/architecture.md.
         penalty_per_vehicle, penalty_offset: a group stops once ``sum min(l - offset, 0)^2 < penalty_per_vehicle * n``
             (DESIGN §10: offset 0, 0.05 per vehicle).
-        parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool, one task per group);
+        parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool: for ADMM one batched
+            solve per worker over a share of the groups, for IPOPT one task per group; same plans either way);
             workers: pool size (0: the number of cores).
     """
 

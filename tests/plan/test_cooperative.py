@@ -64,6 +64,38 @@ def test_process_pool_gives_the_batched_answer():
     assert batched.info["coupled_pairs"] == pooled.info["coupled_pairs"] == 2
 
 
+def _three_groups() -> PlanningProblem:
+    parts = []
+    for k, name in enumerate(("crossing", "following", "head_on")):
+        x, U, r = SCENARIOS[name]
+        shift = np.array([400.0 * k, 0.0])
+        parts.append((x + np.array([*shift, 0.0, 0.0]), U, RefWindow(r.xy + shift, r.yaw, r.v)))
+    ref = RefWindow(*(np.concatenate([getattr(p[2], f) for p in parts]) for f in ("xy", "yaw", "v")))
+    groups = tuple(np.arange(2 * k, 2 * k + 2) for k in range(3))
+    return PlanningProblem(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]), ref, groups)
+
+
+def test_process_pool_shares_of_groups_give_the_batched_answer():
+    problem = _three_groups()  # two workers: one solves two groups in one batch, the other one group
+    c = _config(name="admm")
+    batched = make_planner(c.planner, c.vehicle).plan(problem)
+    pooled_planner = make_planner(_config(name="admm", parallel="process", workers=2).planner, c.vehicle)
+    try:
+        pooled = pooled_planner.plan(problem)
+    finally:
+        pooled_planner.close()
+    assert np.allclose(batched.X, pooled.X) and np.allclose(batched.U, pooled.U)
+    assert batched.info["status"] == pooled.info["status"] and batched.info["coupled_pairs"] == 3
+
+
+def test_shares_balance_the_work():
+    from lmmcodrive.plan.cooperative import _shares
+
+    assert _shares([10, 2, 2, 3, 9], 2) == [[0], [1, 2, 3, 4]]  # work 100 against 81 + 9 + 4 + 4
+    assert _shares([2, 2], 4) == [[0], [1]]
+    assert sorted(k for share in _shares([5, 4, 3, 2, 2, 2], 3) for k in share) == list(range(6))
+
+
 def test_centralized_planner_through_the_protocol():
     x0, U0, ref = SCENARIOS["crossing"]
     c = _config(name="centralized")

@@ -3,8 +3,9 @@
 Vehicles alone in their group plan with the batched iLQR of the independent planner (there is nothing to
 coordinate); groups of two or more are solved by the group solver. With ``parallel = "batch"`` all groups go to one
 batched ADMM call (a converged group is frozen while the others continue, so each group's answer is the one it would
-get alone); with ``parallel = "process"`` each group is a task for a process pool sized to the cores (serial when
-there is one group).
+get alone); with ``parallel = "process"`` a process pool sized to the cores takes them: for ADMM, one batched call
+per worker over a share of the groups balanced by size (per-task overhead would otherwise dominate many small
+groups), for IPOPT one task per group; serial when there is one group.
 """
 
 from __future__ import annotations
@@ -46,10 +47,34 @@ def admm_settings(config: PlannerConfig, vehicle: VehicleConfig | None = None) -
     )
 
 
-def _solve_admm_group(args):
-    x0, U0, ref, p, w, s = args
-    res = admm.solve(x0, U0, ref, np.zeros(len(x0), dtype=int), p, w, s)
-    return res.X, res.U, res.outer_iterations[0], res.status[0], len(res.pairs), res.wall_time
+def _solve_admm_batch(args):
+    """Groups ``labels: (N,)`` (0..G-1, contiguous rows) in one batched ADMM call; per group (X, U, iterations,
+    status, coupled pairs, seconds of the whole call)."""
+    x0, U0, ref, labels, p, w, s = args
+    res = admm.solve(x0, U0, ref, labels, p, w, s)
+    pair_group = labels[res.pairs[:, 0]]
+    out = []
+    for k in range(int(labels.max()) + 1):
+        rows = labels == k
+        n_pairs = int(np.sum(pair_group == k))
+        out.append((res.X[rows], res.U[rows], res.outer_iterations[k], res.status[k], n_pairs, res.wall_time))
+    return out
+
+
+def _shares(sizes: list[int], n: int) -> list[list[int]]:
+    """Split groups (by index) into at most ``n`` shares of similar work, largest group first onto the lightest
+    share; the work of a group of ``m`` is taken as ``m^2`` (its pairs)."""
+    loads = [0] * min(n, len(sizes))
+    shares: list[list[int]] = [[] for _ in loads]
+    for k in sorted(range(len(sizes)), key=lambda k: -sizes[k]):
+        j = loads.index(min(loads))
+        shares[j].append(k)
+        loads[j] += sizes[k] ** 2
+    return [sorted(share) for share in shares if share]
+
+
+def _results_of(futures):
+    return lambda: [f.result() for f in futures]
 
 
 def _solve_central_group(args):
@@ -74,16 +99,28 @@ class _GroupPlanner:
     def _group_fn(self):
         raise NotImplementedError
 
-    def _batched(self, problem: PlanningProblem, multi: list[np.ndarray]):
-        """Solve all multi-vehicle groups; returns per-group (X, U, iterations, status, coupled pairs, seconds)."""
+    def _start_groups(self, problem: PlanningProblem, multi: list[np.ndarray]):
+        """Start solving the multi-vehicle groups: a pool works on them while the caller plans the singletons.
+        Returns a callable giving per-group (X, U, iterations, status, coupled pairs, seconds)."""
         fn = self._group_fn()
         tasks = [self._group_args(problem, g) for g in multi]
-        workers = self.config.workers or os.cpu_count() or 1
-        if self.config.parallel == "process" and len(tasks) > 1 and workers > 1:
-            if self._pool is None:
-                self._pool = ProcessPoolExecutor(max_workers=workers)
-            return list(self._pool.map(fn, tasks))
-        return [fn(t) for t in tasks]
+        if self._pooled(len(tasks)):
+            return _results_of([self._pool.submit(fn, t) for t in tasks])
+        return lambda: [fn(t) for t in tasks]
+
+    def _pooled(self, n_tasks: int) -> bool:
+        """Whether ``n_tasks`` go to the process pool (``parallel: process``, more than one task and worker);
+        starts the pool on first use."""
+        workers = self.workers
+        if self.config.parallel != "process" or n_tasks <= 1 or workers <= 1:
+            return False
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(max_workers=workers)
+        return True
+
+    @property
+    def workers(self) -> int:
+        return self.config.workers or os.cpu_count() or 1
 
     def plan(self, problem: PlanningProblem) -> PlanResult:
         t0 = time.perf_counter()
@@ -95,6 +132,7 @@ class _GroupPlanner:
         multi = [np.asarray(g, dtype=int) for g in groups if len(g) > 1]
         info = {"group_sizes": [len(g) for g in groups], "status": [], "group_seconds": [], "coupled_pairs": 0}
         iterations = 0
+        group_results = self._start_groups(problem, multi) if multi else (lambda: [])
         if len(singles):
             res = ilqr.solve(
                 problem.x0[singles],
@@ -106,16 +144,13 @@ class _GroupPlanner:
             )
             X[singles], U[singles] = res.X, res.U
             iterations = res.iterations
-        for g, (Xg, Ug, it, status, n_pairs, secs) in zip(multi, self._solve_groups(problem, multi), strict=True):
+        for g, (Xg, Ug, it, status, n_pairs, secs) in zip(multi, group_results(), strict=True):
             X[g], U[g] = Xg, Ug
             iterations = max(iterations, int(it))
             info["coupled_pairs"] += int(n_pairs)
             info["status"].append(status)
             info["group_seconds"].append(secs)
         return PlanResult(X, U, iterations, time.perf_counter() - t0, tuple(len(g) for g in groups), info)
-
-    def _solve_groups(self, problem, multi):
-        return self._batched(problem, multi) if multi else []
 
     def close(self) -> None:
         if self._pool is not None:
@@ -132,28 +167,27 @@ class ADMMPlanner(_GroupPlanner):
         super().__init__(planner, vehicle)
         self.settings = admm_settings(planner, vehicle)
 
-    def _group_args(self, problem, g):
-        return (problem.x0[g], problem.U0[g], problem.ref.take(g), self.params, self.weights, self.settings)
+    def _batch_args(self, problem, groups: list[np.ndarray]):
+        idx = np.concatenate(groups)
+        labels = np.concatenate([np.full(len(g), k) for k, g in enumerate(groups)])
+        ref = problem.ref.take(idx)
+        return (problem.x0[idx], problem.U0[idx], ref, labels, self.params, self.weights, self.settings)
 
-    def _group_fn(self):
-        return _solve_admm_group
+    def _start_groups(self, problem, multi):
+        if not self._pooled(len(multi)):
+            return lambda: _solve_admm_batch(self._batch_args(problem, multi))
+        shares = _shares([len(g) for g in multi], self.workers)
+        tasks = [self._batch_args(problem, [multi[k] for k in share]) for share in shares]
+        futures = [self._pool.submit(_solve_admm_batch, t) for t in tasks]
 
-    def _solve_groups(self, problem, multi):
-        if not multi or self.config.parallel == "process":
-            return super()._solve_groups(problem, multi)
-        idx = np.concatenate(multi)
-        labels = np.concatenate([np.full(len(g), k) for k, g in enumerate(multi)])
-        res = admm.solve(
-            problem.x0[idx], problem.U0[idx], problem.ref.take(idx), labels, self.params, self.weights, self.settings
-        )
-        pair_group = labels[res.pairs[:, 0]]
-        out, start = [], 0
-        for k, g in enumerate(multi):
-            sl = slice(start, start + len(g))
-            n_pairs = int(np.sum(pair_group == k))
-            out.append((res.X[sl], res.U[sl], res.outer_iterations[k], res.status[k], n_pairs, res.wall_time))
-            start += len(g)
-        return out
+        def collect():
+            out = [None] * len(multi)
+            for share, results in zip(shares, _results_of(futures)(), strict=True):
+                for k, r in zip(share, results, strict=True):
+                    out[k] = r
+            return out
+
+        return collect
 
 
 class CentralizedPlanner(_GroupPlanner):
