@@ -290,7 +290,7 @@ def main() -> None:
         ratio = base["round_ms_median"] / r["round_ms_median"]
         rows3.append([r["map"], r["fleet"], r["workers"], base["round_ms_median"], r["round_ms_median"], ratio, same])
     t3 = print_table(
-        "Groups in one batched solve (one core) vs a process pool (one task per group)",
+        "Groups in one batched solve (one core) vs a process pool (a batched solve per worker)",
         ["map", "CAVs", "workers", "batch ms median", "pool ms median", "speedup", "same final states"],
         rows3,
     )
