@@ -97,7 +97,9 @@ class PlannerConfig:
         horizon: planning horizon T_p [steps]; execute: executed steps T_e per MPC round.
         v_ref: target speed of vehicles with a task [m/s]; v_cruise: of free cruising vehicles [m/s].
         a_lat: lateral acceleration allowed in curves [m/s^2]; a_dec: braking used by the speed profile [m/s^2].
-        q: state weights (p_x, p_y, theta, v); r: input weights (delta, a).
+        q: state weights (p_x, p_y, theta, v) on the error to the nearest reference point (distance to the path,
+            the path's heading, the target speed; the two position weights must be equal); r: input weights
+            (delta, a). DESIGN: (1, 1, 0, 0.1) and (10, 0.1).
         max_iter, tol: iLQR iteration cap and relative cost tolerance.
         window_back, window_size: reference window around the vehicle's route progress [route points].
         grouping: graph evolution each round for cooperative planners: manhattan, all, none.

@@ -65,6 +65,9 @@ def test_table_values_are_the_metrics():
         ("fleet", {"vehicles": 0}, "fleet.vehicles"),
         ("planner", {"execute": 20}, "planner.execute"),
         ("schedule", {"methods": ["lmm-typo"]}, "schedule.methods: unknown method 'lmm-typo'"),
+        ("planner", {"q": [1.0, 2.0, 0.0, 0.1]}, "position weights must be equal"),
+        ("planner", {"q": [1.0, 1.0, 0.1]}, "four state weights"),
+        ("planner", {"r": [10.0, -0.1]}, "non-negative"),
     ],
 )
 def test_unrunnable_configs_are_rejected(section, values, message):

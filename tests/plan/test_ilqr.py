@@ -106,3 +106,26 @@ def test_speed_profile_slows_for_curves_and_stops_at_the_end():
     assert v[-1] == 0.0 and v[0] == pytest.approx(10.0)
     assert v[70] == pytest.approx(np.sqrt(3.0 * 15.0), rel=0.1)  # in the curve: sqrt(a_lat R)
     assert np.all(np.diff(v**2) / np.diff(route.s) >= -2 * 2.0 - 1e-6)  # never brakes harder than a_dec
+
+
+def test_heading_weight_is_a_wrapped_heading_error_with_consistent_gradient():
+    route = _curve()
+    win = make_window(route, speed_profile(route, 10.0, 3.0, 2.0), 50, 5, 45)
+    x = np.array([[-12.0, 0.8, 0.3, 8.0]])
+    U = np.random.default_rng(2).uniform(-0.2, 0.2, (1, 15, 2))
+    X = rollout(x[0], U[0], P)[None]
+    X[0, 3, 2] += 2 * np.pi  # the same heading, one turn on: wrapped, it costs the same
+    w0, w = ilqr.TrackingWeights(), ilqr.TrackingWeights(q=(1.0, 1.0, 0.7, 0.1))
+    J0, refs = ilqr.evaluate(X, U, win, w0)
+    J, _ = ilqr.evaluate(X, U, win, w)
+    err = (X[0, :, 2] - refs[1][0] + np.pi) % (2 * np.pi) - np.pi
+    assert np.isclose(J[0] - J0[0], 0.7 * np.sum(err**2)) and np.abs(err).max() < 1.0
+    lx, lxx, _, _ = ilqr.quadratise(X, U, refs, w)
+    h = 1e-6
+    for t in (0, 3, 15):  # d cost / d theta_t at fixed references
+        Xp = X.copy()
+        Xp[0, t, 2] += h
+        fd = (0.7 * ((Xp[0, t, 2] - refs[1][0, t] + np.pi) % (2 * np.pi) - np.pi) ** 2 - 0.7 * err[t] ** 2) / h
+        assert np.isclose(lx[0, t, 2], fd, atol=1e-4) and lxx[0, t, 2, 2] == 2 * 0.7
+    res = ilqr.solve(x, np.zeros((1, 15, 2)), win, P, w)
+    assert res.cost_history[-1] <= res.cost_history[0]

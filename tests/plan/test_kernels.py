@@ -297,12 +297,15 @@ def _perturbed(name, seed):
 
 
 @pytest.mark.parametrize("name", ["crossing", "four_way", "following", "head_on"])
-def test_linearize(name):
+@pytest.mark.parametrize("heading", [0.0, 0.7])
+def test_linearize(name, heading):
     X, U, ref = _perturbed(name, 6)
+    X[:, ::4, 2] += 2 * np.pi  # headings one turn on: the heading error is wrapped
     s = admm.ADMMSettings(tail_time=0.0)
+    w = ilqr.TrackingWeights(q=(1.0, 1.0, heading, 0.1))
     pairs = admm.coupled_pairs(X, np.zeros(len(X), int), s.couple_distance)
-    got = admm.linearize(X, U, ref, pairs, P, ilqr.TrackingWeights(), s).arrays()
-    want = linearize_numpy(X, U, ref, pairs, P, ilqr.TrackingWeights(), s)
+    got = admm.linearize(X, U, ref, pairs, P, w, s).arrays()
+    want = linearize_numpy(X, U, ref, pairs, P, w, s)
     for g, w in zip(got, want, strict=True):
         assert g.shape == w.shape and np.allclose(g, w, atol=1e-12)
     if name == "four_way":  # input, road and pair rows are all exercised
@@ -352,8 +355,8 @@ def test_braking_tail_jacobian_and_rows():
                     assert np.allclose(G[k, T:, :, i], fd[k] * on[k], atol=1e-4)
 
 
-@pytest.mark.parametrize("offset", [0.0, 0.1, -0.5])
-def test_score(offset):
+@pytest.mark.parametrize(("offset", "heading"), [(0.0, 0.0), (0.1, 0.7), (-0.5, 0.0)])
+def test_score(offset, heading):
     """The line search's compiled evaluation equals tracking cost, references, braking tails and the collision
     penalty computed separately; its penalty, which skips states too far apart to matter, equals the sum over
     every row."""
@@ -364,8 +367,9 @@ def test_score(offset):
     s = admm.ADMMSettings(tail_time=2.4, penalty_offset=offset)
     labels = np.array([0, 1, 0, 1])
     pairs = np.array([[a, b] for a in range(4) for b in range(a + 1, 4)])
-    sc = admm.score(X, U, ref, labels, pairs, 2, ilqr.TrackingWeights(), s)
-    cost, refs = ilqr.evaluate(X, U, ref, ilqr.TrackingWeights())
+    w = ilqr.TrackingWeights(q=(1.0, 1.0, heading, 0.1))
+    sc = admm.score(X, U, ref, labels, pairs, 2, w, s)
+    cost, refs = ilqr.evaluate(X, U, ref, w)
     E, JE = admm.braking_tails(X[:, :, -1], ref, s)
     assert np.allclose(sc.cost, cost, atol=1e-9)
     assert np.allclose(sc.group_cost, np.stack([cost[:, labels == g].sum(1) for g in (0, 1)], 1), atol=1e-9)

@@ -38,6 +38,18 @@ def validate(config: ExperimentConfig) -> None:
         (len(config.episode.episodes) > 0, "episode.episodes: name at least one episode"),
         (len(config.schedule.methods) > 0, "schedule.methods: name at least one method"),
         (config.planner.parallel in ("batch", "process"), "planner.parallel: must be 'batch' or 'process'"),
+        (
+            len(config.planner.q) == 4 and len(config.planner.r) == 2,
+            "planner.q: four state weights (p_x, p_y, theta, v); planner.r: two input weights (delta, a)",
+        ),
+        (
+            min((*config.planner.q, *config.planner.r), default=0.0) >= 0,
+            "planner.q, planner.r: weights must be non-negative",
+        ),
+        (
+            len(config.planner.q) < 2 or config.planner.q[0] == config.planner.q[1],
+            "planner.q: the two position weights must be equal (the position error is the distance to the path)",
+        ),
     ]
     for ok, message in checks:
         if not ok:

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lmmcodrive.config import PlannerConfig
+from lmmcodrive.geometry import wrap_to_pi
 from lmmcodrive.plan import ilqr
 from lmmcodrive.plan.collision import EllipseModel
 from lmmcodrive.plan.dynamics import VehicleParams, rollout_applied
@@ -98,6 +99,9 @@ def solve(
                 nx, ny = -np.sin(yaw[i, t]), np.cos(yaw[i, t])
                 lat = nx * (Xs[i][0, t] - foot[i, t, 0]) + ny * (Xs[i][1, t] - foot[i, t, 1])
                 cost += q[0] * lat**2 + q[3] * (Xs[i][3, t] - v_ref[i, t]) ** 2
+                if q[2] != 0.0:  # the path's heading, unwrapped next to the iterate's
+                    psi = X[i, t, 2] + wrap_to_pi(yaw[i, t] - X[i, t, 2])
+                    cost += q[2] * (Xs[i][2, t] - psi) ** 2
                 if road_half_width is not None and t > 0:
                     opti.subject_to(opti.bounded(-max(road_half_width, start[i]), lat, max(road_half_width, start[i])))
                 if t < T:

@@ -6,9 +6,10 @@ Problem per vehicle (DESIGN §10 cost, no coupling)::
     s.t.   x_{t+1} = f(x_t, u_t),  u in [u_lower, u_upper]
 
 with ``Q = diag(1, 1, 0, 0.1)``, ``R = diag(10, 0.1)``; ``x_ref,t`` is the nearest point of the vehicle's reference
-window to ``x_t`` (position and target speed). Because that point is the foot of the perpendicular, the position
-error is lateral; the Gauss-Newton model uses the matching Hessian ``n n'`` (n = path normal) for the position
-block, so moving along the path is not penalised in the quadratic model.
+window to ``x_t`` (position, the path's heading and the target speed). Because that point is the foot of the
+perpendicular, the position error is lateral (so the two position weights must be equal); the Gauss-Newton model
+uses the matching Hessian ``n n'`` (n = path normal) for the position block, so moving along the path is not
+penalised in the quadratic model. The heading error is wrapped to [-pi, pi); DESIGN weights it 0.
 
 Each iteration: linearise (``jacobians``), Riccati backward pass with Levenberg-Marquardt regularisation ``mu`` on
 ``Q_uu``, then a clipped nonlinear rollout ``u = clip(u_bar + K (x - x_bar) + alpha k)`` for every alpha in
@@ -22,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lmmcodrive.geometry import wrap_to_pi
 from lmmcodrive.plan import kernels
 from lmmcodrive.plan.dynamics import VehicleParams, jacobians, rollout_applied
 from lmmcodrive.plan.reference import RefWindow, nearest_on_window
@@ -65,8 +67,9 @@ def evaluate(X: np.ndarray, U: np.ndarray, ref: RefWindow, w: TrackingWeights):
     q, r = np.asarray(w.q), np.asarray(w.r)
     pos = q[0] * np.sum((X[..., :2] - foot) ** 2, axis=-1)  # q[0] == q[1]: lateral distance squared
     speed = q[3] * (X[..., 3] - v_ref) ** 2
+    heading = q[2] * wrap_to_pi(X[..., 2] - yaw) ** 2
     inputs = np.sum(r * U**2, axis=-1)
-    return pos.sum(-1) + speed.sum(-1) + inputs.sum(-1), (foot, yaw, v_ref)
+    return pos.sum(-1) + speed.sum(-1) + heading.sum(-1) + inputs.sum(-1), (foot, yaw, v_ref)
 
 
 def tracking_cost(X: np.ndarray, U: np.ndarray, ref: RefWindow, w: TrackingWeights) -> np.ndarray:
@@ -82,6 +85,7 @@ def quadratise(X: np.ndarray, U: np.ndarray, refs, w: TrackingWeights):
     n = np.stack((-np.sin(yaw), np.cos(yaw)), axis=-1)  # path normal at the reference
     lx = np.zeros(X.shape)
     lx[..., :2] = 2.0 * q[0] * (X[..., :2] - foot)
+    lx[..., 2] = 2.0 * q[2] * wrap_to_pi(X[..., 2] - yaw)
     lx[..., 3] = 2.0 * q[3] * (X[..., 3] - v_ref)
     lxx = np.zeros((*X.shape, 4))
     lxx[..., :2, :2] = 2.0 * q[0] * n[..., :, None] * n[..., None, :]

@@ -466,6 +466,7 @@ def linearize(X, U, foot, yaw, vref, pairs, E, JE, dt, L, limits, q, r, road, el
             nx, ny = -np.sin(yaw[n, t]), np.cos(yaw[n, t])
             ex, ey = X[n, t, 0] - foot[n, t, 0], X[n, t, 1] - foot[n, t, 1]
             lx[n, t, 0], lx[n, t, 1] = 2.0 * q[0] * ex, 2.0 * q[0] * ey
+            lx[n, t, 2] = 2.0 * q[2] * ((X[n, t, 2] - yaw[n, t] + np.pi) % (2.0 * np.pi) - np.pi)
             lx[n, t, 3] = 2.0 * q[3] * (X[n, t, 3] - vref[n, t])
             lxx[n, t, 0, 0], lxx[n, t, 0, 1] = 2.0 * q[0] * nx * nx, 2.0 * q[0] * nx * ny
             lxx[n, t, 1, 0], lxx[n, t, 1, 1] = 2.0 * q[0] * ny * nx, 2.0 * q[0] * ny * ny
@@ -727,7 +728,7 @@ def score_candidates(X, U, xy, yaw, v, q, r, taus, decel, labels, pairs, pair_la
     owner = np.arange(N)
     for al in range(nA):
         for n in range(N):
-            pos, speed, inputs = 0.0, 0.0, 0.0
+            pos, speed, heading, inputs = 0.0, 0.0, 0.0, 0.0
             for t in range(T1):
                 px, py = X[al, n, t, 0], X[al, n, t, 1]
                 lo, tt, fx, fy = _nearest_piece(px, py, xy[n])
@@ -737,9 +738,10 @@ def score_candidates(X, U, xy, yaw, v, q, r, taus, decel, labels, pairs, pair_la
                 fv[al, n, t] = v[n, lo] + tt * (v[n, hi] - v[n, lo])
                 pos += q[0] * ((px - fx) ** 2 + (py - fy) ** 2)  # q[0] == q[1]: lateral distance squared
                 speed += q[3] * (X[al, n, t, 3] - fv[al, n, t]) ** 2
+                heading += q[2] * ((X[al, n, t, 2] - fyaw[al, n, t] + np.pi) % (2.0 * np.pi) - np.pi) ** 2
             for t in range(T1 - 1):
                 inputs += r[0] * U[al, n, t, 0] ** 2 + r[1] * U[al, n, t, 1] ** 2
-            cost[al, n] = pos + speed + inputs
+            cost[al, n] = pos + speed + heading + inputs
             cost_g[al, labels[n]] += cost[al, n]
         if nJ > 0:
             E[al], JE[al] = tail_states(X[al, :, T1 - 1].copy(), owner, xy, yaw, taus, decel)
