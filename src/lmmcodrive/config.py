@@ -42,11 +42,16 @@ class RoutingConfig:
         spacing: spacing of route points [m].
         smooth_window: Savitzky-Golay window [m].
         smooth_order: Savitzky-Golay polynomial order.
+        rejoin_distance: a vehicle slower than 1 m/s and farther than this from its route [m] (after swerving, at
+            rest in a junction) is routed again from where it stands and the way it points, at most once every
+            10 MPC rounds; 0 turns it off. From rest well off its path a tracking MPC without a heading target can
+            find standing still cheaper than turning back, and such a car stands for minutes.
     """
 
     spacing: float = 1.0
     smooth_window: float = 7.0
     smooth_order: int = 3
+    rejoin_distance: float = 2.0
 
 
 @dataclass(frozen=True)

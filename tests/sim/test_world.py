@@ -105,3 +105,50 @@ def test_default_config_is_the_paper_scenario():
     c = ExperimentConfig()
     assert c.fleet.vehicles == 10 and c.demand.request_points == 40 and c.schedule.period == 10.0
     assert c.planner.horizon == 15 and c.planner.execute == 10 and c.episode.episodes == (1, 2, 3, 4)
+
+
+def _stand(world):
+    """Execute one round in which every active vehicle stands where it is."""
+    from lmmcodrive.plan.planner import PlanResult
+
+    n, T = len(world.active), world.config.planner.horizon
+    X = np.repeat(world.x[world.active][:, None], T + 1, axis=1)
+    world.execute(PlanResult(X, np.zeros((n, T, 2)), 0, 0.0, (1,) * n))
+
+
+def _push_off_route(world, i, offset):
+    route = world.routes[i]
+    k = int(world.progress[i]) + 5
+    yaw = float(route.yaw[k])
+    world.x[i] = [route.xy[k, 0] - offset * math.sin(yaw), route.xy[k, 1] + offset * math.cos(yaw), yaw + 0.5, 0.0]
+
+
+def test_a_vehicle_standing_off_its_route_is_routed_again_from_where_it_stands():
+    config = small_config(fleet={"vehicles": 1})
+    _, world = _world(config)
+    goal = world.routes[0].goal
+    _push_off_route(world, 0, 3.0)  # 3 m left of its route, 29 degrees off, at rest
+    _stand(world)
+    assert world.rejoins == 1 and world.routes[0].goal == goal and world.progress[0] == 0
+    here = world.router.project(world.x[0, :2], yaw=float(world.x[0, 2]))
+    assert world.routes[0].start == here  # the new route starts where the car stands, the way it points
+    _push_off_route(world, 0, 3.0)
+    for _ in range(9):  # not again within 10 rounds
+        _stand(world)
+        _push_off_route(world, 0, 3.0)
+    assert world.rejoins == 1
+    _stand(world)
+    assert world.rejoins == 2
+
+
+def test_rejoining_can_be_turned_off_and_ignores_cars_close_to_their_route():
+    config = small_config(fleet={"vehicles": 2}, routing={"rejoin_distance": 0.0})
+    _, world = _world(config)
+    _push_off_route(world, 0, 3.0)
+    _stand(world)
+    assert world.rejoins == 0
+    config = small_config(fleet={"vehicles": 2})
+    _, world = _world(config)
+    _push_off_route(world, 0, 1.0)  # a swerve within the lane
+    _stand(world)
+    assert world.rejoins == 0

@@ -117,6 +117,7 @@ def run_episode(
         config.vehicle.dt,
         world.time,
     )
+    metrics["rejoins"] = world.rejoins
     return EpisodeResult(
         dispatcher.name, episode, metrics, [dataclasses.asdict(r) for r in world.records.values()], rounds, frames
     )

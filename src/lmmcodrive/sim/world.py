@@ -7,7 +7,8 @@ T_e steps of dt along the planned (exact, input-bounded) trajectories and record
 
 Vehicle states: FREE (cruising on a random route, or parked at the kerb), ASSIGNED (driving to a pick-up),
 OCCUPIED (driving to a drop-off). A pick-up or drop-off happens at the first step within ``pickup_radius`` of the
-point; the new route starts at the next round. Vehicles never stop being obstacles: collisions are oriented-box
+point; the new route starts at the next round. A vehicle that stands well off its route (``routing.rejoin_distance``)
+is routed again from its pose to the same goal. Vehicles never stop being obstacles: collisions are oriented-box
 overlaps of every pair at every step, whatever their state; they are counted, not prevented.
 """
 
@@ -27,6 +28,8 @@ from lmmcodrive.plan.reference import RefWindow, make_window, speed_profile, sta
 from lmmcodrive.routing import Route, Router, smooth_route
 from lmmcodrive.sim.demand import Request
 from lmmcodrive.sim.snapshot import DispatchSnapshot, WorldSnapshot
+
+_REJOIN_ROUNDS = 10  # a vehicle is routed again from where it stands at most once in this many MPC rounds
 
 
 class Status(IntEnum):
@@ -110,6 +113,8 @@ class World:
         self._overlap = np.zeros(len(self._pairs[0]), dtype=bool)
         self._window_start = np.zeros(n, dtype=int)
         self._replan: set[int] = set()  # vehicles whose task changed this round; new route next round
+        self.rejoins = 0  # routes planned again because a vehicle stood off its route (routing.rejoin_distance)
+        self._last_rejoin = np.full(n, -np.inf)
         for i in range(n):
             self._become_free(i)
 
@@ -313,6 +318,19 @@ class World:
             hi = min(len(route.xy), lo + size)
             d = np.sum((route.xy[lo:hi] - self.x[i, :2]) ** 2, axis=1)
             self.progress[i] = lo + int(np.argmin(d))
+            self._rejoin_if_off_route(int(i), math.sqrt(float(d.min())))
+
+    def _rejoin_if_off_route(self, i: int, off: float) -> None:
+        limit = self.config.routing.rejoin_distance
+        period = _REJOIN_ROUNDS * self.config.planner.execute * self.config.vehicle.dt
+        if limit <= 0 or off <= limit or self.x[i, 3] >= 1.0 or i in self._replan or self.parked[i]:
+            return
+        if self.time - self._last_rejoin[i] < period - 1e-9:
+            return
+        v_max = self.config.planner.v_cruise if self.status[i] == Status.FREE else self.config.planner.v_ref
+        self._set_route(i, self.routes[i].goal, v_max)
+        self._last_rejoin[i] = self.time
+        self.rejoins += 1
 
     def footprint_centres(self) -> np.ndarray:
         """Footprint centres ``(N, 2)`` [m] (the state is the rear axle)."""
