@@ -156,7 +156,7 @@ def part2(map_path: str, fleet: int, rounds: int, parallel: str = "batch") -> di
             world.apply_assignment(DistanceFirst().assign(world.dispatch_snapshot()))
         problem = world.planning_problem()
         t = time.perf_counter()
-        groups = grouping.partition(problem.x0).groups
+        groups = grouping.partition(world.grouping_snapshot()).groups
         result = planner.plan(dataclasses.replace(problem, groups=groups))
         times.append(time.perf_counter() - t)
         sizes += [len(g) for g in groups]

@@ -7,6 +7,11 @@ import pytest
 
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.plan.grouping import AllTogether, ConditionalManhattan, Singletons, make_grouping, partition_from_lists
+from lmmcodrive.sim.snapshot import GroupingSnapshot
+
+
+def _states(x) -> GroupingSnapshot:
+    return GroupingSnapshot.of_states(x)
 
 
 def test_conditional_manhattan_hand_cases():
@@ -21,7 +26,7 @@ def test_conditional_manhattan_hand_cases():
             #    from 1: 2.1 < 15 -> linked to 1
         ]
     )
-    r = g.partition(x)
+    r = g.partition(_states(x))
     assert r.adjacency[0, 1] and r.adjacency[0, 2] and not r.adjacency[0, 4] and r.adjacency[1, 4]
     assert not r.adjacency[3].any()
     assert sorted(map(sorted, (g.tolist() for g in r.groups))) == [[0, 1, 2, 4], [3]]
@@ -32,19 +37,36 @@ def test_heading_threshold_is_45_degrees():
     g = ConditionalManhattan(dt=0.1, horizon=15, margin=0.0)
     for angle, linked in ((np.deg2rad(44), False), (np.deg2rad(46), True)):
         x = np.array([[0.0, 0.0, 0.0, 5.0], [10.0, 0.0, angle, 5.0]])  # 10 > 5 * 1.5 but 10 < (5 + 5) * 1.5
-        assert g.partition(x).adjacency[0, 1] == linked
+        assert g.partition(_states(x)).adjacency[0, 1] == linked
 
 
 def test_all_and_none():
     x = np.zeros((4, 4))
-    assert AllTogether().partition(x).sizes == (4,)
-    assert Singletons().partition(x).sizes == (1, 1, 1, 1)
+    assert AllTogether().partition(_states(x)).sizes == (4,)
+    assert Singletons().partition(_states(x)).sizes == (1, 1, 1, 1)
 
 
 def test_lists_merge_with_union_find():
     r = partition_from_lists(6, [[0, 2], [2, 5], [3, 4]])
     groups = sorted(sorted(g.tolist()) for g in r.groups)
     assert groups == [[0, 2, 5], [1], [3, 4]]
+
+
+def test_lists_of_vehicle_ids_and_groups_as_ids():
+    ids = [7, 3, 12, 5]  # the vehicles of rows 0..3, as an LMM would name them
+    r = partition_from_lists(4, [[12, 7], [5]], vehicle_ids=ids)
+    assert sorted(sorted(g.tolist()) for g in r.groups) == [[0, 2], [1], [3]]
+    assert sorted(sorted(g.tolist()) for g in r.id_groups) == [[3], [5], [7, 12]]
+    with pytest.raises(ValueError, match="vehicle 9 is not one of"):
+        partition_from_lists(4, [[7, 9]], vehicle_ids=ids)
+
+
+def test_rules_report_the_snapshot_vehicle_ids():
+    x = np.array([[0.0, 0.0, 0.0, 5.0], [5.0, 0.0, 0.0, 5.0], [300.0, 0.0, 0.0, 5.0]])
+    snap = GroupingSnapshot(3.0, np.array([4, 8, 9]), x)
+    r = ConditionalManhattan().partition(snap)
+    assert [g.tolist() for g in r.groups] == [[0, 1], [2]] and [g.tolist() for g in r.id_groups] == [[4, 8], [9]]
+    assert [g.tolist() for g in AllTogether().partition(snap).id_groups] == [[4, 8, 9]]
 
 
 def test_registry():
@@ -55,10 +77,10 @@ def test_registry():
 
 def test_margin_links_slow_close_pairs():
     x = np.array([[0.0, 0.0, 0.0, 3.0], [5.5, 0.0, 0.0, 3.0]])  # 5.5 m apart at 3 m/s: reach 4.5 m
-    assert not ConditionalManhattan(margin=0.0).partition(x).adjacency[0, 1]
-    assert ConditionalManhattan().partition(x).adjacency[0, 1]  # default margin 19.5 m
+    assert not ConditionalManhattan(margin=0.0).partition(_states(x)).adjacency[0, 1]
+    assert ConditionalManhattan().partition(_states(x)).adjacency[0, 1]  # default margin 19.5 m
     far = np.array([[0.0, 0.0, 0.0, 3.0], [25.0, 0.0, 0.0, 3.0]])
-    assert not ConditionalManhattan().partition(far).adjacency[0, 1]
+    assert not ConditionalManhattan().partition(_states(far)).adjacency[0, 1]
 
 
 def test_components_against_scipy_on_random_graphs():

@@ -152,3 +152,15 @@ def test_rejoining_can_be_turned_off_and_ignores_cars_close_to_their_route():
     _push_off_route(world, 0, 1.0)  # a swerve within the lane
     _stand(world)
     assert world.rejoins == 0
+
+
+def test_grouping_snapshot_matches_the_planning_problem():
+    config = small_config(fleet={"vehicles": 3, "idle_policy": "park"})
+    _, world = _world(config, n_requests=2)
+    world.release_requests()
+    world.apply_assignment(DistanceFirst().assign(world.dispatch_snapshot()))  # two unpark; one stays parked
+    snap, problem = world.grouping_snapshot(), world.planning_problem()
+    assert snap.vehicle_ids.tolist() == world.active.tolist() and len(snap.vehicle_ids) == 2
+    assert np.array_equal(snap.x, problem.x0) and snap.time == world.time
+    scene = snap.scene()  # the whole scene, built on demand
+    assert len(scene.vehicle_ids) == 3 and np.array_equal(scene.x[snap.vehicle_ids], snap.x)

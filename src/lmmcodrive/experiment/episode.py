@@ -86,7 +86,7 @@ def run_episode(
         group_s = 0.0
         if grouping is not None:
             t = time.perf_counter()
-            problem = dataclasses.replace(problem, groups=grouping.partition(problem.x0).groups)
+            problem = dataclasses.replace(problem, groups=grouping.partition(world.grouping_snapshot()).groups)
             group_s = time.perf_counter() - t
         result = planner.plan(problem)
         world.execute(result)

@@ -1,6 +1,8 @@
 """Graph evolution (DESIGN §9): split the fleet into groups of vehicles at collision risk, every MPC round.
 
-A grouping maps the vehicles' states to a partition (index arrays) and the adjacency matrix it came from. Groups are
+A grouping maps a ``GroupingSnapshot`` (the vehicles that plan this round, their states, and the whole scene on
+demand for groupings that look at a BEV) to a partition of the vehicles and the adjacency matrix it came from:
+``groups`` as row indices of the snapshot (and of the planning problem), ``id_groups`` as vehicle ids. Groups are
 the connected components of the adjacency. Vehicles in different groups do not coordinate; any conflict a grouping
 misses shows up as a collision in the simulator, which is what makes grouping quality measurable.
 
@@ -28,19 +30,28 @@ import numpy as np
 from lmmcodrive.config import PlannerConfig
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.geometry import wrap_to_pi
+from lmmcodrive.sim.snapshot import GroupingSnapshot
 
 
 @dataclass(frozen=True)
 class GroupingResult:
-    """``labels: (N,)`` group of each vehicle, ``groups``: index arrays (largest first), ``adjacency: (N, N)``."""
+    """``labels: (N,)`` group of each vehicle, ``groups``: row-index arrays (largest first), ``adjacency: (N, N)``,
+    ``vehicle_ids: (N,)`` the ids of the rows (0..N-1 unless given)."""
 
     labels: np.ndarray
     groups: tuple[np.ndarray, ...]
     adjacency: np.ndarray
+    vehicle_ids: np.ndarray | None = None
 
     @property
     def sizes(self) -> tuple[int, ...]:
         return tuple(len(g) for g in self.groups)
+
+    @property
+    def id_groups(self) -> tuple[np.ndarray, ...]:
+        """The partition as arrays of vehicle ids."""
+        ids = np.arange(len(self.labels)) if self.vehicle_ids is None else np.asarray(self.vehicle_ids)
+        return tuple(ids[g] for g in self.groups)
 
 
 def components(n: int, pairs: np.ndarray) -> tuple[int, np.ndarray]:
@@ -63,23 +74,23 @@ def components(n: int, pairs: np.ndarray) -> tuple[int, np.ndarray]:
     return (int(labels.max()) + 1 if n else 0), labels.astype(int)
 
 
-def from_adjacency(adjacency: np.ndarray) -> GroupingResult:
-    """Connected components of a symmetric boolean adjacency matrix."""
+def from_adjacency(adjacency: np.ndarray, vehicle_ids: np.ndarray | None = None) -> GroupingResult:
+    """Connected components of a symmetric boolean adjacency matrix (rows: the vehicles ``vehicle_ids``)."""
     n = len(adjacency)
     if n == 0:
-        return GroupingResult(np.zeros(0, dtype=int), (), adjacency)
+        return GroupingResult(np.zeros(0, dtype=int), (), adjacency, vehicle_ids)
     _, labels = components(n, np.argwhere(np.triu(adjacency, 1)))
     groups = sorted((np.flatnonzero(labels == g) for g in np.unique(labels)), key=lambda g: (-len(g), g[0]))
     relabel = np.empty(n, dtype=int)
     for k, g in enumerate(groups):
         relabel[g] = k
-    return GroupingResult(relabel, tuple(groups), adjacency)
+    return GroupingResult(relabel, tuple(groups), adjacency, vehicle_ids)
 
 
 class Grouping(Protocol):
     name: str
 
-    def partition(self, x: np.ndarray) -> GroupingResult: ...
+    def partition(self, snapshot: GroupingSnapshot) -> GroupingResult: ...
 
 
 class ConditionalManhattan:
@@ -91,8 +102,9 @@ class ConditionalManhattan:
         self.span = dt * horizon
         self.margin = margin
 
-    def partition(self, x: np.ndarray) -> GroupingResult:
-        """``x: (N, 4)`` states -> groups."""
+    def partition(self, snapshot: GroupingSnapshot) -> GroupingResult:
+        """Links from the states ``snapshot.x: (N, 4)``; groups are their connected components."""
+        x = snapshot.x
         d = np.abs(x[:, None, 0] - x[None, :, 0]) + np.abs(x[:, None, 1] - x[None, :, 1])
         v = np.maximum(x[:, 3], 0.0)
         same_way = np.abs(wrap_to_pi(x[:, None, 2] - x[None, :, 2])) < np.pi / 4
@@ -100,7 +112,7 @@ class ConditionalManhattan:
         reach = reach + self.margin
         adjacency = d < reach
         np.fill_diagonal(adjacency, False)
-        return from_adjacency(adjacency)
+        return from_adjacency(adjacency, snapshot.vehicle_ids)
 
 
 class AllTogether:
@@ -108,9 +120,9 @@ class AllTogether:
 
     name = "all"
 
-    def partition(self, x: np.ndarray) -> GroupingResult:
-        adjacency = ~np.eye(len(x), dtype=bool)
-        return from_adjacency(adjacency)
+    def partition(self, snapshot: GroupingSnapshot) -> GroupingResult:
+        adjacency = ~np.eye(len(snapshot.x), dtype=bool)
+        return from_adjacency(adjacency, snapshot.vehicle_ids)
 
 
 class Singletons:
@@ -118,18 +130,28 @@ class Singletons:
 
     name = "none"
 
-    def partition(self, x: np.ndarray) -> GroupingResult:
-        return from_adjacency(np.zeros((len(x), len(x)), dtype=bool))
+    def partition(self, snapshot: GroupingSnapshot) -> GroupingResult:
+        n = len(snapshot.x)
+        return from_adjacency(np.zeros((n, n), dtype=bool), snapshot.vehicle_ids)
 
 
-def partition_from_lists(n: int, lists: Sequence[Sequence[int]]) -> GroupingResult:
-    """Merge lists of vehicle indices at risk into a partition (union-find); vehicles in no list are singletons."""
+def partition_from_lists(
+    n: int, lists: Sequence[Sequence[int]], vehicle_ids: Sequence[int] | None = None
+) -> GroupingResult:
+    """Merge lists of vehicles at risk into a partition (union-find); vehicles in no list are singletons. The lists
+    hold row indices 0..n-1, or vehicle ids when ``vehicle_ids`` (the id of each row) is given, as an LMM answers;
+    an id that is not one of them raises ``ValueError``."""
+    ids = np.arange(n) if vehicle_ids is None else np.asarray(vehicle_ids, dtype=int)
+    row = {int(v): k for k, v in enumerate(ids)}
     adjacency = np.zeros((n, n), dtype=bool)
     for members in lists:
-        members = [int(m) for m in members]
-        for a, b in itertools.pairwise(members):
+        try:
+            rows = [row[int(m)] for m in members]
+        except KeyError as e:
+            raise ValueError(f"vehicle {e.args[0]} is not one of the vehicles being grouped") from None
+        for a, b in itertools.pairwise(rows):
             adjacency[a, b] = adjacency[b, a] = True
-    return from_adjacency(adjacency)
+    return from_adjacency(adjacency, ids)
 
 
 #: name -> factory(dt, horizon, margin). An LMM grouping registers here under "lmm".

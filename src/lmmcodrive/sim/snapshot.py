@@ -2,11 +2,14 @@
 
 Every T_s the world builds a ``DispatchSnapshot`` (DESIGN §5): the free vehicles, the pending requests in order of
 arrival, and route distances from each free vehicle to each request's pick-up point (``inf`` where no route).
-A ``WorldSnapshot`` is the whole scene at one instant, for the BEV renderer and the supplementary text.
+Every MPC round a grouping (graph evolution, DESIGN §9) gets a ``GroupingSnapshot``: the vehicles that plan this
+round, their states, and the whole scene on demand. A ``WorldSnapshot`` is the whole scene at one instant, for the
+BEV renderer and the supplementary text.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -39,6 +42,31 @@ class DispatchSnapshot:
     request_xy: np.ndarray
     distance: np.ndarray
     extras: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class GroupingSnapshot:
+    """What a grouping sees each MPC round.
+
+    Attributes:
+        time: simulation time [s].
+        vehicle_ids: ids of the vehicles that plan this round ``(N,)``, in the planning problem's row order.
+        x: their states ``(N, 4)`` (rear axle x, y [m], yaw [rad], speed [m/s]).
+        scene: builds the ``WorldSnapshot`` of the whole scene (for a BEV and text, as an LMM grouping needs);
+            called only by groupings that want it (building it projects every vehicle onto its lane, about
+            1 ms per vehicle). None where there is no world (a grouping called on bare states).
+    """
+
+    time: float
+    vehicle_ids: np.ndarray
+    x: np.ndarray
+    scene: Callable[[], WorldSnapshot] | None = None
+
+    @classmethod
+    def of_states(cls, x: np.ndarray, time: float = 0.0) -> GroupingSnapshot:
+        """A snapshot of bare states ``(N, 4)``, the vehicles numbered 0..N-1."""
+        x = np.asarray(x, dtype=float)
+        return cls(time, np.arange(len(x)), x)
 
 
 #: Vehicle states as they appear in snapshots, text and images.

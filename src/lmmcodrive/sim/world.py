@@ -27,7 +27,7 @@ from lmmcodrive.plan.planner import PlanningProblem, PlanResult, shift_inputs
 from lmmcodrive.plan.reference import RefWindow, make_window, speed_profile, stack_windows
 from lmmcodrive.routing import Route, Router, smooth_route
 from lmmcodrive.sim.demand import Request
-from lmmcodrive.sim.snapshot import DispatchSnapshot, WorldSnapshot
+from lmmcodrive.sim.snapshot import DispatchSnapshot, GroupingSnapshot, WorldSnapshot
 
 _REJOIN_ROUNDS = 10  # a vehicle is routed again from where it stands at most once in this many MPC rounds
 
@@ -248,6 +248,12 @@ class World:
                 make_window(self.routes[i], self.speeds[i], int(self.progress[i]), p.window_back, p.window_size)
             )
         return stack_windows(wins)
+
+    def grouping_snapshot(self) -> GroupingSnapshot:
+        """What a grouping sees: the active vehicles (rows in the order of ``active``, as in ``planning_problem``)
+        and the whole scene on demand."""
+        idx = self.active
+        return GroupingSnapshot(self.time, idx.copy(), self.x[idx].copy(), self.snapshot)
 
     def planning_problem(self) -> PlanningProblem:
         """The MPC problem of the active vehicles (rows in the order of ``active``)."""
