@@ -4,7 +4,7 @@ the built-in town and Town10HD, with the independent iLQR planner and with ADMM 
 Reports simulated seconds per wall second (the ratio to real time) and planner time per MPC round (median, p90),
 and what share of the wall time the planner takes. Goal (issue: fleet): at least 20x faster than real time.
 
-    python benchmarks/fleet.py [--episode 1] [--out results.json]
+    python benchmarks/fleet.py [--episode 1] [--time-cap 600] [--out results.json]
 """
 
 from __future__ import annotations
@@ -20,8 +20,11 @@ from lmmcodrive.plan.planner import make_planner
 from lmmcodrive.schedule import make_dispatcher
 
 
-def bench(map_name: str, episode: int, planner: str) -> dict:
-    config = apply_overrides(ExperimentConfig(), {"map": {"name": map_name}, "planner": {"name": planner}})
+def bench(map_name: str, episode: int, planner: str, time_cap: float | None = None) -> dict:
+    overrides = {"map": {"name": map_name}, "planner": {"name": planner}}
+    if time_cap is not None:
+        overrides["episode"] = {"time_cap": time_cap}
+    config = apply_overrides(ExperimentConfig(), overrides)
     scenario = build_scenario(config)
     t = time.perf_counter()
     result = run_episode(scenario, config, make_dispatcher("df"), make_planner(config.planner, config.vehicle), episode)
@@ -48,10 +51,11 @@ def bench(map_name: str, episode: int, planner: str) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episode", type=int, default=1)
+    parser.add_argument("--time-cap", type=float, help="episode time cap [simulated s] (default the config's, 600)")
     parser.add_argument("--out", help="JSON output path (default benchmarks/results/fleet.json)")
     args = parser.parse_args()
     maps = builtin_and("Town10HD")
-    results = [bench(m, args.episode, planner) for m in maps for planner in ("independent", "admm")]
+    results = [bench(m, args.episode, planner, args.time_cap) for m in maps for planner in ("independent", "admm")]
     table = print_table(
         "Fleet: one episode, 10 CAVs, DF dispatch",
         [

@@ -1,0 +1,40 @@
+"""The benchmark scripts run end to end (tiny sizes) and write their JSON; their numbers are not checked here."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize(
+    ("script", "args", "keys"),
+    [
+        ("routing.py", ["--pairs", "10"], {"results"}),
+        ("render.py", ["--frames", "2"], {"results"}),
+        ("fleet.py", ["--time-cap", "5"], {"results"}),
+        (
+            "planning.py",
+            ["--repeat", "1", "--rounds", "2", "--fleets", "10,20", "--ipopt-max", "2"],
+            {"groups", "fleets", "pool", "scaling_exponent"},
+        ),
+    ],
+)
+def test_benchmark_runs_and_writes_json(tmp_path, script, args, keys):
+    out = tmp_path / "result.json"
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / script), *args, "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "| " in done.stdout  # printed a table
+    data = json.loads(out.read_text())
+    assert keys <= set(data), sorted(data)
