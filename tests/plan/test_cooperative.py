@@ -51,8 +51,8 @@ def test_admm_planner_solves_groups_and_plans_singletons_alone():
     assert np.allclose(result.X[4], single.X[0])  # a singleton is the independent planner
 
 
-def test_process_pool_gives_the_batched_answer():
-    problem = _two_groups_and_a_single()
+def _batched_and_pooled(problem: PlanningProblem):
+    """The ADMM planner's plans of ``problem`` in one batch and in a pool of two workers."""
     c = _config(name="admm")
     batched = make_planner(c.planner, c.vehicle).plan(problem)
     pooled_planner = make_planner(_config(name="admm", parallel="process", workers=2).planner, c.vehicle)
@@ -61,6 +61,11 @@ def test_process_pool_gives_the_batched_answer():
     finally:
         pooled_planner.close()
     assert np.allclose(batched.X, pooled.X) and np.allclose(batched.U, pooled.U)
+    return batched, pooled
+
+
+def test_process_pool_gives_the_batched_answer():
+    batched, pooled = _batched_and_pooled(_two_groups_and_a_single())
     assert batched.info["coupled_pairs"] == pooled.info["coupled_pairs"] == 2
 
 
@@ -76,15 +81,7 @@ def _three_groups() -> PlanningProblem:
 
 
 def test_process_pool_shares_of_groups_give_the_batched_answer():
-    problem = _three_groups()  # two workers: one solves two groups in one batch, the other one group
-    c = _config(name="admm")
-    batched = make_planner(c.planner, c.vehicle).plan(problem)
-    pooled_planner = make_planner(_config(name="admm", parallel="process", workers=2).planner, c.vehicle)
-    try:
-        pooled = pooled_planner.plan(problem)
-    finally:
-        pooled_planner.close()
-    assert np.allclose(batched.X, pooled.X) and np.allclose(batched.U, pooled.U)
+    batched, pooled = _batched_and_pooled(_three_groups())  # one worker solves two groups in one batch
     assert batched.info["status"] == pooled.info["status"] and batched.info["coupled_pairs"] == 3
 
 
