@@ -237,6 +237,20 @@ def nearest_on_polylines(points, owner, xy, yaw, v):
 
 
 @nb.njit(**_JIT)
+def _wrap(angle):
+    """``angle`` wrapped into [-pi, pi) (``geometry.wrap_to_pi``)."""
+    return (angle + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@nb.njit(**_JIT)
+def _clear_distance(d, inv, center_offset, level):
+    """Rear-axle distance beyond which both orders of a pair have ``l >= level``: ``l >= |c_a - m_b| / a - 1``
+    (``a`` the semi-major axis) and ``|c_a - m_b| >= |p_a - p_b| - max|d| - |center_offset|``. Negative when
+    ``level <= -1`` (``l >= -1`` always)."""
+    return (1.0 + level) / min(inv[0], inv[1]) + max(abs(d[0]), abs(d[1])) + abs(center_offset)
+
+
+@nb.njit(**_JIT)
 def _ellipse_into(xa, xb, d, inv, center_offset, gradients, value, dla, dlb):
     """``l`` of a's two circles against b's ellipse for single states ``xa, xb: (4,)`` into ``value: (2,)`` and,
     if ``gradients``, the gradients into ``dla, dlb: (2, 4)`` (only position and heading entries are written)."""
@@ -466,7 +480,7 @@ def linearize(X, U, foot, yaw, vref, pairs, E, JE, dt, L, limits, q, r, road, el
             nx, ny = -np.sin(yaw[n, t]), np.cos(yaw[n, t])
             ex, ey = X[n, t, 0] - foot[n, t, 0], X[n, t, 1] - foot[n, t, 1]
             lx[n, t, 0], lx[n, t, 1] = 2.0 * q[0] * ex, 2.0 * q[0] * ey
-            lx[n, t, 2] = 2.0 * q[2] * ((X[n, t, 2] - yaw[n, t] + np.pi) % (2.0 * np.pi) - np.pi)
+            lx[n, t, 2] = 2.0 * q[2] * _wrap(X[n, t, 2] - yaw[n, t])
             lx[n, t, 3] = 2.0 * q[3] * (X[n, t, 3] - vref[n, t])
             lxx[n, t, 0, 0], lxx[n, t, 0, 1] = 2.0 * q[0] * nx * nx, 2.0 * q[0] * nx * ny
             lxx[n, t, 1, 0], lxx[n, t, 1, 1] = 2.0 * q[0] * ny * nx, 2.0 * q[0] * ny * ny
@@ -493,9 +507,9 @@ def linearize(X, U, foot, yaw, vref, pairs, E, JE, dt, L, limits, q, r, road, el
     ga, gb = np.zeros((4, 4)), np.zeros((4, 4))
     prev = np.empty(4)
     closing = np.empty(4, dtype=np.bool_)
-    # States farther apart than ``reach`` have l >= act in both orders (see ``pair_penalty``): no row, and before
-    # step T (where the tails' ``closing`` test starts) nothing to compute.
-    reach = (1.0 + act) / min(inv[0], inv[1]) + max(abs(d[0]), abs(d[1])) + abs(co)
+    # States farther apart than ``reach`` have l >= act in both orders: no row, and before step T (where the tails'
+    # ``closing`` test starts) nothing to compute.
+    reach = _clear_distance(d, inv, co, act)
     for p in range(P):
         a, b = pairs[p, 0], pairs[p, 1]
         closing[:] = True
@@ -683,9 +697,9 @@ def pair_penalty(X, E, pairs, ellipse, offset):
     out = np.zeros((nA, P))
     v1, v2 = np.empty(2), np.empty(2)
     scratch_a, scratch_b = np.zeros((2, 4)), np.zeros((2, 4))
-    # l >= |c_a - m_b| / semi_major - 1 and |c_a - m_b| >= |p_a - p_b| - max|d| - |center_offset|: states farther
-    # apart than ``reach`` have l >= offset in both orders and add nothing (exact; most pairs of a large group).
-    reach = (1.0 + offset) / min(inv[0], inv[1]) + max(abs(d[0]), abs(d[1])) + abs(co)
+    # States farther apart than ``reach`` have l >= offset in both orders and add nothing (exact; most pairs of a
+    # large group).
+    reach = _clear_distance(d, inv, co, offset)
     reach2 = reach * reach if reach > 0.0 else 0.0
     for al in range(nA):
         for p in range(P):
@@ -716,29 +730,25 @@ def score_candidates(X, U, xy, yaw, v, q, r, taus, decel, labels, pairs, pair_la
     penalty's group sums ``(nA, G)``, the references ``foot (nA, N, T+1, 2)``, ``yaw``, ``v (nA, N, T+1)`` and the
     tails ``E (nA, N, J, 4)``, ``dE/dx_T (nA, N, J, 4, 4)``, which the next linearisation reuses."""
     nA, N, T1 = X.shape[0], X.shape[1], X.shape[2]
-    W, nJ = xy.shape[1], taus.shape[0]
+    nJ = taus.shape[0]
     cost = np.zeros((nA, N))
     cost_g = np.zeros((nA, n_groups))
     pen_g = np.zeros((nA, n_groups))
-    foot = np.empty((nA, N, T1, 2))
-    fyaw = np.empty((nA, N, T1))
-    fv = np.empty((nA, N, T1))
     E = np.empty((nA, N, nJ, 4))
     JE = np.empty((nA, N, nJ, 4, 4))
     owner = np.arange(N)
+    points = X[..., :2].copy().reshape(nA * N * T1, 2)
+    point_owner = (np.arange(nA * N * T1) // T1) % N
+    f, fy, fvv = nearest_on_polylines(points, point_owner, xy, yaw, v)
+    foot, fyaw, fv = f.reshape(nA, N, T1, 2), fy.reshape(nA, N, T1), fvv.reshape(nA, N, T1)
     for al in range(nA):
         for n in range(N):
             pos, speed, heading, inputs = 0.0, 0.0, 0.0, 0.0
             for t in range(T1):
-                px, py = X[al, n, t, 0], X[al, n, t, 1]
-                lo, tt, fx, fy = _nearest_piece(px, py, xy[n])
-                hi = min(lo + 1, W - 1)
-                foot[al, n, t, 0], foot[al, n, t, 1] = fx, fy
-                fyaw[al, n, t] = yaw[n, lo]
-                fv[al, n, t] = v[n, lo] + tt * (v[n, hi] - v[n, lo])
-                pos += q[0] * ((px - fx) ** 2 + (py - fy) ** 2)  # q[0] == q[1]: lateral distance squared
+                ex, ey = X[al, n, t, 0] - foot[al, n, t, 0], X[al, n, t, 1] - foot[al, n, t, 1]
+                pos += q[0] * (ex**2 + ey**2)  # q[0] == q[1]: lateral distance squared
                 speed += q[3] * (X[al, n, t, 3] - fv[al, n, t]) ** 2
-                heading += q[2] * ((X[al, n, t, 2] - fyaw[al, n, t] + np.pi) % (2.0 * np.pi) - np.pi) ** 2
+                heading += q[2] * _wrap(X[al, n, t, 2] - fyaw[al, n, t]) ** 2
             for t in range(T1 - 1):
                 inputs += r[0] * U[al, n, t, 0] ** 2 + r[1] * U[al, n, t, 1] ** 2
             cost[al, n] = pos + speed + heading + inputs
