@@ -9,7 +9,7 @@ import numpy as np
 from lmmcodrive.config import ExperimentConfig, apply_overrides
 from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.experiment.episode import run_episode
-from lmmcodrive.plan.planner import IndependentPlanner
+from lmmcodrive.plan.planner import IndependentPlanner, PlanResult
 from lmmcodrive.schedule import DistanceFirst
 from lmmcodrive.sim.demand import generate_requests
 from lmmcodrive.sim.world import Status, World
@@ -109,8 +109,6 @@ def test_default_config_is_the_paper_scenario():
 
 def _stand(world):
     """Execute one round in which every active vehicle stands where it is."""
-    from lmmcodrive.plan.planner import PlanResult
-
     n, T = len(world.active), world.config.planner.horizon
     X = np.repeat(world.x[world.active][:, None], T + 1, axis=1)
     world.execute(PlanResult(X, np.zeros((n, T, 2)), 0, 0.0, (1,) * n))
