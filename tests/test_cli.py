@@ -47,7 +47,9 @@ def test_run_by_name_through_maps_env(tmp_path):
         "map", "--map", "Town10HD", "--out", str(tmp_path), "--trips", "2", env={"LMMCODRIVE_MAPS": str(maps_dir)}
     )
     assert out.returncode == 0, out.stderr
-    assert json.loads((tmp_path / "summary.json").read_text())["component_segments"] == 149
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["component_segments"] == 168 and summary["component_segments_without_lane_changes"] == 149
+    assert "component_segments_without_lane_changes" in out.stdout
 
 
 def test_default_run_dir_is_created_under_runs_dir(tmp_path):

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
+
 import networkx as nx
 import numpy as np
 import pytest
 
+from lmmcodrive.config import ExperimentConfig
 from lmmcodrive.errors import RouteError
 from lmmcodrive.geometry import heading_change_per_metre
 from lmmcodrive.maps import LanePoint, load_map, sample_lane_points
+from lmmcodrive.pathfit import drivable_route, make_router
 from lmmcodrive.routing import ReferencePath, Router, smooth_route
 from tests.support import shared_map
 
@@ -43,13 +48,23 @@ def test_routes_are_continuous(trips):
         assert np.allclose(np.diff(r.s), np.linalg.norm(np.diff(r.xy, axis=0), axis=1))
 
 
-def test_routes_stay_on_lane_centrelines(trips):
+def _changes(router, route) -> int:
+    return sum(router.graph[u][v]["kind"] == "change" for u, v in itertools.pairwise(route.segments))
+
+
+def test_routes_stay_in_their_lanes(trips):
     router, _, routes = trips
     segs = router.network.segments
     for r in routes:
         dist, idx = router._proj_tree.query(r.xy)
         half_width = np.array([0.5 * segs[int(router._proj_seg[k])].width.min() for k in idx])
-        assert (dist <= half_width).all()
+        assert (dist <= half_width + 0.02).all()  # a lane change passes over the line between the lanes
+        # the corridor holds the point, and is one lane wide outside lane changes, two inside
+        width = r.corridor[:, 1] - r.corridor[:, 0]
+        assert (r.corridor[:, 0] <= 1e-9).all() and (r.corridor[:, 1] >= -1e-9).all()
+        assert width.min() >= 2 * half_width.min() - 1e-6
+        if _changes(router, r) == 0:
+            assert np.allclose(width, 2 * half_width, atol=0.05)
 
 
 def test_heading_change_is_bounded(trips):
@@ -66,22 +81,30 @@ def test_route_is_at_least_the_straight_line(trips):
 
 def test_astar_length_equals_dijkstra(trips):
     router, pairs, routes = trips
+    dijkstra = Router(router.network, search="dijkstra")
     for r, (a, b) in zip(routes, pairs, strict=True):
         if a.segment == b.segment and b.s >= a.s:
             expected = b.s - a.s
-        elif a.segment != b.segment:
-            expected = nx.dijkstra_path_length(router.graph, a.segment, b.segment) - a.s + b.s
-        else:
-            expected = (
-                min(
-                    router.graph[a.segment][c]["weight"] + nx.dijkstra_path_length(router.graph, c, a.segment)
-                    for c in router.graph.successors(a.segment)
-                )
-                - a.s
-                + b.s
+        elif _changes(router, r) == 0 and a.segment != b.segment:
+            follow = router.graph.edge_subgraph(
+                [(u, v) for u, v, k in router.graph.edges(data="kind") if k == "follow"]
             )
+            assert router.distance(a, b) <= nx.dijkstra_path_length(follow, a.segment, b.segment) - a.s + b.s + 1e-6
+            expected = nx.path_weight(router.graph, list(r.segments), "weight") - a.s + b.s
+        else:
+            expected = dijkstra.distance(a, b)
+        assert router.distance(a, b) == pytest.approx(dijkstra.distance(a, b), abs=1e-6)
         assert router.distance(a, b) == pytest.approx(expected, abs=1e-6)
-        assert r.length == pytest.approx(expected, abs=0.05 + 0.002 * expected)
+        # the polyline: the trip less what the search charges for lane changes (a transition is a little longer
+        # than the lane beside it, and in a curve the two lanes differ in length)
+        driven = expected - router.lane_change_cost * _changes(router, r)
+        segs = router.network.segments
+        slack = sum(
+            0.5 + abs(segs[u].length - segs[v].length)
+            for u, v in itertools.pairwise(r.segments)
+            if router.graph[u][v]["kind"] == "change"
+        )
+        assert r.length == pytest.approx(driven, abs=0.05 + 0.002 * expected + slack)
 
 
 def test_smoothing_moves_points_little_and_keeps_ends(trips):
@@ -138,8 +161,57 @@ def test_projection_with_heading_picks_the_lane_of_that_direction(town):
 
 
 def test_outside_component_is_a_route_error(town10hd):
-    router = Router(town10hd)
-    outside = next(i for i in range(len(town10hd.segments)) if i not in town10hd.component)
-    inside = next(iter(town10hd.component))
+    # without lane changes part of Town10HD is outside the component
+    network = dataclasses.replace(town10hd, component=town10hd.component_without_changes)
+    router = Router(network)
+    outside = next(i for i in range(len(town10hd.segments)) if i not in network.component)
+    inside = next(iter(network.component))
     with pytest.raises(RouteError, match="outside"):
         router.route(town10hd.segments[outside].point_at(1.0), town10hd.segments[inside].point_at(1.0))
+
+
+@pytest.mark.parametrize("name", ["gridtown", "Town10HD", "Town01", "Town02", "Town04"])
+def test_drivable_routes_have_feasible_curvature(name):
+    """Hundreds of trips on every map: after smoothing and the corridor fit, no kink and no turn tighter than 0.9
+    of the full-lock curvature; the curvature changes at most 0.1 1/m per metre."""
+    network = load_map() if name == "gridtown" else load_map(shared_map(name))
+    config = ExperimentConfig()
+    router = make_router(network, config.routing)
+    points = sample_lane_points(network, np.random.default_rng(3), 400, min_separation=1.0, kerb_only=False)
+    full_lock = np.tan(config.vehicle.steer_max) / config.vehicle.wheelbase
+    for a, b in zip(points[::2], points[1::2], strict=True):
+        raw = router.route(a, b)
+        r = drivable_route(raw, config.routing, config.vehicle)
+        assert np.abs(r.curvature).max() <= 0.9 * full_lock
+        assert (np.abs(np.diff(r.curvature)) / np.diff(r.s)).max() <= 0.1
+        # where the fit moved the path, the car stays inside its lane(s) with the clearance
+        smoothed = smooth_route(raw, config.routing.smooth_window, config.routing.smooth_order)
+        moved = np.linalg.norm(r.xy - smoothed.xy, axis=1) > 1e-3
+        room = 0.5 * config.vehicle.width + config.routing.edge_clearance - 1e-3
+        assert (r.corridor[moved, 0] <= -room).all() and (r.corridor[moved, 1] >= room).all()
+
+
+def test_multi_lane_roads_gain_kerb_lanes_with_lane_changes(town10hd):
+    assert len(town10hd.component_without_changes) == 149
+    assert town10hd.component > town10hd.component_without_changes
+    summary = town10hd.summary()
+    assert summary["component_segments_without_lane_changes"] == 149
+    assert summary["lane_change_links"] > 0
+
+
+def test_lane_change_is_a_smooth_transition(town):
+    router = Router(town)
+    seg = next(
+        s
+        for s in town.segments
+        if not s.is_junction and s.left_neighbour >= 0 and router.graph.has_edge(s.index, s.left_neighbour)
+    )
+    other = town.segments[seg.left_neighbour]
+    a, b = seg.point_at(2.0), other.point_at(other.length - 2.0)
+    r = router.route(a, b)
+    assert r.segments == (seg.index, other.index)
+    lateral = np.sum((r.xy - a.xy) * np.array([-np.sin(a.yaw), np.cos(a.yaw)]), axis=1)
+    moved = np.flatnonzero((lateral > 0.1) & (lateral < 3.4))
+    assert 15.0 <= r.s[moved[-1]] - r.s[moved[0]] <= router.lane_change_length + 1.0
+    assert np.abs(r.curvature).max() < 0.1
+    assert router.distance(a, b) == pytest.approx(b.s - a.s + router.lane_change_cost, abs=0.5)

@@ -46,12 +46,22 @@ class RoutingConfig:
             rest in a junction) is routed again from where it stands and the way it points, at most once every
             10 MPC rounds; 0 turns it off. From rest well off its path a tracking MPC without a heading target can
             find standing still cheaper than turning back, and such a car stands for minutes.
+        lane_change_length: length of a lane-change transition [m] (CARLA's agent: about 25 m).
+        lane_change_cost: what a lane change adds to a route's length when routes are searched [m] (prefers
+            staying in lane; at least the lane width).
+        curvature_ratio: where a route turns tighter than this fraction of the car's full-lock curvature
+            ``tan(vehicle.steer_max) / vehicle.wheelbase``, it is re-fitted inside its lane (``lmmcodrive.pathfit``).
+        edge_clearance: a re-fitted path keeps the car's sides at least this far inside the lane edges [m].
     """
 
     spacing: float = 1.0
     smooth_window: float = 7.0
     smooth_order: int = 3
     rejoin_distance: float = 2.0
+    lane_change_length: float = 25.0
+    lane_change_cost: float = 15.0
+    curvature_ratio: float = 0.8
+    edge_clearance: float = 0.1
 
 
 @dataclass(frozen=True)

@@ -1,12 +1,17 @@
 """Routing on the lane graph: projection of world points, A* between them, dense smoothed reference paths.
 
-The lane graph (``RoadNetwork.graph``) has one node per lane segment and an edge ``u -> v`` of weight
-``length(u)`` where ``v`` continues ``u``. A trip from point ``a`` (on segment ``A`` at ``s_a``) to point ``b``
-(on ``B`` at ``s_b``) has length ``d(A -> B) - s_a + s_b``, where ``d`` is the path weight; A* uses the straight
-line from the start of a segment to the start of ``B`` as its heuristic, which never overestimates.
+The lane graph (``RoadNetwork.graph``) has one node per lane segment, a ``follow`` edge ``u -> v`` of weight
+``length(u)`` where ``v`` continues ``u``, and a ``change`` edge to a neighbour lane where a lane change is allowed.
+A change keeps the progress along the road (the car arrives on the neighbour about as far along as it left) and
+costs ``lane_change_cost`` metres, so routes prefer staying in lane. A trip from point ``a`` (on segment ``A`` at
+``s_a``) to point ``b`` (on ``B`` at ``s_b``) has length ``d(A -> B) - s_a + s_b``, where ``d`` is the path
+weight; A* uses the straight line from the start of a segment to the start of ``B`` as its heuristic, which never
+overestimates (a change edge costs more than the lane width it crosses).
 
-A ``Route`` is a polyline at about ``spacing`` metres with heading, curvature and arc length; ``smooth_route``
-applies a Savitzky-Golay filter; ``ReferencePath`` answers nearest-point queries with a KD-tree.
+A ``Route`` is a polyline at about ``spacing`` metres with heading, curvature, arc length and the lane corridor
+around each point; a lane change is a smoothstep transition over ``lane_change_length`` metres whose corridor is
+both lanes. ``smooth_route`` applies a Savitzky-Golay filter; ``ReferencePath`` answers nearest-point queries with a
+KD-tree.
 """
 
 from __future__ import annotations
@@ -21,7 +26,6 @@ from scipy.spatial import cKDTree
 from lmmcodrive.errors import RouteError
 from lmmcodrive.geometry import (
     arc_length,
-    drop_duplicate_points,
     polyline_curvature,
     polyline_heading,
     resample_polyline,
@@ -51,17 +55,30 @@ class Route:
     segments: tuple[int, ...]
     start: LanePoint
     goal: LanePoint
+    corridor: np.ndarray
 
     @property
     def length(self) -> float:
         """Length of the route [m]."""
         return float(self.s[-1])
 
+    def normals(self) -> np.ndarray:
+        """Left unit normals ``(M, 2)`` of the route."""
+        return np.column_stack((-np.sin(self.yaw), np.cos(self.yaw)))
 
-def _make_route(xy: np.ndarray, segments, start: LanePoint, goal: LanePoint) -> Route:
+
+#: Corridor of a route built without a map: a 3.5 m lane centred on the path [m].
+DEFAULT_CORRIDOR = (-1.75, 1.75)
+
+
+def _make_route(xy: np.ndarray, segments, start: LanePoint, goal: LanePoint, corridor=None) -> Route:
+    """A route through ``xy: (M, 2)``; ``corridor: (M, 2)`` lateral positions [m] of the right and left edge of
+    the drivable lane(s) relative to each point, along the left normal (default ``DEFAULT_CORRIDOR``)."""
     s = arc_length(xy)
     yaw = polyline_heading(xy)
-    return Route(xy, yaw, polyline_curvature(yaw, s), s, tuple(segments), start, goal)
+    if corridor is None:
+        corridor = np.tile(DEFAULT_CORRIDOR, (len(xy), 1))
+    return Route(xy, yaw, polyline_curvature(yaw, s), s, tuple(segments), start, goal, np.asarray(corridor, float))
 
 
 def smooth_route(route: Route, window: float = 7.0, polyorder: int = 3) -> Route:
@@ -76,7 +93,8 @@ def smooth_route(route: Route, window: float = 7.0, polyorder: int = 3) -> Route
         return route
     xy = savgol_filter(route.xy, w, polyorder, axis=0, mode="interp")
     xy[0], xy[-1] = route.xy[0], route.xy[-1]
-    return _make_route(xy, route.segments, route.start, route.goal)
+    shift = np.sum((xy - route.xy) * route.normals(), axis=1)  # the lane edges stay where they are
+    return _make_route(xy, route.segments, route.start, route.goal, route.corridor - shift[:, None])
 
 
 class Router:
@@ -86,15 +104,30 @@ class Router:
         network: the road network.
         spacing: spacing of route polylines [m].
         search: ``"astar"`` (default) or ``"dijkstra"`` (same answers, no heuristic; the benchmark baseline).
+        lane_change_length: length of a lane-change transition [m] (shorter where the lane leaves less room).
+        lane_change_cost: what a lane change adds to a route's length in the search [m]; at least the lane width,
+            so that the A* heuristic stays consistent.
     """
 
-    def __init__(self, network: RoadNetwork, spacing: float = 1.0, search: str = "astar") -> None:
+    def __init__(
+        self,
+        network: RoadNetwork,
+        spacing: float = 1.0,
+        search: str = "astar",
+        lane_change_length: float = 25.0,
+        lane_change_cost: float = 15.0,
+    ) -> None:
         if search not in ("astar", "dijkstra"):
             raise ValueError(f"search must be 'astar' or 'dijkstra', not {search!r}")
         self.network = network
         self.spacing = spacing
         self.search = search
+        self.lane_change_length = lane_change_length
+        self.lane_change_cost = lane_change_cost
         self.graph: nx.DiGraph = network.graph.subgraph(network.component).copy()
+        for _, _, data in self.graph.edges(data=True):
+            if data.get("kind") == "change":
+                data["weight"] = lane_change_cost
         self._start_xy = {i: network.segments[i].xy[0] for i in network.component}
         self._h_tables: dict[int, dict[int, float]] = {}
         seg_ids, s_vals, pts = [], [], []
@@ -138,10 +171,29 @@ class Router:
             self._h_tables[goal] = table
         return lambda u, _goal: table[u]
 
-    def _shortest(self, a: int, b: int) -> list[int]:
+    def _weight(self, start: LanePoint, goal: LanePoint | None):
+        """Edge weights of a search from ``start`` (to ``goal``): a lane change out of the start segment needs
+        room ahead of the start, and one into the goal segment must arrive before the goal; others are hidden."""
+        room = self.lane_change_length
+        segs = self.network.segments
+        here = segs[start.segment].lane_id[:2]  # lanes of the start's road section share its progress
+
+        def weight(u: int, v: int, data: dict) -> float | None:
+            if data["kind"] != "change":
+                return data["weight"]
+            ahead = start.s if segs[u].lane_id[:2] == here else 0.0
+            if ahead + room > segs[v].length:
+                return None
+            if goal is not None and v == goal.segment and goal.s < ahead + room:
+                return None
+            return data["weight"]
+
+        return weight
+
+    def _shortest(self, a: int, b: int, weight) -> list[int]:
         if self.search == "dijkstra":
-            return nx.dijkstra_path(self.graph, a, b, weight="weight")
-        return nx.astar_path(self.graph, a, b, heuristic=self._heuristic(b), weight="weight")
+            return nx.dijkstra_path(self.graph, a, b, weight=weight)
+        return nx.astar_path(self.graph, a, b, heuristic=self._heuristic(b), weight=weight)
 
     def segment_path(self, start: LanePoint, goal: LanePoint) -> tuple[list[int], float]:
         """Segments from ``start`` to ``goal`` and the trip length [m]; ``RouteError`` if unreachable."""
@@ -150,15 +202,21 @@ class Router:
             raise RouteError(f"lane segment {a if a not in self.graph else b} is outside the routable network")
         if a == b and goal.s >= start.s:
             return [a], goal.s - start.s
+        weight = self._weight(start, goal)
         try:
             if a != b:
-                path = self._shortest(a, b)
-                return path, nx.path_weight(self.graph, path, "weight") - start.s + goal.s
+                path = self._shortest(a, b, weight)
+                return path, self._path_length(path, weight) - start.s + goal.s
             # Same segment, goal behind the start: go around through one of the successors.
             best: tuple[float, list[int]] | None = None
             for c in self.graph.successors(a):
-                tail = self._shortest(c, a)
-                cost = self.graph[a][c]["weight"] + nx.path_weight(self.graph, tail, "weight")
+                if self.graph[a][c]["kind"] != "follow":
+                    continue
+                try:
+                    tail = self._shortest(c, a, weight)
+                except nx.NetworkXNoPath:
+                    continue
+                cost = self.graph[a][c]["weight"] + self._path_length(tail, weight)
                 if best is None or cost < best[0]:
                     best = (cost, [a, *tail])
         except nx.NetworkXNoPath:
@@ -167,15 +225,30 @@ class Router:
             raise RouteError(f"no route from lane segment {a} to lane segment {b}")
         return best[1], best[0] - start.s + goal.s
 
+    def _path_length(self, path: list[int], weight) -> float:
+        return float(sum(weight(u, v, self.graph[u][v]) for u, v in zip(path[:-1], path[1:], strict=True)))
+
     def distances_from(self, start: LanePoint, goals: list[LanePoint]) -> np.ndarray:
-        """Route lengths ``(G,)`` [m] from ``start`` to each goal (one Dijkstra run; ``inf`` if unreachable)."""
+        """Route lengths ``(G,)`` [m] from ``start`` to each goal (one Dijkstra run; ``inf`` if unreachable).
+
+        A goal that the one search reaches only by a lane change arriving behind it is routed on its own."""
         if start.segment not in self.graph:
             return np.full(len(goals), np.inf)
-        reach = nx.single_source_dijkstra_path_length(self.graph, start.segment, weight="weight")
+        reach, paths = nx.single_source_dijkstra(self.graph, start.segment, weight=self._weight(start, None))
         out = np.empty(len(goals))
         for k, g in enumerate(goals):
-            if g.segment == start.segment:
-                out[k] = g.s - start.s if g.s >= start.s else self.segment_path(start, g)[1]
+            path = paths.get(g.segment)
+            late_change = (
+                path is not None
+                and len(path) > 1
+                and self.graph[path[-2]][path[-1]]["kind"] == "change"
+                and g.s < (start.s if path[-2] == start.segment else 0.0) + self.lane_change_length
+            )  # the one search hides no change edge for a goal: check its last step
+            if g.segment == start.segment or late_change:
+                try:
+                    out[k] = self.segment_path(start, g)[1]
+                except RouteError:
+                    out[k] = np.inf
             else:
                 out[k] = reach.get(g.segment, np.inf) - start.s + g.s
         return out
@@ -189,18 +262,81 @@ class Router:
         a = start if isinstance(start, LanePoint) else self.project(np.asarray(start, dtype=float))
         b = goal if isinstance(goal, LanePoint) else self.project(np.asarray(goal, dtype=float))
         path, _ = self.segment_path(a, b)
-        segs = self.network.segments
-        pieces = [segs[i].xy for i in path]
-        first, last = segs[path[0]], segs[path[-1]]
-        if len(path) == 1:
-            pieces[0] = first.xy[(first.s > a.s) & (first.s < b.s)]
-        else:
-            pieces[0] = first.xy[first.s > a.s]
-            pieces[-1] = last.xy[last.s < b.s]
-        xy = drop_duplicate_points(np.concatenate([a.xy[None], *pieces, b.xy[None]]))
+        xy, corridor = trace_path(self.network, path, a, b, self.lane_change_length)
+        keep = np.concatenate(([True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6))
+        xy, corridor = xy[keep], corridor[keep]
         if len(xy) < 2:
             xy = np.array([a.xy, a.xy + 1e-3 * np.array([np.cos(a.yaw), np.sin(a.yaw)])])
-        return _make_route(resample_polyline(xy, self.spacing), path, a, b)
+            corridor = np.repeat(corridor[:1], 2, axis=0)
+        s = arc_length(xy)
+        xy_new = resample_polyline(xy, self.spacing)
+        s_new = arc_length(xy_new)
+        corridor = np.column_stack([np.interp(s_new, s, corridor[:, k]) for k in range(2)])
+        return _make_route(xy_new, path, a, b, corridor)
+
+
+def _lane_piece(seg, s0: float, s1: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centreline points of ``seg`` from ``s0`` to ``s1`` [m] (both ends interpolated) and their corridor."""
+    inner = (seg.s > s0) & (seg.s < s1)
+    s = np.concatenate(([s0], seg.s[inner], [s1]))
+    xy = np.column_stack((np.interp(s, seg.s, seg.xy[:, 0]), np.interp(s, seg.s, seg.xy[:, 1])))
+    half = 0.5 * np.interp(s, seg.s, seg.width)
+    return xy, np.column_stack((-half, half))
+
+
+def _lane_change(seg, other, s0: float, length: float, spacing: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """A smoothstep transition from ``seg`` at ``s0`` to the parallel lane ``other`` over ``length`` [m] of
+    ``seg``; ``other`` is followed at the same fraction of its length. The corridor spans both lanes."""
+    s = np.linspace(s0, s0 + length, max(2, int(np.ceil(length / spacing)) + 1))
+    ratio = other.length / max(seg.length, 1e-9)
+    pa = np.column_stack((np.interp(s, seg.s, seg.xy[:, 0]), np.interp(s, seg.s, seg.xy[:, 1])))
+    pb = np.column_stack((np.interp(s * ratio, other.s, other.xy[:, 0]), np.interp(s * ratio, other.s, other.xy[:, 1])))
+    yaw = np.interp(s, seg.s, seg.yaw)
+    normal = np.column_stack((-np.sin(yaw), np.cos(yaw)))
+    t = (s - s0) / max(length, 1e-9)
+    blend = t * t * (3.0 - 2.0 * t)
+    offset = np.sum((pb - pa) * normal, axis=1)  # the other lane's centre, left positive
+    half_a = 0.5 * np.interp(s, seg.s, seg.width)
+    half_b = 0.5 * np.interp(s * ratio, other.s, other.width)
+    lateral = blend * offset
+    corridor = np.column_stack(
+        (np.minimum(-half_a, offset - half_b) - lateral, np.maximum(half_a, offset + half_b) - lateral)
+    )
+    return pa + blend[:, None] * (pb - pa), corridor
+
+
+def trace_path(
+    network: RoadNetwork, path: list[int], a: LanePoint, b: LanePoint, change_length: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The polyline ``(K, 2)`` [m] and corridor ``(K, 2)`` of a segment path from ``a`` to ``b``.
+
+    Along follow edges the centrelines are joined; a run of change edges (one lane or several) is one transition
+    of ``change_length`` [m] (less where the lanes leave less room) starting where the car is, arriving as far
+    along the target lane."""
+    segs = network.segments
+    graph = network.graph
+    xy_parts, cor_parts = [], []
+    s_here = a.s
+    k = 0
+    while k < len(path):
+        seg = segs[path[k]]
+        m = k
+        while m + 1 < len(path) and graph[path[m]][path[m + 1]].get("kind") == "change":
+            m += 1
+        if m > k:
+            other = segs[path[m]]
+            ratio = other.length / max(seg.length, 1e-9)
+            end = b.s / ratio if m == len(path) - 1 else seg.length
+            length = max(min(change_length, end - s_here - 1.0), 0.0)
+            xy, cor = _lane_change(seg, other, s_here, length)
+            s_here = (s_here + length) * ratio
+        else:
+            xy, cor = _lane_piece(seg, s_here, b.s if k == len(path) - 1 else seg.length)
+            s_here = 0.0
+        xy_parts.append(xy)
+        cor_parts.append(cor)
+        k = m if m > k else k + 1
+    return np.concatenate(xy_parts), np.concatenate(cor_parts)
 
 
 class ReferencePath:

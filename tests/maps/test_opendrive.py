@@ -13,10 +13,36 @@ from tests.support import BAD_MAPS, constant_spiral_road, shared_map
 
 
 def test_town10hd_component_and_counts(town10hd):
+    """Counts as DESIGN §3 states them for Town10HD (168 lane segments, 200 links, a component of 149 without lane
+    changes); with lane changes every segment is in the component."""
     assert len(town10hd.segments) == 168
-    assert town10hd.graph.number_of_edges() == 200
-    assert len(town10hd.component) == 149
+    assert town10hd.summary()["links"] == 200
+    assert len(town10hd.component_without_changes) == 149
+    assert len(town10hd.component) == 168
     assert 4500.0 < town10hd.component_length < 6500.0
+
+
+@pytest.mark.parametrize("name", ["Town10HD", "Town01", "Town02", "Town04"])
+def test_segments_join_end_to_start(name):
+    """Every follow link continues where its segment ends: no join jumps back (Town04's lane sections did, when a
+    trace ran on into the next section) and no gap is longer than one sampling step."""
+    network = load_map(shared_map(name))
+    for u, v, kind in network.graph.edges(data="kind"):
+        if kind != "follow":
+            continue
+        a, b = network.segments[u], network.segments[v]
+        gap = b.xy[0] - a.xy[-1]
+        assert np.linalg.norm(gap) <= 1.05, (a.lane_id, b.lane_id)
+        assert gap @ np.array([np.cos(a.yaw[-1]), np.sin(a.yaw[-1])]) >= -0.05, (a.lane_id, b.lane_id)
+
+
+def test_lane_change_links_only_where_permitted(town10hd):
+    for u, v, kind in town10hd.graph.edges(data="kind"):
+        if kind == "change":
+            a, b = town10hd.segments[u], town10hd.segments[v]
+            assert v in (a.left_neighbour, a.right_neighbour)
+            assert not a.is_junction and not b.is_junction
+            assert (a.lane_id.road, a.lane_id.section) == (b.lane_id.road, b.lane_id.section)
 
 
 def test_town01_is_strongly_connected():
@@ -55,16 +81,11 @@ def test_right_hand_traffic_in_project_frame(town):
     assert checked >= 10
 
 
-def test_successors_continue_where_segments_end(town10hd):
-    for seg in town10hd.segments:
-        for j in seg.successors:
-            gap = np.linalg.norm(town10hd.segments[j].xy[0] - seg.xy[-1])
-            assert gap < 1.0, (seg.lane_id, town10hd.segments[j].lane_id, gap)
-
-
 def test_segments_outside_component_exist_on_town10hd(town10hd):
-    outside = set(range(len(town10hd.segments))) - town10hd.component
-    assert len(outside) == 19
+    """Without lane changes 19 of Town10HD's segments (kerb lanes of multi-lane roads, and what only they reach)
+    are outside the component; lane changes bring them in."""
+    assert len(set(range(len(town10hd.segments))) - town10hd.component_without_changes) == 19
+    assert town10hd.component == frozenset(range(len(town10hd.segments)))
 
 
 @pytest.mark.parametrize("case", sorted(BAD_MAPS))

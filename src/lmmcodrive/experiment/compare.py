@@ -17,8 +17,8 @@ from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.episode import EpisodeResult, Scenario, run_episode
 from lmmcodrive.experiment.tables import table1_csv, table1_latex, table1_markdown
 from lmmcodrive.maps import load_map
+from lmmcodrive.pathfit import make_router
 from lmmcodrive.plan.planner import make_planner
-from lmmcodrive.routing import Router
 from lmmcodrive.schedule import DISPATCHERS, make_dispatcher
 from lmmcodrive.sim.demand import point_distances, request_points
 from lmmcodrive.sim.world import World
@@ -71,7 +71,7 @@ def validate(config: ExperimentConfig) -> None:
 def build_scenario(config: ExperimentConfig) -> Scenario:
     """Load the map, its router, request points and the distances between them."""
     network = load_map(config.map.name, step=config.map.step)
-    router = Router(network, spacing=config.routing.spacing)
+    router = make_router(network, config.routing)
     points = request_points(network, config.demand)
     return Scenario(network, router, points, point_distances(router, points))
 

@@ -12,8 +12,9 @@ import numpy as np
 from lmmcodrive.config import ExperimentConfig
 from lmmcodrive.errors import MapError
 from lmmcodrive.maps import load_map, sample_lane_points
+from lmmcodrive.pathfit import drivable_route, make_router
 from lmmcodrive.render.mapplot import save_network_png
-from lmmcodrive.routing import Route, Router, smooth_route
+from lmmcodrive.routing import Route, Router
 
 
 def random_trips(router: Router, rng: np.random.Generator, n: int, min_trip: float) -> list[Route]:
@@ -38,11 +39,11 @@ def run_preview(config: ExperimentConfig, run_dir: Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     network = load_map(config.map.name, step=config.map.step)
     load_s = time.perf_counter() - t0
-    router = Router(network, spacing=config.routing.spacing)
+    router = make_router(network, config.routing)
     rng = np.random.default_rng(config.preview.seed)
     t1 = time.perf_counter()
     routes = [
-        smooth_route(r, config.routing.smooth_window, config.routing.smooth_order)
+        drivable_route(r, config.routing, config.vehicle)
         for r in random_trips(router, rng, config.preview.trips, config.preview.min_trip)
     ]
     route_s = time.perf_counter() - t1

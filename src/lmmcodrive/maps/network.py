@@ -112,8 +112,12 @@ class RoadNetwork:
         name: map name (file stem or built-in name).
         source: where the map came from (a path, or ``builtin:<name>``).
         segments: every driving lane segment of the map.
-        graph: ``networkx.DiGraph`` over segment indices; edge ``u -> v`` has ``weight = length(u)`` [m].
-        component: indices of the largest strongly connected component; everything a trip touches stays in it.
+        graph: ``networkx.DiGraph`` over segment indices: ``kind="follow"`` edges ``u -> v`` (``weight =
+            length(u)`` [m]) where ``v`` continues ``u``, ``kind="change"`` edges to a neighbour lane (see
+            ``maps.opendrive.lane_graph``).
+        component: indices of the largest strongly connected component (lane changes included); everything a trip
+            touches stays in it.
+        component_without_changes: the largest strongly connected component of the follow edges alone.
     """
 
     name: str
@@ -121,6 +125,7 @@ class RoadNetwork:
     segments: tuple[LaneSegment, ...]
     graph: nx.DiGraph = field(repr=False)
     component: frozenset[int]
+    component_without_changes: frozenset[int] = frozenset()
 
     @property
     def total_length(self) -> float:
@@ -149,8 +154,10 @@ class RoadNetwork:
             "map": self.name,
             "source": self.source,
             "lane_segments": len(self.segments),
-            "links": self.graph.number_of_edges(),
+            "links": sum(1 for _, _, k in self.graph.edges(data="kind") if k == "follow"),
+            "lane_change_links": sum(1 for _, _, k in self.graph.edges(data="kind") if k == "change"),
             "component_segments": len(self.component),
+            "component_segments_without_lane_changes": len(self.component_without_changes),
             "lane_km": round(self.total_length / 1000.0, 3),
             "component_lane_km": round(self.component_length / 1000.0, 3),
             "junctions": len(self.junction_ids),

@@ -26,6 +26,9 @@ log = logging.getLogger(__name__)
 
 #: A component shorter than this cannot serve trips [m].
 MIN_COMPONENT_LENGTH = 500.0
+#: Lane changes are allowed between segments at least this long [m]: room for a transition of up to 25 m (CARLA's
+#: agent) plus a few metres (Lanelet2 asks for about 10 m of lane at the least).
+LANE_CHANGE_MIN_LENGTH = 30.0
 
 _NEVER_CROSS = {"Solid", "SolidSolid", "Curb", "Grass"}
 
@@ -96,8 +99,14 @@ def _key(wp) -> LaneId:
 
 
 def _trace(start, step: float) -> list:
-    """Waypoints from ``start`` to the end of its lane segment, about ``step`` [m] apart."""
-    return [start, *start.next_until_lane_end(step)]
+    """Waypoints from ``start`` to the end of its lane segment, about ``step`` [m] apart.
+
+    ``next_until_lane_end`` follows a lane across lane-section boundaries into its successor in the next section
+    (Town04: a 52 m lane ran on into the 2 m lane after it, which is a segment of its own, so routes went over those
+    2 m twice, backwards once). Only the waypoints of the start's own (road, section, lane) are kept.
+    """
+    key = _key(start)
+    return [start, *(wp for wp in start.next_until_lane_end(step) if _key(wp) == key)]
 
 
 def _neighbour(wp, side: str, keys: dict[LaneId, int]) -> tuple[int, bool]:
@@ -146,6 +155,25 @@ def _segment(index: int, wps: list, successors: tuple[int, ...], keys: dict[Lane
     )
 
 
+def lane_graph(segments: tuple[LaneSegment, ...]) -> nx.DiGraph:
+    """The lane graph: ``follow`` edges ``u -> v`` (weight ``length(u)`` [m]) where ``v`` continues ``u``, and
+    ``change`` edges to the left and right neighbour where a lane change is permitted (the marking is crossable and
+    the map allows it), outside junctions, between segments at least ``LANE_CHANGE_MIN_LENGTH`` long. A change edge
+    keeps the progress along the road: its weight is ``routing.lane_change_cost``, set by the router."""
+    graph = nx.DiGraph()
+    graph.add_nodes_from(range(len(segments)))
+    for seg in segments:
+        graph.add_edges_from((seg.index, j, {"weight": seg.length, "kind": "follow"}) for j in seg.successors)
+    for seg in segments:
+        for j in (seg.left_neighbour, seg.right_neighbour):
+            if j < 0 or seg.is_junction or graph.has_edge(seg.index, j):
+                continue
+            other = segments[j]
+            if not other.is_junction and min(seg.length, other.length) >= LANE_CHANGE_MIN_LENGTH:
+                graph.add_edge(seg.index, j, weight=0.0, kind="change")
+    return graph
+
+
 def network_from_xodr(
     text: str,
     name: str,
@@ -180,12 +208,18 @@ def network_from_xodr(
         segments = tuple(_segment(keys[k], _trace(wp, step), tuple(succ[keys[k]]), keys) for k, wp in starts.items())
     except MapError as exc:
         raise MapError(f"{source}: {exc}") from None
-    graph = nx.DiGraph()
-    graph.add_nodes_from(range(len(segments)))
-    for seg in segments:
-        graph.add_edges_from((seg.index, j, {"weight": seg.length}) for j in seg.successors)
+    graph = lane_graph(segments)
     component = frozenset(max(nx.strongly_connected_components(graph), key=len))
-    network = RoadNetwork(name=name, source=source, segments=segments, graph=graph, component=component)
+    follow = graph.edge_subgraph([(u, v) for u, v, k in graph.edges(data="kind") if k == "follow"])
+    in_lane = max(nx.strongly_connected_components(follow), key=len) if follow.number_of_edges() else set()
+    network = RoadNetwork(
+        name=name,
+        source=source,
+        segments=segments,
+        graph=graph,
+        component=component,
+        component_without_changes=frozenset(in_lane),
+    )
     if not network.component_length >= min_component_length:
         raise MapError(
             f"{source}: largest strongly connected part of the lane graph is only "

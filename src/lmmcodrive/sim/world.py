@@ -23,9 +23,10 @@ import numpy as np
 from lmmcodrive.config import ExperimentConfig
 from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.maps.network import LanePoint, RoadNetwork, sample_lane_points
+from lmmcodrive.pathfit import drivable_route
 from lmmcodrive.plan.planner import PlanningProblem, PlanResult, shift_inputs
 from lmmcodrive.plan.reference import RefWindow, make_window, speed_profile, stack_windows
-from lmmcodrive.routing import Route, Router, smooth_route
+from lmmcodrive.routing import Route, Router
 from lmmcodrive.sim.demand import Request
 from lmmcodrive.sim.snapshot import DispatchSnapshot, GroupingSnapshot, WorldSnapshot
 
@@ -125,11 +126,7 @@ class World:
 
     def _set_route(self, i: int, goal: LanePoint, v_max: float) -> float:
         """Route vehicle ``i`` from where it is to ``goal``; returns the route length [m]."""
-        route = smooth_route(
-            self.router.route(self._lane_point(i), goal),
-            self.config.routing.smooth_window,
-            self.config.routing.smooth_order,
-        )
+        route = drivable_route(self.router.route(self._lane_point(i), goal), self.config.routing, self.config.vehicle)
         p = self.config.planner
         self.routes[i] = route
         self.speeds[i] = speed_profile(route, v_max, p.a_lat, p.a_dec)

@@ -1,0 +1,136 @@
+"""Drivable reference paths: where a route turns tighter than the car can steer, fit it inside the lane corridor.
+
+CARLA's towns have turns whose lane centrelines are tighter than the vehicle model's full-lock curvature
+``tan(steer_max) / wheelbase`` (0.285 1/m for DESIGN's car; Town02's right turns reach 0.32 1/m, Town04's 0.32).
+No car can follow such a reference, and tracking it drives the car off the lane. As in Apollo's reference-line
+smoother and Autoware's path optimiser, the path is moved sideways within the lane instead: around every stretch
+whose curvature exceeds ``target``, the lateral offsets ``d`` of the points along their normals solve
+
+    min  sum_i kappa_i(d)^2 + lam * sum_i d_i^2     s.t.  corridor_i[0] + c <= d_i <= corridor_i[1] - c
+
+a minimum-curvature path inside the corridor (the lane, or both lanes of a lane change) shrunk by ``c`` (half the
+car's width plus a clearance). ``kappa_i`` is the discrete curvature of the offset polyline, linearised around the
+current offsets (a few Gauss-Newton steps, each a box-constrained QP solved by OSQP, as Apollo's smoother does). The offsets are zero
+at both ends of each stretch, so the rest of the route is unchanged; a route that the car can already follow is
+returned as it is. Spreading a turn over more of the corridor lowers its peak curvature (the heading change is
+fixed by the road); how far depends on the lane width, which is why this lives on the corridor and needs no
+per-map setting.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import osqp
+from scipy import sparse
+
+from lmmcodrive.config import RoutingConfig, VehicleConfig
+from lmmcodrive.routing import Route, Router, _make_route, smooth_route
+
+#: Metres added on each side of a stretch whose curvature is too high; the path is re-fitted over this span.
+_SPAN = 25.0
+_GAUSS_NEWTON_STEPS = 4
+_OFFSET_WEIGHT = 1e-4
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _curvature_rows(p: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, sparse.csr_matrix]:
+    """Discrete curvature ``(K-2,)`` [1/m] at the inner vertices of ``p: (K, 2)`` and its Jacobian with respect to
+    offsets along ``normal: (K, 2)`` (``kappa = cross(a, b) / h^3``, ``h`` the mean of the two piece lengths held
+    fixed in the linearisation)."""
+    a, b = p[1:-1] - p[:-2], p[2:] - p[1:-1]
+    h = 0.5 * (np.linalg.norm(a, axis=1) + np.linalg.norm(b, axis=1))
+    scale = 1.0 / np.maximum(h, 1e-6) ** 3
+    kappa = _cross(a, b) * scale
+    k = len(kappa)
+    rows = np.repeat(np.arange(k), 3)
+    cols = (np.arange(k)[:, None] + np.arange(3)[None]).ravel()
+    vals = (
+        np.column_stack(
+            (
+                _cross(-normal[:-2], b),
+                _cross(normal[1:-1], b) - _cross(a, normal[1:-1]),
+                _cross(a, normal[2:]),
+            )
+        )
+        * scale[:, None]
+    )
+    return kappa, sparse.csr_matrix((vals.ravel(), (rows, cols)), shape=(k, len(p)))
+
+
+def _stretches(too_tight: np.ndarray, s: np.ndarray, span: float) -> list[tuple[int, int]]:
+    """Index ranges ``[lo, hi)`` covering every flagged point with ``span`` metres on either side, merged."""
+    out: list[tuple[int, int]] = []
+    for i in np.flatnonzero(too_tight):
+        lo = int(np.searchsorted(s, s[i] - span))
+        hi = int(np.searchsorted(s, s[i] + span, side="right"))
+        if out and lo <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], hi))
+        else:
+            out.append((lo, hi))
+    return out
+
+
+def _fit_stretch(xy: np.ndarray, normal: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Offsets ``(K,)`` [m] along ``normal`` of the minimum-curvature path through ``xy: (K, 2)`` within
+    ``[lo, hi]`` (end offsets zero)."""
+    n = len(xy)
+    d = np.zeros(n)
+    lo, hi = lo.copy(), hi.copy()
+    lo[[0, 1, -2, -1]] = hi[[0, 1, -2, -1]] = 0.0  # heading and position kept where the stretch meets the route
+    eye = sparse.identity(n, format="csc")
+    for _ in range(_GAUSS_NEWTON_STEPS):
+        kappa, J = _curvature_rows(xy + d[:, None] * normal, normal)
+        P = sparse.triu(J.T @ J + _OFFSET_WEIGHT * eye, format="csc")
+        q = J.T @ (kappa - J @ d)  # 0.5 x'Px + q'x is |kappa + J (x - d)|^2 / 2 up to a constant, plus the offsets
+        solver = osqp.OSQP()
+        solver.setup(P, q, eye, lo, hi, verbose=False, eps_abs=1e-7, eps_rel=1e-7, polishing=True, max_iter=20000)
+        result = solver.solve(raise_error=False)
+        if result.x is None or not np.isfinite(result.x).all():
+            break
+        d = np.clip(result.x, lo, hi)
+    return d
+
+
+def fit_to_corridor(route: Route, kappa_max: float, target: float, clearance: float) -> Route:
+    """``route`` with every stretch whose |curvature| exceeds ``target`` [1/m] re-fitted inside its corridor.
+
+    Args:
+        route: a (smoothed) route with its corridor.
+        kappa_max: full-lock curvature of the car [1/m] (for the log message only); target: the curvature to stay
+            under [1/m], below ``kappa_max`` to leave the tracking controller some steering.
+        clearance: the path keeps this far [m] from the corridor edges (half the car's width plus a margin);
+            where the corridor is narrower, the path stays where it is.
+    """
+    if len(route.xy) < 7 or np.abs(route.curvature).max() <= target:
+        return route
+    normal = route.normals()
+    lo = np.minimum(route.corridor[:, 0] + clearance, 0.0)
+    hi = np.maximum(route.corridor[:, 1] - clearance, 0.0)
+    offset = np.zeros(len(route.xy))
+    for a, b in _stretches(np.abs(route.curvature) > target, route.s, _SPAN):
+        if b - a >= 7:
+            offset[a:b] = _fit_stretch(route.xy[a:b], normal[a:b], lo[a:b], hi[a:b])
+    xy = route.xy + offset[:, None] * normal
+    return _make_route(xy, route.segments, route.start, route.goal, route.corridor - offset[:, None])
+
+
+def drivable_route(route: Route, routing: RoutingConfig, vehicle: VehicleConfig) -> Route:
+    """A routed path as the planner tracks it: smoothed (``smooth_route``), then re-fitted where it is too tight
+    for ``vehicle`` (``fit_to_corridor`` with ``routing.curvature_ratio`` of the full-lock curvature)."""
+    smoothed = smooth_route(route, routing.smooth_window, routing.smooth_order)
+    kappa_max = float(np.tan(vehicle.steer_max) / vehicle.wheelbase)
+    clearance = 0.5 * vehicle.width + routing.edge_clearance
+    return fit_to_corridor(smoothed, kappa_max, routing.curvature_ratio * kappa_max, clearance)
+
+
+def make_router(network, routing: RoutingConfig) -> Router:
+    """The router of ``network`` with the routing section's spacing and lane-change settings."""
+    return Router(
+        network,
+        spacing=routing.spacing,
+        lane_change_length=routing.lane_change_length,
+        lane_change_cost=routing.lane_change_cost,
+    )
