@@ -18,6 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
         ("routing.py", ["--pairs", "10"], {"results"}),
         ("render.py", ["--frames", "2"], {"results"}),
         ("fleet.py", ["--time-cap", "5"], {"results"}),
+        ("towns.py", ["--episodes", "1", "--methods", "df", "--time-cap", "3", "--duration", "0"], {"rows", "summary"}),
         (
             "planning.py",
             ["--repeat", "1", "--rounds", "2", "--fleets", "10,20", "--ipopt-max", "2"],

@@ -169,3 +169,22 @@ def test_compare_with_the_admm_planner_and_grouping(tmp_path):
     assert "planner: admm, grouping: manhattan" in out.stdout
     rounds = (tmp_path / "episodes" / "df-ep1" / "rounds.csv").read_text().splitlines()
     assert rounds[0].split(",")[-3:] == ["groups", "max_group", "collisions"]
+
+
+@pytest.mark.parametrize(
+    ("flags", "needle"),
+    [
+        (["--duration", "-1"], "demand.duration"),
+        (["--time-cap", "0"], "episode.time_cap"),
+        (["--out", "/proc/lmmcodrive-cannot-be-here"], "cannot create the run directory"),
+        (["--vehicles", "500"], "500 vehicles need spawn points"),
+    ],
+)
+def test_bad_options_are_one_line_errors(flags, needle, tmp_path):
+    args = ["compare", "--methods", "df", "--episodes", "1", *flags]
+    if "--out" not in flags:
+        args += ["--out", str(tmp_path / "r")]
+    out = lmmcodrive(*args)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert needle in out.stderr
+    assert len([line for line in out.stderr.splitlines() if line.startswith("lmmcodrive: error")]) == 1

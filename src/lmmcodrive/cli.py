@@ -180,6 +180,7 @@ def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool
         m = r.metrics
         out.print(
             f"{r.method} ep{r.episode}: served {m['served']}/{m['requests']}, collisions {m['collisions']}, "
+            f"deadlocks {m['deadlocks']} (longest {m['deadlock_max_s']:.0f} s), "
             f"planner {m['planner_ms_median']:.1f} ms/round (median)"
             + (f", routes rejoined {m['rejoins']}" if m.get("rejoins") else ""),
             markup=False,

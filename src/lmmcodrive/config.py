@@ -42,10 +42,13 @@ class RoutingConfig:
         spacing: spacing of route points [m].
         smooth_window: Savitzky-Golay window [m].
         smooth_order: Savitzky-Golay polynomial order.
-        rejoin_distance: a vehicle slower than 1 m/s and farther than this from its route [m] (after swerving, at
-            rest in a junction) is routed again from where it stands and the way it points, at most once every
-            10 MPC rounds; 0 turns it off. From rest well off its path a tracking MPC without a heading target can
-            find standing still cheaper than turning back, and such a car stands for minutes.
+        recover_offset, recover_heading: a vehicle slower than 1 m/s that stands farther than ``recover_offset``
+            [m] from its path or points more than ``recover_heading`` [rad] away from it gets a connector from its
+            pose into its route (``lmmcodrive.sim.recovery``), at most once every 10 MPC rounds. From rest off its
+            path a tracking MPC without a heading target can find standing still cheaper than turning back, and
+            such a car stands for minutes.
+        rejoin_distance: such a vehicle that no connector brings back and stands farther than this from its route
+            [m] is routed again from where it stands and the way it points; 0 turns that off.
         lane_change_length: length of a lane-change transition [m] (CARLA's agent: about 25 m).
         lane_change_cost: what a lane change adds to a route's length when routes are searched [m] (prefers
             staying in lane; at least the lane width).
@@ -57,6 +60,8 @@ class RoutingConfig:
     spacing: float = 1.0
     smooth_window: float = 7.0
     smooth_order: int = 3
+    recover_offset: float = 0.5
+    recover_heading: float = 0.3
     rejoin_distance: float = 2.0
     lane_change_length: float = 25.0
     lane_change_cost: float = 15.0
@@ -115,13 +120,15 @@ class PlannerConfig:
         q: state weights (p_x, p_y, theta, v) on the error to the nearest reference point (distance to the path,
             the path's heading, the target speed; the two position weights must be equal); r: input weights
             (delta, a). DESIGN: (1, 1, 0, 0.1) and (10, 0.1).
+        steer_reference: the steering part of ``u_ref`` follows the path's curvature along the horizon (true; the
+            input cost penalises steering beyond what the path needs) or is 0 (false, DESIGN). With 0, a slow car in
+            a tight turn finds going straight and stopping cheaper than steering (10 x 0.4 rad^2 per step against
+            a lateral error that grows slowly at low speed) and stands in the junction.
         max_iter, tol: iLQR iteration cap and relative cost tolerance.
         window_back, window_size: reference window around the vehicle's route progress [route points].
         grouping: graph evolution each round for cooperative planners: manhattan, all, none.
         grouping_margin: added to the Manhattan reach [m] (0: the paper's rule; see plan/grouping.py).
         sigma, rho, admm_iters, min_outer, max_outer, admm_tol: consensus ADMM parameters (DESIGN §10).
-        road_half_width: lateral room from the reference in the ADMM's road rows [m] (0.75: a 2 m car stays in
-            a 3.5 m lane).
         slack_start: each ADMM outer iteration starts ``s`` at the rows' slack (true) or at 0 (DESIGN).
         collision_margin: eps of the collision constraint ``l >= eps`` (DESIGN §10), for ADMM and IPOPT alike.
         tail_time, tail_decel: ADMM braking tails: the collision rows also hold, every 0.3 s for ``tail_time``
@@ -143,6 +150,7 @@ class PlannerConfig:
     a_dec: float = 2.0
     q: tuple[float, ...] = (1.0, 1.0, 0.0, 0.1)
     r: tuple[float, ...] = (10.0, 0.1)
+    steer_reference: bool = True
     max_iter: int = 4
     tol: float = 1e-3
     window_back: int = 5
@@ -156,7 +164,6 @@ class PlannerConfig:
     max_outer: int = 200
     slack_start: bool = True
     admm_tol: float = 1e-3
-    road_half_width: float = 0.75
     collision_margin: float = 0.2
     tail_time: float = 2.4
     tail_decel: float = 5.0

@@ -10,12 +10,11 @@ whose curvature exceeds ``target``, the lateral offsets ``d`` of the points alon
 
 a minimum-curvature path inside the corridor (the lane, or both lanes of a lane change) shrunk by ``c`` (half the
 car's width plus a clearance). ``kappa_i`` is the discrete curvature of the offset polyline, linearised around the
-current offsets (a few Gauss-Newton steps, each a box-constrained QP solved by OSQP, as Apollo's smoother does). The offsets are zero
-at both ends of each stretch, so the rest of the route is unchanged; a route that the car can already follow is
-returned as it is. Spreading a turn over more of the corridor lowers its peak curvature (the heading change is
-fixed by the road); how far depends on the lane width, which is why this lives on the corridor and needs no
-per-map setting.
-"""
+current offsets (a few Gauss-Newton steps, each a box-constrained QP solved by OSQP, as Apollo's smoother does). The
+offsets are zero at both ends of each stretch, so the rest of the route is unchanged; a route that the car can
+already follow is returned as it is. Spreading a turn over more of the corridor lowers its peak curvature (the
+heading change is fixed by the road); how far depends on the lane width, which is why this lives on the corridor and
+needs no per-map setting."""
 
 from __future__ import annotations
 

@@ -16,6 +16,7 @@ KD-tree.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import networkx as nx
@@ -226,7 +227,7 @@ class Router:
         return best[1], best[0] - start.s + goal.s
 
     def _path_length(self, path: list[int], weight) -> float:
-        return float(sum(weight(u, v, self.graph[u][v]) for u, v in zip(path[:-1], path[1:], strict=True)))
+        return float(sum(weight(u, v, self.graph[u][v]) for u, v in itertools.pairwise(path)))
 
     def distances_from(self, start: LanePoint, goals: list[LanePoint]) -> np.ndarray:
         """Route lengths ``(G,)`` [m] from ``start`` to each goal (one Dijkstra run; ``inf`` if unreachable).

@@ -88,7 +88,7 @@ def test_admm_cost_against_ipopt(name, solved):
     c = centralized.solve(x0, U0, ref, P)
     assert c.status == "Solve_Succeeded"
     assert min_l(c.X) >= EPS - 1e-6
-    assert np.abs(lateral(c.X, ref)).max() <= admm.ADMMSettings().road_half_width + 1e-3  # the same lane bound
+    assert np.abs(lateral(c.X, ref)).max() <= np.abs(ref.room).min() + 1e-3  # the same lane bound (0.75 m here)
     assert abs(res.cost.sum() / c.cost.sum() - 1.0) <= COST_TOLERANCE[name]
 
 

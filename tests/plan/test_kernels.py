@@ -8,7 +8,7 @@ import pytest
 from lmmcodrive.plan import admm, ilqr
 from lmmcodrive.plan.collision import EllipseModel, ellipse_rows, pair_values
 from lmmcodrive.plan.dynamics import VehicleParams, clip_inputs, jacobians, rollout, step
-from lmmcodrive.plan.reference import RefWindow, nearest_on_window
+from lmmcodrive.plan.reference import RefWindow, nearest_on_window, room_at
 
 P = VehicleParams()
 
@@ -184,7 +184,7 @@ def linearize_numpy(X, U, ref, pairs, p, w, s):
     """``admm.linearize`` without braking tails, as written in numpy before ``kernels.linearize``."""
     A, B = jacobians(X[:, :-1], U, p)
     _, refs = ilqr.evaluate(X, U, ref, w)
-    lx, lxx, lu, luu = ilqr.quadratise(X, U, refs, w)
+    lx, lxx, lu, luu = ilqr.quadratise(X, U, refs, w, ilqr.input_reference(ref, U.shape[1]))
     ku = np.stack(
         (U[..., 0] - p.steer_max, -U[..., 0] - p.steer_max, U[..., 1] - p.accel_max, p.accel_min - U[..., 1]), axis=-1
     )
@@ -194,14 +194,15 @@ def linearize_numpy(X, U, ref, pairs, p, w, s):
     foot, yaw, _ = refs
     n = np.stack((-np.sin(yaw[:, 1:]), np.cos(yaw[:, 1:])), -1)
     lateral = np.sum(n * (X[:, 1:, :2] - foot[:, 1:]), -1)
-    active = np.abs(lateral) > s.road_half_width - s.road_activation
+    room = room_at(foot[:, 1:], ref)
+    active = (lateral > room[..., 1] - s.road_activation) | (lateral < room[..., 0] + s.road_activation)
     Gr = np.zeros((*lateral.shape, 3, 4))
     Gr[..., 0, :2] = n
     Gr[..., 1, :2] = -n
     Gr[..., :2, :] *= active[..., None, None]
     slow = (X[:, 1:, 3] < s.speed_activation) & (U[..., 1] < 0.0)
     Gr[..., 2, 3] = -1.0 * slow
-    kr = np.stack((lateral - s.road_half_width, -lateral - s.road_half_width, -X[:, 1:, 3]), -1)
+    kr = np.stack((lateral - room[..., 1], room[..., 0] - lateral, -X[:, 1:, 3]), -1)
     kr[..., :2] *= active[..., None]
     kr[..., 2] *= slow
     xa, xb = X[pairs[:, 0], 1:], X[pairs[:, 1], 1:]
@@ -293,7 +294,10 @@ def _perturbed(name, seed):
     U = np.stack([rng.uniform(-0.6, 0.6, U0.shape[:2]), rng.uniform(-5.0, 3.0, U0.shape[:2])], -1)
     X = rollout(x0, U, P)
     X[..., :2] += rng.normal(0.0, 0.5, X[..., :2].shape)  # off the reference: road rows become active
-    return X, U, ref
+    # a lane corridor that is asymmetric and varies along the window, as a fitted path or a lane change has it
+    room = np.stack((-rng.uniform(0.1, 1.5, ref.yaw.shape), rng.uniform(0.1, 1.5, ref.yaw.shape)), -1)
+    steer = rng.uniform(-0.3, 0.3, U.shape[:2])  # a steering reference along the horizon
+    return X, U, RefWindow(ref.xy, ref.yaw, ref.v, room, steer)
 
 
 @pytest.mark.parametrize("name", ["crossing", "four_way", "following", "head_on"])

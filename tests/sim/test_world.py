@@ -114,40 +114,58 @@ def _stand(world):
     world.execute(PlanResult(X, np.zeros((n, T, 2)), 0, 0.0, (1,) * n))
 
 
-def _push_off_route(world, i, offset):
+def _push_off_route(world, i, offset, turn=0.5):
     route = world.routes[i]
     k = int(world.progress[i]) + 5
     yaw = float(route.yaw[k])
-    world.x[i] = [route.xy[k, 0] - offset * math.sin(yaw), route.xy[k, 1] + offset * math.cos(yaw), yaw + 0.5, 0.0]
+    world.x[i] = [route.xy[k, 0] - offset * math.sin(yaw), route.xy[k, 1] + offset * math.cos(yaw), yaw + turn, 0.0]
 
 
-def test_a_vehicle_standing_off_its_route_is_routed_again_from_where_it_stands():
+def test_a_vehicle_standing_off_its_path_gets_a_connector_from_its_pose():
     config = small_config(fleet={"vehicles": 1})
     _, world = _world(config)
-    goal = world.routes[0].goal
-    _push_off_route(world, 0, 3.0)  # 3 m left of its route, 29 degrees off, at rest
+    old = world.routes[0]
+    _push_off_route(world, 0, 1.2)  # 1.2 m left of its route, 29 degrees off, at rest
     _stand(world)
-    assert world.rejoins == 1 and world.routes[0].goal == goal and world.progress[0] == 0
-    here = world.router.project(world.x[0, :2], yaw=float(world.x[0, 2]))
-    assert world.routes[0].start == here  # the new route starts where the car stands, the way it points
-    _push_off_route(world, 0, 3.0)
+    route = world.routes[0]
+    assert world.rejoins == 1 and route.goal == old.goal and world.progress[0] == 0
+    assert np.allclose(route.xy[0], world.x[0, :2]) and abs(route.yaw[0] - world.x[0, 2]) < 0.1
+    v = config.vehicle
+    assert np.abs(route.curvature).max() <= config.routing.curvature_ratio * math.tan(v.steer_max) / v.wheelbase
+    # it joins the old route within 40 m and follows it from there
+    joined = np.linalg.norm(old.xy[None] - route.xy[:, None], axis=-1).min(axis=1) < 1e-6
+    assert joined.any() and route.s[np.argmax(joined)] <= 40.0
+    # the corridor leaves the car room where it stands
+    assert route.corridor[0, 0] <= -0.5 * v.width and route.corridor[0, 1] >= 0.5 * v.width
+    _push_off_route(world, 0, 1.2)
     for _ in range(9):  # not again within 10 rounds
         _stand(world)
-        _push_off_route(world, 0, 3.0)
+        _push_off_route(world, 0, 1.2)
     assert world.rejoins == 1
     _stand(world)
     assert world.rejoins == 2
 
 
-def test_rejoining_can_be_turned_off_and_ignores_cars_close_to_their_route():
-    config = small_config(fleet={"vehicles": 2}, routing={"rejoin_distance": 0.0})
+def test_a_vehicle_no_connector_reaches_is_routed_again_from_where_it_stands():
+    config = small_config(fleet={"vehicles": 1})
     _, world = _world(config)
-    _push_off_route(world, 0, 3.0)
+    goal = world.routes[0].goal
+    _push_off_route(world, 0, 3.0, turn=math.pi)  # 3 m off and facing backwards: no forward connector
     _stand(world)
-    assert world.rejoins == 0
+    assert world.rejoins == 1 and world.routes[0].goal == goal and world.progress[0] == 0
+    here = world.router.project(world.x[0, :2], yaw=float(world.x[0, 2]))
+    assert world.routes[0].start == here  # the new route starts where the car stands, the way it points
+
+
+def test_recovery_ignores_cars_close_to_their_path_and_rerouting_can_be_turned_off():
     config = small_config(fleet={"vehicles": 2})
     _, world = _world(config)
-    _push_off_route(world, 0, 1.0)  # a swerve within the lane
+    _push_off_route(world, 0, 0.3, turn=0.1)  # a swerve within the lane
+    _stand(world)
+    assert world.rejoins == 0
+    config = small_config(fleet={"vehicles": 2}, routing={"rejoin_distance": 0.0})
+    _, world = _world(config)
+    _push_off_route(world, 0, 3.0, turn=math.pi)
     _stand(world)
     assert world.rejoins == 0
 

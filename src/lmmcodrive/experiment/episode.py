@@ -118,6 +118,7 @@ def run_episode(
         world.time,
     )
     metrics["rejoins"] = world.rejoins
+    metrics.update(world.deadlocks.summary(world.time))
     return EpisodeResult(
         dispatcher.name, episode, metrics, [dataclasses.asdict(r) for r in world.records.values()], rounds, frames
     )

@@ -13,6 +13,7 @@ import yaml
 
 from lmmcodrive import __version__
 from lmmcodrive.config import to_dict
+from lmmcodrive.errors import ConfigError
 
 
 def git_revision(path: Path | None = None) -> str | None:
@@ -36,7 +37,10 @@ def create_run_dir(base: str | Path, label: str, out: str | Path | None = None) 
     """Make ``out`` if given, else ``base/<UTC time>-<label>`` (a suffix keeps names unique)."""
     if out is not None:
         path = Path(out)
-        path.mkdir(parents=True, exist_ok=True)
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"--out {path}: cannot create the run directory ({exc.strerror or exc})") from exc
         return path
     stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
     slug = re.sub(r"[^A-Za-z0-9_.-]+", "-", label).strip("-") or "run"
@@ -45,7 +49,10 @@ def create_run_dir(base: str | Path, label: str, out: str | Path | None = None) 
     while path.exists():
         n += 1
         path = Path(base) / f"{stamp}-{slug}-{n}"
-    path.mkdir(parents=True)
+    try:
+        path.mkdir(parents=True)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot create the run directory ({exc.strerror or exc})") from exc
     return path
 
 

@@ -173,12 +173,13 @@ def sample_lane_points(
     kerb_only: bool = True,
     margin: float = 5.0,
     max_tries: int = 20_000,
+    partial: bool = False,
 ) -> list[LanePoint]:
     """Draw ``n`` centreline points inside the strongly connected component, uniformly by length.
 
     Points avoid junctions, keep ``margin`` [m] from segment ends and ``min_separation`` [m] from each other; with
     ``kerb_only`` they lie on kerb-side lanes (roadside pick-up points). Raises ``MapError`` if the map cannot
-    hold that many points.
+    hold that many points, unless ``partial``: then the points placed are returned.
     """
     from lmmcodrive.errors import MapError
 
@@ -200,6 +201,8 @@ def sample_lane_points(
         p = seg.point_at(margin + rng.uniform(0.0, seg.length - 2 * margin))
         if all(np.hypot(p.x - q.x, p.y - q.y) >= min_separation for q in points):
             points.append(p)
+    if partial:
+        return points
     raise MapError(
         f"{network.source}: placed only {len(points)} of {n} points {min_separation:g} m apart; "
         "ask for fewer points or a smaller separation"

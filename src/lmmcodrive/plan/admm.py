@@ -85,7 +85,6 @@ class ADMMSettings:
     penalty_offset: float = _DEFAULTS.penalty_offset
     alphas: tuple[float, ...] = (1.0, 0.5)
     activation: float = 0.5
-    road_half_width: float = _DEFAULTS.road_half_width
     road_activation: float = 0.5
     input_activation: tuple[float, float] = (0.05, 0.5)
     speed_activation: float = 1.0
@@ -268,6 +267,9 @@ def linearize(
         foot,
         yaw,
         vref,
+        np.ascontiguousarray(ref.xy, dtype=float),
+        np.ascontiguousarray(ref.room, dtype=float),
+        ref.steer_reference(U.shape[1]),
         np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2),
         E,
         JE,
@@ -276,7 +278,7 @@ def linearize(
         np.array([p.steer_max, p.accel_min, p.accel_max, *s.input_activation], dtype=float),
         np.asarray(w.q, dtype=float),
         np.asarray(w.r, dtype=float),
-        np.array([s.road_half_width, s.road_activation, s.speed_activation]),
+        np.array([s.road_activation, s.speed_activation]),
         _ellipse_params(s),
     )
     return Linearization(*arrays)
@@ -320,6 +322,7 @@ def score(X, U, ref: RefWindow, labels, pairs, n_groups: int, w: ilqr.TrackingWe
         ref.xy,
         ref.yaw,
         ref.v,
+        ref.steer_reference(U.shape[-2]),
         np.asarray(w.q, dtype=float),
         np.asarray(w.r, dtype=float),
         s.tail_taus,

@@ -1,15 +1,15 @@
 """Centralized reference planner: the group's nonlinear problem solved jointly by IPOPT through CasADi.
 
 Same model as the ADMM planner: exact-arc bicycle dynamics, input bounds, the two-circles-versus-ellipse constraints
-for both orders of every pair of the group (written as ``||e||^2 >= (1 + eps)^2``, smooth and equivalent to
-``l >= eps``), and the tracking cost of DESIGN §10 with the reference at the nearest route point. That reference
-depends on the solution, so it is fixed from the current iterate, the NLP is solved, the references are recomputed
-from the solution, and this repeats ``ref_updates`` times (the fixed point is the problem the ADMM outer loop
-converges to). The position error is measured along the path normal, as in the ADMM's Gauss-Newton model.
-The lateral offset from the reference is bounded by ``road_half_width`` as in the ADMM's road rows (the lane; with
-the references fixed per update like the cost's). The ADMM's braking-tail rows (``planner.tail_time``) are not part
-of this problem; comparisons of the two solvers (tests, ``benchmarks/planning.py``) run the ADMM without them.
-"""
+for both orders of every pair of the group (written as ``||e||^2 >= (1 + eps)^2``, smooth and equivalent to ``l >=
+eps``), and the tracking cost of DESIGN §10 with the reference at the nearest route point. That reference depends on
+the solution, so it is fixed from the current iterate, the NLP is solved, the references are recomputed from the
+solution, and this repeats ``ref_updates`` times (the fixed point is the problem the ADMM outer loop converges to).
+The position error is measured along the path normal, as in the ADMM's Gauss-Newton model. The lateral offset from
+the reference is bounded by the window's room (``RefWindow.room``, the lane corridor less half the car) as in the
+ADMM's road rows, with the references fixed per update like the cost's. The ADMM's braking-tail rows
+(``planner.tail_time``) are not part of this problem; comparisons of the two solvers (tests,
+``benchmarks/planning.py``) run the ADMM without them."""
 
 from __future__ import annotations
 
@@ -18,12 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmmcodrive.config import PlannerConfig
 from lmmcodrive.geometry import wrap_to_pi
 from lmmcodrive.plan import ilqr
 from lmmcodrive.plan.collision import EllipseModel
 from lmmcodrive.plan.dynamics import VehicleParams, rollout_applied
-from lmmcodrive.plan.reference import RefWindow, nearest_on_window
+from lmmcodrive.plan.reference import RefWindow, nearest_on_window, room_at
 
 
 @dataclass(frozen=True)
@@ -68,11 +67,11 @@ def solve(
     model: EllipseModel = EllipseModel(),
     ref_updates: int = 3,
     max_iter: int = 500,
-    road_half_width: float | None = PlannerConfig().road_half_width,
+    road: bool = True,
 ) -> CentralizedResult:
-    """Solve jointly for all vehicles of one group, starting from ``U0`` (warm start). ``road_half_width`` [m]
-    bounds each vehicle's lateral offset from its reference, as the ADMM's road rows do (None: unbounded); a
-    vehicle that starts farther out keeps its initial offset as its bound."""
+    """Solve jointly for all vehicles of one group, starting from ``U0`` (warm start). With ``road``, each
+    vehicle's lateral offset from its reference stays within the window's room (``ref.room``), as the ADMM's
+    road rows keep it; a vehicle that starts farther out keeps its initial offset as its bound."""
     import casadi as ca
 
     t0 = time.perf_counter()
@@ -80,10 +79,12 @@ def solve(
     X, U = rollout_applied(x0, U0, p)
     status, iterations = "not_run", 0
     q, r = np.asarray(w.q), np.asarray(w.r)
+    steer = ref.steer_reference(T)
     for _ in range(ref_updates):
         foot, yaw, v_ref = nearest_on_window(X[..., :2], ref)
         normal0 = np.stack((-np.sin(yaw[:, 0]), np.cos(yaw[:, 0])), -1)
-        start = np.abs(np.sum(normal0 * (x0[:, :2] - foot[:, 0]), -1))  # each vehicle's offset at the start
+        start = np.sum(normal0 * (x0[:, :2] - foot[:, 0]), -1)  # each vehicle's offset at the start
+        room = room_at(foot, ref)
         opti = ca.Opti()
         Xs = [opti.variable(4, T + 1) for _ in range(n)]
         Us = [opti.variable(2, T) for _ in range(n)]
@@ -102,10 +103,11 @@ def solve(
                 if q[2] != 0.0:  # the path's heading, unwrapped next to the iterate's
                     psi = X[i, t, 2] + wrap_to_pi(yaw[i, t] - X[i, t, 2])
                     cost += q[2] * (Xs[i][2, t] - psi) ** 2
-                if road_half_width is not None and t > 0:
-                    opti.subject_to(opti.bounded(-max(road_half_width, start[i]), lat, max(road_half_width, start[i])))
+                if road and t > 0:
+                    lo, hi = min(room[i, t, 0], start[i]), max(room[i, t, 1], start[i])
+                    opti.subject_to(opti.bounded(lo, lat, hi))
                 if t < T:
-                    cost += r[0] * Us[i][0, t] ** 2 + r[1] * Us[i][1, t] ** 2
+                    cost += r[0] * (Us[i][0, t] - steer[i, t]) ** 2 + r[1] * Us[i][1, t] ** 2
             opti.set_initial(Xs[i], X[i].T)
             opti.set_initial(Us[i], U[i].T)
         bound = (1.0 + model.eps) ** 2

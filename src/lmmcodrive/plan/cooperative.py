@@ -38,7 +38,6 @@ def admm_settings(config: PlannerConfig, vehicle: VehicleConfig | None = None) -
         max_outer=config.max_outer,
         slack_start=config.slack_start,
         tol=config.admm_tol,
-        road_half_width=config.road_half_width,
         penalty_per_vehicle=config.penalty_per_vehicle,
         penalty_offset=config.penalty_offset,
         tail_time=config.tail_time,
@@ -78,8 +77,8 @@ def _results_of(futures):
 
 
 def _solve_central_group(args):
-    x0, U0, ref, p, w, model, road = args
-    res = centralized.solve(x0, U0, ref, p, w, model, road_half_width=road)
+    x0, U0, ref, p, w, model = args
+    res = centralized.solve(x0, U0, ref, p, w, model)
     return res.X, res.U, res.iterations, res.status, len(x0) * (len(x0) - 1) // 2, res.wall_time  # every pair
 
 
@@ -197,8 +196,7 @@ class CentralizedPlanner(_GroupPlanner):
 
     def _group_args(self, problem, g):
         model = EllipseModel(eps=self.config.collision_margin)
-        road = self.config.road_half_width
-        return (problem.x0[g], problem.U0[g], problem.ref.take(g), self.params, self.weights, model, road)
+        return (problem.x0[g], problem.U0[g], problem.ref.take(g), self.params, self.weights, model)
 
     def _group_fn(self):
         return _solve_central_group

@@ -68,7 +68,7 @@ def evaluate(X: np.ndarray, U: np.ndarray, ref: RefWindow, w: TrackingWeights):
     pos = q[0] * np.sum((X[..., :2] - foot) ** 2, axis=-1)  # q[0] == q[1]: lateral distance squared
     speed = q[3] * (X[..., 3] - v_ref) ** 2
     heading = q[2] * wrap_to_pi(X[..., 2] - yaw) ** 2
-    inputs = np.sum(r * U**2, axis=-1)
+    inputs = np.sum(r * (U - input_reference(ref, U.shape[-2])) ** 2, axis=-1)
     return pos.sum(-1) + speed.sum(-1) + heading.sum(-1) + inputs.sum(-1), (foot, yaw, v_ref)
 
 
@@ -77,9 +77,17 @@ def tracking_cost(X: np.ndarray, U: np.ndarray, ref: RefWindow, w: TrackingWeigh
     return evaluate(X, U, ref, w)[0]
 
 
-def quadratise(X: np.ndarray, U: np.ndarray, refs, w: TrackingWeights):
-    """Gradient and Hessian of the stage costs at the references ``refs = (foot, yaw, v_ref)`` from ``evaluate``:
-    ``lx: (N, T+1, 4)``, ``lxx: (N, T+1, 4, 4)``, ``lu: (N, T, 2)``, ``luu: (N, T, 2, 2)``."""
+def input_reference(ref: RefWindow, horizon: int) -> np.ndarray:
+    """``u_ref: (N, T, 2)``: the window's steering reference (``RefWindow.steer``) and zero acceleration."""
+    out = np.zeros((ref.yaw.shape[0], horizon, 2))
+    out[..., 0] = ref.steer_reference(horizon)
+    return out
+
+
+def quadratise(X: np.ndarray, U: np.ndarray, refs, w: TrackingWeights, u_ref: np.ndarray | float = 0.0):
+    """Gradient and Hessian of the stage costs at the references ``refs = (foot, yaw, v_ref)`` from ``evaluate``
+    and the input reference ``u_ref: (N, T, 2)``: ``lx: (N, T+1, 4)``, ``lxx: (N, T+1, 4, 4)``, ``lu: (N, T, 2)``,
+    ``luu: (N, T, 2, 2)``."""
     foot, yaw, v_ref = refs
     q, r = np.asarray(w.q), np.asarray(w.r)
     n = np.stack((-np.sin(yaw), np.cos(yaw)), axis=-1)  # path normal at the reference
@@ -91,7 +99,7 @@ def quadratise(X: np.ndarray, U: np.ndarray, refs, w: TrackingWeights):
     lxx[..., :2, :2] = 2.0 * q[0] * n[..., :, None] * n[..., None, :]
     lxx[..., 2, 2] = 2.0 * q[2]
     lxx[..., 3, 3] = 2.0 * q[3]
-    lu = 2.0 * r * U
+    lu = 2.0 * r * (U - u_ref)
     luu = np.zeros((*U.shape, 2))
     luu[..., 0, 0], luu[..., 1, 1] = 2.0 * r[0], 2.0 * r[1]
     return lx, lxx, lu, luu
@@ -160,6 +168,7 @@ def solve(
     """iLQR for ``N`` independent vehicles from states ``x0: (N, 4)`` and initial inputs ``U0: (N, T, 2)``."""
     X, U = rollout_applied(x0, U0, p)
     J, refs = evaluate(X, U, ref, w)
+    u_ref = input_reference(ref, U.shape[1])
     mu = np.full(len(x0), s.mu0)
     alphas = np.asarray(s.alphas)
     history = [J.sum()]
@@ -169,7 +178,7 @@ def solve(
     while iterations < s.max_iter:
         iterations += 1
         A, B = jacobians(X[:, :-1], U, p)
-        lx, lxx, lu, luu = quadratise(X, U, refs, w)
+        lx, lxx, lu, luu = quadratise(X, U, refs, w, u_ref)
         K, k = backward_pass(A, B, lx, lxx, lu, luu, mu)
         Xn, Un = feedback_rollout(X, U, K, k, alphas, p)
         Jn, refs_n = evaluate(Xn, Un, ref, w)  # (nA, N)

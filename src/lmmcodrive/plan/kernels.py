@@ -438,13 +438,15 @@ def tail_states(xT, owner, xy, yaw, taus, decel):
 
 
 @nb.njit(**_JIT)
-def linearize(X, U, foot, yaw, vref, pairs, E, JE, dt, L, limits, q, r, road, ellipse):
+def linearize(X, U, foot, yaw, vref, wxy, room, steer, pairs, E, JE, dt, L, limits, q, r, road, ellipse):
     """Every array of one outer iteration's linearisation (``admm.Linearization``), in one pass.
 
     ``X: (N, T+1, 4)``, ``U: (N, T, 2)``; ``foot, yaw, vref`` the references at every state (``ilqr.evaluate``);
     ``pairs: (P, 2)``; ``E: (N, J, 4)``, ``JE: (N, J, 4, 4)`` the braking tails (J may be 0);
     ``limits = (steer_max, accel_min, accel_max, steer_margin, accel_margin)``; ``q: (4,)``, ``r: (2,)`` the
-    tracking weights; ``road = (half_width, activation, speed_activation)``;
+    tracking weights; ``wxy: (N, W, 2)`` the reference windows and ``room: (N, W, 2)`` their lateral room (right,
+    left) [m], interpolated at each state's foot; ``steer: (N, T)`` the steering reference [rad];
+    ``road = (activation, speed_activation)``;
     ``ellipse = (d0, d1, 1/a, 1/b, center_offset, eps, activation)``. Pair rows ``R = T + J`` per pair: steps
     1..T, then the tail states (rows on state T through ``JE``). A tail row is active only while its ``l`` falls
     from step T on: beyond its minimum a tail has passed through the other car's, and the linearisation there
@@ -463,12 +465,13 @@ def linearize(X, U, foot, yaw, vref, pairs, E, JE, dt, L, limits, q, r, road, el
     Gr = np.zeros((N, T, 3, 4))
     kr = np.zeros((N, T, 3))
     steer_max, accel_min, accel_max, m_steer, m_accel = limits
-    half, road_act, speed_act = road
+    road_act, speed_act = road
+    W = wxy.shape[1]
     for n in range(N):
         for t in range(T):
             _jacobian_into(X[n, t], U[n, t, 0], dt, L, A[n, t], B[n, t])
             d_, a_ = U[n, t, 0], U[n, t, 1]
-            lu[n, t, 0], lu[n, t, 1] = 2.0 * r[0] * d_, 2.0 * r[1] * a_
+            lu[n, t, 0], lu[n, t, 1] = 2.0 * r[0] * (d_ - steer[n, t]), 2.0 * r[1] * a_
             luu[n, t, 0, 0], luu[n, t, 1, 1] = 2.0 * r[0], 2.0 * r[1]
             vals = (d_ - steer_max, -d_ - steer_max, a_ - accel_max, accel_min - a_)
             for i in range(4):
@@ -488,10 +491,14 @@ def linearize(X, U, foot, yaw, vref, pairs, E, JE, dt, L, limits, q, r, road, el
             if t == 0:
                 continue
             lateral = nx * ex + ny * ey
-            if abs(lateral) > half - road_act:
+            lo, frac, _, _ = _nearest_piece(foot[n, t, 0], foot[n, t, 1], wxy[n])
+            hi = min(lo + 1, W - 1)
+            right = room[n, lo, 0] + frac * (room[n, hi, 0] - room[n, lo, 0])
+            left = room[n, lo, 1] + frac * (room[n, hi, 1] - room[n, lo, 1])
+            if lateral > left - road_act or lateral < right + road_act:
                 Gr[n, t - 1, 0, 0], Gr[n, t - 1, 0, 1] = nx, ny
                 Gr[n, t - 1, 1, 0], Gr[n, t - 1, 1, 1] = -nx, -ny
-                kr[n, t - 1, 0], kr[n, t - 1, 1] = lateral - half, -lateral - half
+                kr[n, t - 1, 0], kr[n, t - 1, 1] = lateral - left, right - lateral
             if X[n, t, 3] < speed_act and U[n, t - 1, 1] < 0.0:  # stopping: keep v >= 0 in the linear model
                 Gr[n, t - 1, 2, 3] = -1.0
                 kr[n, t - 1, 2] = -X[n, t, 3]
@@ -722,9 +729,10 @@ def pair_penalty(X, E, pairs, ellipse, offset):
 
 
 @nb.njit(**_JIT)
-def score_candidates(X, U, xy, yaw, v, q, r, taus, decel, labels, pairs, pair_labels, n_groups, ellipse, offset):
+def score_candidates(X, U, xy, yaw, v, steer, q, r, taus, decel, labels, pairs, pair_labels, n_groups, ellipse, offset):
     """The line search's evaluation of candidate trajectories ``X: (nA, N, T+1, 4)``, ``U: (nA, N, T, 2)`` in one
-    pass: the references at every state (``nearest_on_polylines``), the tracking cost (``ilqr.evaluate``), the
+    pass: the references at every state (``nearest_on_polylines``), the tracking cost (``ilqr.evaluate``, steering
+    reference ``steer: (N, T)``), the
     braking tails (``tail_states``) and the collision penalty of ``pairs`` (``pair_penalty``), summed per group
     (``labels: (N,)``, ``pair_labels: (P,)``). Returns the cost ``(nA, N)``, its group sums ``(nA, G)``, the
     penalty's group sums ``(nA, G)``, the references ``foot (nA, N, T+1, 2)``, ``yaw``, ``v (nA, N, T+1)`` and the
@@ -750,7 +758,7 @@ def score_candidates(X, U, xy, yaw, v, q, r, taus, decel, labels, pairs, pair_la
                 speed += q[3] * (X[al, n, t, 3] - fv[al, n, t]) ** 2
                 heading += q[2] * _wrap(X[al, n, t, 2] - fyaw[al, n, t]) ** 2
             for t in range(T1 - 1):
-                inputs += r[0] * U[al, n, t, 0] ** 2 + r[1] * U[al, n, t, 1] ** 2
+                inputs += r[0] * (U[al, n, t, 0] - steer[n, t]) ** 2 + r[1] * U[al, n, t, 1] ** 2
             cost[al, n] = pos + speed + heading + inputs
             cost_g[al, labels[n]] += cost[al, n]
         if nJ > 0:

@@ -16,8 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lmmcodrive.config import VehicleConfig
 from lmmcodrive.plan import kernels
-from lmmcodrive.routing import Route
+from lmmcodrive.routing import DEFAULT_CORRIDOR, Route
 
 
 def speed_profile(route: Route, v_max: float, a_lat: float, a_dec: float, v_end: float = 0.0) -> np.ndarray:
@@ -32,35 +33,93 @@ def speed_profile(route: Route, v_max: float, a_lat: float, a_dec: float, v_end:
     return v
 
 
+#: The least lateral room a road row leaves on either side of the reference [m], also where a lane is narrower than
+#: the car (the rows must leave the reference itself feasible).
+MIN_ROOM = 0.05
+
+
+def lateral_room(corridor: np.ndarray, car_width: float) -> np.ndarray:
+    """Room ``(..., 2)`` [m] of the rear axle to the right (negative) and left of each reference point, from the
+    lane corridor ``(..., 2)`` (``Route.corridor``): the car's sides stay inside the lane(s)."""
+    half = 0.5 * car_width
+    return np.stack(
+        (np.minimum(corridor[..., 0] + half, -MIN_ROOM), np.maximum(corridor[..., 1] - half, MIN_ROOM)), axis=-1
+    )
+
+
 @dataclass(frozen=True)
 class RefWindow:
-    """Reference windows of ``N`` vehicles: ``xy: (N, W, 2)`` [m], ``yaw: (N, W)`` [rad], ``v: (N, W)`` [m/s]."""
+    """Reference windows of ``N`` vehicles: ``xy: (N, W, 2)`` [m], ``yaw: (N, W)`` [rad], ``v: (N, W)`` [m/s], and
+    ``room: (N, W, 2)`` [m], the lateral room right (negative) and left of each point that the road rows keep (by
+    default a 2 m car in a 3.5 m lane, ``routing.DEFAULT_CORRIDOR``), and ``steer: (N, T)`` [rad], the steering
+    that follows the path's curvature at each step of the horizon (``steer_along``; empty: ``u_ref = 0``)."""
 
     xy: np.ndarray
     yaw: np.ndarray
     v: np.ndarray
+    room: np.ndarray | None = None
+    steer: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.room is None:
+            default = lateral_room(np.asarray(DEFAULT_CORRIDOR), VehicleConfig().width)
+            object.__setattr__(self, "room", np.broadcast_to(default, (*self.yaw.shape, 2)).copy())
+        if self.steer is None:
+            object.__setattr__(self, "steer", np.zeros((self.yaw.shape[0], 0)))
 
     def take(self, index: np.ndarray) -> RefWindow:
         """The windows of the vehicles at ``index`` (an int array)."""
-        return RefWindow(self.xy[index], self.yaw[index], self.v[index])
+        return RefWindow(self.xy[index], self.yaw[index], self.v[index], self.room[index], self.steer[index])
+
+    def steer_reference(self, horizon: int) -> np.ndarray:
+        """The steering reference ``u_ref[0]`` per step ``(N, horizon)`` [rad] (zeros when none was set: DESIGN)."""
+        if self.steer.shape[1] == horizon:
+            return np.ascontiguousarray(self.steer, dtype=float)
+        return np.zeros((self.yaw.shape[0], horizon))
 
 
-def make_window(route: Route, speeds: np.ndarray, progress: int, back: int, size: int) -> RefWindow:
+def make_window(
+    route: Route, speeds: np.ndarray, progress: int, back: int, size: int, car_width: float = VehicleConfig().width
+) -> RefWindow:
     """Window of ``size`` route points starting ``back`` points behind index ``progress`` (padded at the ends:
-    beyond the route's end the last point repeats with target speed 0). Returns a batch of one."""
+    beyond the route's end the last point repeats with target speed 0), with the room that ``route``'s corridor
+    leaves a car ``car_width`` [m] wide. Returns a batch of one."""
     idx = np.clip(np.arange(progress - back, progress - back + size), 0, len(route.xy) - 1)
     v = speeds[idx].copy()
     v[np.arange(progress - back, progress - back + size) >= len(route.xy)] = 0.0
-    return RefWindow(route.xy[idx][None], route.yaw[idx][None], v[None])
+    room = lateral_room(route.corridor[idx], car_width)
+    return RefWindow(route.xy[idx][None], route.yaw[idx][None], v[None], room[None])
 
 
 def stack_windows(windows: list[RefWindow]) -> RefWindow:
     """Concatenate windows of equal size into one batch."""
-    return RefWindow(
-        np.concatenate([w.xy for w in windows]),
-        np.concatenate([w.yaw for w in windows]),
-        np.concatenate([w.v for w in windows]),
-    )
+    return RefWindow(*(np.concatenate([getattr(w, f) for w in windows]) for f in ("xy", "yaw", "v", "room", "steer")))
+
+
+def steer_along(
+    route: Route,
+    speeds: np.ndarray,
+    progress: int,
+    v0: float,
+    horizon: int,
+    dt: float,
+    wheelbase: float,
+    steer_max: float,
+    accel_max: float,
+) -> np.ndarray:
+    """Steering ``(horizon,)`` [rad] that follows ``route``'s curvature where the car would be at each step,
+    driving from route point ``progress`` at ``v0`` [m/s] towards the speed profile ``speeds`` (accelerating at
+    ``accel_max`` at most): ``atan(wheelbase * kappa)``, within the steering bound. The planners' input cost is
+    then ``r (u - u_ref)^2`` with this ``u_ref``, so steering that the path needs costs nothing."""
+    s = np.empty(horizon)
+    here, v = float(route.s[progress]), float(v0)
+    for t in range(horizon):
+        s[t] = here
+        limit = float(np.interp(here, route.s, speeds))
+        v = min(max(v, 0.0) + accel_max * dt, max(limit, 0.5))
+        here += v * dt
+    kappa = np.interp(s, route.s, route.curvature)
+    return np.clip(np.arctan(wheelbase * kappa), -steer_max, steer_max)
 
 
 def nearest_on_window(points: np.ndarray, ref: RefWindow) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -80,3 +139,12 @@ def nearest_on_window(points: np.ndarray, ref: RefWindow) -> tuple[np.ndarray, n
     foot, yaw, v = kernels.nearest_on_polylines(flat, owner, ref.xy, ref.yaw, ref.v)
     foot, yaw, v = foot.reshape(*lead, 2), yaw.reshape(lead), v.reshape(lead)
     return foot, yaw, v
+
+
+def room_at(foot: np.ndarray, ref: RefWindow) -> np.ndarray:
+    """The window's lateral room ``(N, P, 2)`` [m] interpolated at feet ``foot: (N, P, 2)`` on the windows."""
+    n, m = foot.shape[:2]
+    owner = np.repeat(np.arange(n), m)
+    _, _, right = kernels.nearest_on_polylines(foot.reshape(-1, 2), owner, ref.xy, ref.yaw, ref.room[..., 0])
+    _, _, left = kernels.nearest_on_polylines(foot.reshape(-1, 2), owner, ref.xy, ref.yaw, ref.room[..., 1])
+    return np.stack((right, left), axis=-1).reshape(n, m, 2)

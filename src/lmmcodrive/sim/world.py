@@ -5,15 +5,17 @@ The world does not decide anything. Each MPC round the episode loop (``experimen
 ``PlanningProblem``, lets a planner solve it, and hands the plan back to ``execute``, which advances the world
 T_e steps of dt along the planned (exact, input-bounded) trajectories and records what happened at every step.
 
-Vehicle states: FREE (cruising on a random route, or parked at the kerb), ASSIGNED (driving to a pick-up),
-OCCUPIED (driving to a drop-off). A pick-up or drop-off happens at the first step within ``pickup_radius`` of the
-point; the new route starts at the next round. A vehicle that stands well off its route (``routing.rejoin_distance``)
-is routed again from its pose to the same goal. Vehicles never stop being obstacles: collisions are oriented-box
-overlaps of every pair at every step, whatever their state; they are counted, not prevented.
+Vehicle states: FREE (cruising on a random route, or parked at the kerb), ASSIGNED (driving to a pick-up), OCCUPIED
+(driving to a drop-off). A pick-up or drop-off happens at the first step within ``pickup_radius`` of the point; the
+new route starts at the next round. A slow vehicle off its path gets a connector from its pose into its route
+(``sim.recovery``), or, if none reaches and it stands well off (``routing.rejoin_distance``), a new route. Vehicles
+never stop being obstacles: collisions are oriented-box overlaps of every pair at every step, whatever their state;
+they are counted, not prevented.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -21,13 +23,16 @@ from enum import IntEnum
 import numpy as np
 
 from lmmcodrive.config import ExperimentConfig
+from lmmcodrive.errors import ConfigError
 from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.maps.network import LanePoint, RoadNetwork, sample_lane_points
 from lmmcodrive.pathfit import drivable_route
 from lmmcodrive.plan.planner import PlanningProblem, PlanResult, shift_inputs
-from lmmcodrive.plan.reference import RefWindow, make_window, speed_profile, stack_windows
+from lmmcodrive.plan.reference import MIN_ROOM, RefWindow, make_window, speed_profile, stack_windows, steer_along
 from lmmcodrive.routing import Route, Router
+from lmmcodrive.sim.deadlock import DeadlockTracker
 from lmmcodrive.sim.demand import Request
+from lmmcodrive.sim.recovery import connect_from_pose, off_route
 from lmmcodrive.sim.snapshot import DispatchSnapshot, GroupingSnapshot, WorldSnapshot
 
 _REJOIN_ROUNDS = 10  # a vehicle is routed again from where it stands at most once in this many MPC rounds
@@ -66,6 +71,17 @@ class CollisionLog:
     min_distance: float = math.inf
 
 
+def spawn_points(network: RoadNetwork, rng: np.random.Generator, n: int, separation: float) -> list[LanePoint]:
+    """Start positions of ``n`` vehicles, ``separation`` [m] apart; ``ConfigError`` saying how many fit."""
+    points = sample_lane_points(network, rng, n, min_separation=separation, partial=True)
+    if len(points) < n:
+        raise ConfigError(
+            f"fleet.vehicles: {n} vehicles need spawn points {separation:g} m apart on the kerb lanes of "
+            f"{network.name}; only {len(points)} fit (ask for fewer vehicles or a smaller fleet.spawn_separation)"
+        )
+    return points
+
+
 class World:
     """The fleet and its requests over one episode.
 
@@ -98,7 +114,7 @@ class World:
         self.pending: list[int] = []
         self.time = 0.0
         n = config.fleet.vehicles
-        spawn = sample_lane_points(network, rng, n, min_separation=config.fleet.spawn_separation)
+        spawn = spawn_points(network, rng, n, config.fleet.spawn_separation)
         self.x = np.array([[p.x, p.y, p.yaw, 0.0] for p in spawn])
         self.status = np.full(n, Status.FREE, dtype=int)
         self.task = np.full(n, -1)
@@ -115,6 +131,7 @@ class World:
         self._window_start = np.zeros(n, dtype=int)
         self._replan: set[int] = set()  # vehicles whose task changed this round; new route next round
         self.rejoins = 0  # routes planned again because a vehicle stood off its route (routing.rejoin_distance)
+        self.deadlocks = DeadlockTracker()
         self._last_rejoin = np.full(n, -np.inf)
         for i in range(n):
             self._become_free(i)
@@ -237,13 +254,26 @@ class World:
         return np.flatnonzero(~self.parked)
 
     def reference_windows(self, index: np.ndarray) -> RefWindow:
-        p = self.config.planner
+        p, v = self.config.planner, self.config.vehicle
         wins = []
         for i in index:
-            self._window_start[i] = int(self.progress[i]) - p.window_back
-            wins.append(
-                make_window(self.routes[i], self.speeds[i], int(self.progress[i]), p.window_back, p.window_size)
-            )
+            progress = int(self.progress[i])
+            self._window_start[i] = progress - p.window_back
+            win = make_window(self.routes[i], self.speeds[i], progress, p.window_back, p.window_size, v.width)
+            if p.steer_reference:
+                steer = steer_along(
+                    self.routes[i],
+                    self.speeds[i],
+                    progress,
+                    float(self.x[i, 3]),
+                    p.horizon,
+                    v.dt,
+                    v.wheelbase,
+                    v.steer_max,
+                    v.accel_max,
+                )
+                win = dataclasses.replace(win, steer=steer[None])
+            wins.append(win)
         return stack_windows(wins)
 
     def grouping_snapshot(self) -> GroupingSnapshot:
@@ -275,6 +305,7 @@ class World:
         self.U[idx] = shift_inputs(plan.U, steps)
         self.time = round(self.time + steps * dt, 9)
         self._update_progress(idx)
+        self.deadlocks.update(self.time, self.footprint_centres(), self.x[:, 3], self.route_left())
         for i in sorted(changed):
             self._on_event(i)
 
@@ -324,16 +355,41 @@ class World:
             self._rejoin_if_off_route(int(i), math.sqrt(float(d.min())))
 
     def _rejoin_if_off_route(self, i: int, off: float) -> None:
-        limit = self.config.routing.rejoin_distance
+        """A slow car off its path gets a connector from its pose into its route (``sim.recovery``); one that
+        no connector reaches and stands farther than ``routing.rejoin_distance`` off is routed again."""
+        rc = self.config.routing
         period = _REJOIN_ROUNDS * self.config.planner.execute * self.config.vehicle.dt
-        if limit <= 0 or off <= limit or self.x[i, 3] >= 1.0 or i in self._replan or self.parked[i]:
+        if self.x[i, 3] >= 1.0 or i in self._replan or self.parked[i]:
             return
         if self.time - self._last_rejoin[i] < period - 1e-9:
             return
+        route, progress = self.routes[i], int(self.progress[i])
+        lateral, heading = off_route(route, self.x[i, :3], progress)
+        far = rc.rejoin_distance > 0 and off > rc.rejoin_distance
+        if lateral <= rc.recover_offset and heading <= rc.recover_heading and not far:
+            return
+        v = self.config.vehicle
+        target = rc.curvature_ratio * np.tan(v.steer_max) / v.wheelbase
+        joined = connect_from_pose(route, self.x[i, :3], progress, target, 0.5 * v.width + MIN_ROOM)
         v_max = self.config.planner.v_cruise if self.status[i] == Status.FREE else self.config.planner.v_ref
-        self._set_route(i, self.routes[i].goal, v_max)
+        if joined is not None:
+            p = self.config.planner
+            self.routes[i], self.speeds[i] = joined, speed_profile(joined, v_max, p.a_lat, p.a_dec)
+            self.progress[i] = 0
+        elif far:
+            self._set_route(i, route.goal, v_max)
+        else:
+            return
         self._last_rejoin[i] = self.time
         self.rejoins += 1
+
+    def route_left(self) -> np.ndarray:
+        """Length of route ahead of each vehicle ``(N,)`` [m]; NaN for parked vehicles (no route)."""
+        out = np.full(len(self.x), np.nan)
+        for i, route in enumerate(self.routes):
+            if route is not None and not self.parked[i]:
+                out[i] = route.length - float(route.s[min(int(self.progress[i]), len(route.s) - 1)])
+        return out
 
     def footprint_centres(self) -> np.ndarray:
         """Footprint centres ``(N, 2)`` [m] (the state is the rear axle)."""
