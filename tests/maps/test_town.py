@@ -9,7 +9,16 @@ from lmmcodrive.maps.town import TownSpec, generate_town
 
 
 def test_component_is_the_whole_town(town):
-    assert len(town.component) == len(town.segments) == 108
+    """Every driving lane of every lane section of the generated OpenDRIVE (counted in the XML: 108) is one lane
+    segment, and all of them are strongly connected."""
+    root = ET.fromstring(generate_town(TownSpec()))
+    lanes = sum(
+        1
+        for section in root.iter("laneSection")
+        for lane in section.iter("lane")
+        if lane.get("type") == "driving" and lane.get("id") != "0"
+    )
+    assert len(town.component) == len(town.segments) == lanes == 108
 
 
 def test_at_least_three_km_of_driving_lanes(town):

@@ -215,3 +215,17 @@ def test_result_record():
     assert res.admm_iterations == 2 * res.outer_iterations[0]
     assert len(res.consensus_residual) == len(res.dual_residual) == res.admm_iterations
     assert res.collision_penalty[0] < 0.05 * 2 and res.wall_time > 0 and res.pairs.tolist() == [[0, 1]]
+
+
+@pytest.mark.parametrize("name", ["crossing", "four_way"])
+def test_a_group_stops_only_once_its_penalty_is_small(name):
+    """With a cost tolerance every iteration meets (tol 1.0) the stopping rule's penalty clause alone decides: the
+    group iterates until ``sum min(l - offset, 0)^2 < penalty_per_vehicle * n`` and reports that penalty."""
+    x0, U0, ref = SCENARIOS[name]
+    s = admm.ADMMSettings(tail_time=0.0, tol=1.0, min_outer=1, penalty_per_vehicle=1e-4, max_outer=200)
+    first = admm.solve(x0, U0, ref, np.zeros(len(x0), int), P, s=admm.ADMMSettings(tail_time=0.0, max_outer=1))
+    assert first.collision_penalty[0] >= s.penalty_per_vehicle * len(x0)  # the first iterate would not pass the clause
+    res = admm.solve(x0, U0, ref, np.zeros(len(x0), int), P, s=s)
+    assert res.status == ("converged",) and res.outer_iterations[0] > 1
+    assert res.collision_penalty[0] < s.penalty_per_vehicle * len(x0)
+    assert min_l(res.X) >= 0.0

@@ -10,7 +10,8 @@ import pytest
 from lmmcodrive.config import ExperimentConfig, apply_overrides
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.plan.collision import pair_values
-from lmmcodrive.plan.planner import PlanningProblem, make_planner
+from lmmcodrive.plan.dynamics import rollout
+from lmmcodrive.plan.planner import PlanningProblem, make_planner, vehicle_params
 from lmmcodrive.plan.reference import RefWindow
 from tests.plan.scenarios import SCENARIOS
 
@@ -97,8 +98,26 @@ def test_centralized_planner_through_the_protocol():
     x0, U0, ref = SCENARIOS["crossing"]
     c = _config(name="centralized")
     result = make_planner(c.planner, c.vehicle).plan(PlanningProblem(x0, U0, ref, (np.array([0, 1]),)))
-    assert result.info["status"] == ["Solve_Succeeded"]
-    assert pair_values(result.X, np.array([[0, 1]]))[:, 1:].min() >= 0.1 - 1e-6
+    assert result.info["status"] == ["Solve_Succeeded"] and result.info["failed_solves"] == 0
+    # what is executed is the exact rollout of IPOPT's inputs, which hold the configured margin
+    assert np.array_equal(result.X, rollout(x0, result.U, vehicle_params(c.vehicle)))
+    assert pair_values(result.X, np.array([[0, 1]]))[:, 1:].min() >= c.planner.collision_margin - 1e-6
+
+
+def test_a_failed_ipopt_solve_is_counted_and_replaced_by_a_checked_plan():
+    """IPOPT stopped at 2 iterations (``Maximum_Iterations_Exceeded``) is not executed: the group gets the ADMM's
+    plan, an exact rollout within the input bounds that keeps the pair apart."""
+    from lmmcodrive.plan.cooperative import CentralizedPlanner
+
+    x0, U0, ref = SCENARIOS["crossing"]
+    c = _config(name="centralized")
+    planner = CentralizedPlanner(c.planner, c.vehicle, max_iter=2)
+    result = planner.plan(PlanningProblem(x0, U0, ref, (np.array([0, 1]),)))
+    assert result.info["status"] == ["fallback:Maximum_Iterations_Exceeded"] and result.info["failed_solves"] == 1
+    p = vehicle_params(c.vehicle)
+    assert np.array_equal(result.X, rollout(x0, result.U, p))
+    assert (result.U >= p.u_lower).all() and (result.U <= p.u_upper).all()
+    assert pair_values(result.X, np.array([[0, 1]]))[:, 1:].min() >= 0.0
 
 
 @pytest.mark.parametrize("episode", [1, 2])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from lmmcodrive.config import ExperimentConfig, apply_overrides
 from lmmcodrive.experiment.compare import build_scenario
@@ -62,15 +63,20 @@ def test_pickup_happens_within_the_radius():
     planner = IndependentPlanner(config.planner, config.vehicle)
     picked = {}
     while not world.done() and len(picked) < 2:
-        before = world.status.copy()
-        world.execute(planner.plan(world.planning_problem()))
+        before, t0 = world.status.copy(), world.time
+        plan = planner.plan(world.planning_problem())
+        world.execute(plan)
         for i in np.flatnonzero((before == Status.ASSIGNED) & (world.status == Status.OCCUPIED)):
-            picked[int(i)] = world.x[i, :2].copy()
+            rec = world.records[int(world.task[i])]
+            step = round((rec.pickup_time - t0) / config.vehicle.dt)  # the step at which the pick-up was recorded
+            row = int(np.flatnonzero(world.active == i)[0])
+            picked[int(i)] = (plan.X[row, step, :2], plan.X[row, step - 1, :2])
     assert len(picked) == 2
-    for i, xy in picked.items():
+    for i, (at, before) in picked.items():
         origin = world._by_id[int(world.task[i])].origin
-        # the recorded step was within the radius; by round end the car has moved at most one round further
-        assert math.hypot(xy[0] - origin.x, xy[1] - origin.y) <= config.schedule.pickup_radius + 10.5
+        # within the radius at the recorded step, and not yet one step earlier
+        assert math.hypot(at[0] - origin.x, at[1] - origin.y) <= config.schedule.pickup_radius
+        assert math.hypot(before[0] - origin.x, before[1] - origin.y) > config.schedule.pickup_radius
 
 
 def test_park_policy_moves_free_vehicles_off_the_lane():
@@ -180,3 +186,53 @@ def test_grouping_snapshot_matches_the_planning_problem():
     assert np.array_equal(snap.x, problem.x0) and snap.time == world.time
     scene = snap.scene()  # the whole scene, built on demand
     assert len(scene.vehicle_ids) == 3 and np.array_equal(scene.x[snap.vehicle_ids], snap.x)
+
+
+def _drive_through(world, moving: int, standing: int, offset: float, speed: float):
+    """One round in which ``moving`` passes ``standing`` at lateral ``offset`` [m] and ``speed`` [m/s], from 20 m
+    behind it; every other active car stands still. Returns the steps (1..T_e) at which their boxes overlap."""
+    n, T = len(world.active), world.config.planner.horizon
+    dt = world.config.vehicle.dt
+    world.x[standing] = [0.0, 0.0, 0.0, 0.0]
+    X = np.repeat(world.x[world.active][:, None], T + 1, axis=1)
+    k = np.arange(T + 1)
+    row = int(np.flatnonzero(world.active == moving)[0])
+    X[row, :, 0], X[row, :, 1], X[row, :, 2], X[row, :, 3] = -20.0 + speed * dt * k, offset, 0.0, speed
+    world.x[moving] = X[row, 0]
+    world.execute(PlanResult(X, np.zeros((n, T, 2)), 0, 0.0, (1,) * n))
+    v = world.config.vehicle
+    steps = k[1 : world.config.planner.execute + 1]
+    return steps[np.abs(X[row, steps, 0]) < v.length]
+
+
+def test_a_contact_that_starts_and_ends_inside_a_round_is_counted():
+    """A car passes through another between steps 4 and 6 of a round (the executed plan is taken as given): the
+    check runs at every 0.1 s step, not once per round."""
+    config = small_config(fleet={"vehicles": 3})
+    _, world = _world(config)
+    for i in range(3):  # the third car far away
+        world.x[i] = [500.0 + 50.0 * i, 500.0, 0.0, 0.0]
+    t0 = world.time
+    overlapping = _drive_through(world, moving=1, standing=0, offset=1.5, speed=40.0)
+    assert 0 < len(overlapping) < config.planner.execute and overlapping[0] > 1  # starts and ends mid-round
+    assert len(world.collisions.events) == 1
+    t, a, b = world.collisions.events[0]
+    assert (a, b) == (0, 1) and t == pytest.approx(t0 + overlapping[0] * config.vehicle.dt)
+    assert world.collisions.overlap_steps == len(overlapping)
+
+
+@pytest.mark.parametrize(("moving", "standing"), [(2, 1), (3, 0), (3, 2)])
+def test_every_pair_is_checked(moving, standing):
+    config = small_config(fleet={"vehicles": 4})
+    _, world = _world(config)
+    for i in range(4):
+        world.x[i] = [300.0 + 60.0 * i, 800.0, 0.0, 0.0]
+    _drive_through(world, moving=moving, standing=standing, offset=1.0, speed=30.0)
+    assert [e[1:] for e in world.collisions.events] == [(min(moving, standing), max(moving, standing))]
+
+
+def test_cars_side_by_side_in_adjacent_lanes_do_not_collide():
+    config = small_config(fleet={"vehicles": 2})
+    _, world = _world(config)
+    _drive_through(world, moving=1, standing=0, offset=3.5, speed=40.0)
+    assert world.collisions.events == [] and world.collisions.min_distance == pytest.approx(3.5, abs=0.05)

@@ -102,6 +102,7 @@ def run_episode(
                 "groups": len(sizes),
                 "max_group": max(sizes),
                 "collisions": len(world.collisions.events),
+                "failed_solves": int(result.info.get("failed_solves", 0)),
             }
         )
         if frames is not None:
@@ -118,6 +119,7 @@ def run_episode(
         world.time,
     )
     metrics["rejoins"] = world.rejoins
+    metrics["failed_solves"] = sum(r["failed_solves"] for r in rounds)  # groups whose solver failed (fallback plan)
     metrics.update(world.deadlocks.summary(world.time))
     return EpisodeResult(
         dispatcher.name, episode, metrics, [dataclasses.asdict(r) for r in world.records.values()], rounds, frames

@@ -20,6 +20,7 @@ from lmmcodrive.config import PlannerConfig, VehicleConfig
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.collision import EllipseModel
+from lmmcodrive.plan.dynamics import rollout_applied
 from lmmcodrive.plan.planner import PlanningProblem, PlanResult, vehicle_params
 
 
@@ -76,10 +77,23 @@ def _results_of(futures):
     return lambda: [f.result() for f in futures]
 
 
+#: IPOPT statuses whose solution the world may execute.
+IPOPT_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
 def _solve_central_group(args):
-    x0, U0, ref, p, w, model = args
-    res = centralized.solve(x0, U0, ref, p, w, model)
-    return res.X, res.U, res.iterations, res.status, len(x0) * (len(x0) - 1) // 2, res.wall_time  # every pair
+    """IPOPT on one group; what is executed is always checked: the exact rollout of IPOPT's inputs (clipped to
+    their bounds) when IPOPT reports success, else the ADMM's plan for the group (status ``fallback:<IPOPT's>``)."""
+    x0, U0, ref, p, w, model, admm_s, max_iter = args
+    res = centralized.solve(x0, U0, ref, p, w, model, max_iter=max_iter)
+    pairs = len(x0) * (len(x0) - 1) // 2  # every pair
+    if res.status in IPOPT_SUCCESS and np.isfinite(res.U).all():
+        X, U = rollout_applied(x0, res.U, p)
+        return X, U, res.iterations, res.status, pairs, res.wall_time
+    t = time.perf_counter()
+    fallback = admm.solve(x0, U0, ref, np.zeros(len(x0), dtype=int), p, w, admm_s)
+    seconds = res.wall_time + time.perf_counter() - t
+    return fallback.X, fallback.U, res.iterations, f"fallback:{res.status}", pairs, seconds
 
 
 class _GroupPlanner:
@@ -149,6 +163,7 @@ class _GroupPlanner:
             info["coupled_pairs"] += int(n_pairs)
             info["status"].append(status)
             info["group_seconds"].append(secs)
+        info["failed_solves"] = sum(1 for st in info["status"] if str(st).startswith("fallback:"))
         return PlanResult(X, U, iterations, time.perf_counter() - t0, tuple(len(g) for g in groups), info)
 
     def close(self) -> None:
@@ -194,9 +209,15 @@ class CentralizedPlanner(_GroupPlanner):
 
     name = "centralized"
 
+    def __init__(self, planner: PlannerConfig, vehicle: VehicleConfig, max_iter: int = 500) -> None:
+        super().__init__(planner, vehicle)
+        self.admm_settings = admm_settings(planner, vehicle)
+        self.max_iter = max_iter
+
     def _group_args(self, problem, g):
         model = EllipseModel(eps=self.config.collision_margin)
-        return (problem.x0[g], problem.U0[g], problem.ref.take(g), self.params, self.weights, model)
+        ref = problem.ref.take(g)
+        return (problem.x0[g], problem.U0[g], ref, self.params, self.weights, model, self.admm_settings, self.max_iter)
 
     def _group_fn(self):
         return _solve_central_group
