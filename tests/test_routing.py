@@ -215,3 +215,11 @@ def test_lane_change_is_a_smooth_transition(town):
     assert 15.0 <= r.s[moved[-1]] - r.s[moved[0]] <= router.lane_change_length + 1.0
     assert np.abs(r.curvature).max() < 0.1
     assert router.distance(a, b) == pytest.approx(b.s - a.s + router.lane_change_cost, abs=0.5)
+
+
+def test_lane_changes_can_be_turned_off(town10hd):
+    network = town10hd.without_lane_changes()
+    assert len(network.component) == 149
+    assert all(k == "follow" for _, _, k in network.graph.edges(data="kind"))
+    router = Router(network)
+    assert all(router.graph[u][v]["kind"] == "follow" for u, v in router.graph.edges)

@@ -49,6 +49,8 @@ class RoutingConfig:
             such a car stands for minutes.
         rejoin_distance: such a vehicle that no connector brings back and stands farther than this from its route
             [m] is routed again from where it stands and the way it points; 0 turns that off.
+        lane_changes: route with lane changes where the map permits them (false: topology links only, the lane
+            graph of DESIGN §3's component sizes; multi-lane towns then lose their kerb lanes).
         lane_change_length: length of a lane-change transition [m] (CARLA's agent: about 25 m).
         lane_change_cost: what a lane change adds to a route's length when routes are searched [m] (prefers
             staying in lane; at least the lane width).
@@ -63,6 +65,7 @@ class RoutingConfig:
     recover_offset: float = 0.5
     recover_heading: float = 0.3
     rejoin_distance: float = 2.0
+    lane_changes: bool = True
     lane_change_length: float = 25.0
     lane_change_cost: float = 15.0
     curvature_ratio: float = 0.8
@@ -182,11 +185,14 @@ class FleetConfig:
         idle_policy: ``cruise`` (free vehicles drive random routes at ``v_cruise``) or ``park`` (they wait at the
             kerb, off the lane, until assigned).
         spawn_separation: smallest distance between initial vehicle positions [m].
+        junction_gate: a vehicle does not enter a junction where its path would cross that of a vehicle that is
+            inside or arrived before it, or whose exit is blocked (``lmmcodrive.sim.junctions``); false: no gate.
     """
 
     vehicles: int = 10
     idle_policy: str = "cruise"
     spawn_separation: float = 20.0
+    junction_gate: bool = True
 
 
 @dataclass(frozen=True)

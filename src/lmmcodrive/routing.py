@@ -139,6 +139,7 @@ class Router:
             s_vals.append(s)
             seg_ids.append(np.full(len(s), i))
         self._proj_seg = np.concatenate(seg_ids)
+        self._proj_junction = np.array([network.segments[k].junction_id for k in self._proj_seg], dtype=int)
         self._proj_s = np.concatenate(s_vals)
         self._proj_tree = cKDTree(np.concatenate(pts))
 
@@ -157,6 +158,11 @@ class Router:
         points = [self._lane_point(int(i)) for i in idx]
         score = [d + 5.0 * abs(float(wrap_to_pi(p.yaw - yaw))) for d, p in zip(dist, points, strict=True)]
         return points[int(np.argmin(score))]
+
+    def junction_ids(self, xy: np.ndarray) -> np.ndarray:
+        """Junction id ``(M,)`` of the nearest lane to each of ``xy: (M, 2)``; -1 where that lane is no junction."""
+        _, idx = self._proj_tree.query(np.asarray(xy, dtype=float))
+        return self._proj_junction[idx]
 
     def _lane_point(self, idx: int) -> LanePoint:
         return self.network.segments[int(self._proj_seg[idx])].point_at(float(self._proj_s[idx]))

@@ -122,10 +122,10 @@ def test_a_failed_ipopt_solve_is_counted_and_replaced_by_a_checked_plan():
 
 @pytest.mark.parametrize("episode", [1, 2])
 def test_a_full_town10hd_episode_with_admm_and_manhattan_grouping_has_no_collision(episode):
-    """10 CAVs, DF dispatch, DESIGN's demand, every default of the ADMM planner (braking tails included). Measured
-    on the same code: episode 3 has 1 collision and episode 4 delivers 73 of 74 requests by the 600 s cap; without
-    the tails (``planner.tail_time: 0``) episodes 1-4 had 1, 0, 7 and 0 collisions and episode 3 jammed (15 of 46
-    delivered; docs/performance.md); the independent planner has 15-34 collisions per episode."""
+    """10 CAVs, DF dispatch, DESIGN's demand, every default (ADMM with braking tails, Manhattan grouping, junction
+    gate). Asserted: no collision, every request delivered, and groups of three or more did form, in episodes 1
+    and 2, about 15 s each. Episodes 3 and 4 and the other towns are measured by ``benchmarks/towns.py`` instead
+    (docs/performance.md, "Towns": there DF episode 3 has one collision, which is why it is not asserted here)."""
     from lmmcodrive.experiment.compare import build_scenario
     from lmmcodrive.experiment.episode import run_episode
     from lmmcodrive.schedule import make_dispatcher

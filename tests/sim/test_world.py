@@ -10,7 +10,7 @@ import pytest
 from lmmcodrive.config import ExperimentConfig, apply_overrides
 from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.experiment.episode import run_episode
-from lmmcodrive.plan.planner import IndependentPlanner, PlanResult
+from lmmcodrive.plan.planner import IndependentPlanner, PlanResult, make_planner
 from lmmcodrive.schedule import DistanceFirst
 from lmmcodrive.sim.demand import generate_requests
 from lmmcodrive.sim.world import Status, World
@@ -236,3 +236,30 @@ def test_cars_side_by_side_in_adjacent_lanes_do_not_collide():
     _, world = _world(config)
     _drive_through(world, moving=1, standing=0, offset=3.5, speed=40.0)
     assert world.collisions.events == [] and world.collisions.min_distance == pytest.approx(3.5, abs=0.05)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["Town01", "Town02", "Town04"])
+def test_a_short_episode_on_each_carla_town_moves_and_delivers(name):
+    """DF, 10 CAVs, 60 s of demand, 200 s cap, every default: every car drives (no car stands for good), requests
+    are delivered, and no knot of stalled cars forms. (Whole episodes: ``benchmarks/towns.py``.)"""
+    from tests.support import shared_map
+
+    config = apply_overrides(
+        ExperimentConfig(),
+        {"map": {"name": str(shared_map(name))}, "demand": {"duration": 60.0}, "episode": {"time_cap": 200.0}},
+    )
+    scenario = build_scenario(config)
+    odometers = []
+    result = run_episode(
+        scenario,
+        config,
+        DistanceFirst(),
+        make_planner(config.planner, config.vehicle),
+        1,
+        on_round=lambda w: odometers.append(w.odometer.copy()),
+    )
+    m = result.metrics
+    assert m["served"] >= 1
+    assert (odometers[-1] > 300.0).all(), odometers[-1]  # every car covered real distance
+    assert m["deadlocks"] == 0

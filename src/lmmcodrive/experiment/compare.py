@@ -79,6 +79,8 @@ def validate(config: ExperimentConfig) -> None:
 def build_scenario(config: ExperimentConfig) -> Scenario:
     """Load the map, its router, request points and the distances between them."""
     network = load_map(config.map.name, step=config.map.step)
+    if not config.routing.lane_changes:
+        network = network.without_lane_changes()
     router = make_router(network, config.routing)
     points = request_points(network, config.demand)
     return Scenario(network, router, points, point_distances(router, points))

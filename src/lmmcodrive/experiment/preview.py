@@ -38,6 +38,8 @@ def run_preview(config: ExperimentConfig, run_dir: Path) -> dict[str, Any]:
     """Write ``map.png`` and ``summary.json`` into ``run_dir``; return the summary."""
     t0 = time.perf_counter()
     network = load_map(config.map.name, step=config.map.step)
+    if not config.routing.lane_changes:
+        network = network.without_lane_changes()
     load_s = time.perf_counter() - t0
     router = make_router(network, config.routing)
     rng = np.random.default_rng(config.preview.seed)

@@ -10,6 +10,7 @@ y flipped; ``opendrive.py`` converts at the boundary.)
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -126,6 +127,12 @@ class RoadNetwork:
     graph: nx.DiGraph = field(repr=False)
     component: frozenset[int]
     component_without_changes: frozenset[int] = frozenset()
+
+    def without_lane_changes(self) -> RoadNetwork:
+        """The same map with its lane-change edges removed and the component of the follow edges alone."""
+        graph = self.graph.copy()
+        graph.remove_edges_from([(u, v) for u, v, k in self.graph.edges(data="kind") if k == "change"])
+        return dataclasses.replace(self, graph=graph, component=self.component_without_changes)
 
     @property
     def total_length(self) -> float:

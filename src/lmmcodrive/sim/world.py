@@ -32,6 +32,7 @@ from lmmcodrive.plan.reference import MIN_ROOM, RefWindow, make_window, speed_pr
 from lmmcodrive.routing import Route, Router
 from lmmcodrive.sim.deadlock import DeadlockTracker
 from lmmcodrive.sim.demand import Request
+from lmmcodrive.sim.junctions import JunctionGate, held_speeds, next_crossing
 from lmmcodrive.sim.recovery import connect_from_pose, off_route
 from lmmcodrive.sim.snapshot import DispatchSnapshot, GroupingSnapshot, WorldSnapshot
 
@@ -132,6 +133,9 @@ class World:
         self._replan: set[int] = set()  # vehicles whose task changed this round; new route next round
         self.rejoins = 0  # routes planned again because a vehicle stood off its route (routing.rejoin_distance)
         self.deadlocks = DeadlockTracker()
+        self.gate = JunctionGate() if config.fleet.junction_gate else None
+        self.junction_of: list[np.ndarray | None] = [None] * n
+        self.holds: dict[int, float] = {}  # this round: vehicle -> metres ahead at which it holds (sim.junctions)
         self._last_rejoin = np.full(n, -np.inf)
         for i in range(n):
             self._become_free(i)
@@ -145,10 +149,13 @@ class World:
         """Route vehicle ``i`` from where it is to ``goal``; returns the route length [m]."""
         route = drivable_route(self.router.route(self._lane_point(i), goal), self.config.routing, self.config.vehicle)
         p = self.config.planner
-        self.routes[i] = route
-        self.speeds[i] = speed_profile(route, v_max, p.a_lat, p.a_dec)
-        self.progress[i] = 0
+        self._assign_route(i, route, speed_profile(route, v_max, p.a_lat, p.a_dec))
         return route.length
+
+    def _assign_route(self, i: int, route: Route, speeds: np.ndarray) -> None:
+        self.routes[i], self.speeds[i] = route, speeds
+        self.junction_of[i] = self.router.junction_ids(route.xy) if self.gate is not None else None
+        self.progress[i] = 0
 
     def _become_free(self, i: int) -> None:
         self.status[i], self.task[i] = Status.FREE, -1
@@ -168,7 +175,7 @@ class World:
         offset = half + 0.5 * self.config.vehicle.width + 0.2
         self.x[i] = [p.x + offset * math.sin(p.yaw), p.y - offset * math.cos(p.yaw), p.yaw, 0.0]
         self.parked[i] = True
-        self.routes[i] = self.speeds[i] = None
+        self.routes[i] = self.speeds[i] = self.junction_of[i] = None
         self.U[i] = 0.0
 
     def _unpark(self, i: int) -> None:
@@ -253,17 +260,41 @@ class World:
         """Indices of the vehicles that plan this round (all but the parked)."""
         return np.flatnonzero(~self.parked)
 
+    def _gate_junctions(self, index: np.ndarray) -> None:
+        """This round's junction holds (``sim.junctions``) of the vehicles at ``index``."""
+        if self.gate is None:
+            self.holds = {}
+            return
+        rule = self.gate.rule
+        crossings = []
+        for i in index:
+            route = self.routes[i]
+            look = rule.approach + self.x[i, 3] ** 2 / (2 * rule.brake)
+            c = next_crossing(int(i), route.xy, route.s, self.junction_of[i], int(self.progress[i]), look)
+            if c is not None:
+                crossings.append(c)
+        standing = self.x[(self.x[:, 3] < rule.stand), :2]
+        self.holds = self.gate.decide(self.time, crossings, self.x[:, 3], standing)
+
+    def _target_speeds(self, i: int) -> np.ndarray:
+        if i not in self.holds:
+            return self.speeds[i]
+        route = self.routes[i]
+        return held_speeds(self.speeds[i], route.s, int(self.progress[i]), self.holds[i], self.gate.rule.brake)
+
     def reference_windows(self, index: np.ndarray) -> RefWindow:
         p, v = self.config.planner, self.config.vehicle
+        self._gate_junctions(index)
         wins = []
         for i in index:
             progress = int(self.progress[i])
             self._window_start[i] = progress - p.window_back
-            win = make_window(self.routes[i], self.speeds[i], progress, p.window_back, p.window_size, v.width)
+            speeds = self._target_speeds(int(i))
+            win = make_window(self.routes[i], speeds, progress, p.window_back, p.window_size, v.width)
             if p.steer_reference:
                 steer = steer_along(
                     self.routes[i],
-                    self.speeds[i],
+                    speeds,
                     progress,
                     float(self.x[i, 3]),
                     p.horizon,
@@ -374,8 +405,7 @@ class World:
         v_max = self.config.planner.v_cruise if self.status[i] == Status.FREE else self.config.planner.v_ref
         if joined is not None:
             p = self.config.planner
-            self.routes[i], self.speeds[i] = joined, speed_profile(joined, v_max, p.a_lat, p.a_dec)
-            self.progress[i] = 0
+            self._assign_route(i, joined, speed_profile(joined, v_max, p.a_lat, p.a_dec))
         elif far:
             self._set_route(i, route.goal, v_max)
         else:

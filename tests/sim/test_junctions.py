@@ -1,0 +1,132 @@
+"""Junction gating: first come, first served through a junction; same-lane followers go; committed cars go."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lmmcodrive.sim.junctions import Crossing, GateRule, JunctionGate, held_speeds, next_crossing
+
+
+def _line(a, b, n=12):
+    return np.linspace(a, b, n)
+
+
+def _crossing(car, path, ahead, junction=7):
+    return Crossing(car, junction, 0, len(path), ahead, np.asarray(path, float))
+
+
+EAST = _line((-6.0, -1.75), (6.0, -1.75))  # west to east through the junction
+NORTH = _line((1.75, -6.0), (1.75, 6.0))  # south to north: crosses EAST
+WEST = _line((6.0, 1.75), (-6.0, 1.75))  # east to west, in the other lane: no conflict with EAST
+
+
+def test_crossing_paths_first_come_first_served():
+    gate = JunctionGate(GateRule())
+    speed = np.zeros(3)
+    # car 0 arrives first, car 1 a round later on a crossing path
+    assert gate.decide(0.0, [_crossing(0, EAST, 10.0)], speed, np.zeros((0, 2))) == {}
+    holds = gate.decide(1.0, [_crossing(0, EAST, 6.0), _crossing(1, NORTH, 9.0)], speed, np.zeros((0, 2)))
+    assert holds == {1: 9.0 - GateRule().hold_back}
+    # once car 0 has left the junction, car 1 goes
+    assert gate.decide(5.0, [_crossing(1, NORTH, 7.0)], speed, np.zeros((0, 2))) == {}
+
+
+def test_a_car_inside_goes_first_and_parallel_paths_do_not_conflict():
+    gate = JunctionGate(GateRule())
+    speed = np.zeros(3)
+    gate.decide(0.0, [_crossing(1, NORTH, 10.0), _crossing(2, WEST, 10.0)], speed, np.zeros((0, 2)))
+    holds = gate.decide(
+        1.0, [_crossing(0, EAST, 0.0), _crossing(1, NORTH, 8.0), _crossing(2, WEST, 8.0)], speed, np.zeros((0, 2))
+    )
+    assert holds == {1: 8.0 - GateRule().hold_back}  # car 0 is inside; car 2's lane never meets car 0's
+
+
+def test_followers_from_the_same_lane_and_committed_cars_are_not_held():
+    gate = JunctionGate(GateRule())
+    gate.decide(0.0, [_crossing(0, EAST, 3.0)], np.zeros(3), np.zeros((0, 2)))
+    follower = _crossing(1, EAST, 10.0)
+    assert gate.decide(1.0, [_crossing(0, EAST, 2.0), follower], np.zeros(3), np.zeros((0, 2))) == {}
+    # a crossing car too fast to stop before the entry (10 m/s, 6 m to go at 3 m/s^2) is let through
+    fast = np.array([0.0, 0.0, 10.0])
+    assert gate.decide(2.0, [_crossing(0, EAST, 1.0), _crossing(2, NORTH, 6.0)], fast, np.zeros((0, 2))) == {}
+
+
+def test_a_car_whose_exit_is_blocked_waits():
+    gate = JunctionGate(GateRule())
+    standing = np.array([[9.0, -1.75]])  # a car stands 3 m past the exit of EAST
+    assert gate.decide(0.0, [_crossing(0, EAST, 10.0)], np.zeros(1), standing) == {0: 8.0}
+
+
+def test_next_crossing_and_held_speeds():
+    s = np.arange(40.0)
+    xy = np.column_stack((s, np.zeros(40)))
+    junction = np.full(40, -1)
+    junction[20:28] = 3
+    c = next_crossing(0, xy, s, junction, 5, look=20.0)
+    assert (c.junction, c.enter, c.leave, c.ahead) == (3, 20, 28, 15.0) and len(c.path) == 8
+    assert next_crossing(0, xy, s, junction, 5, look=10.0) is None
+    inside = next_crossing(0, xy, s, junction, 24, look=20.0)
+    assert (inside.enter, inside.ahead) == (20, 0.0)
+    v = held_speeds(np.full(40, 10.0), s, 5, 13.0, 3.0)
+    assert v[18] == 0.0 and v[30] == 0.0 and np.all(np.diff(v[5:19]) <= 0) and v[5] == np.sqrt(2 * 3.0 * 13.0)
+
+
+def _four_way_approaches(network):
+    """For one four-way junction of the built-in town: per incoming lane, a start 20 m before the junction and a
+    goal 20 m past it straight across."""
+    from lmmcodrive.geometry import wrap_to_pi
+
+    segs = network.segments
+    by_junction: dict[int, list] = {}
+    for seg in segs:
+        if seg.is_junction:
+            continue
+        for c in seg.successors:
+            if segs[c].is_junction:
+                by_junction.setdefault(segs[c].junction_id, []).append((seg, segs[c]))
+    for pairs in by_junction.values():
+        incoming = {seg.lane_id.road: seg for seg, _ in pairs if seg.is_rightmost}  # one kerb lane per arm
+        if len(incoming) != 4:
+            continue
+        trips = []
+        for seg in incoming.values():
+            straight = min(
+                (c for s, c in pairs if s is seg), key=lambda c: abs(float(wrap_to_pi(c.yaw[-1] - c.yaw[0])))
+            )
+            exit_lane = segs[straight.successors[0]]
+            trips.append((seg.point_at(seg.length - 20.0), exit_lane.point_at(20.0)))
+        return trips
+    raise AssertionError("the built-in town has no four-way junction")
+
+
+def test_four_cars_crossing_one_junction_all_get_through(town):
+    """Four cars reach a four-way junction of the built-in town at the same time, each going straight across (every
+    path crosses two others): with the gate they go one after another (paths that do not cross together), none
+    collides, none is held for good, and no knot forms."""
+    from lmmcodrive.experiment.compare import build_scenario
+    from lmmcodrive.plan.grouping import make_grouping
+    from lmmcodrive.plan.planner import make_planner
+    from lmmcodrive.sim.world import World
+    from tests.support import small_config
+
+    config = small_config(fleet={"vehicles": 4})
+    scenario = build_scenario(config)
+    world = World(scenario.network, scenario.router, config, [], np.random.default_rng(0), scenario.points)
+    trips = _four_way_approaches(scenario.network)
+    for i, (start, goal) in enumerate(trips):
+        world.x[i] = [start.x, start.y, start.yaw, 6.0]
+        world._set_route(i, goal, 8.0)
+    planner = make_planner(config.planner, config.vehicle)
+    grouping = make_grouping("manhattan", config.vehicle.dt, config.planner.horizon, config.planner.grouping_margin)
+    goals = np.array([[g.x, g.y] for _, g in trips])
+    held, closest = set(), np.full(4, np.inf)
+    for _ in range(30):
+        problem = world.planning_problem()
+        held |= set(world.holds)
+        groups = grouping.partition(world.grouping_snapshot()).groups
+        world.execute(planner.plan(type(problem)(problem.x0, problem.U0, problem.ref, groups)))
+        closest = np.minimum(closest, np.linalg.norm(world.x[:4, :2] - goals, axis=1))
+    assert held  # someone had to wait
+    assert world.collisions.events == []
+    assert (closest < config.schedule.pickup_radius).all(), closest  # every car got across
+    assert world.deadlocks.summary(world.time)["deadlocks"] == 0
