@@ -2,7 +2,8 @@
 the built-in town and Town10HD, with the independent iLQR planner and with ADMM + Manhattan grouping.
 
 Reports simulated seconds per wall second (the ratio to real time) and planner time per MPC round (median, p90),
-and what share of the wall time the planner takes. Goal (issue: fleet): at least 20x faster than real time.
+and what share of the wall time the planner takes. A 3 s episode of each planner runs first, untimed, so that the
+compiled kernels are loaded before anything is measured. Goal (issue: fleet): at least 20x faster than real time.
 
     python benchmarks/fleet.py [--episode 1] [--time-cap 600] [--out results.json]
 """
@@ -55,6 +56,8 @@ def main() -> None:
     parser.add_argument("--out", help="JSON output path (default benchmarks/results/fleet.json)")
     args = parser.parse_args()
     maps = builtin_and("Town10HD")
+    for planner in ("independent", "admm"):  # warm-up: compile (or load) the numba kernels before anything is timed
+        bench("gridtown", args.episode, planner, 3.0)
     results = [bench(m, args.episode, planner, args.time_cap) for m in maps for planner in ("independent", "admm")]
     table = print_table(
         "Fleet: one episode, 10 CAVs, DF dispatch",

@@ -10,10 +10,9 @@ arrival. The gate does both, each round, before the planners run:
 - every car's next junction on its route is found (the run of route points whose nearest lane lies in a junction);
   a car inside a junction, or within ``approach`` metres of its entry, takes part;
 - cars take the junction in the order they arrived in its approach zone (cars inside first): a car is granted
-  unless its path through the junction crosses the path of a car granted before it (within ``conflict`` metres at
-  an angle of more than ``angle``) or merges with it (within ``merge`` metres; cars that enter from the same lane
-  follow each other and do not conflict), or a car stands still within ``exit_room`` metres past its exit (it
-  could not leave);
+  unless its path through the junction passes within ``conflict`` metres of the path of a car granted before it
+  (cars that enter from the same lane follow each other and do not conflict), or a car stands still within
+  ``exit_room`` metres past its exit (it could not leave);
 - a car that is not granted holds ``hold_back`` metres before the entry: its target speed brakes to 0 there. A
   car that can no longer stop before the entry at ``brake`` m/s^2 is granted (it is committed).
 
@@ -30,14 +29,10 @@ import numpy as np
 
 @dataclass(frozen=True)
 class GateRule:
-    """approach, conflict, merge, exit_room, hold_back [m]; angle [rad]; brake [m/s^2]; stand: a car slower than
-    this [m/s] stands. Paths that cross within ``conflict`` (5 m: the front of a car is 3.6 m ahead of the rear
-    axle that the paths trace, and the planner keeps about 2.9 m sideways) conflict."""
+    """approach, conflict, exit_room, hold_back [m]; brake [m/s^2]; stand: a car slower than this [m/s] stands."""
 
     approach: float = 15.0
-    conflict: float = 5.0
-    merge: float = 2.5
-    angle: float = 0.35
+    conflict: float = 3.0
     exit_room: float = 8.0
     hold_back: float = 2.0
     brake: float = 3.0
@@ -76,22 +71,13 @@ def next_crossing(car: int, xy: np.ndarray, s: np.ndarray, junction: np.ndarray,
     return Crossing(car, j, enter, leave, max(0.0, float(s[enter] - s[progress])), xy[enter:leave])
 
 
-def _headings(path: np.ndarray) -> np.ndarray:
-    d = np.gradient(path, axis=0) if len(path) > 1 else np.array([[1.0, 0.0]])
-    return np.arctan2(d[:, 1], d[:, 0])
-
-
 def _conflict(a: Crossing, b: Crossing, rule: GateRule) -> bool:
-    """Whether two paths through one junction conflict: they merge (come within ``merge`` metres) or cross (come
-    within ``conflict`` metres at an angle of more than ``angle``); lanes side by side, in the same or the opposite
-    direction, do not. Cars from the same entry lane follow each other and do not conflict."""
+    """Whether two paths through one junction come within ``conflict`` metres; cars from the same entry lane follow
+    each other and do not conflict."""
     if np.linalg.norm(a.path[0] - b.path[0]) < 1.0:
         return False
-    gap = np.linalg.norm(a.path[:, None] - b.path[None], axis=-1)
-    if gap.min() < rule.merge:
-        return True
-    turn = np.abs((_headings(a.path)[:, None] - _headings(b.path)[None] + np.pi / 2) % np.pi - np.pi / 2)
-    return bool(((gap < rule.conflict) & (turn > rule.angle)).any())
+    gap = np.linalg.norm(a.path[:, None] - b.path[None], axis=-1).min()
+    return bool(gap < rule.conflict)
 
 
 @dataclass
