@@ -7,7 +7,7 @@ Per episode: delivered / requested, collisions, deadlocks (knots of cars standin
 every town delivers at least 95 % of its requests in episodes 1-3, zero ADMM collisions, no deadlock over 30 s.
 
     python benchmarks/towns.py [--map FILE.xodr ...] [--methods df,hungarian] [--episodes 1,2,3,4]
-        [--planners admm,independent] [--duration S] [--time-cap S] [--jobs N] [--out results.json]
+        [--planners admm,independent] [--duration S] [--time-cap S] [--jobs N] [--config YAML] [--out results.json]
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 
 from _common import builtin_and, print_table, write_json
-from lmmcodrive.config import ExperimentConfig, apply_overrides
+from lmmcodrive.config import load_config
 from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.experiment.episode import run_episode
 from lmmcodrive.plan.planner import make_planner
@@ -27,14 +27,14 @@ _SCENARIOS: dict = {}
 
 
 def cell(args: tuple) -> dict:
-    """One episode: (map, planner, method, episode, duration, time cap) -> its row."""
-    map_name, planner, method, episode, duration, time_cap = args
+    """One episode: (map, planner, method, episode, duration, time cap, config file) -> its row."""
+    map_name, planner, method, episode, duration, time_cap, config_file = args
     overrides: dict = {"map": {"name": map_name}, "planner": {"name": planner}}
     if duration is not None:
         overrides["demand"] = {"duration": duration}
     if time_cap is not None:
         overrides["episode"] = {"time_cap": time_cap}
-    config = apply_overrides(ExperimentConfig(), overrides)
+    config = load_config(config_file, overrides)
     if map_name not in _SCENARIOS:  # one scenario per map and process
         _SCENARIOS[map_name] = build_scenario(config)
     scenario = _SCENARIOS[map_name]
@@ -94,6 +94,7 @@ def main() -> None:
     parser.add_argument("--duration", type=float, help="seconds of demand (default the config's, 200)")
     parser.add_argument("--time-cap", type=float, help="episode time cap [simulated s] (default 600)")
     parser.add_argument("--jobs", type=int, default=1, help="episodes run at once, one process each")
+    parser.add_argument("--config", help="YAML overrides for every episode (as lmmcodrive --config)")
     parser.add_argument("--only", help="comma-separated map names to keep (e.g. Town02,Town04)")
     parser.add_argument("--out", help="JSON output path (default benchmarks/results/towns.json)")
     args = parser.parse_args()
@@ -102,7 +103,7 @@ def main() -> None:
         keep = {n.lower() for n in args.only.split(",")}
         maps = [m for m in maps if m.rsplit("/", 1)[-1].removesuffix(".xodr").lower() in keep]
     cells = [
-        (m, planner, method, int(e), args.duration, args.time_cap)
+        (m, planner, method, int(e), args.duration, args.time_cap, args.config)
         for m in maps
         for planner in args.planners.split(",")
         for method in args.methods.split(",")

@@ -284,6 +284,8 @@ class Router:
 
 def _lane_piece(seg, s0: float, s1: float) -> tuple[np.ndarray, np.ndarray]:
     """Centreline points of ``seg`` from ``s0`` to ``s1`` [m] (both ends interpolated) and their corridor."""
+    if s0 <= 0.0 and s1 >= seg.length:  # the whole segment: its own points
+        return seg.xy, seg.corridor
     inner = (seg.s > s0) & (seg.s < s1)
     s = np.concatenate(([s0], seg.s[inner], [s1]))
     xy = np.column_stack((np.interp(s, seg.s, seg.xy[:, 0]), np.interp(s, seg.s, seg.xy[:, 1])))

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import NamedTuple
 
 import networkx as nx
@@ -91,6 +92,12 @@ class LaneSegment:
     def length(self) -> float:
         """Length of the centreline [m]."""
         return float(self.s[-1])
+
+    @cached_property
+    def corridor(self) -> np.ndarray:
+        """Lateral positions ``(K, 2)`` [m] of the right and left lane edge relative to the centreline points."""
+        half = 0.5 * self.width
+        return np.stack((-half, half), axis=1)
 
     def boundaries(self) -> tuple[np.ndarray, np.ndarray]:
         """Left and right lane edges ``(K, 2)`` each [m], relative to the driving direction."""
