@@ -77,7 +77,7 @@ def quality(X: np.ndarray) -> tuple[float, float]:
     return float(pair_values(X, pairs)[:, 1:].min()), float(dist)
 
 
-def part1(repeat: int, ipopt_max: int) -> list[dict]:
+def part1(repeat: int, ipopt_max: int, ipopt_runs: int = 3) -> list[dict]:
     rows = []
     for n in (2, 4, 8, 16):
         x0, U0, ref = junction(n)
@@ -108,14 +108,19 @@ def part1(repeat: int, ipopt_max: int) -> list[dict]:
             "tails_status": tailed.status[0],
             "tails_min_l": quality(tailed.X)[0],
         }
+        row["admm_eps_shortfall"] = max(0.0, SAME.model.eps - row["admm_min_l"])
         if n <= ipopt_max:
-            ctimes, c = [], None
-            for _ in range(max(1, repeat // 3) if n <= 4 else 1):
+            centralized.solve(x0, U0, ref, P)  # warm-up, untimed
+            ctimes, csolve, c = [], [], None
+            for _ in range(ipopt_runs):  # every run from the same cold guess U0, never its own last solution
                 c = centralized.solve(x0, U0, ref, P)
                 ctimes.append(c.wall_time)
+                csolve.append(c.solve_time)
             row.update(
                 {
                     "ipopt_ms_median": 1000 * median(ctimes),
+                    "ipopt_solve_ms_median": 1000 * median(csolve),
+                    "ipopt_runs": ipopt_runs,
                     "ipopt_status": c.status,
                     "ipopt_cost": float(c.cost.sum()),
                     "ipopt_min_l": quality(c.X)[0],
@@ -123,6 +128,7 @@ def part1(repeat: int, ipopt_max: int) -> list[dict]:
                 }
             )
             row["speedup"] = row["ipopt_ms_median"] / row["admm_ms_median"]
+            row["speedup_solve"] = row["ipopt_solve_ms_median"] / row["admm_ms_median"]
             row["cost_ratio"] = row["admm_cost"] / row["ipopt_cost"]
         rows.append(row)
         print(
@@ -187,11 +193,12 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--rounds", type=int, default=40)
     parser.add_argument("--ipopt-max", type=int, default=8, help="largest group also solved by IPOPT")
+    parser.add_argument("--ipopt-runs", type=int, default=3, help="timed IPOPT runs per group, after a warm-up")
     parser.add_argument("--fleets", default="10,20,50,100")
     parser.add_argument("--out", help="JSON output path (default benchmarks/results/planning.json)")
     args = parser.parse_args()
     print("part 1: junction groups")
-    p1 = part1(args.repeat, args.ipopt_max)
+    p1 = part1(args.repeat, args.ipopt_max, args.ipopt_runs)
     t1 = print_table(
         "Group solves: ADMM vs IPOPT on the same junction problem (DESIGN's, no braking tails); ADMM with tails",
         [
@@ -199,10 +206,13 @@ def main() -> None:
             "ADMM ms median",
             "p90",
             "outer",
-            "IPOPT ms",
-            "speedup",
+            "IPOPT ms (with build)",
+            "IPOPT solve ms",
+            "speedup (with build)",
+            "speedup (solve)",
             "cost ratio",
             "ADMM min l",
+            "ADMM short of eps",
             "IPOPT min l",
             "uncoordinated min l",
             "ADMM min dist m",
@@ -217,9 +227,12 @@ def main() -> None:
                 r["admm_ms_p90"],
                 r["admm_outer"],
                 r.get("ipopt_ms_median", "-"),
+                r.get("ipopt_solve_ms_median", "-"),
                 r.get("speedup", "-"),
+                r.get("speedup_solve", "-"),
                 r.get("cost_ratio", "-"),
                 r["admm_min_l"],
+                r["admm_eps_shortfall"],
                 r.get("ipopt_min_l", "-"),
                 r["independent_min_l"],
                 r["admm_min_dist"],
@@ -245,10 +258,19 @@ def main() -> None:
             p3.append(part2(str(path), max(fleets), args.rounds, "process"))
     fits = {}
     for name in {r["map"] for r in p2}:
-        rs = [r for r in p2 if r["map"] == name]
+        rs = sorted((r for r in p2 if r["map"] == name), key=lambda r: r["fleet"])
         if len(rs) >= 2:
-            slope = np.polyfit(np.log([r["fleet"] for r in rs]), np.log([r["round_ms_median"] for r in rs]), 1)[0]
-            fits[name] = float(slope)
+            cars = np.log([r["fleet"] for r in rs])
+            fits[name] = {
+                "all": float(np.polyfit(cars, np.log([r["round_ms_median"] for r in rs]), 1)[0]),
+                "largest_two": float(
+                    np.log(rs[-1]["round_ms_median"] / rs[-2]["round_ms_median"]) / (cars[-1] - cars[-2])
+                ),
+                "p90_all": float(np.polyfit(cars, np.log([r["round_ms_p90"] for r in rs]), 1)[0]),
+                "coupled_pairs": float(
+                    np.polyfit(cars, np.log([max(r["coupled_pairs_mean"], 1e-3) for r in rs]), 1)[0]
+                ),
+            }
     t2 = print_table(
         "Fleets: ADMM with Manhattan grouping, time per MPC round",
         [
@@ -281,8 +303,12 @@ def main() -> None:
             for r in p2
         ],
     )
-    for name, slope in fits.items():
-        print(f"scaling exponent on {name}: time per round ~ CAVs^{slope:.2f}")
+    for name, f in fits.items():
+        print(
+            f"scaling exponent on {name}: time per round ~ CAVs^{f['all']:.2f} (fit over all sizes), "
+            f"^{f['largest_two']:.2f} (two largest), p90 ^{f['p90_all']:.2f}; coupled pairs ~ CAVs^"
+            f"{f['coupled_pairs']:.2f}"
+        )
     rows3 = []
     for r in p3:
         base = next(b for b in p2 if b["map"] == r["map"] and b["fleet"] == r["fleet"])

@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
         ("towns.py", ["--episodes", "1", "--methods", "df", "--time-cap", "3", "--duration", "0"], {"rows", "summary"}),
         (
             "planning.py",
-            ["--repeat", "1", "--rounds", "2", "--fleets", "10,20", "--ipopt-max", "2"],
+            ["--repeat", "1", "--rounds", "2", "--fleets", "10,20", "--ipopt-max", "2", "--ipopt-runs", "1"],
             {"groups", "fleets", "pool", "scaling_exponent"},
         ),
     ],

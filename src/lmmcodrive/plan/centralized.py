@@ -27,7 +27,8 @@ from lmmcodrive.plan.reference import RefWindow, nearest_on_window, room_at
 
 @dataclass(frozen=True)
 class CentralizedResult:
-    """IPOPT's solution: trajectories, final IPOPT status, total IPOPT iterations, cost, wall time [s]."""
+    """IPOPT's solution: trajectories, final IPOPT status, total IPOPT iterations, cost, wall time [s], and the part
+    of it spent inside IPOPT's solves (``solve_time``; the rest builds the CasADi problems and the references)."""
 
     X: np.ndarray
     U: np.ndarray
@@ -35,6 +36,7 @@ class CentralizedResult:
     iterations: int
     cost: np.ndarray
     wall_time: float
+    solve_time: float = float("nan")
 
 
 def _dynamics(ca, x, u, p: VehicleParams):
@@ -80,6 +82,7 @@ def solve(
     status, iterations = "not_run", 0
     q, r = np.asarray(w.q), np.asarray(w.r)
     steer = ref.steer_reference(T)
+    solving = 0.0
     for _ in range(ref_updates):
         foot, yaw, v_ref = nearest_on_window(X[..., :2], ref)
         normal0 = np.stack((-np.sin(yaw[:, 0]), np.cos(yaw[:, 0])), -1)
@@ -119,6 +122,7 @@ def solve(
                         opti.subject_to(_ellipse_sq(ca, Xs[b][:, t], Xs[a][:, t], d, model) >= bound)
         opti.minimize(cost)
         opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "max_iter": max_iter, "sb": "yes", "tol": 1e-6})
+        t_solve = time.perf_counter()
         try:
             sol = opti.solve()
             stats = sol.stats()
@@ -128,6 +132,9 @@ def solve(
             stats = opti.stats()
             X = np.stack([np.asarray(opti.debug.value(Xs[i])).reshape(4, T + 1).T for i in range(n)])
             U = np.stack([np.asarray(opti.debug.value(Us[i])).reshape(2, T).T for i in range(n)])
+        # IPOPT's own wall time (CasADi's nlpsol statistic); the rest is building the problem and its functions
+        solving += float(stats.get("t_wall_total", time.perf_counter() - t_solve))
         status = str(stats.get("return_status", "unknown"))
         iterations += int(stats.get("iter_count", 0))
-    return CentralizedResult(X, U, status, iterations, ilqr.tracking_cost(X, U, ref, w), time.perf_counter() - t0)
+    cost = ilqr.tracking_cost(X, U, ref, w)
+    return CentralizedResult(X, U, status, iterations, cost, time.perf_counter() - t0, solving)
