@@ -18,12 +18,16 @@ needs no per-map setting."""
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import osqp
 from scipy import sparse
 
 from lmmcodrive.config import RoutingConfig, VehicleConfig
 from lmmcodrive.routing import Route, Router, _make_route, smooth_route
+
+log = logging.getLogger(__name__)
 
 #: Metres added on each side of a stretch whose curvature is too high; the path is re-fitted over this span.
 _SPAN = 25.0
@@ -88,18 +92,19 @@ def _fit_stretch(xy: np.ndarray, normal: np.ndarray, lo: np.ndarray, hi: np.ndar
         solver.setup(P, q, eye, lo, hi, verbose=False, eps_abs=1e-7, eps_rel=1e-7, polishing=True, max_iter=20000)
         result = solver.solve(raise_error=False)
         if result.x is None or not np.isfinite(result.x).all():
+            log.warning("corridor fit: OSQP returned no solution (%s); keeping the last offsets", result.info.status)
             break
         d = np.clip(result.x, lo, hi)
     return d
 
 
-def fit_to_corridor(route: Route, kappa_max: float, target: float, clearance: float) -> Route:
+def fit_to_corridor(route: Route, target: float, clearance: float) -> Route:
     """``route`` with every stretch whose |curvature| exceeds ``target`` [1/m] re-fitted inside its corridor.
 
     Args:
         route: a (smoothed) route with its corridor.
-        kappa_max: full-lock curvature of the car [1/m] (for the log message only); target: the curvature to stay
-            under [1/m], below ``kappa_max`` to leave the tracking controller some steering.
+        target: the curvature to stay under [1/m], below the car's full-lock curvature to leave the tracking
+            controller some steering.
         clearance: the path keeps this far [m] from the corridor edges (half the car's width plus a margin);
             where the corridor is narrower, the path stays where it is.
     """
@@ -122,7 +127,14 @@ def drivable_route(route: Route, routing: RoutingConfig, vehicle: VehicleConfig)
     smoothed = smooth_route(route, routing.smooth_window, routing.smooth_order)
     kappa_max = float(np.tan(vehicle.steer_max) / vehicle.wheelbase)
     clearance = 0.5 * vehicle.width + routing.edge_clearance
-    return fit_to_corridor(smoothed, kappa_max, routing.curvature_ratio * kappa_max, clearance)
+    fitted = fit_to_corridor(smoothed, routing.curvature_ratio * kappa_max, clearance)
+    if np.abs(fitted.curvature).max() > kappa_max:
+        log.warning(
+            "a route stays tighter than full lock (%.3f > %.3f 1/m) after the corridor fit: its lane is too narrow",
+            np.abs(fitted.curvature).max(),
+            kappa_max,
+        )
+    return fitted
 
 
 def make_router(network, routing: RoutingConfig) -> Router:

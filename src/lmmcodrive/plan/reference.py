@@ -73,9 +73,11 @@ class RefWindow:
 
     def steer_reference(self, horizon: int) -> np.ndarray:
         """The steering reference ``u_ref[0]`` per step ``(N, horizon)`` [rad] (zeros when none was set: DESIGN)."""
-        if self.steer.shape[1] == horizon:
-            return np.ascontiguousarray(self.steer, dtype=float)
-        return np.zeros((self.yaw.shape[0], horizon))
+        if self.steer.shape[1] == 0:
+            return np.zeros((self.yaw.shape[0], horizon))
+        if self.steer.shape[1] != horizon:
+            raise ValueError(f"steering reference has {self.steer.shape[1]} steps, the horizon {horizon}")
+        return np.ascontiguousarray(self.steer, dtype=float)
 
 
 def make_window(

@@ -131,7 +131,7 @@ class World:
         self._overlap = np.zeros(len(self._pairs[0]), dtype=bool)
         self._window_start = np.zeros(n, dtype=int)
         self._replan: set[int] = set()  # vehicles whose task changed this round; new route next round
-        self.rejoins = 0  # routes planned again because a vehicle stood off its route (routing.rejoin_distance)
+        self.rejoins = 0  # connectors or new routes for vehicles that stood off their path (sim.recovery)
         self.deadlocks = DeadlockTracker()
         self.gate = JunctionGate() if config.fleet.junction_gate else None
         self.junction_of: list[np.ndarray | None] = [None] * n
