@@ -6,6 +6,7 @@ Subcommands:
   render   turn a run's recorded episode into an animated GIF or MP4 of BEV frames
   map      load a map, route random trips, write map.png and summary.json
   maps     list the maps ``--map`` can name
+  lmm      ``lmm check``: is an LMM endpoint reachable, does it take images and JSON schemas, how fast
 
 Errors the user can fix (bad map, bad config) print one line and exit with status 2; no traceback.
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Sequence
 
@@ -46,7 +48,12 @@ def _csv(kind):
 
 
 def _add_experiment(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--methods", type=_csv(str), metavar="A,B", help="dispatchers (default fcfs,df,hungarian)")
+    p.add_argument(
+        "--methods",
+        type=_csv(str),
+        metavar="A,B",
+        help="dispatchers: fcfs, df, hungarian, lmm (default fcfs,df,hungarian)",
+    )
     p.add_argument("--episodes", type=_csv(int), metavar="1,2", help="episode numbers = seeds (default 1,2,3,4)")
     p.add_argument("--vehicles", type=int, metavar="N", help="fleet size (default 10)")
     p.add_argument("--duration", type=float, metavar="S", help="seconds during which requests arrive (default 200)")
@@ -55,8 +62,34 @@ def _add_experiment(p: argparse.ArgumentParser) -> None:
     p.add_argument("--planner", choices=["independent", "admm", "centralized"], help="motion planner (default admm)")
     p.add_argument(
         "--grouping",
-        choices=["manhattan", "all", "none"],
-        help="graph evolution for admm/centralized (default manhattan)",
+        choices=_grouping_names(),
+        help="graph evolution for admm/centralized (default manhattan; lmm and lmm+manhattan ask the model)",
+    )
+    _add_lmm(p)
+
+
+def _grouping_names() -> list[str]:
+    import lmmcodrive.lmm  # noqa: F401  (registers the LMM groupings)
+    from lmmcodrive.plan.grouping import GROUPINGS
+
+    return list(GROUPINGS)
+
+
+def _add_lmm(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("LMM (used only by --methods ...,lmm or --grouping lmm...)")
+    g.add_argument(
+        "--lmm-base-url",
+        metavar="URL",
+        help="OpenAI-compatible endpoint .../v1 (default $OPENAI_BASE_URL, else OpenAI)",
+    )
+    g.add_argument("--lmm-model", metavar="NAME", help="model name (default gpt-4o)")
+    g.add_argument(
+        "--lmm-cache", metavar="PATH", help="record/replay cache file (default ~/.cache/lmmcodrive/lmm.sqlite)"
+    )
+    g.add_argument(
+        "--lmm-cache-mode",
+        choices=["record", "replay", "off"],
+        help="record: read through and store (default); replay: never call the network; off: no cache",
     )
 
 
@@ -97,6 +130,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     maps = sub.add_parser("maps", help="list the maps that --map can name")
     maps.set_defaults(func=cmd_maps)
+
+    lmm = sub.add_parser("lmm", help="the LMM endpoint: 'lmm check' before spending on a comparison")
+    lmm_sub = lmm.add_subparsers(dest="lmm_command", metavar="ACTION", required=True)
+    check = lmm_sub.add_parser(
+        "check", help="send one small BEV with a one-line question; print reachability, image and JSON support"
+    )
+    check.add_argument("--lmm-base-url", metavar="URL", help="endpoint .../v1 (default $OPENAI_BASE_URL, else OpenAI)")
+    check.add_argument("--lmm-model", metavar="NAME", help="model name (default gpt-4o)")
+    check.add_argument("--config", metavar="YAML", help="YAML file of config overrides (its lmm section)")
+    check.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
+    check.set_defaults(func=cmd_lmm_check)
     return parser
 
 
@@ -110,38 +154,75 @@ _FLAGS = {  # argparse dest -> (config section, field)
     "idle_policy": ("fleet", "idle_policy"),
     "planner": ("planner", "name"),
     "grouping": ("planner", "grouping"),
+    "lmm_base_url": ("lmm", "base_url"),
+    "lmm_model": ("lmm", "model"),
+    "lmm_cache": ("lmm", "cache"),
+    "lmm_cache_mode": ("lmm", "cache_mode"),
     "trips": ("preview", "trips"),
     "seed": ("preview", "seed"),
 }
 
 
 def _config(args: argparse.Namespace):
-    from lmmcodrive.config import load_config
+    from lmmcodrive.config import apply_overrides, load_config
 
     overrides: dict = {}
     for dest, (section, key) in _FLAGS.items():
         value = getattr(args, dest, None)
         if value is not None:
             overrides.setdefault(section, {})[key] = list(value) if isinstance(value, tuple) else value
-    return load_config(args.config, overrides)
+    config = load_config(args.config, overrides)
+    # precedence of the endpoint: --lmm-base-url, then $OPENAI_BASE_URL, then the YAML, then OpenAI's
+    env_url = os.environ.get("OPENAI_BASE_URL")
+    if getattr(args, "lmm_base_url", None) is None and env_url:
+        config = apply_overrides(config, {"lmm": {"base_url": env_url}})
+    return config
 
 
 def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool) -> int:
+    from rich.console import Console
+
+    from lmmcodrive.experiment.compare import needs_model, validate
+    from lmmcodrive.lmm.runtime import open_runtime
+
+    config = _config(args)
+    validate(config)
+    console = Console(stderr=True)
+    runtime = open_runtime(config.lmm) if needs_model(config) else None
+    try:
+        return _compare_with(args, label, with_map_picture, config, console, runtime)
+    finally:
+        if runtime is not None:
+            runtime.close()
+
+
+def _compare_with(args, label, with_map_picture, config, console, runtime) -> int:
+    """The comparison itself, once the config is valid and the model (if asked for) can be reached."""
     from pathlib import Path
 
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from lmmcodrive.experiment.compare import build_scenario, compare, validate
+    from lmmcodrive.experiment.compare import build_scenario, compare, expected_calls
     from lmmcodrive.experiment.rundir import create_run_dir, write_run_metadata
     from lmmcodrive.experiment.tables import table1_markdown
 
-    config = _config(args)
-    validate(config)
-    console = Console(stderr=True)
     scenario = build_scenario(config)
     run_dir = create_run_dir(args.runs_dir, f"{label}-{Path(config.map.name).stem}", args.out)
-    write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *sys.argv[1:]]))
+    extra = {"lmm": runtime.describe()} if runtime is not None else {}
+    write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *sys.argv[1:]]), extra)
+    if runtime is not None:
+        calls = expected_calls(config)
+        where = runtime.describe()
+        console.print(
+            f"LMM {where['model']} at {where['endpoint_host'] or '(replay: no network)'}: at most "
+            f"{calls['schedule_per_episode']} scheduling and {calls['group_per_episode']} grouping calls per "
+            f"episode, {calls['total']} in all before repairs (cache hits are free; spend guard "
+            f"lmm.max_calls {config.lmm.max_calls}); cache {where['cache'] or 'off'} ({config.lmm.cache_mode})",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
     if with_map_picture:
         from lmmcodrive.render.mapplot import save_network_png
 
@@ -164,7 +245,7 @@ def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool
             progress.advance(overall)
             progress.update(sim, completed=0)
 
-        results = compare(config, run_dir, scenario, on_round, on_episode)
+        results = compare(config, run_dir, scenario, on_round, on_episode, runtime=runtime)
     if with_map_picture and results and results[0].frames is not None:
         _save_fig4(run_dir, results[0], config)
     out = Console(soft_wrap=True)
@@ -182,28 +263,40 @@ def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool
             f"{r.method} ep{r.episode}: served {m['served']}/{m['requests']}, collisions {m['collisions']}, "
             f"deadlocks {m['deadlocks']} (longest {m['deadlock_max_s']:.0f} s), "
             f"planner {m['planner_ms_median']:.1f} ms/round (median)"
-            + (f", routes rejoined {m['rejoins']}" if m.get("rejoins") else ""),
+            + (f", routes rejoined {m['rejoins']}" if m.get("rejoins") else "")
+            + (
+                f", LMM calls {m['lmm_calls']} ({m['lmm_replayed']} replayed), fallbacks {m['lmm_fallbacks']}"
+                if m["lmm_calls"] or m["lmm_fallbacks"]
+                else ""
+            ),
             markup=False,
             highlight=False,
         )
     out.print(f"wrote {run_dir}", markup=False, highlight=False)
+    if runtime is None and label == "run":
+        out.print(
+            "add the paper's LMM rows with --methods fcfs,df,hungarian,lmm and an endpoint (--lmm-base-url URL or "
+            "OPENAI_API_KEY); 'lmmcodrive lmm check' tests it first",
+            markup=False,
+            highlight=False,
+        )
     return 0
 
 
 def _save_fig4(run_dir, result, config) -> None:
-    """The paper's Fig. 4 pair: the initial BEV and the BEV after ``render.fig4_round`` rounds, with the text."""
-    from PIL import Image
-
-    from lmmcodrive.render.bev import BEVConfig, BEVRenderer
-    from lmmcodrive.render.text import decision_message, system_message
+    """The paper's Fig. 4 pair: the scheduling prompt (BEV and text, exactly as the LMM dispatcher sends them) of
+    the initial scene and of the scene after ``render.fig4_round`` rounds."""
+    from lmmcodrive.render.bev import BEVRenderer
+    from lmmcodrive.schedule.lmm import schedule_prompt
 
     frames = result.frames.frames
     renderer = BEVRenderer()
-    bev = BEVConfig(width=config.render.bev_size, height=config.render.bev_size)
     k = min(config.render.fig4_round, len(frames) - 1)
     for name, frame in (("bev_initial", frames[0]), (f"bev_round{k}", frames[k])):
-        Image.fromarray(renderer.render(frame, bev)[0]).save(run_dir / f"{name}.png")
-        text = system_message(frame.network) + "\n\n" + decision_message(frame)
+        prompt = schedule_prompt(frame, config, renderer)
+        for k, (png, _) in enumerate(prompt.images):  # a tiled prompt: bev_initial.png, bev_initial-2.png, ...
+            (run_dir / (f"{name}.png" if k == 0 else f"{name}-{k + 1}.png")).write_bytes(png)
+        text = f"[system]\n{prompt.system}\n\n[user, with the image, template {prompt.template.label}]\n{prompt.user}"
         (run_dir / f"{name}.txt").write_text(text + "\n", encoding="utf-8")
 
 
@@ -279,6 +372,17 @@ def cmd_map(args: argparse.Namespace) -> int:
     console.print(table)
     console.print(f"wrote {run_dir / 'map.png'} and {run_dir / 'summary.json'}")
     return 0
+
+
+def cmd_lmm_check(args: argparse.Namespace) -> int:
+    from lmmcodrive.lmm.check import check_endpoint
+
+    config = _config(args)
+    result = check_endpoint(config.lmm)
+    width = max(len(k) for k in result)
+    for key, value in result.items():
+        print(f"{key:<{width}}  {value}")
+    return 0 if result["reachable"] else 1
 
 
 def cmd_maps(args: argparse.Namespace) -> int:

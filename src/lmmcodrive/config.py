@@ -252,16 +252,68 @@ class RenderConfig:
 
     Attributes:
         record: keep one frame per MPC round of every episode (``frames.npz``), for ``lmmcodrive render``.
-        bev_size: side of the BEV snapshots saved by ``run`` [px].
         fig4_round: the second BEV of the paper's Fig. 4 pair shows the scene after this many MPC rounds.
         animation_size: side of animation frames [px]; fps: animation frames per second (one frame per round).
     """
 
     record: bool = True
-    bev_size: int = 1024
     fig4_round: int = 20
     animation_size: int = 640
     fps: int = 10
+
+
+@dataclass(frozen=True)
+class LMMConfig:
+    """The large multimodal model (``lmmcodrive.lmm``), called only by the ``lmm`` method and groupings.
+
+    Attributes:
+        base_url: an OpenAI-compatible endpoint (``.../v1``); None: ``$OPENAI_BASE_URL``, else OpenAI's.
+        model: model name sent with each call.
+        temperature, max_completion_tokens: sampling temperature and the answer's token cap per call.
+        timeout: seconds per HTTP call; retries: further tries of a call that failed (timeouts, 429, 5xx,
+            connection errors), after ``backoff * 2^k`` seconds with jitter, or the server's ``Retry-After``
+            (at most ``backoff_max`` seconds).
+        response_format: ``auto`` (a JSON schema, falling back to ``json_object`` and then plain text where the
+            server refuses it), ``json_schema``, ``json_object`` or ``text``.
+        image_size: side of the BEV sent [px]; detail: the image ``detail`` (``auto``, ``low``, ``high``).
+        frame_margin, frame_min: each BEV is framed on the decision's subjects with this margin [m], and is at
+            least ``frame_min`` metres wide; min_scale: subjects spread wider than ``image_size / min_scale``
+            metres are split into tiles, one image each, at most ``max_images`` (``lmm.images``).
+        max_failures: consecutive failed calls (retries spent) that open the circuit breaker; cooldown:
+            simulated seconds it stays open (the fallback decides meanwhile).
+        max_calls, max_tokens: spend guard per run (calls and total tokens; beyond them the fallback decides).
+        group_every: MPC rounds between LMM grouping calls (the last partition is reused in between).
+        latency: ``wait`` (the world waits for the answer, as in the paper) or ``simulated`` (the fleet drives on
+            and the answer applies after its measured latency in simulated time).
+        cache: record/replay cache file (None: ``lmm.sqlite`` in the user's cache directory);
+            cache_mode: ``record`` (read through, store new answers), ``replay`` (never call the network) or
+            ``off``.
+    The API key is read from ``$OPENAI_API_KEY`` only, never from a config file.
+    """
+
+    base_url: str | None = None
+    model: str = "gpt-4o"
+    temperature: float = 0.0
+    max_completion_tokens: int = 1024
+    timeout: float = 60.0
+    retries: int = 3
+    backoff: float = 1.0
+    backoff_max: float = 30.0
+    response_format: str = "auto"
+    image_size: int = 768
+    detail: str = "auto"
+    frame_margin: float = 25.0
+    frame_min: float = 120.0
+    min_scale: float = 1.6
+    max_images: int = 6
+    max_failures: int = 3
+    cooldown: float = 60.0
+    max_calls: int = 5000
+    max_tokens: int = 20_000_000
+    group_every: int = 1
+    latency: str = "wait"
+    cache: str | None = None
+    cache_mode: str = "record"
 
 
 @dataclass(frozen=True)
@@ -278,6 +330,7 @@ class ExperimentConfig:
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
+    lmm: LMMConfig = field(default_factory=LMMConfig)
 
 
 def to_dict(config: Any) -> dict[str, Any]:

@@ -15,3 +15,11 @@ class MapError(LMMCoDriveError):
 
 class RouteError(LMMCoDriveError):
     """No route exists between two points on the lane graph."""
+
+
+class LMMError(LMMCoDriveError):
+    """A call to the large multimodal model failed (after its retries) or cannot be made."""
+
+
+class ReplayMiss(LMMError):
+    """Replay mode met a decision that is not in the record/replay cache."""

@@ -66,6 +66,12 @@ def test_render_command_on_a_run(tmp_path):
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "bev_initial.png").is_file() and (tmp_path / "bev_round20.png").is_file()
     assert "V0:" in (tmp_path / "bev_round20.txt").read_text()
+    # the Fig. 4 pair is the LMM scheduler's prompt: at t = 0 every vehicle is free and requests wait, so the
+    # driving-distance table is there, with the template's task
+    initial = (tmp_path / "bev_initial.txt").read_text()
+    assert "Driving distance [m] from each free vehicle to each pending request" in initial
+    assert '"assignments"' in initial and "template schedule/v1" in initial
+    assert "add the paper's LMM rows with --methods" in out.stdout
     out = lmmcodrive("render", str(tmp_path), "--size", "200")
     assert out.returncode == 0, out.stderr
     assert len(imageio.mimread(tmp_path / "episodes" / "df-ep1" / "bev.gif")) == 26

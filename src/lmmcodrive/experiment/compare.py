@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -16,10 +17,11 @@ from lmmcodrive.config import ExperimentConfig
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.episode import EpisodeResult, Scenario, run_episode
 from lmmcodrive.experiment.tables import table1_csv, table1_latex, table1_markdown
+from lmmcodrive.lmm.runtime import LMMRuntime, open_runtime, validate_lmm
 from lmmcodrive.maps import load_map
 from lmmcodrive.pathfit import make_router
 from lmmcodrive.plan.planner import make_planner
-from lmmcodrive.schedule import DISPATCHERS, make_dispatcher
+from lmmcodrive.schedule import DISPATCHERS, MODEL_METHODS, make_dispatcher
 from lmmcodrive.sim.demand import point_distances, request_points
 from lmmcodrive.sim.world import World
 
@@ -74,6 +76,7 @@ def validate(config: ExperimentConfig) -> None:
     for m in config.schedule.methods:
         if m not in DISPATCHERS:
             raise ConfigError(f"schedule.methods: unknown method {m!r}; known: {', '.join(DISPATCHERS)}")
+    validate_lmm(config.lmm)
 
 
 def build_scenario(config: ExperimentConfig) -> Scenario:
@@ -96,8 +99,38 @@ def _write_rows(path: Path, rows: list[dict]) -> None:
         writer.writerows(rows)
 
 
+def episode_dir(run_dir: Path, method: str, episode: int) -> Path:
+    """``episodes/<method>-ep<k>`` (one grouping per run, so method and episode name an episode)."""
+    return run_dir / "episodes" / f"{method}-ep{episode}"
+
+
+def needs_model(config: ExperimentConfig, method: str | None = None) -> bool:
+    """Whether the run (or one ``method`` of it) asks the model: an LMM method or an LMM grouping."""
+    methods = config.schedule.methods if method is None else (method,)
+    return _lmm_grouping(config) or any(m in MODEL_METHODS for m in methods)
+
+
+def expected_calls(config: ExperimentConfig) -> dict:
+    """Upper bounds on the model calls of the run, before repairs: per episode of an LMM method (one per
+    scheduling period) and per episode with an LMM grouping (one per ``group_every`` rounds), and in all."""
+    cap = config.episode.time_cap
+    rounds = math.ceil(cap / (config.planner.execute * config.vehicle.dt))
+    schedule = math.ceil(cap / config.schedule.period)
+    grouping = math.ceil(rounds / config.lmm.group_every) if _lmm_grouping(config) else 0
+    n_eps = len(config.episode.episodes)
+    lmm_methods = sum(1 for m in config.schedule.methods if m in MODEL_METHODS)
+    total = lmm_methods * n_eps * schedule + len(config.schedule.methods) * n_eps * grouping
+    return {"schedule_per_episode": schedule if lmm_methods else 0, "group_per_episode": grouping, "total": total}
+
+
+def _lmm_grouping(config: ExperimentConfig) -> bool:
+    from lmmcodrive.plan.grouping import MODEL_GROUPINGS
+
+    return config.planner.name != "independent" and config.planner.grouping in MODEL_GROUPINGS
+
+
 def save_episode(run_dir: Path, result: EpisodeResult) -> None:
-    out = run_dir / "episodes" / f"{result.method}-ep{result.episode}"
+    out = episode_dir(run_dir, result.method, result.episode)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n", encoding="utf-8")
     _write_rows(out / "requests.csv", result.requests)
@@ -112,28 +145,51 @@ def compare(
     scenario: Scenario | None = None,
     on_round: Callable[[str, int, World], None] | None = None,
     on_episode: Callable[[EpisodeResult], None] | None = None,
+    runtime: LMMRuntime | None = None,
 ) -> list[EpisodeResult]:
-    """Run every method on every episode; write per-episode files as they finish, then the tables."""
+    """Run every method on every episode; write per-episode files as they finish, then the tables. A run that
+    asks the model uses ``runtime`` (default: ``open_runtime(config.lmm)``, closed at the end); each of its
+    episodes that asks writes ``lmm.jsonl`` as it goes."""
     validate(config)
     scenario = scenario or build_scenario(config)
+    own_runtime = runtime is None and needs_model(config)
+    if own_runtime:
+        runtime = open_runtime(config.lmm)
     results = []
-    for method in config.schedule.methods:
-        for episode in config.episode.episodes:
-            callback = (lambda w, m=method, e=episode: on_round(m, e, w)) if on_round else None
-            planner = make_planner(config.planner, config.vehicle)
-            try:
-                result = run_episode(
-                    scenario, config, make_dispatcher(method), planner, episode, callback, record=config.render.record
-                )
-            finally:
-                close = getattr(planner, "close", None)
-                if close is not None:
-                    close()
-            save_episode(run_dir, result)
-            results.append(result)
-            if on_episode is not None:
-                on_episode(result)
+    try:
+        for method in config.schedule.methods:
+            for episode in config.episode.episodes:
+                results.append(_one(config, run_dir, scenario, method, episode, on_round, runtime))
+                save_episode(run_dir, results[-1])
+                if on_episode is not None:
+                    on_episode(results[-1])
+    finally:
+        if own_runtime:
+            runtime.close()
     (run_dir / "table1.md").write_text(table1_markdown(results) + "\n", encoding="utf-8")
     (run_dir / "table1.csv").write_text(table1_csv(results), encoding="utf-8")
     (run_dir / "table1.tex").write_text(table1_latex(results), encoding="utf-8")
     return results
+
+
+def _one(config, run_dir, scenario, method, episode, on_round, runtime) -> EpisodeResult:
+    callback = (lambda w: on_round(method, episode, w)) if on_round else None
+    session = None
+    if needs_model(config, method):
+        out = episode_dir(run_dir, method, episode)
+        out.mkdir(parents=True, exist_ok=True)
+        log = out / "lmm.jsonl"
+        log.unlink(missing_ok=True)
+        session = runtime.session(f"{method}-ep{episode}", log)
+    planner = make_planner(config.planner, config.vehicle)
+    try:
+        dispatcher = make_dispatcher(method, session=session, config=config)
+        return run_episode(
+            scenario, config, dispatcher, planner, episode, callback, record=config.render.record, lmm=session
+        )
+    finally:
+        close = getattr(planner, "close", None)
+        if close is not None:
+            close()
+        if session is not None:
+            session.close()

@@ -11,6 +11,7 @@ import numpy as np
 
 from lmmcodrive.config import ExperimentConfig
 from lmmcodrive.experiment.frames import FrameLog
+from lmmcodrive.lmm.session import LMMSession, empty_metrics
 from lmmcodrive.maps.network import LanePoint, RoadNetwork
 from lmmcodrive.plan.grouping import make_grouping
 from lmmcodrive.plan.planner import Planner
@@ -51,9 +52,11 @@ def run_episode(
     episode: int,
     on_round: Callable[[World], None] | None = None,
     record: bool = False,
+    lmm: LMMSession | None = None,
 ) -> EpisodeResult:
     """Run episode ``episode`` (its number is its seed) to completion or the time cap; ``record`` keeps a frame
-    per round (``experiment.frames``)."""
+    per round (``experiment.frames``); ``lmm`` is the episode's session with the model, for a dispatcher or
+    grouping that asks one (its ``lmm_*`` metrics join the episode's)."""
     rng = np.random.default_rng(episode)
     requests = generate_requests(scenario.points, scenario.distances, rng, config.demand)
     world = World(scenario.network, scenario.router, config, requests, rng, scenario.points)
@@ -61,26 +64,38 @@ def run_episode(
     cooperative = config.planner.name != "independent"
     grouping = (
         make_grouping(
-            config.planner.grouping, config.vehicle.dt, config.planner.horizon, config.planner.grouping_margin
+            config.planner.grouping,
+            config.vehicle.dt,
+            config.planner.horizon,
+            config.planner.grouping_margin,
+            session=lmm,
+            config=config,
         )
         if cooperative
         else None
     )
     next_dispatch = 0.0
     rounds: list[dict] = []
-    frames = FrameLog() if record else None
+    frames = FrameLog(distance_frames=(0, config.render.fig4_round)) if record else None
     if frames is not None:
         world.release_requests()
         frames.add(world)
     while not world.done():
         world.release_requests()
         dispatch_s = 0.0
+        due = getattr(dispatcher, "due", None)
+        if due is not None and due(world.time):  # an answer that was in flight (lmm.latency: simulated)
+            t = time.perf_counter()
+            snapshot = world.dispatch_snapshot()
+            world.apply_assignment(validate_assignment(snapshot, dispatcher.collect(snapshot)))
+            dispatch_s += time.perf_counter() - t
         if world.time >= next_dispatch - 1e-9:
             t = time.perf_counter()
             snapshot = world.dispatch_snapshot()
+            snapshot.extras["scene"] = lambda s=snapshot: world.snapshot(free_distance=s.distance)
             assignment = validate_assignment(snapshot, dispatcher.assign(snapshot))
             world.apply_assignment(assignment)
-            dispatch_s = time.perf_counter() - t
+            dispatch_s += time.perf_counter() - t
             next_dispatch += period
         problem = world.planning_problem()
         group_s = 0.0
@@ -121,6 +136,7 @@ def run_episode(
     metrics["rejoins"] = world.rejoins
     metrics["failed_solves"] = sum(r["failed_solves"] for r in rounds)  # groups whose solver failed (fallback plan)
     metrics.update(world.deadlocks.summary(world.time))
+    metrics.update(lmm.metrics() if lmm is not None else empty_metrics())
     return EpisodeResult(
         dispatcher.name, episode, metrics, [dataclasses.asdict(r) for r in world.records.values()], rounds, frames
     )

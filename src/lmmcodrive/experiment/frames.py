@@ -18,13 +18,15 @@ _FIELDS = ("time", "x", "status", "target_xy", "destination_xy", "lanes")
 
 
 class FrameLog:
-    """Collects snapshots of a world, one per call of ``add``."""
+    """Collects snapshots of a world, one per call of ``add``; the frames numbered in ``distance_frames`` also
+    keep the route distances from free vehicles to requests (in memory, for the prompts of the Fig. 4 pair)."""
 
-    def __init__(self) -> None:
+    def __init__(self, distance_frames: tuple[int, ...] = ()) -> None:
         self.frames: list[WorldSnapshot] = []
+        self.distance_frames = distance_frames
 
     def add(self, world: World) -> None:
-        self.frames.append(world.snapshot())
+        self.frames.append(world.snapshot(with_distances=len(self.frames) in self.distance_frames))
 
     def save(self, path: Path) -> None:
         """Write the frames as arrays; pending requests are padded to the most pending at any frame."""

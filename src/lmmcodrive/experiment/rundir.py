@@ -14,6 +14,7 @@ import yaml
 from lmmcodrive import __version__
 from lmmcodrive.config import to_dict
 from lmmcodrive.errors import ConfigError
+from lmmcodrive.lmm.client import redact_url
 
 
 def git_revision(path: Path | None = None) -> str | None:
@@ -56,13 +57,26 @@ def create_run_dir(base: str | Path, label: str, out: str | Path | None = None) 
     return path
 
 
-def write_run_metadata(run_dir: Path, config: Any, command: str) -> None:
-    """Save ``config.yaml`` (the resolved config) and ``run.json`` (command, version, revision, time)."""
-    (run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False), encoding="utf-8")
+def _redact_word(word: str) -> str:
+    if "://" not in word:
+        return word
+    key, eq, value = word.rpartition("=") if "=" in word.split("://")[0] else ("", "", word)
+    return key + eq + (redact_url(value) or "")
+
+
+def write_run_metadata(run_dir: Path, config: Any, command: str, extra: dict | None = None) -> None:
+    """Save ``config.yaml`` (the resolved config) and ``run.json`` (command, version, revision, time, and
+    ``extra``, e.g. the model and endpoint host). URLs lose their credentials and queries on the way."""
+    data = to_dict(config)
+    if isinstance(data.get("lmm"), dict):
+        data["lmm"]["base_url"] = redact_url(data["lmm"].get("base_url"))
+    (run_dir / "config.yaml").write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    command = " ".join(_redact_word(w) for w in command.split(" "))
     meta = {
         "command": command,
         "lmmcodrive_version": __version__,
         "git_revision": git_revision(),
         "started_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        **(extra or {}),
     }
     (run_dir / "run.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")

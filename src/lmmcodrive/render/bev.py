@@ -9,7 +9,10 @@ planned paths instead of requests, optionally coloured by group. Labels are plac
 label and are kept inside the image. A legend sits in the lower-left corner.
 
 Views: ``map`` fits the whole map; ``window`` shows a ``window`` x ``window`` metre square around the vehicles at a
-fixed scale, cut out of one static layer of the whole map.
+fixed scale, cut out of one static layer of the whole map (for animations: one layer serves every frame);
+``frame`` shows the ``window`` x ``window`` metre square centred on ``center`` (for LMM prompts, whose frames move
+with the fleet): its static layer is assembled from 512 px tiles on a fixed grid per scale, each drawn once (only
+the lanes that reach it) and cached, so a big map at a fine scale never needs one huge layer.
 """
 
 from __future__ import annotations
@@ -57,6 +60,9 @@ _GROUP_PALETTE = [
     (120, 120, 255),
 ]
 _DASH = (3.0, 3.0)  # broken markings: 3 m painted, 3 m gap
+#: Side of a static tile of the ``frame`` view [px], and how many tiles a renderer keeps per network.
+TILE = 512
+TILES_KEPT = 256
 
 
 @dataclass(frozen=True)
@@ -65,8 +71,9 @@ class BEVConfig:
 
     Attributes:
         width, height: image size [px].
-        view: ``map`` (whole map) or ``window`` (a square around the vehicles).
-        window: side of the window view [m]; center: its centre [m] (None: the middle of the vehicles' extent);
+        view: ``map`` (whole map), ``window`` (a square around the vehicles) or ``frame`` (a given square).
+        window: side of the window and frame views [m]; center: their centre [m] (window view: None for the middle
+            of the vehicles' extent; frame view: required);
             margin: border around the map in the map view [m]. Only what falls inside the frame is labelled.
         variant: ``schedule`` (requests shown) or ``graph`` (headings and planned paths, no requests).
         group_colours: in the graph variant, fill vehicles by group instead of by state.
@@ -160,23 +167,27 @@ def _draw_marking(draw: ImageDraw.ImageDraw, tf: ViewTransform, edge: np.ndarray
                 draw.line([tuple(p) for p in tf.world_to_pixel(piece)], fill=colour, width=width)
 
 
-def render_static(network: RoadNetwork, tf: ViewTransform, size: tuple[int, int], ss: int = 2) -> Image.Image:
-    """The static layer of ``network`` for transform ``tf`` and image ``size`` (w, h), anti-aliased by ``ss``."""
+def render_static(
+    network: RoadNetwork, tf: ViewTransform, size: tuple[int, int], ss: int = 2, segments=None
+) -> Image.Image:
+    """The static layer of ``network`` for transform ``tf`` and image ``size`` (w, h), anti-aliased by ``ss``;
+    ``segments``: only these (default all)."""
     big = ViewTransform(tf.x0, tf.y0, tf.scale * ss)
     img = Image.new("RGB", (size[0] * ss, size[1] * ss), COLOURS["background"])
     draw = ImageDraw.Draw(img)
-    for seg in network.segments:
+    segments = network.segments if segments is None else segments
+    for seg in segments:
         left, right = seg.boundaries()
         poly = big.world_to_pixel(np.concatenate([left, right[::-1]]))
         draw.polygon([tuple(p) for p in poly], fill=COLOURS["junction" if seg.is_junction else "road"])
-    for seg in network.segments:
+    for seg in segments:
         if seg.is_junction:
             continue
         left, right = seg.boundaries()
         for edge, mark in ((left, seg.left), (right, seg.right)):
             colour = COLOURS["yellow"] if mark.color == "Yellow" else COLOURS["white"]
             _draw_marking(draw, big, edge, mark.type, colour, ss)
-    for seg in network.segments:
+    for seg in segments:
         draw.line([tuple(p) for p in big.world_to_pixel(seg.xy)], fill=COLOURS["centreline"], width=max(1, ss // 2))
     return img.resize(size, Image.Resampling.LANCZOS) if ss > 1 else img
 
@@ -189,6 +200,8 @@ class BEVRenderer:
 
     def __init__(self) -> None:
         self._static: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+        self._tiles: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+        self._boxes: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self.static_renders = 0
 
     def _map_transform(self, network: RoadNetwork, config: BEVConfig) -> tuple[ViewTransform, tuple[int, int]]:
@@ -199,8 +212,17 @@ class BEVRenderer:
             cx, cy = 0.5 * (xmin + xmax), 0.5 * (ymin + ymax)
             tf = ViewTransform(cx - 0.5 * config.width / scale, cy + 0.5 * config.height / scale, scale)
             return tf, (config.width, config.height)
+        if config.view == "frame":
+            if config.center is None:
+                raise ValueError("the frame view needs a center")
+            scale = min(config.width, config.height) / config.window
+            cx, cy = config.center
+            # on the pixel grid of this scale, so that cached tiles paste without resampling
+            x0 = round((cx - 0.5 * config.width / scale) * scale) / scale
+            y0 = round((cy + 0.5 * config.height / scale) * scale) / scale
+            return ViewTransform(x0, y0, scale), (config.width, config.height)
         if config.view != "window":
-            raise ValueError(f"view must be 'map' or 'window', not {config.view!r}")
+            raise ValueError(f"view must be 'map', 'window' or 'frame', not {config.view!r}")
         scale = min(config.width, config.height) / config.window
         pad = 0.5 * max(config.width, config.height) / scale
         tf = ViewTransform(xmin - pad, ymax + pad, scale)
@@ -210,12 +232,49 @@ class BEVRenderer:
     def static_layer(self, network: RoadNetwork, config: BEVConfig) -> tuple[Image.Image, ViewTransform]:
         """The cached static layer for this network and config, and its transform."""
         tf, size = self._map_transform(network, config)
+        if config.view == "frame":
+            return self._frame_layer(network, tf, size, config.supersample), tf
         per_net = self._static.setdefault(network, {})
         key = (round(tf.scale, 6), size, config.supersample)
         if key not in per_net:
             per_net[key] = render_static(network, tf, size, config.supersample)
             self.static_renders += 1
         return per_net[key], tf
+
+    def _frame_layer(self, network: RoadNetwork, tf: ViewTransform, size: tuple[int, int], ss: int) -> Image.Image:
+        """The static layer of a frame, pasted together from cached tiles of ``TILE`` px on this scale's grid."""
+        tiles = self._tiles.setdefault(network, {})
+        side = TILE / tf.scale  # [m]
+        i0, i1 = math.floor(tf.x0 / side), math.floor((tf.x0 + size[0] / tf.scale) / side)
+        j0, j1 = math.floor((tf.y0 - size[1] / tf.scale) / side), math.floor(tf.y0 / side)
+        img = Image.new("RGB", size, COLOURS["background"])
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                key = (round(tf.scale, 6), ss, i, j)
+                tile = tiles.pop(key, None)
+                if tile is None:
+                    tile = self._render_tile(network, ViewTransform(i * side, (j + 1) * side, tf.scale), ss)
+                tiles[key] = tile  # most recently used last
+                u, v = tf.world_to_pixel(np.array([i * side, (j + 1) * side]))
+                img.paste(tile, (round(u), round(v)))
+        for old in list(tiles)[: max(0, len(tiles) - TILES_KEPT)]:
+            del tiles[old]
+        return img
+
+    def _render_tile(self, network: RoadNetwork, tf: ViewTransform, ss: int) -> Image.Image:
+        if network not in self._boxes:
+            boxes = []
+            for seg in network.segments:
+                left, right = seg.boundaries()
+                pts = np.concatenate([left, right])
+                boxes.append((*pts.min(axis=0), *pts.max(axis=0)))
+            self._boxes[network] = np.array(boxes).reshape(-1, 4)
+        b = self._boxes[network]
+        pad = 2.0  # [m], markings drawn on the boundaries
+        x1, y0 = tf.x0 + TILE / tf.scale, tf.y0 - TILE / tf.scale
+        hit = (b[:, 2] >= tf.x0 - pad) & (b[:, 0] <= x1 + pad) & (b[:, 3] >= y0 - pad) & (b[:, 1] <= tf.y0 + pad)
+        self.static_renders += 1
+        return render_static(network, tf, (TILE, TILE), ss, [network.segments[k] for k in np.flatnonzero(hit)])
 
     def render(self, snapshot: WorldSnapshot, config: BEVConfig = BEVConfig()) -> tuple[np.ndarray, BEVLayout]:
         """Image ``(H, W, 3)`` uint8 and where its labels went."""

@@ -116,3 +116,24 @@ def decision_message(snap: WorldSnapshot) -> str:
             cells = " ".join(f"{d:7.0f}" if np.isfinite(d) else "    n/a" for d in snap.free_distance[row])
             lines.append(f"{'V' + str(int(snap.vehicle_ids[i])):<6}{cells}")
     return "\n".join(lines)
+
+
+def grouping_message(snap: WorldSnapshot, horizon: float) -> str:
+    """Every vehicle that plans this round, where its path leads within ``horizon`` [s], and the closest other
+    vehicles (centre distances), for graph evolution."""
+    lines = [f"Time {snap.time:.1f} s. Planning horizon {horizon:.1f} s.", "", f"Vehicles ({len(snap.x)}):"]
+    centres = snap.centres
+    for i in range(len(snap.x)):
+        line = _vehicle_line(snap, i)[:-1]
+        if snap.planned_xy is not None and len(snap.planned_xy[i]):
+            end = snap.planned_xy[i][-1]
+            line += f", path ahead ends at ({end[0]:.1f}, {end[1]:.1f})"
+        if len(snap.x) > 1:
+            d = np.linalg.norm(centres - centres[i], axis=1)
+            d[i] = np.inf
+            near = np.argsort(d)[:3]
+            line += "; nearest: " + ", ".join(
+                f"V{int(snap.vehicle_ids[j])} {d[j]:.0f} m" for j in near if np.isfinite(d[j])
+            )
+        lines.append(line + ".")
+    return "\n".join(lines)

@@ -220,8 +220,14 @@ class World:
             rec.vehicle, rec.assign_time = v, self.time
             rec.pickup_distance = self._set_route(v, self._by_id[r].origin, self.config.planner.v_ref)
 
-    def snapshot(self, with_distances: bool = False, planned_xy: np.ndarray | None = None) -> WorldSnapshot:
-        """The scene now, for rendering and text; ``with_distances`` adds free-vehicle-to-request distances."""
+    def snapshot(
+        self,
+        with_distances: bool = False,
+        planned_xy: np.ndarray | None = None,
+        free_distance: np.ndarray | None = None,
+    ) -> WorldSnapshot:
+        """The scene now, for rendering and text; ``with_distances`` adds free-vehicle-to-request distances
+        (``free_distance``: those of a ``dispatch_snapshot`` of this instant, not computed again)."""
         n = len(self.x)
         target = np.full((n, 2), np.nan)
         dest = np.full((n, 2), np.nan)
@@ -232,7 +238,9 @@ class World:
                 (target if self.status[i] == Status.ASSIGNED else dest)[i] = (p.x, p.y)
         lanes = np.array([tuple(self.network.segments[self._lane_point(i).segment].lane_id) for i in range(n)])
         reqs = [self._by_id[r] for r in self.pending]
-        dist = self.dispatch_snapshot().distance if with_distances else None
+        dist = free_distance
+        if dist is None and with_distances:
+            dist = self.dispatch_snapshot().distance
         v = self.config.vehicle
         return WorldSnapshot(
             network=self.network,
@@ -311,7 +319,21 @@ class World:
         """What a grouping sees: the active vehicles (rows in the order of ``active``, as in ``planning_problem``)
         and the whole scene on demand."""
         idx = self.active
-        return GroupingSnapshot(self.time, idx.copy(), self.x[idx].copy(), self.snapshot)
+        horizon = self.config.planner.horizon * self.config.vehicle.dt
+        scene = lambda: self.snapshot(planned_xy=self.paths_ahead(horizon))  # noqa: E731
+        return GroupingSnapshot(self.time, idx.copy(), self.x[idx].copy(), scene)
+
+    def paths_ahead(self, seconds: float, points: int = 16, minimum: float = 5.0) -> np.ndarray:
+        """``(N, points, 2)``: each vehicle's route ahead over ``seconds`` at its current speed (at least
+        ``minimum`` metres); a parked vehicle's is its position."""
+        out = np.repeat(self.x[:, None, :2], points, axis=1)
+        for i, route in enumerate(self.routes):
+            if route is None or self.parked[i]:
+                continue
+            s0 = float(route.s[min(int(self.progress[i]), len(route.s) - 1)])
+            s = np.linspace(s0, min(s0 + max(self.x[i, 3] * seconds, minimum), route.length), points)
+            out[i] = np.column_stack((np.interp(s, route.s, route.xy[:, 0]), np.interp(s, route.s, route.xy[:, 1])))
+        return out
 
     def planning_problem(self) -> PlanningProblem:
         """The MPC problem of the active vehicles (rows in the order of ``active``)."""

@@ -1,0 +1,81 @@
+"""The record/replay cache of model answers, in SQLite (DESIGN §7).
+
+A key is the SHA-256 of the model name, its parameters, the prompt template and version, the messages' text, and
+the key of each image (``lmm.images.image_key``: the data it was drawn from, not its PNG bytes). The value is what
+the model answered: text, token usage, latency, answer format. ``record`` reads through (a hit costs no call) and
+stores new answers; ``replay`` never calls the network and treats a miss as an error; ``off`` neither reads nor
+writes. Several processes may write at once (experiment cells run in parallel): the database runs in WAL mode with
+a busy timeout, and an answer is stored with ``INSERT OR IGNORE`` (the first writer of a key wins; both wrote the
+same question). Nothing secret is stored: the key never enters the messages.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sqlite3
+import time
+from pathlib import Path
+
+from lmmcodrive.errors import ConfigError
+
+MODES = ("record", "replay", "off")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS answers (
+    key TEXT PRIMARY KEY,
+    created REAL NOT NULL,
+    model TEXT NOT NULL,
+    kind TEXT NOT NULL,
+    answer TEXT NOT NULL
+)
+"""
+
+
+def default_cache_path() -> Path:
+    """``lmm.sqlite`` in the user's cache directory (``$XDG_CACHE_HOME/lmmcodrive``, else ``~/.cache/lmmcodrive``)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "lmmcodrive" / "lmm.sqlite"
+
+
+def cache_key(model: str, parameters: dict, template: str, messages: list[dict]) -> str:
+    """The key of a question; ``messages`` with image parts already replaced by their image keys."""
+    blob = json.dumps(
+        {"model": model, "parameters": parameters, "template": template, "messages": messages},
+        sort_keys=True,
+        ensure_ascii=True,
+        separators=(",", ":"),
+    )
+    return hashlib.sha256(blob.encode("ascii")).hexdigest()
+
+
+class AnswerCache:
+    """Answers by key in one SQLite file (created with its directory on first use)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._db = sqlite3.connect(str(self.path), timeout=30.0, isolation_level=None)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA busy_timeout=30000")
+            self._db.execute(_SCHEMA)
+        except (OSError, sqlite3.Error) as exc:
+            raise ConfigError(f"--lmm-cache {self.path}: cannot open the cache ({exc})") from None
+
+    def get(self, key: str) -> dict | None:
+        row = self._db.execute("SELECT answer FROM answers WHERE key = ?", (key,)).fetchone()
+        return json.loads(row[0]) if row else None
+
+    def put(self, key: str, model: str, kind: str, answer: dict) -> None:
+        self._db.execute(
+            "INSERT OR IGNORE INTO answers (key, created, model, kind, answer) VALUES (?, ?, ?, ?, ?)",
+            (key, time.time(), model, kind, json.dumps(answer, sort_keys=True)),
+        )
+
+    def __len__(self) -> int:
+        return int(self._db.execute("SELECT COUNT(*) FROM answers").fetchone()[0])
+
+    def close(self) -> None:
+        self._db.close()

@@ -1,0 +1,110 @@
+"""What a run shares across its episodes for the model: the client, the record/replay cache, the spend guard.
+
+``open_runtime`` checks, before any episode starts, that the model can be asked: an endpoint (``lmm.base_url``, or
+``$OPENAI_BASE_URL``, or OpenAI's with ``$OPENAI_API_KEY``), unless the run replays from a cache, which needs no
+endpoint and no key. Each episode that asks the model gets its own ``LMMSession`` (``session``).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from lmmcodrive.config import LMMConfig
+from lmmcodrive.errors import ConfigError
+from lmmcodrive.lmm.cache import MODES, AnswerCache, default_cache_path
+from lmmcodrive.lmm.client import LMMClient, endpoint_host, redact_url
+from lmmcodrive.lmm.session import LMMSession, RunBudget
+
+
+def validate_lmm(config: LMMConfig) -> None:
+    """Reject ``lmm`` settings that cannot run, naming the dotted path."""
+    checks = [
+        (config.cache_mode in MODES, f"lmm.cache_mode: must be one of {', '.join(MODES)} (--lmm-cache-mode)"),
+        (config.latency in ("wait", "simulated"), "lmm.latency: must be 'wait' or 'simulated'"),
+        (config.group_every >= 1, "lmm.group_every: must be at least 1 (rounds between LMM grouping calls)"),
+        (config.timeout > 0, "lmm.timeout: must be positive [s]"),
+        (config.retries >= 0 and config.backoff >= 0, "lmm.retries and lmm.backoff: must be 0 or more"),
+        (config.max_failures >= 1, "lmm.max_failures: must be at least 1"),
+        (config.cooldown >= 0, "lmm.cooldown: must be 0 or more simulated seconds"),
+        (config.max_calls >= 0 and config.max_tokens >= 0, "lmm.max_calls and lmm.max_tokens: must be 0 or more"),
+        (64 <= config.image_size <= 4096, "lmm.image_size: must be 64..4096 px"),
+        (config.detail in ("auto", "low", "high"), "lmm.detail: must be auto, low or high"),
+        (config.frame_min > 0 and config.frame_margin >= 0, "lmm.frame_min must be positive, frame_margin >= 0"),
+        (
+            config.response_format in ("auto", "json_schema", "json_object", "text"),
+            "lmm.response_format: must be auto, json_schema, json_object or text",
+        ),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ConfigError(message)
+
+
+def resolve_base_url(config: LMMConfig) -> str | None:
+    """The endpoint: ``lmm.base_url`` (flags and YAML land here), else ``$OPENAI_BASE_URL``, else None (OpenAI)."""
+    return config.base_url or os.environ.get("OPENAI_BASE_URL") or None
+
+
+@dataclass
+class LMMRuntime:
+    config: LMMConfig
+    client: LMMClient | None
+    cache: AnswerCache | None
+    budget: RunBudget
+    base_url: str | None
+
+    def session(self, label: str, log_path: Path | None) -> LMMSession:
+        return LMMSession(self.config, self.client, self.cache, self.budget, label, log_path)
+
+    def describe(self) -> dict:
+        """For run.json: model, endpoint host (never the key, never URL credentials), cache and modes."""
+        return {
+            "model": self.config.model,
+            "endpoint_host": None if self.client is None else endpoint_host(self.base_url),
+            "base_url": None if self.client is None else redact_url(self.client.base_url),
+            "cache": str(self.cache.path) if self.cache is not None else None,
+            "cache_mode": self.config.cache_mode,
+            "latency": self.config.latency,
+            "group_every": self.config.group_every,
+        }
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+        if self.cache is not None:
+            self.cache.close()
+
+
+def open_runtime(config: LMMConfig, client: LMMClient | None = None) -> LMMRuntime:
+    """The run's client, cache and spend guard; ``ConfigError`` (one line) when the model cannot be asked."""
+    validate_lmm(config)
+    base_url = resolve_base_url(config)
+    if config.cache_mode != "replay" and client is None:
+        if base_url is None and not os.environ.get("OPENAI_API_KEY"):
+            raise ConfigError(
+                "an LMM method or grouping needs an endpoint: --lmm-base-url URL (e.g. a local vLLM or Ollama "
+                "server, .../v1) or OPENAI_API_KEY for OpenAI, or --lmm-cache-mode replay with a recorded cache"
+            )
+        c = config
+        client = LMMClient(
+            base_url,
+            c.model,
+            temperature=c.temperature,
+            max_completion_tokens=c.max_completion_tokens,
+            timeout=c.timeout,
+            retries=c.retries,
+            backoff=c.backoff,
+            backoff_max=c.backoff_max,
+            response_format=c.response_format,
+        )
+    if config.cache_mode == "replay":
+        client = None
+        path = Path(config.cache) if config.cache else default_cache_path()
+        if not path.is_file():
+            raise ConfigError(f"--lmm-cache-mode replay: no cache at {path} (record a run first)")
+    cache = None
+    if config.cache_mode != "off":
+        cache = AnswerCache(config.cache or default_cache_path())
+    return LMMRuntime(config, client, cache, RunBudget(config.max_calls, config.max_tokens), base_url)

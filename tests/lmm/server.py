@@ -1,0 +1,241 @@
+"""A scripted OpenAI-compatible chat-completions server on 127.0.0.1 (standard library only) for the LMM tests.
+
+``ScriptedServer(responder)`` answers ``POST /v1/chat/completions`` with whatever ``responder(body, n)`` returns
+(``n``: 0-based index of the request) and ``GET /v1/models`` with one model. It runs in a daemon thread, stops on
+``close()`` (or leaving its ``with`` block) and stops by itself after ``max_seconds``. Every request body and its
+headers are kept in ``requests``.
+
+Token usage is reported the way a server would, estimated: a token per 4 characters of text, and for each image
+OpenAI's documented tile rule (scaled to fit 2048 px, shortest side to 768 px, 85 + 170 tokens per 512 px tile).
+
+``reading_model`` is a stand-in that actually reads the prompt: it assigns each pending request to the nearest
+free vehicle by the distance table in the text, and groups vehicles whose positions in the text are within 25 m.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import re
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+
+@dataclass
+class Reply:
+    """What the server sends: ``content`` (the answer text) in a normal completion, or a raw ``body`` (dict)
+    with ``status``; ``delay`` seconds before answering; extra ``headers``; ``choices: False`` sends none."""
+
+    content: str | None = None
+    status: int = 200
+    body: dict | None = None
+    delay: float = 0.0
+    headers: dict = field(default_factory=dict)
+    choices: bool = True
+
+
+def _image_tokens(url: str) -> int:
+    try:
+        png = base64.b64decode(url.split(",", 1)[1])
+        w, h = struct.unpack(">II", png[16:24])
+    except (IndexError, ValueError, struct.error):
+        return 85
+    scale = min(1.0, 2048 / max(w, h))
+    w, h = w * scale, h * scale
+    scale = min(1.0, 768 / min(w, h))
+    w, h = w * scale, h * scale
+    return 85 + 170 * math.ceil(w / 512) * math.ceil(h / 512)
+
+
+def estimate_prompt_tokens(body: dict) -> int:
+    chars, images = 0, 0
+    for m in body.get("messages", []):
+        content = m.get("content")
+        if isinstance(content, str):
+            chars += len(content)
+        elif isinstance(content, list):
+            for part in content:
+                if part.get("type") == "text":
+                    chars += len(part.get("text", ""))
+                elif part.get("type") == "image_url":
+                    images += _image_tokens(part["image_url"]["url"])
+    return math.ceil(chars / 4) + images
+
+
+def completion(body: dict, content: str | None, choices: bool = True) -> dict:
+    out = {
+        "id": "chatcmpl-test",
+        "object": "chat.completion",
+        "created": int(time.time()),
+        "model": body.get("model", "scripted"),
+        "choices": [],
+        "usage": {
+            "prompt_tokens": estimate_prompt_tokens(body),
+            "completion_tokens": math.ceil(len(content or "") / 4),
+            "total_tokens": 0,
+        },
+    }
+    if choices:
+        out["choices"] = [{"index": 0, "finish_reason": "stop", "message": {"role": "assistant", "content": content}}]
+    out["usage"]["total_tokens"] = out["usage"]["prompt_tokens"] + out["usage"]["completion_tokens"]
+    return out
+
+
+class ScriptedServer:
+    def __init__(self, responder, max_seconds: float = 300.0) -> None:
+        self.responder = responder
+        self.requests: list[dict] = []
+        self.headers: list[dict] = []
+        self._lock = threading.Lock()
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *args):  # quiet
+                pass
+
+            def _send(self, status: int, payload: dict, headers: dict | None = None) -> None:
+                data = json.dumps(payload).encode()
+                try:
+                    self.send_response(status)
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Content-Length", str(len(data)))
+                    for k, v in (headers or {}).items():
+                        self.send_header(k, str(v))
+                    self.end_headers()
+                    self.wfile.write(data)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass  # the client gave up (a timeout test)
+
+            def do_GET(self):
+                self._send(200, {"object": "list", "data": [{"id": "scripted", "object": "model"}]})
+
+            def do_POST(self):
+                length = int(self.headers.get("Content-Length", 0))
+                body = json.loads(self.rfile.read(length) or b"{}")
+                with server._lock:
+                    n = len(server.requests)
+                    server.requests.append(body)
+                    server.headers.append({k.lower(): v for k, v in self.headers.items()})
+                reply = server.responder(body, n)
+                if isinstance(reply, str) or reply is None:
+                    reply = Reply(content=reply)
+                if reply.delay:
+                    time.sleep(reply.delay)
+                payload = reply.body if reply.body is not None else completion(body, reply.content, reply.choices)
+                self._send(reply.status, payload, reply.headers)
+
+        self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._httpd.daemon_threads = True
+        self.port = self._httpd.server_address[1]
+        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+        self._thread.start()
+        self._timer = threading.Timer(max_seconds, self.close)
+        self._timer.daemon = True
+        self._timer.start()
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}/v1"
+
+    def close(self) -> None:
+        self._timer.cancel()
+        self._httpd.shutdown()
+        self._httpd.server_close()
+
+    def __enter__(self) -> ScriptedServer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def error(status: int, message: str, headers: dict | None = None, delay: float = 0.0) -> Reply:
+    return Reply(
+        status=status, body={"error": {"message": message, "type": "test"}}, headers=headers or {}, delay=delay
+    )
+
+
+# -- a model that reads the prompt ------------------------------------------------------------------------------
+
+
+def user_text(body: dict) -> str:
+    """The text of the last user message (its text part when it carries an image)."""
+    for m in reversed(body.get("messages", [])):
+        if m.get("role") != "user":
+            continue
+        content = m["content"]
+        if isinstance(content, str):
+            return content
+        return " ".join(p.get("text", "") for p in content if p.get("type") == "text")
+    return ""
+
+
+def first_user_text(body: dict) -> str:
+    for m in body.get("messages", []):
+        if m.get("role") == "user":
+            content = m["content"]
+            return content if isinstance(content, str) else " ".join(p.get("text", "") for p in content if "text" in p)
+    return ""
+
+
+def read_distances(text: str) -> tuple[list[str], dict[str, list[float]]]:
+    """The request columns and vehicle rows of the prompt's distance table."""
+    lines = text.splitlines()
+    for k, line in enumerate(lines):
+        if line.startswith("Driving distance"):
+            cols = lines[k + 1].split()
+            rows = {}
+            for row in lines[k + 2 :]:
+                parts = row.split()
+                if not parts or not parts[0].startswith("V"):
+                    break
+                rows[parts[0]] = [float("inf") if p == "n/a" else float(p) for p in parts[1:]]
+            return cols, rows
+    return [], {}
+
+
+def nearest_assignment(text: str) -> dict:
+    cols, rows = read_distances(text)
+    used_v, used_r, out = set(), set(), []
+    pairs = sorted((d, v, cols[j]) for v, ds in rows.items() for j, d in enumerate(ds) if math.isfinite(d))
+    for _, v, r in pairs:
+        if v not in used_v and r not in used_r:
+            used_v.add(v)
+            used_r.add(r)
+            out.append({"request": r, "vehicle": v})
+    return {"reasoning": "nearest free vehicle first", "assignments": out}
+
+
+_POS = re.compile(r"^(V\d+): \w+, at \((-?[\d.]+), (-?[\d.]+)\)", re.M)
+
+
+def close_groups(text: str, reach: float = 25.0) -> dict:
+    pos = {v: (float(x), float(y)) for v, x, y in _POS.findall(text)}
+    ids = list(pos)
+    parent = {v: v for v in ids}
+
+    def root(v):
+        while parent[v] != v:
+            v = parent[v]
+        return v
+
+    for i, a in enumerate(ids):
+        for b in ids[i + 1 :]:
+            if math.dist(pos[a], pos[b]) < reach:
+                parent[root(b)] = root(a)
+    groups: dict[str, list[str]] = {}
+    for v in ids:
+        groups.setdefault(root(v), []).append(v)
+    return {"reasoning": "close vehicles together", "groups": [g for g in groups.values() if len(g) > 1]}
+
+
+def reading_model(body: dict, n: int) -> str:
+    """Answers scheduling and grouping prompts of lmmcodrive by reading their text."""
+    text = first_user_text(body)
+    if '"assignments"' in text:
+        return json.dumps(nearest_assignment(text))
+    return json.dumps(close_groups(text))
