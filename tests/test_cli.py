@@ -168,7 +168,7 @@ def test_compare_with_the_admm_planner_and_grouping(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "planner: admm, grouping: manhattan" in out.stdout
     rounds = (tmp_path / "episodes" / "df-ep1" / "rounds.csv").read_text().splitlines()
-    assert rounds[0].split(",")[-4:] == ["groups", "max_group", "collisions", "failed_solves"]
+    assert rounds[0].split(",")[-5:] == ["groups", "max_group", "collisions", "failed_solves", "min_gap"]
 
 
 @pytest.mark.parametrize(

@@ -7,6 +7,7 @@ Subcommands:
   map      load a map, route random trips, write map.png and summary.json
   maps     list the maps ``--map`` can name
   lmm      ``lmm check``: is an LMM endpoint reachable, does it take images and JSON schemas, how fast
+  memory   the LMM's memory of past decisions: list, show, export, import, clear, stats, seed
 
 Errors the user can fix (bad map, bad config) print one line and exit with status 2; no traceback.
 """
@@ -45,6 +46,17 @@ def _csv(kind):
             raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}") from None
 
     return parse
+
+
+def _episode_list(text: str) -> tuple[int, ...]:
+    """``101-110`` or ``1,2,5``."""
+    try:
+        if "-" in text and "," not in text:
+            lo, hi = (int(x) for x in text.split("-", 1))
+            return tuple(range(lo, hi + 1))
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected e.g. 101-110 or 1,2,3, got {text!r}") from None
 
 
 def _add_experiment(p: argparse.ArgumentParser) -> None:
@@ -91,6 +103,13 @@ def _add_lmm(p: argparse.ArgumentParser) -> None:
         choices=["record", "replay", "off"],
         help="record: read through and store (default); replay: never call the network; off: no cache",
     )
+    g.add_argument(
+        "--memory", metavar="PATH", help="memory of past decisions (default ~/.cache/lmmcodrive/memory.sqlite)"
+    )
+    g.add_argument(
+        "--retrieval", choices=["layout", "swin", "off"], help="few-shot examples by BEV similarity (default layout)"
+    )
+    g.add_argument("--top-k", type=int, metavar="K", help="few-shot examples per question (default 2)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -141,6 +160,37 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--config", metavar="YAML", help="YAML file of config overrides (its lmm section)")
     check.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
     check.set_defaults(func=cmd_lmm_check)
+
+    mem = sub.add_parser(
+        "memory", help="the LMM's memory of past decisions: list, show, export, import, clear, stats, seed"
+    )
+    mem_sub = mem.add_subparsers(dest="memory_command", metavar="ACTION", required=True)
+
+    def memory_parser(name: str, help_text: str) -> argparse.ArgumentParser:
+        q = mem_sub.add_parser(name, help=help_text)
+        q.add_argument("--memory", metavar="PATH", help="memory file (default ~/.cache/lmmcodrive/memory.sqlite)")
+        q.add_argument("--config", metavar="YAML", help="YAML file of config overrides (its memory section)")
+        q.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
+        q.set_defaults(func=cmd_memory)
+        return q
+
+    q = memory_parser("list", "one line per record, newest first")
+    q.add_argument("--kind", choices=["schedule", "group"], help="only records of this kind")
+    q.add_argument("--limit", type=int, default=20, metavar="N", help="at most N records (default 20)")
+    q = memory_parser("show", "print a record's text and write its BEV image")
+    q.add_argument("id", type=int, metavar="ID")
+    q.add_argument("--out", metavar="DIR", default=".", help="where record-<ID>.png goes (default .)")
+    q = memory_parser("export", "write the whole memory to one file")
+    q.add_argument("file", metavar="FILE")
+    q = memory_parser("import", "add the records of an exported file")
+    q.add_argument("file", metavar="FILE")
+    q = memory_parser("clear", "delete every record")
+    q.add_argument("--yes", action="store_true", help="really delete")
+    memory_parser("stats", "records by kind, origin and embedder; capacity; size")
+    q = memory_parser("seed", "fill the memory with baseline decisions (Hungarian, Manhattan) on generated episodes")
+    q.add_argument("--map", metavar="NAME|PATH", help="map (default gridtown)")
+    q.add_argument("--episodes", type=_episode_list, metavar="101-110", help="episodes (default 101-110)")
+    q.add_argument("--every", type=int, default=10, metavar="K", help="a grouping record every K rounds (default 10)")
     return parser
 
 
@@ -158,6 +208,9 @@ _FLAGS = {  # argparse dest -> (config section, field)
     "lmm_model": ("lmm", "model"),
     "lmm_cache": ("lmm", "cache"),
     "lmm_cache_mode": ("lmm", "cache_mode"),
+    "memory": ("memory", "path"),
+    "retrieval": ("memory", "retrieval"),
+    "top_k": ("memory", "top_k"),
     "trips": ("preview", "trips"),
     "seed": ("preview", "seed"),
 }
@@ -188,7 +241,7 @@ def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool
     config = _config(args)
     validate(config)
     console = Console(stderr=True)
-    runtime = open_runtime(config.lmm) if needs_model(config) else None
+    runtime = open_runtime(config.lmm, memory=config.memory) if needs_model(config) else None
     try:
         return _compare_with(args, label, with_map_picture, config, console, runtime)
     finally:
@@ -209,6 +262,8 @@ def _compare_with(args, label, with_map_picture, config, console, runtime) -> in
 
     scenario = build_scenario(config)
     run_dir = create_run_dir(args.runs_dir, f"{label}-{Path(config.map.name).stem}", args.out)
+    if runtime is not None and runtime.experience is not None:
+        runtime.experience.run = run_dir.name
     extra = {"lmm": runtime.describe()} if runtime is not None else {}
     write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *sys.argv[1:]]), extra)
     if runtime is not None:
@@ -383,6 +438,86 @@ def cmd_lmm_check(args: argparse.Namespace) -> int:
     for key, value in result.items():
         print(f"{key:<{width}}  {value}")
     return 0 if result["reachable"] else 1
+
+
+def cmd_memory(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from lmmcodrive.errors import ConfigError
+    from lmmcodrive.lmm.memory import MemoryStore, default_memory_path
+
+    config = _config(args)
+    path = Path(config.memory.path) if config.memory.path else default_memory_path()
+    action = args.memory_command
+    if action in ("list", "show", "export", "stats") and not path.is_file():
+        raise ConfigError(f"--memory {path}: no memory there (lmmcodrive memory seed makes one)")
+    store = MemoryStore(path, config.memory.capacity, readonly=action in ("list", "show", "export", "stats"))
+    console = Console(soft_wrap=True)
+    try:
+        if action == "list":
+            table = Table(title=f"{path} ({len(store)} records)")
+            for col in ("id", "kind", "origin", "pinned", "episode", "time", "embedder", "outcome", "lesson"):
+                table.add_column(col)
+            for r in store.records(args.kind, args.limit):
+                outcome = "" if r.outcome is None else json.dumps(r.outcome)[:40]
+                table.add_row(str(r.id), r.kind, r.origin, "yes" if r.pinned else "", r.episode, f"{r.time:.1f}",
+                              r.embedder or "", outcome, (r.lesson or "")[:40])  # fmt: skip
+            console.print(table)
+        elif action == "show":
+            r = store.get(args.id)
+            if r is None:
+                raise ConfigError(f"{path}: no record {args.id}")
+            print(json.dumps(r.summary(), indent=2))
+            print(f"\n[prompt]\n{r.prompt}\n\n[response]\n{r.response}\n\n[decision]\n{json.dumps(r.decision)}")
+            if r.image is not None:
+                out = Path(args.out) / f"record-{r.id}.png"
+                out.parent.mkdir(parents=True, exist_ok=True)
+                out.write_bytes(r.image)
+                print(f"\nwrote {out}")
+        elif action == "export":
+            print(f"wrote {store.export(args.file)} records to {args.file}")
+        elif action == "import":
+            print(f"imported {store.import_from(args.file)} records into {path} (now {len(store)})")
+        elif action == "clear":
+            if not args.yes:
+                raise ConfigError(f"memory clear deletes all {len(store)} records of {path}: add --yes")
+            print(f"deleted {store.clear()} records from {path}")
+        elif action == "stats":
+            console.print_json(json.dumps(store.stats()))
+        elif action == "seed":
+            return _seed(args, config, store)
+    finally:
+        store.close()
+    return 0
+
+
+def _seed(args, config, store) -> int:
+    import dataclasses
+
+    from rich.progress import Progress
+
+    from lmmcodrive.config import apply_overrides
+    from lmmcodrive.lmm.embed import make_embedder
+    from lmmcodrive.lmm.experience import Experience
+
+    if args.map:
+        config = apply_overrides(config, {"map": {"name": args.map}})
+    config = dataclasses.replace(config, render=dataclasses.replace(config.render, record=False))
+    embedder = make_embedder(config.memory.retrieval if config.memory.retrieval != "off" else "layout",
+                             config.memory.swin_model)  # fmt: skip
+    episodes = args.episodes or tuple(range(101, 111))
+    experience = Experience(config.memory, store, embedder, None, False, run="seed")
+    from lmmcodrive.lmm.seed import seed_memory
+
+    with Progress(transient=True) as progress:
+        task = progress.add_task("seeding episodes", total=len(episodes))
+        total = seed_memory(config, experience, episodes, max(1, args.every), lambda ep, n: progress.advance(task))
+    print(f"seeded {total} records from episodes {episodes[0]}-{episodes[-1]} into {store.path} (now {len(store)})")
+    return 0
 
 
 def cmd_maps(args: argparse.Namespace) -> int:

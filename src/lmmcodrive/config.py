@@ -317,6 +317,34 @@ class LMMConfig:
 
 
 @dataclass(frozen=True)
+class MemoryConfig:
+    """Memory, reflection and retrieval of the LMM (``lmmcodrive.lmm.memory``, DESIGN §8); used only where a
+    model is asked.
+
+    Attributes:
+        path: the memory file (None: ``memory.sqlite`` in the user's cache directory); capacity: records kept
+            (oldest unpinned evicted first).
+        retrieval: embedder of the BEV for retrieval: ``layout`` (no weights), ``swin`` (``swin_model``, local only)
+            or ``off`` (no few-shot turns, nothing remembered); top_k: examples per question.
+        outcome_window: a grouping's outcome counts collisions and the smallest distance this many seconds after.
+        reflect: ask the model to reflect on each collision; reflect_window: seconds of BEV frames before it, at
+            most ``reflect_frames`` of them; pin_lessons, pin_seeded: such records are never evicted.
+    """
+
+    path: str | None = None
+    capacity: int = 1000
+    retrieval: str = "layout"
+    top_k: int = 2
+    swin_model: str | None = None
+    outcome_window: float = 5.0
+    reflect: bool = True
+    reflect_window: float = 5.0
+    reflect_frames: int = 4
+    pin_lessons: bool = True
+    pin_seeded: bool = True
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """Everything a run needs; each field is one subsystem."""
 
@@ -331,6 +359,7 @@ class ExperimentConfig:
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     lmm: LMMConfig = field(default_factory=LMMConfig)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
 
 
 def to_dict(config: Any) -> dict[str, Any]:

@@ -8,8 +8,9 @@ headers are kept in ``requests``.
 Token usage is reported the way a server would, estimated: a token per 4 characters of text, and for each image
 OpenAI's documented tile rule (scaled to fit 2048 px, shortest side to 768 px, 85 + 170 tokens per 512 px tile).
 
-``reading_model`` is a stand-in that actually reads the prompt: it assigns each pending request to the nearest
-free vehicle by the distance table in the text, and groups vehicles whose positions in the text are within 25 m.
+``reading_model`` is a stand-in that actually reads the prompt (the question after any few-shot examples): it
+assigns each pending request to the nearest free vehicle by the distance table in the text, groups vehicles whose
+positions in the text are within 25 m, and answers a reflection with a fixed lesson.
 """
 
 from __future__ import annotations
@@ -174,11 +175,16 @@ def user_text(body: dict) -> str:
     return ""
 
 
-def first_user_text(body: dict) -> str:
-    for m in body.get("messages", []):
-        if m.get("role") == "user":
-            content = m["content"]
-            return content if isinstance(content, str) else " ".join(p.get("text", "") for p in content if "text" in p)
+def question_text(body: dict) -> str:
+    """The text of the last user message that asks for a decision (after any few-shot examples; a repair turn
+    refers back to it)."""
+    for m in reversed(body.get("messages", [])):
+        if m.get("role") != "user":
+            continue
+        content = m["content"]
+        text = content if isinstance(content, str) else " ".join(p.get("text", "") for p in content if "text" in p)
+        if '"assignments"' in text or '"groups"' in text or '"lesson"' in text:
+            return text
     return ""
 
 
@@ -234,8 +240,10 @@ def close_groups(text: str, reach: float = 25.0) -> dict:
 
 
 def reading_model(body: dict, n: int) -> str:
-    """Answers scheduling and grouping prompts of lmmcodrive by reading their text."""
-    text = first_user_text(body)
+    """Answers scheduling, grouping and reflection prompts of lmmcodrive by reading their text."""
+    text = question_text(body)
     if '"assignments"' in text:
         return json.dumps(nearest_assignment(text))
+    if '"lesson"' in text:
+        return json.dumps({"lesson": "keep crossing vehicles in one group earlier"})
     return json.dumps(close_groups(text))

@@ -154,7 +154,7 @@ def compare(
     scenario = scenario or build_scenario(config)
     own_runtime = runtime is None and needs_model(config)
     if own_runtime:
-        runtime = open_runtime(config.lmm)
+        runtime = open_runtime(config.lmm, memory=config.memory, run=run_dir.name)
     results = []
     try:
         for method in config.schedule.methods:

@@ -11,6 +11,7 @@ import numpy as np
 
 from lmmcodrive.config import ExperimentConfig
 from lmmcodrive.experiment.frames import FrameLog
+from lmmcodrive.lmm.reflection import Reflector
 from lmmcodrive.lmm.session import LMMSession, empty_metrics
 from lmmcodrive.maps.network import LanePoint, RoadNetwork
 from lmmcodrive.plan.grouping import make_grouping
@@ -53,6 +54,8 @@ def run_episode(
     on_round: Callable[[World], None] | None = None,
     record: bool = False,
     lmm: LMMSession | None = None,
+    grouping=None,
+    experience=None,
 ) -> EpisodeResult:
     """Run episode ``episode`` (its number is its seed) to completion or the time cap; ``record`` keeps a frame
     per round (``experiment.frames``); ``lmm`` is the episode's session with the model, for a dispatcher or
@@ -62,7 +65,7 @@ def run_episode(
     world = World(scenario.network, scenario.router, config, requests, rng, scenario.points)
     period = config.schedule.period
     cooperative = config.planner.name != "independent"
-    grouping = (
+    grouping = grouping or (
         make_grouping(
             config.planner.grouping,
             config.vehicle.dt,
@@ -76,6 +79,8 @@ def run_episode(
     )
     next_dispatch = 0.0
     rounds: list[dict] = []
+    experience = lmm.experience if lmm is not None else experience
+    reflector = Reflector(lmm, config) if lmm is not None and experience is not None and config.memory.reflect else None
     frames = FrameLog(distance_frames=(0, config.render.fig4_round)) if record else None
     if frames is not None:
         world.release_requests()
@@ -105,6 +110,8 @@ def run_episode(
             group_s = time.perf_counter() - t
         result = planner.plan(problem)
         world.execute(result)
+        if reflector is not None:
+            reflector.on_round(world)
         sizes = result.group_sizes or (1,)
         rounds.append(
             {
@@ -118,6 +125,7 @@ def run_episode(
                 "max_group": max(sizes),
                 "collisions": len(world.collisions.events),
                 "failed_solves": int(result.info.get("failed_solves", 0)),
+                "min_gap": world.min_gap(),
             }
         )
         if frames is not None:
@@ -137,6 +145,9 @@ def run_episode(
     metrics["failed_solves"] = sum(r["failed_solves"] for r in rounds)  # groups whose solver failed (fallback plan)
     metrics.update(world.deadlocks.summary(world.time))
     metrics.update(lmm.metrics() if lmm is not None else empty_metrics())
+    metrics["lmm_lessons"] = len(reflector.lessons) if reflector is not None else 0
+    if experience is not None:
+        experience.finish_episode(world, rounds)
     return EpisodeResult(
         dispatcher.name, episode, metrics, [dataclasses.asdict(r) for r in world.records.values()], rounds, frames
     )

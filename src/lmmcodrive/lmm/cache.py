@@ -7,6 +7,10 @@ stores new answers; ``replay`` never calls the network and treats a miss as an e
 writes. Several processes may write at once (experiment cells run in parallel): the database runs in WAL mode with
 a busy timeout, and an answer is stored with ``INSERT OR IGNORE`` (the first writer of a key wins; both wrote the
 same question). Nothing secret is stored: the key never enters the messages.
+
+With memory retrieval on, the cache also keeps which memory records each question retrieved and a snapshot of
+those records as they were, so that a replay builds the same few-shot turns (and so the same keys) without the
+live memory, which may have grown since, here or on another machine.
 """
 
 from __future__ import annotations
@@ -29,6 +33,15 @@ CREATE TABLE IF NOT EXISTS answers (
     model TEXT NOT NULL,
     kind TEXT NOT NULL,
     answer TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS retrievals (
+    query TEXT PRIMARY KEY,
+    keys TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS memory_snapshot (
+    key TEXT PRIMARY KEY,
+    record TEXT NOT NULL,
+    image BLOB
 )
 """
 
@@ -60,7 +73,7 @@ class AnswerCache:
             self._db = sqlite3.connect(str(self.path), timeout=30.0, isolation_level=None)
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA busy_timeout=30000")
-            self._db.execute(_SCHEMA)
+            self._db.executescript(_SCHEMA)
         except (OSError, sqlite3.Error) as exc:
             raise ConfigError(f"--lmm-cache {self.path}: cannot open the cache ({exc})") from None
 
@@ -74,8 +87,41 @@ class AnswerCache:
             (key, time.time(), model, kind, json.dumps(answer, sort_keys=True)),
         )
 
+    # which memory records a question retrieved, as they were then (so replay needs no live memory)
+
+    def get_retrieval(self, query: str) -> list[tuple[dict, bytes | None]] | None:
+        """The records (JSON form and image) retrieved for ``query`` when it was recorded, or None."""
+        row = self._db.execute("SELECT keys FROM retrievals WHERE query = ?", (query,)).fetchone()
+        if row is None:
+            return None
+        out = []
+        for key in json.loads(row[0]):
+            rec = self._db.execute("SELECT record, image FROM memory_snapshot WHERE key = ?", (key,)).fetchone()
+            if rec is None:
+                return None
+            out.append((json.loads(rec[0]), rec[1]))
+        return out
+
+    def put_retrieval(self, query: str, records: list[tuple[dict, bytes | None]]) -> None:
+        """Store what ``query`` retrieved: each record's JSON form and image, under a hash of both."""
+        keys = []
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            for record, image in records:
+                text = json.dumps(record, sort_keys=True)
+                key = hashlib.sha256(text.encode() + (image or b"")).hexdigest()
+                keys.append(key)
+                self._db.execute(
+                    "INSERT OR IGNORE INTO memory_snapshot (key, record, image) VALUES (?, ?, ?)", (key, text, image)
+                )
+            self._db.execute("INSERT OR IGNORE INTO retrievals (query, keys) VALUES (?, ?)", (query, json.dumps(keys)))
+            self._db.execute("COMMIT")
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
+
     def __len__(self) -> int:
-        return int(self._db.execute("SELECT COUNT(*) FROM answers").fetchone()[0])
+        return int(self._db.execute("SELECT COUNT(*) FROM answers").fetchone()[0])  # answers only
 
     def close(self) -> None:
         self._db.close()

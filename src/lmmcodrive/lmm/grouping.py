@@ -52,6 +52,8 @@ def group_prompt(scene: WorldSnapshot, config: ExperimentConfig, renderer: BEVRe
         schema=GROUP_SCHEMA,
         images=images,
         detail=c.detail,
+        scene=scene,
+        frames=frames,
     )
 
 

@@ -11,10 +11,13 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from lmmcodrive.config import LMMConfig
+from lmmcodrive.config import LMMConfig, MemoryConfig
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.lmm.cache import MODES, AnswerCache, default_cache_path
 from lmmcodrive.lmm.client import LMMClient, endpoint_host, redact_url
+from lmmcodrive.lmm.embed import make_embedder
+from lmmcodrive.lmm.experience import Experience
+from lmmcodrive.lmm.memory import MemoryStore, default_memory_path
 from lmmcodrive.lmm.session import LMMSession, RunBudget
 
 
@@ -54,9 +57,10 @@ class LMMRuntime:
     cache: AnswerCache | None
     budget: RunBudget
     base_url: str | None
+    experience: Experience | None = None
 
     def session(self, label: str, log_path: Path | None) -> LMMSession:
-        return LMMSession(self.config, self.client, self.cache, self.budget, label, log_path)
+        return LMMSession(self.config, self.client, self.cache, self.budget, label, log_path, self.experience)
 
     def describe(self) -> dict:
         """For run.json: model, endpoint host (never the key, never URL credentials), cache and modes."""
@@ -68,6 +72,15 @@ class LMMRuntime:
             "cache_mode": self.config.cache_mode,
             "latency": self.config.latency,
             "group_every": self.config.group_every,
+            "memory": None
+            if self.experience is None
+            else {
+                "path": str(self.experience.store.path) if self.experience.store is not None else None,
+                "retrieval": self.experience.config.retrieval,
+                "embedder": self.experience.embedder_id,
+                "top_k": self.experience.config.top_k,
+                "reflect": self.experience.config.reflect,
+            },
         }
 
     def close(self) -> None:
@@ -75,9 +88,13 @@ class LMMRuntime:
             self.client.close()
         if self.cache is not None:
             self.cache.close()
+        if self.experience is not None and self.experience.store is not None:
+            self.experience.store.close()
 
 
-def open_runtime(config: LMMConfig, client: LMMClient | None = None) -> LMMRuntime:
+def open_runtime(
+    config: LMMConfig, client: LMMClient | None = None, memory: MemoryConfig | None = None, run: str = ""
+) -> LMMRuntime:
     """The run's client, cache and spend guard; ``ConfigError`` (one line) when the model cannot be asked."""
     validate_lmm(config)
     base_url = resolve_base_url(config)
@@ -107,4 +124,13 @@ def open_runtime(config: LMMConfig, client: LMMClient | None = None) -> LMMRunti
     cache = None
     if config.cache_mode != "off":
         cache = AnswerCache(config.cache or default_cache_path())
-    return LMMRuntime(config, client, cache, RunBudget(config.max_calls, config.max_tokens), base_url)
+    experience = None
+    if memory is not None and memory.retrieval != "off":
+        replay = config.cache_mode == "replay"
+        if memory.top_k < 0 or memory.outcome_window < 0 or memory.reflect_window < 0:
+            raise ConfigError("memory.top_k, memory.outcome_window and memory.reflect_window: must be 0 or more")
+        embedder = None if replay else make_embedder(memory.retrieval, memory.swin_model)
+        store = None if replay else MemoryStore(memory.path or default_memory_path(), memory.capacity)
+        experience = Experience(memory, store, embedder, cache, replay, run)
+    budget = RunBudget(config.max_calls, config.max_tokens)
+    return LMMRuntime(config, client, cache, budget, base_url, experience)

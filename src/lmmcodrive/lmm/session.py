@@ -19,6 +19,7 @@ Flow of one decision:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from collections import Counter
@@ -55,6 +56,9 @@ class Prompt:
     schema: dict | None = None
     images: list[tuple[bytes, str]] = field(default_factory=list)
     detail: str = "auto"
+    scene: Any = None  # the WorldSnapshot the question is about (for retrieval; not sent)
+    frames: list = field(default_factory=list)  # the frame of each image
+    examples: list = field(default_factory=list)  # few-shot examples from memory (lmm.experience.Example)
 
     def _user_content(self, keyed: bool):
         if not self.images:
@@ -66,11 +70,20 @@ class Prompt:
         return parts
 
     def messages(self, keyed: bool = False) -> list[dict]:
-        """Chat messages; ``keyed``: images replaced by their data keys (for hashing)."""
-        return [
-            {"role": "system", "content": self.system},
-            {"role": "user", "content": self._user_content(keyed)},
-        ]
+        """Chat messages (system, a user/assistant pair per few-shot example, the question); ``keyed``: images
+        replaced by their data keys (for hashing; a memory image by the hash of its stored bytes)."""
+        out = [{"role": "system", "content": self.system}]
+        for ex in self.examples:
+            text = ex.user_text()
+            if ex.image is None:
+                out.append({"role": "user", "content": text})
+            else:
+                url = "memory-image:" + hashlib.sha256(ex.image).hexdigest() if keyed else data_url(ex.image)
+                image = {"type": "image_url", "image_url": {"url": url, "detail": self.detail}}
+                out.append({"role": "user", "content": [{"type": "text", "text": text}, image]})
+            out.append({"role": "assistant", "content": ex.record["response"]})
+        out.append({"role": "user", "content": self._user_content(keyed)})
+        return out
 
 
 @dataclass
@@ -144,6 +157,7 @@ class LMMSession:
         budget: RunBudget,
         episode: str = "",
         log_path: Path | None = None,
+        experience=None,
     ) -> None:
         if config.cache_mode == "replay" and cache is None:
             raise LMMError("replay needs a cache")
@@ -151,6 +165,8 @@ class LMMSession:
             raise LMMError("an LMM session needs a client unless it replays")
         self.config, self.client, self.cache, self.budget = config, client, cache, budget
         self.episode = episode
+        self.experience = experience  # lmm.experience.Experience, or None (no memory)
+        self.decisions: list[dict] = []  # the usable decisions so far: kind, time, decision, shown, memory_id
         self.stats = _Stats()
         self._failures = 0
         self._open_until = -np.inf
@@ -185,6 +201,10 @@ class LMMSession:
         decision into what the log line shows (JSON-able)."""
         if time < self._open_until:
             return self._fall_back(prompt, time, "circuit_open", 0.0, 0)
+        if self.experience is not None and prompt.kind in ("schedule", "group"):
+            prompt.examples = self.experience.retrieve(prompt)
+        self._retrieved = [ex.record["id"] for ex in prompt.examples]
+        self._memory_id = None
         messages, keyed = prompt.messages(), prompt.messages(keyed=True)
         kind, template = prompt.kind, prompt.template
         latency, calls = 0.0, 0
@@ -218,7 +238,21 @@ class LMMSession:
                 messages, keyed = messages + turn, keyed + turn
                 kind, template = "repair", repair
                 continue
-            self._write(kind, time, template, key, answer, [], None, _jsonable(describe(decision)), replayed)
+            if self.experience is not None and prompt.kind in ("schedule", "group"):
+                self._memory_id = self.experience.remember(
+                    prompt, answer.text or "", _jsonable(decision), time, self.episode
+                )
+            shown = _jsonable(describe(decision))
+            self._write(kind, time, template, key, answer, [], None, shown, replayed)
+            self.decisions.append(
+                {
+                    "kind": prompt.kind,
+                    "time": time,
+                    "decision": decision,
+                    "shown": json.dumps(shown),
+                    "memory_id": self._memory_id,
+                }
+            )
             return Outcome(decision, None, latency, calls)
 
     def _check_budget(self) -> None:
@@ -310,6 +344,8 @@ class LMMSession:
             "completion_tokens": answer.completion_tokens if answer is not None else None,
             "response_format": answer.response_format if answer is not None else None,
             "replayed": bool(replayed),
+            "retrieved": list(getattr(self, "_retrieved", [])),
+            "memory_id": getattr(self, "_memory_id", None),
         }
         self._log.write(json.dumps(line, sort_keys=False) + "\n")
         self._log.flush()

@@ -56,6 +56,8 @@ def schedule_prompt(scene: WorldSnapshot, config: ExperimentConfig, renderer: BE
         schema=SCHEDULE_SCHEMA,
         images=images,
         detail=c.detail,
+        scene=scene,
+        frames=frames,
     )
 
 

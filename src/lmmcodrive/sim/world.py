@@ -443,6 +443,13 @@ class World:
                 out[i] = route.length - float(route.s[min(int(self.progress[i]), len(route.s) - 1)])
         return out
 
+    def min_gap(self) -> float:
+        """The smallest distance between two footprint centres now [m] (inf with fewer than two vehicles)."""
+        if len(self._pairs[0]) == 0:
+            return math.inf
+        c = self.footprint_centres()
+        return float(np.linalg.norm(c[self._pairs[0]] - c[self._pairs[1]], axis=1).min())
+
     def footprint_centres(self) -> np.ndarray:
         """Footprint centres ``(N, 2)`` [m] (the state is the rear axle)."""
         off = self.config.vehicle.center_offset

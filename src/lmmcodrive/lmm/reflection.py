@@ -1,0 +1,140 @@
+"""Reflection on collisions (DESIGN §8, the paper's memory and reflection module).
+
+While an episode with the model runs, ``Reflector.on_round`` keeps the graph-evolution scenes of the last
+``memory.reflect_window`` seconds. When the world records a new collision, the LMM decisions in force in that window
+are gathered: the grouping decisions made in the window (and the one in force at its start), and the latest
+schedule decision that assigned either vehicle. With none there is nothing to reflect on. Otherwise up to
+``reflect_frames`` BEVs of the window (framed on the pair) and those decisions go to the model with the reflection
+template (kind ``reflect``: the same client, log, cache and fallback counters as decisions); the answer
+``{"lesson"}`` is stored as a lesson record linked to the decisions' memory records, whose later few-shot turns
+show it. A failed reflection is logged and counted and never stops the run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections import deque
+
+import numpy as np
+
+from lmmcodrive.config import ExperimentConfig
+from lmmcodrive.lmm.images import choose_frames, image_key, png_bytes, render_frame
+from lmmcodrive.lmm.memory import MemoryRecord
+from lmmcodrive.lmm.parse import AnswerError, extract_json
+from lmmcodrive.lmm.prompts import load_template
+from lmmcodrive.lmm.session import LMMSession, Prompt
+from lmmcodrive.render.bev import BEVRenderer
+from lmmcodrive.render.text import system_message
+
+log = logging.getLogger(__name__)
+
+LESSON_SCHEMA = {
+    "type": "object",
+    "properties": {"lesson": {"type": "string"}},
+    "required": ["lesson"],
+    "additionalProperties": False,
+}
+
+
+def decode_lesson(text: str | None) -> str:
+    lesson = extract_json(text).get("lesson")
+    if not isinstance(lesson, str) or not lesson.strip():
+        raise AnswerError("invalid", 'the answer needs "lesson": a non-empty string')
+    return lesson.strip()[:2000]
+
+
+class Reflector:
+    """Watches an episode for collisions and asks the model to reflect on the decisions behind them."""
+
+    def __init__(self, session: LMMSession, config: ExperimentConfig) -> None:
+        self.session, self.config = session, config
+        self.window = config.memory.reflect_window
+        self.frames: deque = deque()
+        self.seen = 0
+        self.renderer = BEVRenderer()
+        self.lessons: list[int] = []
+
+    def on_round(self, world) -> None:
+        t = world.time
+        self.frames.append((t, world.grouping_snapshot().scene()))
+        while self.frames and self.frames[0][0] < t - self.window - 1e-9:
+            self.frames.popleft()
+        events = world.collisions.events
+        for when, a, b in events[self.seen :]:
+            self._reflect(float(when), int(a), int(b))
+        self.seen = len(events)
+
+    def _decisions(self, when: float, a: int, b: int) -> list:
+        decisions = self.session.decisions
+        groups = [d for d in decisions if d["kind"] == "group" and when - self.window <= d["time"] <= when]
+        before = [d for d in decisions if d["kind"] == "group" and d["time"] < when - self.window]
+        if before:
+            groups.insert(0, before[-1])
+        sends = [
+            d
+            for d in decisions
+            if d["kind"] == "schedule" and d["time"] <= when and any(int(v) in (a, b) for v in d["decision"].values())
+        ]
+        return groups + sends[-1:]
+
+    def _reflect(self, when: float, a: int, b: int) -> None:
+        decisions = self._decisions(when, a, b)
+        if not decisions or not self.frames:
+            return
+        c = self.config.lmm
+        k = max(1, self.config.memory.reflect_frames)
+        picks = [self.frames[int(j)] for j in np.unique(np.linspace(0, len(self.frames) - 1, k).round().astype(int))]
+        images, frames = [], []
+        for _, scene in picks:
+            pair = np.isin(scene.vehicle_ids, [a, b])
+            focus = scene
+            if pair.sum() == 2:  # frame the pair
+                fields = {"x": scene.x[pair], "vehicle_ids": scene.vehicle_ids[pair], "status": scene.status[pair]}
+                focus = dataclasses.replace(scene, **fields)
+            frame = choose_frames(focus, c.frame_margin, c.frame_min, "graph")[0]
+            images.append(
+                (
+                    png_bytes(render_frame(self.renderer, scene, frame, c.image_size, "graph")),
+                    image_key(scene, frame, c.image_size, "graph"),
+                )
+            )
+            frames.append(frame)
+        template = load_template("reflect")
+        lines = [f"- t = {d['time']:.1f} s, {d['kind']}: {d['shown']}" for d in decisions]
+        user = template.render(
+            time=f"{when:.1f}",
+            pair=f"V{a} and V{b}",
+            times=", ".join(f"{t:.1f}" for t, _ in picks),
+            decisions="\n".join(lines),
+        )
+        prompt = Prompt(
+            kind="reflect",
+            template=template,
+            system=system_message(picks[-1][1].network, "graph"),
+            user=user,
+            schema=LESSON_SCHEMA,
+            images=images,
+            detail=c.detail,
+            frames=frames,
+        )
+        outcome = self.session.ask(prompt, when, decode_lesson)
+        if outcome.decision is None:
+            log.info("reflection on the collision at t = %.1f s: no lesson (%s)", when, outcome.fallback)
+            return
+        experience = self.session.experience
+        links = [d["memory_id"] for d in decisions if d.get("memory_id") is not None]
+        if experience is None or experience.store is None or not links:
+            return
+        lesson = MemoryRecord(
+            kind="group" if any(d["kind"] == "group" for d in decisions) else "schedule",
+            origin="lesson",
+            prompt=user,
+            response=outcome.decision,
+            image=images[-1][0],
+            run=experience.run,
+            episode=self.session.episode,
+            time=when,
+            links=links,
+        )
+        self.lessons.append(experience.store.add_lesson(lesson, pin=self.config.memory.pin_lessons))
