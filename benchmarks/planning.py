@@ -2,9 +2,12 @@
 with Manhattan grouping.
 
 Part 1: groups of N = 2, 4, 8, 16 vehicles approaching one junction from four arms (8 m/s, staggered 10 m per
-vehicle on an arm): wall time per MPC solve (median, p90) of ADMM (DESIGN defaults, no braking tails) and of IPOPT
-on the same problem, their ratio, the cost ratio, the worst constraint value and the minimum centre distance; and
-the ADMM's time with the braking-tail rows (``planner.tail_time = 2.4``), which IPOPT's problem does not have.
+vehicle on an arm; the 16-car group is the 8-car one plus followers whose rows never act), then three harder
+groups of 16 whose rows do act: a crowded four-way (four cars an arm, 6.5 m apart), two adjacent junctions 40 m
+apart, and a dense two-lane merge: wall time per MPC solve (median, p90) of ADMM (DESIGN defaults, no braking
+tails) and of IPOPT on the same problem (up to ``--ipopt-max`` cars), their ratio, the cost ratio, the worst
+constraint value and the minimum centre distance, that of the uncoordinated iLQR plans; and the ADMM's time
+with the braking-tail rows (``planner.tail_time = 2.4``), which IPOPT's problem does not have.
 Part 2: fleets of 10, 20, 50, 100 CAVs on Town04 and Town10HD, DF dispatch, Manhattan grouping, ADMM: time per
 MPC round (median, p90), group sizes, the coupled pairs per round (the interactions the ADMM works on), the wall
 time per car plus coupled pair, collisions over ``--rounds`` rounds; a least-squares fit of log(time) against
@@ -68,6 +71,66 @@ def junction(n: int):
     return x0, np.zeros((n, 15, 2)), ref
 
 
+def _problem(paths, speed: float = 8.0):
+    """Vehicles at the start of each polyline ``(M, 2)`` (1 m spacing), heading along it at ``speed``."""
+    routes = []
+    for xy in paths:
+        p = LanePoint(0, 0.0, float(xy[0, 0]), float(xy[0, 1]), 0.0)
+        routes.append(_make_route(xy, (0,), p, p))
+    ref = stack_windows([make_window(r, np.full(len(r.xy), 10.0), 0, 0, 45) for r in routes])
+    x0 = np.array([[*r.xy[0], float(r.yaw[0]), speed] for r in routes])
+    return x0, np.zeros((len(paths), 15, 2)), ref
+
+
+def _straight(start, direction, length=120.0):
+    return np.asarray(start, float) + np.outer(np.arange(0.0, length), direction)
+
+
+def crowded_four_way(n: int = 16):
+    """Four cars on each arm of one junction, 6.5 m apart, the first 15 m from the centre (far enough to stop
+    before the crossing lanes from 8 m/s, so that a safe plan exists)."""
+    paths = []
+    for i in range(n):
+        (sx, sy), (dx, dy) = ARMS[i % 4]
+        dist = 15.0 + 6.5 * (i // 4)
+        paths.append(_straight((sx * dist + dy * 1.75, sy * dist - dx * 1.75), (dx, dy)))
+    return _problem(paths)
+
+
+def two_junctions(n: int = 16):
+    """Two junctions 40 m apart on one east-west road, half the cars driving into each from its four arms; the
+    cars between the junctions head for one of them, close to the other."""
+    paths = []
+    for i in range(n):
+        centre = np.array([0.0, 0.0]) if i % 2 == 0 else np.array([40.0, 0.0])
+        (sx, sy), (dx, dy) = ARMS[(i // 2) % 4]
+        dist = 15.0 + 9.0 * (i // 8)
+        start = centre + np.array([sx * dist + dy * 1.75, sy * dist - dx * 1.75])
+        paths.append(_straight(start, (dx, dy)))
+    return _problem(paths)
+
+
+def two_lane_merge(n: int = 16):
+    """Two lanes 3.5 m apart merging into one over 30 m (x from -5 to 25), cars 8 m apart in each lane and
+    staggered by 4 m (x from 0 back to -60), so that the front pairs must fall 4 m further apart in the horizon."""
+    paths = []
+    for i in range(n):
+        xs = -4.0 * i + np.arange(0.0, 160.0)
+        u = np.clip((xs + 5.0) / 30.0, 0.0, 1.0)
+        y = 3.5 * (i % 2) * (1.0 - u * u * (3.0 - 2.0 * u))
+        paths.append(np.column_stack((xs, y)))
+    return _problem(paths)
+
+
+#: (name, N, builder): the junction series, then three harder groups of 16 whose rows all act.
+CASES = [
+    *[(f"junction, {n} cars", n, lambda n=n: junction(n)) for n in (2, 4, 8, 16)],
+    ("crowded four-way, 16 cars", 16, crowded_four_way),
+    ("two adjacent junctions, 16 cars", 16, two_junctions),
+    ("dense 2-lane merge, 16 cars", 16, two_lane_merge),
+]
+
+
 def quality(X: np.ndarray) -> tuple[float, float]:
     """(worst constraint value min l, minimum centre distance [m])."""
     n = len(X)
@@ -79,8 +142,8 @@ def quality(X: np.ndarray) -> tuple[float, float]:
 
 def part1(repeat: int, ipopt_max: int, ipopt_runs: int = 3) -> list[dict]:
     rows = []
-    for n in (2, 4, 8, 16):
-        x0, U0, ref = junction(n)
+    for name, n, build in CASES:
+        x0, U0, ref = build()
         admm.solve(x0, U0, ref, np.zeros(n, int), P, s=SAME)  # warm-up: loads the compiled kernels
         times, res = [], None
         for _ in range(repeat):
@@ -94,6 +157,7 @@ def part1(repeat: int, ipopt_max: int, ipopt_runs: int = 3) -> list[dict]:
             tail_times.append(time.perf_counter() - t)
         indep = ilqr.solve(x0, U0, ref, P)
         row = {
+            "case": name,
             "N": n,
             "admm_ms_median": 1000 * median(times),
             "admm_ms_p90": 1000 * percentile(times, 90),
@@ -132,7 +196,7 @@ def part1(repeat: int, ipopt_max: int, ipopt_runs: int = 3) -> list[dict]:
             row["cost_ratio"] = row["admm_cost"] / row["ipopt_cost"]
         rows.append(row)
         print(
-            f"  N={n}: ADMM {row['admm_ms_median']:.0f} ms"
+            f"  {name}: ADMM {row['admm_ms_median']:.0f} ms"
             + (f", IPOPT {row['ipopt_ms_median']:.0f} ms" if "ipopt_ms_median" in row else "")
         )
     return rows
@@ -202,7 +266,7 @@ def main() -> None:
     t1 = print_table(
         "Group solves: ADMM vs IPOPT on the same junction problem (DESIGN's, no braking tails); ADMM with tails",
         [
-            "N",
+            "case",
             "ADMM ms median",
             "p90",
             "outer",
@@ -222,7 +286,7 @@ def main() -> None:
         ],
         [
             [
-                r["N"],
+                r["case"],
                 r["admm_ms_median"],
                 r["admm_ms_p90"],
                 r["admm_outer"],
