@@ -139,9 +139,18 @@ def render_frame(renderer: BEVRenderer, snap: WorldSnapshot, frame: Frame, size:
     return renderer.render(snap, bev_config(frame, size, variant))[0]
 
 
+#: Colours of the palette PNGs sent to the model. A BEV has a handful of flat colours and their anti-aliased
+#: edges: a 128-colour palette (fast octree) looks the same, encodes in a third of the time of RGB and is about a
+#: quarter of the size (docs/performance.md).
+PALETTE = 128
+
+
 def png_bytes(image: np.ndarray) -> bytes:
+    """``(H, W, 3)`` uint8 -> PNG bytes with a ``PALETTE``-colour palette."""
     buf = io.BytesIO()
-    Image.fromarray(image).save(buf, format="PNG", optimize=False, compress_level=1)
+    Image.fromarray(image).quantize(colors=PALETTE, method=Image.Quantize.FASTOCTREE).save(
+        buf, format="PNG", compress_level=1
+    )
     return buf.getvalue()
 
 
