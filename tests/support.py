@@ -72,3 +72,20 @@ def small_config(**sections):
     for name, values in sections.items():
         base.setdefault(name, {}).update(values)
     return apply_overrides(ExperimentConfig(), base)
+
+
+def released_world(config, seed: int):
+    """A ``World`` on ``config``'s map with the demand of ``seed`` and its first requests released (nothing
+    assigned yet)."""
+    import numpy as np
+
+    from lmmcodrive.experiment.compare import build_scenario
+    from lmmcodrive.sim.demand import generate_requests
+    from lmmcodrive.sim.world import World
+
+    sc = build_scenario(config)
+    rng = np.random.default_rng(seed)
+    world = World(sc.network, sc.router, config, generate_requests(sc.points, sc.distances, rng, config.demand), rng,
+                  sc.points)  # fmt: skip
+    world.release_requests()
+    return world

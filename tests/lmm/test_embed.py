@@ -9,26 +9,16 @@ import numpy as np
 import pytest
 
 from lmmcodrive.errors import ConfigError
-from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.lmm.embed import LayoutEmbedder, SwinEmbedder, make_embedder
 from lmmcodrive.lmm.images import choose_frame, png_bytes
 from lmmcodrive.lmm.memory import MemoryRecord, MemoryStore
 from lmmcodrive.render.bev import BEVConfig, render_bev
-from lmmcodrive.sim.demand import generate_requests
-from lmmcodrive.sim.world import World
-from tests.support import small_config
+from tests.support import released_world, small_config
 
 
 @pytest.fixture(scope="module")
 def scene():
-    config = small_config(fleet={"vehicles": 6}, demand={"initial_requests": 6})
-    sc = build_scenario(config)
-    rng = np.random.default_rng(5)
-    w = World(
-        sc.network, sc.router, config, generate_requests(sc.points, sc.distances, rng, config.demand), rng, sc.points
-    )
-    w.release_requests()
-    return w.snapshot()
+    return released_world(small_config(fleet={"vehicles": 6}, demand={"initial_requests": 6}), 5).snapshot()
 
 
 def _moved(scene, dx):

@@ -10,29 +10,19 @@ import numpy as np
 import pytest
 
 from lmmcodrive.config import apply_overrides
-from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.lmm.cache import AnswerCache
 from lmmcodrive.lmm.client import LMMClient
 from lmmcodrive.lmm.grouping import LMMGrouping, decode_groups
 from lmmcodrive.lmm.parse import AnswerError
 from lmmcodrive.lmm.session import LMMSession, RunBudget
 from lmmcodrive.plan.grouping import ConditionalManhattan, make_grouping
-from lmmcodrive.sim.demand import generate_requests
-from lmmcodrive.sim.world import World
 from tests.lmm.server import Reply, error
-from tests.support import small_config
+from tests.support import released_world, small_config
 
 
 @pytest.fixture(scope="module")
 def world():
-    config = small_config(fleet={"vehicles": 6})
-    sc = build_scenario(config)
-    rng = np.random.default_rng(3)
-    w = World(
-        sc.network, sc.router, config, generate_requests(sc.points, sc.distances, rng, config.demand), rng, sc.points
-    )
-    w.release_requests()
-    return w
+    return released_world(small_config(fleet={"vehicles": 6}), 3)
 
 
 def _grouping(server, tmp_path, hybrid=False, **lmm):

@@ -6,23 +6,13 @@ import re
 
 import numpy as np
 
-from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.render.text import decision_message, system_message
 from lmmcodrive.schedule import DistanceFirst
-from lmmcodrive.sim.demand import generate_requests
-from lmmcodrive.sim.world import World
-from tests.support import small_config
+from tests.support import released_world, small_config
 
 
 def _world():
-    config = small_config(fleet={"vehicles": 5}, demand={"initial_requests": 6})
-    sc = build_scenario(config)
-    rng = np.random.default_rng(4)
-    world = World(
-        sc.network, sc.router, config, generate_requests(sc.points, sc.distances, rng, config.demand), rng, sc.points
-    )
-    world.release_requests()
-    return world
+    return released_world(small_config(fleet={"vehicles": 5}, demand={"initial_requests": 6}), 4)
 
 
 def test_text_lists_exactly_the_snapshot():

@@ -8,24 +8,16 @@ import re
 import numpy as np
 import pytest
 
-from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.lmm.images import choose_frame, choose_frames, image_key
 from lmmcodrive.lmm.parse import AnswerError
 from lmmcodrive.render.bev import BEVRenderer
 from lmmcodrive.schedule.lmm import decode_assignment, schedule_prompt
-from lmmcodrive.sim.demand import generate_requests
-from lmmcodrive.sim.world import World
-from tests.support import shared_map, small_config
+from tests.support import released_world, shared_map, small_config
 
 
 def _world(config=None):
     config = config or small_config(fleet={"vehicles": 5}, demand={"initial_requests": 6})
-    sc = build_scenario(config)
-    rng = np.random.default_rng(4)
-    requests = generate_requests(sc.points, sc.distances, rng, config.demand)
-    world = World(sc.network, sc.router, config, requests, rng, sc.points)
-    world.release_requests()
-    return world, config
+    return released_world(config, 4), config
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from lmmcodrive.config import ExperimentConfig
-from lmmcodrive.lmm.images import choose_frames, frame_text, image_key, png_bytes, render_frame
+from lmmcodrive.lmm.images import frame_text, framed_images
 from lmmcodrive.lmm.parse import AnswerError, extract_json, parse_id
 from lmmcodrive.lmm.prompts import GROUP_SCHEMA, load_template
 from lmmcodrive.lmm.session import LMMSession, Prompt
@@ -35,11 +35,7 @@ def group_prompt(scene: WorldSnapshot, config: ExperimentConfig, renderer: BEVRe
     """The question of one graph-evolution decision."""
     c = config.lmm
     horizon = config.planner.horizon * config.vehicle.dt
-    frames = choose_frames(scene, c.frame_margin, c.frame_min, "graph", c.image_size / c.min_scale, c.max_images)
-    images = [
-        (png_bytes(render_frame(renderer, scene, f, c.image_size, "graph")), image_key(scene, f, c.image_size, "graph"))
-        for f in frames
-    ]
+    frames, images = framed_images(scene, c, renderer, "graph")
     template = load_template("group")
     user = template.render(
         frame=frame_text(frames, scene, "graph"), decision=grouping_message(scene, horizon), horizon=f"{horizon:g}"

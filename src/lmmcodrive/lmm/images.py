@@ -139,6 +139,21 @@ def render_frame(renderer: BEVRenderer, snap: WorldSnapshot, frame: Frame, size:
     return renderer.render(snap, bev_config(frame, size, variant))[0]
 
 
+def framed_images(snap: WorldSnapshot, lmm, renderer: BEVRenderer, variant: str):
+    """The frames of a decision (``lmm``: the ``LMMConfig``) and its images as (PNG bytes, image key) pairs."""
+    frames = choose_frames(
+        snap, lmm.frame_margin, lmm.frame_min, variant, lmm.image_size / lmm.min_scale, lmm.max_images
+    )
+    images = [
+        (
+            png_bytes(render_frame(renderer, snap, f, lmm.image_size, variant)),
+            image_key(snap, f, lmm.image_size, variant),
+        )
+        for f in frames
+    ]
+    return frames, images
+
+
 #: Colours of the palette PNGs sent to the model. A BEV has a handful of flat colours and their anti-aliased
 #: edges: a 128-colour palette (fast octree) looks the same, encodes in a third of the time of RGB and is about a
 #: quarter of the size (docs/performance.md).

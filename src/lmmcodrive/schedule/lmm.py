@@ -20,7 +20,7 @@ from __future__ import annotations
 import re
 
 from lmmcodrive.config import ExperimentConfig
-from lmmcodrive.lmm.images import choose_frames, frame_text, image_key, png_bytes, render_frame
+from lmmcodrive.lmm.images import frame_text, framed_images
 from lmmcodrive.lmm.parse import AnswerError, extract_json, parse_id
 from lmmcodrive.lmm.prompts import SCHEDULE_SCHEMA, load_template
 from lmmcodrive.lmm.session import LMMSession, Prompt
@@ -34,14 +34,7 @@ from lmmcodrive.sim.snapshot import DispatchSnapshot, WorldSnapshot
 def schedule_prompt(scene: WorldSnapshot, config: ExperimentConfig, renderer: BEVRenderer) -> Prompt:
     """The question of one scheduling decision (``scene`` with its free-vehicle distances)."""
     c = config.lmm
-    frames = choose_frames(scene, c.frame_margin, c.frame_min, "schedule", c.image_size / c.min_scale, c.max_images)
-    images = [
-        (
-            png_bytes(render_frame(renderer, scene, f, c.image_size, "schedule")),
-            image_key(scene, f, c.image_size, "schedule"),
-        )
-        for f in frames
-    ]
+    frames, images = framed_images(scene, c, renderer, "schedule")
     template = load_template("schedule")
     user = template.render(
         frame=frame_text(frames, scene, "schedule"),
