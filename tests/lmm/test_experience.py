@@ -65,6 +65,15 @@ def test_records_reflection_retrieval_and_an_identical_replay(serve, tmp_path):
     ]
     assert (again / "table1.md").read_text() == (second / "table1.md").read_text()
 
+    # recording episode 2 again with the grown memory retrieves other examples; a replay then gives that recording
+    rc, second_b = _compare(tmp_path, "second_b", 2, "--lmm-base-url", server.url)
+    assert rc == 0
+    rc, again_b = _compare(tmp_path, "again_b", 2, "--lmm-cache-mode", "replay")
+    assert rc == 0
+    assert [(x["kind"], x["time"], x["retrieved"]) for x in _lines(again_b, 2)] == [
+        (x["kind"], x["time"], x["retrieved"]) for x in _lines(second_b, 2)
+    ]
+
 
 def test_memory_commands_seed_list_show_export_import_clear(tmp_path, capsys):
     mem = str(tmp_path / "m.sqlite")

@@ -114,7 +114,7 @@ class AnswerCache:
                 self._db.execute(
                     "INSERT OR IGNORE INTO memory_snapshot (key, record, image) VALUES (?, ?, ?)", (key, text, image)
                 )
-            self._db.execute("INSERT OR IGNORE INTO retrievals (query, keys) VALUES (?, ?)", (query, json.dumps(keys)))
+            self._db.execute("INSERT OR REPLACE INTO retrievals (query, keys) VALUES (?, ?)", (query, json.dumps(keys)))
             self._db.execute("COMMIT")
         except BaseException:
             self._db.execute("ROLLBACK")

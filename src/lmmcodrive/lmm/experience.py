@@ -11,8 +11,11 @@ if never picked up); for a grouping, the collisions and the smallest distance be
 the rounds within ``memory.outcome_window`` seconds after it.
 
 Record and replay: a recording run stores, in the answer cache, which records each question retrieved and those
-records as they were; a replay takes them from there (read-only, no live memory needed) and writes nothing to the
-memory, so its prompts, and so its cache keys, are those of the recording while the live memory grows.
+records as they were, keyed by episode, time, kind and the question's images; a replay takes them from there
+(read-only, no live memory needed) and writes nothing to the memory, so its prompts, and so its cache keys, are
+those of the recording while the live memory grows. Recording the same experiment again (with a memory that has
+grown since, so other examples and other answers) replaces the stored retrievals: a replay reproduces the last
+recording.
 """
 
 from __future__ import annotations
@@ -86,16 +89,17 @@ class Experience:
     def embedder_id(self) -> str:
         return embedder_id(self.config.retrieval, self.config.swin_model)
 
-    def _query_key(self, prompt) -> str:
+    def _query_key(self, prompt, time: float, episode: str) -> str:
         keys = [k for _, k in prompt.images]
-        blob = json.dumps([prompt.kind, self.embedder_id, self.config.top_k, keys])
+        blob = json.dumps([episode, round(float(time), 3), prompt.kind, self.embedder_id, self.config.top_k, keys])
         return hashlib.sha256(blob.encode()).hexdigest()
 
-    def retrieve(self, prompt) -> list[Example]:
-        """The few-shot examples for ``prompt`` (which carries its scene and frames)."""
+    def retrieve(self, prompt, time: float = 0.0, episode: str = "") -> list[Example]:
+        """The few-shot examples for ``prompt`` (which carries its scene and frames), asked at ``time`` in
+        ``episode``; a replay gets those of the last recording of that decision."""
         if self.config.top_k <= 0 or prompt.scene is None or not prompt.frames:
             return []
-        query = self._query_key(prompt)
+        query = self._query_key(prompt, time, episode)
         if self.replay:
             found = self.cache.get_retrieval(query) if self.cache is not None else None
             return [Example(rec, image, rec.pop("similarity")) for rec, image in (found or [])]

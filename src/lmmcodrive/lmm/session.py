@@ -202,7 +202,7 @@ class LMMSession:
         if time < self._open_until:
             return self._fall_back(prompt, time, "circuit_open", 0.0, 0)
         if self.experience is not None and prompt.kind in ("schedule", "group"):
-            prompt.examples = self.experience.retrieve(prompt)
+            prompt.examples = self.experience.retrieve(prompt, time, self.episode)
         self._retrieved = [ex.record["id"] for ex in prompt.examples]
         self._memory_id = None
         messages, keyed = prompt.messages(), prompt.messages(keyed=True)
