@@ -35,6 +35,12 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="YAML", help="YAML file of config overrides")
     p.add_argument("--out", metavar="DIR", help="run directory to write (default: runs/<time>-<command>-<map>)")
     p.add_argument("--runs-dir", default="runs", metavar="DIR", help="where new run directories go (default: runs)")
+    if p.prog.split()[-1] in ("run", "compare"):
+        p.add_argument(
+            "--resume",
+            metavar="RUN_DIR",
+            help="finish an interrupted run: its own config.yaml, its finished episodes kept, the rest run again",
+        )
     p.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
 
 
@@ -238,7 +244,10 @@ def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool
     from lmmcodrive.experiment.compare import needs_model, validate
     from lmmcodrive.lmm.runtime import open_runtime
 
-    config = _config(args)
+    if getattr(args, "resume", None):
+        config = _resumed_config(args)
+    else:
+        config = _config(args)
     validate(config)
     console = Console(stderr=True)
     runtime = open_runtime(config.lmm, memory=config.memory) if needs_model(config) else None
@@ -247,6 +256,27 @@ def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool
     finally:
         if runtime is not None:
             runtime.close()
+
+
+def _resumed_config(args: argparse.Namespace):
+    """The config of the run being resumed (its config.yaml); other options must not change it."""
+    from pathlib import Path
+
+    import yaml
+
+    from lmmcodrive.config import ExperimentConfig, apply_overrides
+    from lmmcodrive.errors import ConfigError
+
+    run_dir = Path(args.resume)
+    if not (run_dir / "config.yaml").is_file():
+        raise ConfigError(f"--resume {run_dir}: not a run directory (no config.yaml)")
+    changing = [f"--{d.replace('_', '-')}" for d in _FLAGS if getattr(args, d, None) is not None] + (
+        ["--config"] if args.config else []
+    ) + (["--out"] if args.out else [])  # fmt: skip
+    if changing:
+        raise ConfigError(f"--resume uses the run's own config.yaml; drop {', '.join(changing)}")
+    args.out = str(run_dir)
+    return apply_overrides(ExperimentConfig(), yaml.safe_load((run_dir / "config.yaml").read_text(encoding="utf-8")))
 
 
 def _compare_with(args, label, with_map_picture, config, console, runtime) -> int:
@@ -261,11 +291,13 @@ def _compare_with(args, label, with_map_picture, config, console, runtime) -> in
     from lmmcodrive.experiment.tables import table1_markdown
 
     scenario = build_scenario(config)
-    run_dir = create_run_dir(args.runs_dir, f"{label}-{Path(config.map.name).stem}", args.out)
+    resume = bool(getattr(args, "resume", None))
+    run_dir = create_run_dir(args.runs_dir, f"{label}-{Path(config.map.name).stem}", args.out, resume=resume)
     if runtime is not None and runtime.experience is not None:
         runtime.experience.run = run_dir.name
     extra = {"lmm": runtime.describe()} if runtime is not None else {}
-    write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *sys.argv[1:]]), extra)
+    if not resume:
+        write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *sys.argv[1:]]), extra)
     if runtime is not None:
         calls = expected_calls(config)
         where = runtime.describe()
@@ -300,7 +332,7 @@ def _compare_with(args, label, with_map_picture, config, console, runtime) -> in
             progress.advance(overall)
             progress.update(sim, completed=0)
 
-        results = compare(config, run_dir, scenario, on_round, on_episode, runtime=runtime)
+        results = compare(config, run_dir, scenario, on_round, on_episode, runtime=runtime, resume=resume)
     if with_map_picture and results and results[0].frames is not None:
         _save_fig4(run_dir, results[0], config)
     out = Console(soft_wrap=True)

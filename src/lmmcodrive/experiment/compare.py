@@ -2,7 +2,10 @@
 
 Everything an episode produced is written as soon as it finishes, so an interrupted comparison keeps what it
 completed: ``episodes/<method>-ep<k>/{metrics.json,requests.csv,rounds.csv,frames.npz}``; at the end ``table1.md`` and
-``table1.tex`` (the paper's layout) and ``table1.csv`` (every metric, one row per method and episode).
+``table1.tex`` (the paper's layout) and ``table1.csv`` (every metric, one row per method and episode). An episode
+works in ``episodes/.<method>-ep<k>.partial`` (its ``lmm.jsonl`` grows there) and is renamed when all its files are
+written, so an interrupted episode is never taken as finished; ``resume`` skips the finished ones, reading their
+results back, and runs the rest again (a partial one from its start).
 """
 
 from __future__ import annotations
@@ -10,6 +13,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -129,9 +134,38 @@ def _lmm_grouping(config: ExperimentConfig) -> bool:
     return config.planner.name != "independent" and config.planner.grouping in MODEL_GROUPINGS
 
 
+def partial_dir(run_dir: Path, method: str, episode: int) -> Path:
+    """Where an episode works until it is finished."""
+    final = episode_dir(run_dir, method, episode)
+    return final.parent / f".{final.name}.partial"
+
+
+def load_episode(run_dir: Path, method: str, episode: int) -> EpisodeResult | None:
+    """A finished episode's result read back from its directory (metrics, requests, rounds; no frames), or None."""
+    out = episode_dir(run_dir, method, episode)
+    if not (out / "metrics.json").is_file():
+        return None
+    rows = {}
+    for name in ("requests", "rounds"):
+        path = out / f"{name}.csv"
+        with path.open(newline="", encoding="utf-8") as f:
+            rows[name] = list(csv.DictReader(f)) if path.stat().st_size else []
+    metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+    return EpisodeResult(method, episode, metrics, rows["requests"], rows["rounds"], None)
+
+
 def save_episode(run_dir: Path, result: EpisodeResult) -> None:
-    out = episode_dir(run_dir, result.method, result.episode)
-    out.mkdir(parents=True, exist_ok=True)
+    """Write an episode's files into its partial directory, then rename it to its final name."""
+    work = partial_dir(run_dir, result.method, result.episode)
+    final = episode_dir(run_dir, result.method, result.episode)
+    work.mkdir(parents=True, exist_ok=True)
+    _write_episode_files(work, result)
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(work, final)
+
+
+def _write_episode_files(out: Path, result: EpisodeResult) -> None:
     (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n", encoding="utf-8")
     _write_rows(out / "requests.csv", result.requests)
     _write_rows(out / "rounds.csv", result.rounds)
@@ -146,6 +180,7 @@ def compare(
     on_round: Callable[[str, int, World], None] | None = None,
     on_episode: Callable[[EpisodeResult], None] | None = None,
     runtime: LMMRuntime | None = None,
+    resume: bool = False,
 ) -> list[EpisodeResult]:
     """Run every method on every episode; write per-episode files as they finish, then the tables. A run that
     asks the model uses ``runtime`` (default: ``open_runtime(config.lmm)``, closed at the end); each of its
@@ -159,8 +194,11 @@ def compare(
     try:
         for method in config.schedule.methods:
             for episode in config.episode.episodes:
-                results.append(_one(config, run_dir, scenario, method, episode, on_round, runtime))
-                save_episode(run_dir, results[-1])
+                done = load_episode(run_dir, method, episode) if resume else None
+                if done is None:
+                    done = _one(config, run_dir, scenario, method, episode, on_round, runtime)
+                    save_episode(run_dir, done)
+                results.append(done)
                 if on_episode is not None:
                     on_episode(results[-1])
     finally:
@@ -176,10 +214,11 @@ def _one(config, run_dir, scenario, method, episode, on_round, runtime) -> Episo
     callback = (lambda w: on_round(method, episode, w)) if on_round else None
     session = None
     if needs_model(config, method):
-        out = episode_dir(run_dir, method, episode)
-        out.mkdir(parents=True, exist_ok=True)
+        out = partial_dir(run_dir, method, episode)
+        if out.exists():  # left by an interrupted run: start the episode again
+            shutil.rmtree(out)
+        out.mkdir(parents=True)
         log = out / "lmm.jsonl"
-        log.unlink(missing_ok=True)
         session = runtime.session(f"{method}-ep{episode}", log)
     planner = make_planner(config.planner, config.vehicle)
     try:

@@ -34,10 +34,15 @@ def git_revision(path: Path | None = None) -> str | None:
     return rev or None
 
 
-def create_run_dir(base: str | Path, label: str, out: str | Path | None = None) -> Path:
-    """Make ``out`` if given, else ``base/<UTC time>-<label>`` (a suffix keeps names unique)."""
+def create_run_dir(base: str | Path, label: str, out: str | Path | None = None, resume: bool = False) -> Path:
+    """Make ``out`` if given, else ``base/<UTC time>-<label>`` (a suffix keeps names unique). An ``out`` that holds
+    files already is refused unless ``resume`` (finishing that run)."""
     if out is not None:
         path = Path(out)
+        if path.is_dir() and any(path.iterdir()) and not resume:
+            raise ConfigError(
+                f"--out {path}: already holds a run; finish it with --resume {path}, or choose another directory"
+            )
         try:
             path.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
