@@ -188,3 +188,15 @@ def test_bad_options_are_one_line_errors(flags, needle, tmp_path):
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
     assert needle in out.stderr
     assert len([line for line in out.stderr.splitlines() if line.startswith("lmmcodrive: error")]) == 1
+
+
+def test_episode_ranges_parse_and_bad_ones_are_usage_errors(capsys):
+    from lmmcodrive.cli import build_parser
+
+    args = build_parser().parse_args(["compare", "--episodes", "1-3,7"])
+    assert args.episodes == (1, 2, 3, 7)
+    for bad in ("3-1", "a-b", "1,,x"):
+        with pytest.raises(SystemExit) as exit_:
+            build_parser().parse_args(["compare", "--episodes", bad])
+        assert exit_.value.code == 2
+    assert "expected e.g. 1,2,3 or 1-20" in capsys.readouterr().err

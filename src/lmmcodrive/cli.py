@@ -55,14 +55,22 @@ def _csv(kind):
 
 
 def _episode_list(text: str) -> tuple[int, ...]:
-    """``101-110`` or ``1,2,5``."""
+    """Episode numbers: ``1,2,5``, ``101-110``, or both (``1-4,9``)."""
+    out: list[int] = []
     try:
-        if "-" in text and "," not in text:
-            lo, hi = (int(x) for x in text.split("-", 1))
-            return tuple(range(lo, hi + 1))
-        return tuple(int(x) for x in text.split(",") if x.strip())
+        for part in (p.strip() for p in text.split(",")):
+            if not part:
+                continue
+            if "-" in part[1:]:
+                lo, hi = (int(x) for x in part.split("-", 1))
+                if hi < lo:
+                    raise ValueError
+                out.extend(range(lo, hi + 1))
+            else:
+                out.append(int(part))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected e.g. 101-110 or 1,2,3, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected e.g. 1,2,3 or 1-20 or 1-4,9, got {text!r}") from None
+    return tuple(out)
 
 
 def _add_experiment(p: argparse.ArgumentParser) -> None:
@@ -72,7 +80,9 @@ def _add_experiment(p: argparse.ArgumentParser) -> None:
         metavar="A,B",
         help="dispatchers: fcfs, df, hungarian, lmm (default fcfs,df,hungarian)",
     )
-    p.add_argument("--episodes", type=_csv(int), metavar="1,2", help="episode numbers = seeds (default 1,2,3,4)")
+    p.add_argument(
+        "--episodes", type=_episode_list, metavar="1,2|1-20", help="episode numbers = seeds (default 1,2,3,4)"
+    )
     p.add_argument("--vehicles", type=int, metavar="N", help="fleet size (default 10)")
     p.add_argument("--duration", type=float, metavar="S", help="seconds during which requests arrive (default 200)")
     p.add_argument("--time-cap", type=float, metavar="S", help="longest episode in simulated seconds (default 600)")
