@@ -142,7 +142,7 @@ def test_bad_method_and_bad_list_are_one_line_errors(tmp_path):
     out = lmmcodrive("compare", "--out", str(tmp_path), "--methods", "fcfs,nope")
     assert out.returncode == 2 and "Traceback" not in out.stderr and "unknown method 'nope'" in out.stderr
     out = lmmcodrive("compare", "--episodes", "one,two")
-    assert out.returncode == 2 and "comma-separated" in out.stderr
+    assert out.returncode == 2 and "expected e.g. 1,2,3 or 1-20" in out.stderr
 
 
 def test_compare_with_the_admm_planner_and_grouping(tmp_path):
