@@ -3,6 +3,8 @@
 Subcommands:
   run      the main job: the dispatcher comparison (Table I) on the default map, plus a map picture
   compare  methods x episodes on any map, with every option
+  experiment  a grid from a YAML file (maps x fleet sizes x methods x groupings x planners x seeds x any key)
+  report   report.html of a run (also written at the end of run, compare and experiment)
   render   turn a run's recorded episode into an animated GIF or MP4 of BEV frames
   map      load a map, route random trips, write map.png and summary.json
   maps     list the maps ``--map`` can name
@@ -73,6 +75,21 @@ def _episode_list(text: str) -> tuple[int, ...]:
     return tuple(out)
 
 
+def _add_execution(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("execution")
+    g.add_argument(
+        "--jobs", type=int, metavar="N", help="cells at once: a local process pool (default: one per core; 1: here)"
+    )
+    g.add_argument(
+        "--executor",
+        choices=["pool", "ray"],
+        default="pool",
+        help="pool: local processes (default); ray: Ray tasks (pip install 'lmmcodrive[ray]')",
+    )
+    g.add_argument("--ray-address", metavar="ADDR", help="an existing Ray cluster (default: start a local one)")
+    g.add_argument("--no-report", action="store_true", help="do not write report.html at the end")
+
+
 def _add_experiment(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--methods",
@@ -139,12 +156,34 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="the main job: compare dispatchers (Table I) on the default map")
     _add_common(run)
     _add_experiment(run)
+    _add_execution(run)
     run.set_defaults(func=cmd_run)
 
     cmp_ = sub.add_parser("compare", help="run methods x episodes and print the Table I layout")
     _add_common(cmp_)
     _add_experiment(cmp_)
+    _add_execution(cmp_)
     cmp_.set_defaults(func=cmd_compare)
+
+    ex = sub.add_parser("experiment", help="run a grid of maps x fleets x methods x groupings x ... from a YAML file")
+    ex.add_argument(
+        "file", nargs="?", metavar="FILE.yaml", help="experiment file: base: and grid: (docs/experiments.md)"
+    )
+    ex.add_argument("--out", metavar="DIR", help="run directory to write (default: runs/<time>-<name>)")
+    ex.add_argument("--runs-dir", default="runs", metavar="DIR", help="where new run directories go (default: runs)")
+    ex.add_argument("--resume", metavar="RUN_DIR", help="finish an interrupted experiment: finished cells are kept")
+    ex.add_argument(
+        "--dry-run", action="store_true", help="list the cells (and the model calls of LMM cells); run none"
+    )
+    _add_execution(ex)
+    ex.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
+    ex.set_defaults(func=cmd_experiment)
+
+    rp = sub.add_parser("report", help="write report.html of a run: tables, plots, ablation, BEVs, LMM decisions")
+    rp.add_argument("run_dir", metavar="RUN_DIR", help="a directory written by run, compare or experiment")
+    rp.add_argument("--no-animation", action="store_true", help="do not render the animation (it takes a while)")
+    rp.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
+    rp.set_defaults(func=cmd_report)
 
     rd = sub.add_parser("render", help="animate a recorded episode of a run (GIF or MP4 of BEV frames)")
     rd.add_argument("run_dir", metavar="RUN_DIR", help="a directory written by run or compare")
@@ -249,23 +288,15 @@ def _config(args: argparse.Namespace):
 
 
 def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool) -> int:
-    from rich.console import Console
-
-    from lmmcodrive.experiment.compare import needs_model, validate
-    from lmmcodrive.lmm.runtime import open_runtime
+    from lmmcodrive.experiment.compare import validate
+    from lmmcodrive.experiment.grid import comparison
 
     if getattr(args, "resume", None):
         config = _resumed_config(args)
     else:
         config = _config(args)
     validate(config)
-    console = Console(stderr=True)
-    runtime = open_runtime(config.lmm, memory=config.memory) if needs_model(config) else None
-    try:
-        return _compare_with(args, label, with_map_picture, config, console, runtime)
-    finally:
-        if runtime is not None:
-            runtime.close()
+    return _run_grid(args, comparison(config, label), label, with_map_picture)
 
 
 def _resumed_config(args: argparse.Namespace):
@@ -289,75 +320,160 @@ def _resumed_config(args: argparse.Namespace):
     return apply_overrides(ExperimentConfig(), yaml.safe_load((run_dir / "config.yaml").read_text(encoding="utf-8")))
 
 
-def _compare_with(args, label, with_map_picture, config, console, runtime) -> int:
-    """The comparison itself, once the config is valid and the model (if asked for) can be reached."""
+def _executor(args: argparse.Namespace, cells: int) -> tuple[str, int]:
+    """(executor, jobs): ``--executor ray``; else the pool with ``--jobs`` workers (default one per core), or
+    this process when one job (or one cell) is left."""
+    from lmmcodrive.errors import ConfigError
+
+    if args.jobs is not None and args.jobs < 1:
+        raise ConfigError("--jobs: need at least 1")
+    if args.executor == "ray":
+        return "ray", args.jobs or (os.cpu_count() or 1)
+    jobs = min(args.jobs or (os.cpu_count() or 1), max(1, cells))
+    return ("pool", jobs) if jobs > 1 else ("serial", 1)
+
+
+def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture: bool) -> int:
+    """Run an experiment's cells into a run directory with a progress bar; print Table I and a summary."""
     from pathlib import Path
 
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from lmmcodrive.experiment.compare import build_scenario, compare, expected_calls
+    from lmmcodrive.experiment.compare import needs_model
+    from lmmcodrive.experiment.grid import save_experiment
     from lmmcodrive.experiment.rundir import create_run_dir, write_run_metadata
-    from lmmcodrive.experiment.tables import table1_markdown
+    from lmmcodrive.lmm.runtime import open_runtime
 
-    scenario = build_scenario(config)
-    resume = bool(getattr(args, "resume", None))
-    run_dir = create_run_dir(args.runs_dir, f"{label}-{Path(config.map.name).stem}", args.out, resume=resume)
-    if runtime is not None and runtime.experience is not None:
-        runtime.experience.run = run_dir.name
-    extra = {"lmm": runtime.describe()} if runtime is not None else {}
-    if not resume:
-        write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *sys.argv[1:]]), extra)
-    if runtime is not None:
-        calls = expected_calls(config)
-        where = runtime.describe()
-        console.print(
-            f"LMM {where['model']} at {where['endpoint_host'] or '(replay: no network)'}: at most "
-            f"{calls['schedule_per_episode']} scheduling and {calls['group_per_episode']} grouping calls per "
-            f"episode, {calls['total']} in all before repairs (cache hits are free; spend guard "
-            f"lmm.max_calls {config.lmm.max_calls}); cache {where['cache'] or 'off'} ({config.lmm.cache_mode})",
-            markup=False,
-            highlight=False,
-            soft_wrap=True,
-        )
-    if with_map_picture:
-        from lmmcodrive.render.mapplot import save_network_png
+    cells = experiment.cells()
+    executor, jobs = _executor(args, len(cells))
+    console = Console(stderr=True)
+    model_cells = [c for c in cells if needs_model(c.config, c.method)]
+    runtime = None
+    if model_cells:  # fail here, in one line, if the model cannot be asked; describe it
+        runtime = open_runtime(model_cells[0].config.lmm, memory=model_cells[0].config.memory)
+    try:
+        resume = bool(getattr(args, "resume", None))
+        maps = sorted({Path(c.config.map.name).stem for c in cells})
+        run_dir = create_run_dir(args.runs_dir, f"{label}-{'-'.join(maps[:3])}", args.out, resume=resume)
+        if runtime is not None and runtime.experience is not None:
+            runtime.experience.run = run_dir.name
+        extra = {"lmm": runtime.describe()} if runtime is not None else {}
+        extra["executor"] = {"name": executor, "jobs": jobs, "ray_address": getattr(args, "ray_address", None)}
+        if not resume:
+            write_run_metadata(run_dir, experiment.base, " ".join(["lmmcodrive", *sys.argv[1:]]), extra)
+            save_experiment(experiment, run_dir / "experiment.yaml")
+        if runtime is not None:
+            _say_calls(console, model_cells, runtime)
+        if with_map_picture:
+            from lmmcodrive.experiment.compare import build_scenario
+            from lmmcodrive.render.mapplot import save_network_png
 
-        save_network_png(
-            run_dir / "map.png",
-            scenario.network,
-            title=f"{scenario.network.name}: request points",
-            points=scenario.points,
-        )
-    total = len(config.schedule.methods) * len(config.episode.episodes)
-    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()]
-    with Progress(*columns, console=console, transient=True) as progress:
-        overall = progress.add_task("episodes", total=total)
-        sim = progress.add_task("simulated s", total=config.episode.time_cap)
+            scenario = build_scenario(cells[0].config)
+            save_network_png(
+                run_dir / "map.png",
+                scenario.network,
+                title=f"{scenario.network.name}: request points",
+                points=scenario.points,
+            )
+        if executor != "serial" and runtime is not None:
+            runtime.close()  # the workers open their own
+            runtime = None
+        results = _run_with_progress(args, experiment, run_dir, executor, jobs, resume, console, runtime)
+    finally:
+        if runtime is not None:
+            runtime.close()
+    if with_map_picture and results:
+        from lmmcodrive.report import save_fig4
 
-        def on_round(method, episode, world):
-            progress.update(sim, completed=world.time, description=f"{method} ep{episode} simulated s")
+        frames = results[0].frames.frames if results[0].frames is not None else None
+        save_fig4(run_dir, cells[0].name, frames, cells[0].config)
+    _print_results(experiment, cells, results, run_dir, label, bool(model_cells))
+    if not getattr(args, "no_report", False):
+        from lmmcodrive.report import write_report
 
-        def on_episode(result):
-            progress.advance(overall)
-            progress.update(sim, completed=0)
+        report = write_report(run_dir)
+        Console(soft_wrap=True).print(f"report: {report}", markup=False, highlight=False)
+    return 0
 
-        results = compare(config, run_dir, scenario, on_round, on_episode, runtime=runtime, resume=resume)
-    if with_map_picture and results and results[0].frames is not None:
-        _save_fig4(run_dir, results[0], config)
-    out = Console(soft_wrap=True)
-    grouping = f", grouping: {config.planner.grouping}" if config.planner.name != "independent" else ""
-    out.print(
-        f"Task completion time [s] on {scenario.network.name}, {config.fleet.vehicles} CAVs "
-        f"(planner: {config.planner.name}{grouping})",
+
+def _say_calls(console, model_cells, runtime) -> None:
+    from lmmcodrive.experiment.runner import expected_cell_calls
+
+    calls = [expected_cell_calls(c) for c in model_cells]
+    where = runtime.describe()
+    config = model_cells[0].config
+    console.print(
+        f"LMM {where['model']} at {where['endpoint_host'] or '(replay: no network)'}: {len(model_cells)} "
+        f"{'cell asks' if len(model_cells) == 1 else 'cells ask'} it, at most {max(c['schedule'] for c in calls)} "
+        f"scheduling and {max(c['group'] for c in calls)} grouping calls per cell, {sum(c['total'] for c in calls)} in all before repairs (cache hits are free; spend guard "
+        f"lmm.max_calls {config.lmm.max_calls}); cache {where['cache'] or 'off'} ({config.lmm.cache_mode})",
         markup=False,
         highlight=False,
+        soft_wrap=True,
     )
-    print(table1_markdown(results), flush=True)  # plain print: a Markdown table must not be wrapped
-    for r in results:
+
+
+def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, console, runtime):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from lmmcodrive.experiment.execute import run_experiment
+    from lmmcodrive.experiment.runner import Progress as RunProgress
+
+    cells = experiment.cells()
+    cap = max(c.config.episode.time_cap for c in cells)
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()]
+    with Progress(*columns, console=console, transient=True) as bar:
+        overall = bar.add_task(f"cells ({executor}, {jobs} job{'s' if jobs > 1 else ''})", total=len(cells))
+        running: dict[str, int] = {}
+
+        def sim_time(name, t):
+            if t is None:
+                if name in running:
+                    bar.remove_task(running.pop(name))
+                return
+            if name not in running:
+                running[name] = bar.add_task(f"{name} simulated s", total=cap)
+            bar.update(running[name], completed=t)
+
+        def cell_done(cell, result):
+            bar.advance(overall)
+            sim_time(cell.name, None)
+
+        return run_experiment(
+            experiment,
+            run_dir,
+            executor,
+            jobs,
+            resume,
+            RunProgress(cell_done, sim_time),
+            runtime,
+            ray_address=getattr(args, "ray_address", None),
+        )
+
+
+def _print_results(experiment, cells, results, run_dir, label, asked_model) -> None:
+    from pathlib import Path
+
+    from rich.console import Console
+
+    out = Console(soft_wrap=True)
+    config = cells[0].config
+    if len({(c.config.map.name, c.config.fleet.vehicles, c.config.planner.name, c.config.planner.grouping)
+            for c in cells}) == 1:  # fmt: skip
+        grouping = f", grouping: {config.planner.grouping}" if config.planner.name != "independent" else ""
+        out.print(
+            f"Task completion time [s] on {Path(config.map.name).stem}, {config.fleet.vehicles} CAVs "
+            f"(planner: {config.planner.name}{grouping})",
+            markup=False,
+            highlight=False,
+        )
+    else:
+        out.print("Task completion time [s] per setting", markup=False, highlight=False)
+    print((run_dir / "table1.md").read_text(encoding="utf-8").rstrip(), flush=True)  # a table must not wrap
+    for cell, r in zip(cells, results, strict=True):
         m = r.metrics
         out.print(
-            f"{r.method} ep{r.episode}: served {m['served']}/{m['requests']}, collisions {m['collisions']}, "
+            f"{cell.name}: served {m['served']}/{m['requests']}, collisions {m['collisions']}, "
             f"deadlocks {m['deadlocks']} (longest {m['deadlock_max_s']:.0f} s), "
             f"planner {m['planner_ms_median']:.1f} ms/round (median)"
             + (f", routes rejoined {m['rejoins']}" if m.get("rejoins") else "")
@@ -370,31 +486,13 @@ def _compare_with(args, label, with_map_picture, config, console, runtime) -> in
             highlight=False,
         )
     out.print(f"wrote {run_dir}", markup=False, highlight=False)
-    if runtime is None and label == "run":
+    if not asked_model and label == "run":
         out.print(
             "add the paper's LMM rows with --methods fcfs,df,hungarian,lmm and an endpoint (--lmm-base-url URL or "
             "OPENAI_API_KEY); 'lmmcodrive lmm check' tests it first",
             markup=False,
             highlight=False,
         )
-    return 0
-
-
-def _save_fig4(run_dir, result, config) -> None:
-    """The paper's Fig. 4 pair: the scheduling prompt (BEV and text, exactly as the LMM dispatcher sends them) of
-    the initial scene and of the scene after ``render.fig4_round`` rounds."""
-    from lmmcodrive.render.bev import BEVRenderer
-    from lmmcodrive.schedule.lmm import schedule_prompt
-
-    frames = result.frames.frames
-    renderer = BEVRenderer()
-    k = min(config.render.fig4_round, len(frames) - 1)
-    for name, frame in (("bev_initial", frames[0]), (f"bev_round{k}", frames[k])):
-        prompt = schedule_prompt(frame, config, renderer)
-        for k, (png, _) in enumerate(prompt.images):  # a tiled prompt: bev_initial.png, bev_initial-2.png, ...
-            (run_dir / (f"{name}.png" if k == 0 else f"{name}-{k + 1}.png")).write_bytes(png)
-        text = f"[system]\n{prompt.system}\n\n[user, with the image, template {prompt.template.label}]\n{prompt.user}"
-        (run_dir / f"{name}.txt").write_text(text + "\n", encoding="utf-8")
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -444,6 +542,57 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     return _run_comparison(args, "compare", with_map_picture=False)
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import yaml
+
+    from lmmcodrive.errors import ConfigError
+    from lmmcodrive.experiment.grid import experiment_from_dict, load_experiment
+
+    if args.resume:
+        if args.file or args.out:
+            raise ConfigError("--resume uses the run's own experiment.yaml; drop FILE and --out")
+        source = Path(args.resume) / "experiment.yaml"
+        if not source.is_file():
+            raise ConfigError(f"--resume {args.resume}: not an experiment run directory (no experiment.yaml)")
+        experiment = experiment_from_dict(yaml.safe_load(source.read_text(encoding="utf-8")))
+        args.out = args.resume
+    elif args.file:
+        experiment = load_experiment(args.file)
+    else:
+        raise ConfigError("experiment: name an experiment file (FILE.yaml) or --resume RUN_DIR")
+    if args.dry_run:
+        return _dry_run(experiment, args)
+    return _run_grid(args, experiment, experiment.name, with_map_picture=False)
+
+
+def _dry_run(experiment, args) -> int:
+    from lmmcodrive.experiment.compare import needs_model
+    from lmmcodrive.experiment.runner import expected_cell_calls
+
+    cells = experiment.cells()
+    executor, jobs = _executor(args, len(cells))
+    total = 0
+    for cell in cells:
+        line = f"{cell.name}\t" + " ".join(f"{k}={v}" for k, v in cell.values.items())
+        if needs_model(cell.config, cell.method):
+            calls = expected_cell_calls(cell)
+            total += calls["total"]
+            line += f"\tLMM: <= {calls['schedule']} scheduling + {calls['group']} grouping calls"
+        print(line)
+    print(f"{len(cells)} cells, {executor} with {jobs} job{'s' if jobs > 1 else ''}; "
+          f"model calls at most {total} before repairs (cache hits are free)")  # fmt: skip
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from lmmcodrive.report import write_report
+
+    print(f"wrote {write_report(args.run_dir, animation=not args.no_animation)}")
+    return 0
 
 
 def cmd_map(args: argparse.Namespace) -> int:

@@ -40,7 +40,7 @@ def test_lmm_scheduling_and_grouping_then_an_identical_replay_without_network(se
     rc, rec = _run(tmp_path, "rec", "--methods", "lmm", "--grouping", "lmm", "--lmm-base-url", server.url)
     assert rc == 0
     printed = capsys.readouterr()
-    assert "at most 9 scheduling and 90 grouping calls per episode" in printed.err
+    assert "at most 9 scheduling and 90 grouping calls per cell" in printed.err
     lines = _jsonl(rec / "episodes" / "lmm-ep1" / "lmm.jsonl")
     kinds = {line["kind"] for line in lines}
     assert {"schedule", "group"} <= kinds

@@ -1,34 +1,31 @@
-"""Methods x episodes on one map: the comparison behind ``lmmcodrive compare`` and ``lmmcodrive run``.
+"""Methods x episodes on one map: the comparison behind ``lmmcodrive compare`` and ``lmmcodrive run``, the
+common case of an experiment grid (``experiment.grid``), and the checks every cell's config passes.
 
 Everything an episode produced is written as soon as it finishes, so an interrupted comparison keeps what it
-completed: ``episodes/<method>-ep<k>/{metrics.json,requests.csv,rounds.csv,frames.npz}``; at the end ``table1.md`` and
-``table1.tex`` (the paper's layout) and ``table1.csv`` (every metric, one row per method and episode). An episode
-works in ``episodes/.<method>-ep<k>.partial`` (its ``lmm.jsonl`` grows there) and is renamed when all its files are
+completed: ``episodes/<method>-ep<k>/{cell.json,metrics.json,requests.csv,rounds.csv,frames.npz}``; at the end
+``table1.md`` and ``table1.tex`` (the paper's layout), ``table1.csv`` (every metric, one row per method and
+episode) and the experiment's long tables (``experiment.execute``). An episode works in
+``episodes/.<method>-ep<k>.partial`` (its ``lmm.jsonl`` grows there) and is renamed when all its files are
 written, so an interrupted episode is never taken as finished; ``resume`` skips the finished ones, reading their
 results back, and runs the rest again (a partial one from its start).
 """
 
 from __future__ import annotations
 
-import csv
-import json
 import math
-import os
-import shutil
-from collections.abc import Callable
 from pathlib import Path
 
 from lmmcodrive.config import ExperimentConfig
 from lmmcodrive.errors import ConfigError
-from lmmcodrive.experiment.episode import EpisodeResult, Scenario, run_episode
-from lmmcodrive.experiment.tables import table1_csv, table1_latex, table1_markdown
-from lmmcodrive.lmm.runtime import LMMRuntime, open_runtime, validate_lmm
+from lmmcodrive.experiment.episode import EpisodeResult, Scenario
+from lmmcodrive.experiment.execute import run_experiment
+from lmmcodrive.experiment.grid import comparison
+from lmmcodrive.experiment.runner import Progress
+from lmmcodrive.lmm.runtime import LMMRuntime, validate_lmm
 from lmmcodrive.maps import load_map
 from lmmcodrive.pathfit import make_router
-from lmmcodrive.plan.planner import make_planner
-from lmmcodrive.schedule import DISPATCHERS, MODEL_METHODS, make_dispatcher
+from lmmcodrive.schedule import DISPATCHERS, MODEL_METHODS
 from lmmcodrive.sim.demand import point_distances, request_points
-from lmmcodrive.sim.world import World
 
 
 def validate(config: ExperimentConfig) -> None:
@@ -94,21 +91,6 @@ def build_scenario(config: ExperimentConfig) -> Scenario:
     return Scenario(network, router, points, point_distances(router, points))
 
 
-def _write_rows(path: Path, rows: list[dict]) -> None:
-    if not rows:
-        path.write_text("", encoding="utf-8")
-        return
-    with path.open("w", newline="", encoding="utf-8") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-
-
-def episode_dir(run_dir: Path, method: str, episode: int) -> Path:
-    """``episodes/<method>-ep<k>`` (one grouping per run, so method and episode name an episode)."""
-    return run_dir / "episodes" / f"{method}-ep{episode}"
-
-
 def needs_model(config: ExperimentConfig, method: str | None = None) -> bool:
     """Whether the run (or one ``method`` of it) asks the model: an LMM method or an LMM grouping."""
     methods = config.schedule.methods if method is None else (method,)
@@ -134,101 +116,20 @@ def _lmm_grouping(config: ExperimentConfig) -> bool:
     return config.planner.name != "independent" and config.planner.grouping in MODEL_GROUPINGS
 
 
-def partial_dir(run_dir: Path, method: str, episode: int) -> Path:
-    """Where an episode works until it is finished."""
-    final = episode_dir(run_dir, method, episode)
-    return final.parent / f".{final.name}.partial"
-
-
-def load_episode(run_dir: Path, method: str, episode: int) -> EpisodeResult | None:
-    """A finished episode's result read back from its directory (metrics, requests, rounds; no frames), or None."""
-    out = episode_dir(run_dir, method, episode)
-    if not (out / "metrics.json").is_file():
-        return None
-    rows = {}
-    for name in ("requests", "rounds"):
-        path = out / f"{name}.csv"
-        with path.open(newline="", encoding="utf-8") as f:
-            rows[name] = list(csv.DictReader(f)) if path.stat().st_size else []
-    metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
-    return EpisodeResult(method, episode, metrics, rows["requests"], rows["rounds"], None)
-
-
-def save_episode(run_dir: Path, result: EpisodeResult) -> None:
-    """Write an episode's files into its partial directory, then rename it to its final name."""
-    work = partial_dir(run_dir, result.method, result.episode)
-    final = episode_dir(run_dir, result.method, result.episode)
-    work.mkdir(parents=True, exist_ok=True)
-    _write_episode_files(work, result)
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(work, final)
-
-
-def _write_episode_files(out: Path, result: EpisodeResult) -> None:
-    (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n", encoding="utf-8")
-    _write_rows(out / "requests.csv", result.requests)
-    _write_rows(out / "rounds.csv", result.rounds)
-    if result.frames is not None:
-        result.frames.save(out / "frames.npz")
-
-
 def compare(
     config: ExperimentConfig,
     run_dir: Path,
     scenario: Scenario | None = None,
-    on_round: Callable[[str, int, World], None] | None = None,
-    on_episode: Callable[[EpisodeResult], None] | None = None,
+    progress: Progress | None = None,
     runtime: LMMRuntime | None = None,
     resume: bool = False,
+    executor: str = "serial",
+    jobs: int = 1,
+    ray_address: str | None = None,
 ) -> list[EpisodeResult]:
-    """Run every method on every episode; write per-episode files as they finish, then the tables. A run that
-    asks the model uses ``runtime`` (default: ``open_runtime(config.lmm)``, closed at the end); each of its
-    episodes that asks writes ``lmm.jsonl`` as it goes."""
+    """Every method on every episode: the grid of ``grid.comparison(config)``. Each episode's files are written
+    as it finishes (``episodes/<method>-ep<k>``), then the tables. A run that asks the model uses ``runtime``
+    in the serial executor (default: one opened from ``config.lmm`` and closed at the end); each of its episodes
+    that asks writes ``lmm.jsonl`` (and the images it sent) as it goes."""
     validate(config)
-    scenario = scenario or build_scenario(config)
-    own_runtime = runtime is None and needs_model(config)
-    if own_runtime:
-        runtime = open_runtime(config.lmm, memory=config.memory, run=run_dir.name)
-    results = []
-    try:
-        for method in config.schedule.methods:
-            for episode in config.episode.episodes:
-                done = load_episode(run_dir, method, episode) if resume else None
-                if done is None:
-                    done = _one(config, run_dir, scenario, method, episode, on_round, runtime)
-                    save_episode(run_dir, done)
-                results.append(done)
-                if on_episode is not None:
-                    on_episode(results[-1])
-    finally:
-        if own_runtime:
-            runtime.close()
-    (run_dir / "table1.md").write_text(table1_markdown(results) + "\n", encoding="utf-8")
-    (run_dir / "table1.csv").write_text(table1_csv(results), encoding="utf-8")
-    (run_dir / "table1.tex").write_text(table1_latex(results), encoding="utf-8")
-    return results
-
-
-def _one(config, run_dir, scenario, method, episode, on_round, runtime) -> EpisodeResult:
-    callback = (lambda w: on_round(method, episode, w)) if on_round else None
-    session = None
-    if needs_model(config, method):
-        out = partial_dir(run_dir, method, episode)
-        if out.exists():  # left by an interrupted run: start the episode again
-            shutil.rmtree(out)
-        out.mkdir(parents=True)
-        log = out / "lmm.jsonl"
-        session = runtime.session(f"{method}-ep{episode}", log)
-    planner = make_planner(config.planner, config.vehicle)
-    try:
-        dispatcher = make_dispatcher(method, session=session, config=config)
-        return run_episode(
-            scenario, config, dispatcher, planner, episode, callback, record=config.render.record, lmm=session
-        )
-    finally:
-        close = getattr(planner, "close", None)
-        if close is not None:
-            close()
-        if session is not None:
-            session.close()
+    return run_experiment(comparison(config), run_dir, executor, jobs, resume, progress, runtime, scenario, ray_address)

@@ -14,6 +14,7 @@ from lmmcodrive.experiment.frames import FrameLog
 from lmmcodrive.lmm.reflection import Reflector
 from lmmcodrive.lmm.session import LMMSession, empty_metrics
 from lmmcodrive.maps.network import LanePoint, RoadNetwork
+from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.grouping import make_grouping
 from lmmcodrive.plan.planner import Planner
 from lmmcodrive.routing import Router
@@ -43,6 +44,31 @@ class EpisodeResult:
     requests: list[dict]
     rounds: list[dict]
     frames: FrameLog | None = None
+
+
+def close_pairs(X: np.ndarray, groups, steps: int, margin: float) -> tuple[int, int]:
+    """The pairs of vehicles that come within the collision margin (``l < margin`` for either circle, either
+    order) in the ``steps`` executed states of this round's plans, and how many of them were in one group: the
+    grouping's recall is their ratio (``groups`` None: every vehicle planned alone)."""
+    n = len(X)
+    if n < 2:
+        return 0, 0
+    states = X[:, 1 : steps + 1]
+    a, b = np.triu_indices(n, 1)
+    reach = 2.0 * (EllipseModel().semi_axes[0] + EllipseModel().center_offset) + 1.0
+    gap = np.linalg.norm(states[a, :, None, :2] - states[b, None, :, :2], axis=-1).min(axis=(1, 2))
+    near = gap < reach  # farther apart than this, l is far above any margin
+    if not near.any():
+        return 0, 0
+    pairs = np.column_stack((a[near], b[near]))
+    low = pair_values(states, pairs).min(axis=(1, 2)) < margin
+    pairs = pairs[low]
+    if not len(pairs):
+        return 0, 0
+    label = np.arange(n)
+    for k, g in enumerate(groups or ()):
+        label[np.asarray(g, int)] = n + k
+    return len(pairs), int(np.sum(label[pairs[:, 0]] == label[pairs[:, 1]]))
 
 
 def run_episode(
@@ -109,6 +135,7 @@ def run_episode(
             problem = dataclasses.replace(problem, groups=grouping.partition(world.grouping_snapshot()).groups)
             group_s = time.perf_counter() - t
         result = planner.plan(problem)
+        close, grouped = close_pairs(result.X, problem.groups, config.planner.execute, config.planner.collision_margin)
         world.execute(result)
         if reflector is not None:
             reflector.on_round(world)
@@ -126,6 +153,8 @@ def run_episode(
                 "collisions": len(world.collisions.events),
                 "failed_solves": int(result.info.get("failed_solves", 0)),
                 "min_gap": world.min_gap(),
+                "close_pairs": close,
+                "close_pairs_grouped": grouped,
             }
         )
         if frames is not None:

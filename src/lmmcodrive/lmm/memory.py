@@ -19,6 +19,7 @@ connection's own inserts and evictions update it in place, and it is rebuilt whe
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sqlite3
@@ -342,16 +343,22 @@ class MemoryStore:
     def import_from(self, path: str | Path) -> int:
         """Add the records of another memory file (new ids; links between imported records are kept)."""
         other = MemoryStore(path, capacity=10**9, readonly=True)
+        try:
+            return self.add_records(other.records(newest_first=False))
+        finally:
+            other.close()
+
+    def add_records(self, records) -> int:
+        """Add records read from another store, oldest first (new ids; links among them are kept, links to
+        records not among them dropped); the number added."""
         mapping: dict[int, int] = {}
         n = 0
         with self._tx() as db:
-            for rec in other.records(newest_first=False):
+            for rec in records:
                 old = rec.id
-                rec.id = None
-                rec.links = [mapping[i] for i in rec.links if i in mapping]
+                rec = dataclasses.replace(rec, id=None, links=[mapping[i] for i in rec.links if i in mapping])
                 mapping[old] = self._insert(db, rec)[0]
                 n += 1
-        other.close()
         self._matrices.clear()
         return n
 

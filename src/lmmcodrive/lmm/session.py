@@ -172,6 +172,8 @@ class LMMSession:
         self._open_until = -np.inf
         self._said_open = False
         self._log = log_path.open("a", encoding="utf-8") if log_path is not None else None
+        self.image_dir: Path | None = None  # set: each question's images are saved there, named in its log lines
+        self._shown: dict = {}
 
     @property
     def model(self) -> str:
@@ -199,11 +201,13 @@ class LMMSession:
     ) -> Outcome:
         """The decision for ``prompt`` at simulated ``time`` [s], or the fallback reason; ``describe`` turns a
         decision into what the log line shows (JSON-able)."""
+        self._shown = {}
         if time < self._open_until:
             return self._fall_back(prompt, time, "circuit_open", 0.0, 0)
         if self.experience is not None and prompt.kind in ("schedule", "group"):
             prompt.examples = self.experience.retrieve(prompt, time, self.episode)
         self._retrieved = [ex.record["id"] for ex in prompt.examples]
+        self._shown = {"prompt": prompt.user, "images": self._save_images(prompt)}
         self._memory_id = None
         messages, keyed = prompt.messages(), prompt.messages(keyed=True)
         kind, template = prompt.kind, prompt.template
@@ -254,6 +258,20 @@ class LMMSession:
                 }
             )
             return Outcome(decision, None, latency, calls)
+
+    def _save_images(self, prompt: Prompt) -> list[str]:
+        """Write the question's images into ``image_dir`` (once per image key); their file names."""
+        if self.image_dir is None or self._log is None:
+            return []
+        self.image_dir.mkdir(parents=True, exist_ok=True)
+        names = []
+        for png, key in prompt.images:
+            name = hashlib.sha256(str(key).encode()).hexdigest()[:20] + ".png"
+            path = self.image_dir / name
+            if not path.exists():
+                path.write_bytes(png)
+            names.append(f"{self.image_dir.name}/{name}")
+        return names
 
     def _check_budget(self) -> None:
         if not self.budget.spent():
@@ -346,6 +364,8 @@ class LMMSession:
             "replayed": bool(replayed),
             "retrieved": list(getattr(self, "_retrieved", [])),
             "memory_id": getattr(self, "_memory_id", None),
+            "images": self._shown.get("images", []),
+            "prompt": self._shown.get("prompt"),
         }
         self._log.write(json.dumps(line, sort_keys=False) + "\n")
         self._log.flush()

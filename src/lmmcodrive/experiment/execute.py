@@ -1,0 +1,128 @@
+"""Run an experiment (a grid of cells) into a run directory and write its tables.
+
+Beside each cell's own files (``episodes/<name>/``) a run has ``cells.csv`` and ``cells.parquet`` (one row per
+cell: its axes, then every metric), ``summary.csv`` (mean and 95 % confidence interval over episodes of the main
+metrics, per setting and method), ``paired.csv`` (differences between methods on the same episodes) and Table I in
+Markdown, CSV and LaTeX (one table per setting of the axes other than method and episode).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+from lmmcodrive.experiment.episode import EpisodeResult, Scenario
+from lmmcodrive.experiment.grid import Cell, Experiment
+from lmmcodrive.experiment.runner import Progress, run_cells
+from lmmcodrive.experiment.stats import paired_rows, summary_rows
+from lmmcodrive.experiment.tables import table1_csv, table1_latex, table1_markdown
+
+#: cells.csv columns taken from each cell's config, whether or not the grid varies them
+CONFIG_COLUMNS = {
+    "map": lambda c: Path(c.map.name).stem,
+    "vehicles": lambda c: c.fleet.vehicles,
+    "planner": lambda c: c.planner.name,
+    "grouping": lambda c: c.planner.grouping if c.planner.name != "independent" else "",
+    "method": lambda c: c.schedule.methods[0],
+    "episode": lambda c: c.episode.episodes[0],
+}
+SETTING = ("map", "vehicles", "planner", "grouping")
+
+
+def run_experiment(
+    experiment: Experiment,
+    run_dir: Path,
+    executor: str = "serial",
+    jobs: int = 1,
+    resume: bool = False,
+    progress: Progress | None = None,
+    runtime=None,
+    scenario: Scenario | None = None,
+    ray_address: str | None = None,
+) -> list[EpisodeResult]:
+    """Run the experiment's cells (those not finished, when resuming) and write the run's tables."""
+    cells = experiment.cells()
+    results = run_cells(cells, run_dir, executor, jobs, resume, progress, runtime, scenario, ray_address)
+    write_tables(run_dir, experiment, cells, results)
+    return results
+
+
+def cell_rows(experiment: Experiment, cells: Sequence[Cell], results: Sequence[EpisodeResult]) -> list[dict]:
+    """One row per cell: its name, the config columns, the grid's other dotted keys, then every metric."""
+    from lmmcodrive.experiment.grid import axis_columns
+
+    named = {"map.name", "fleet.vehicles", "planner.name", "planner.grouping", "schedule.methods", "episode.episodes"}
+    extra = [k for k in axis_columns(experiment) if k not in named]
+    rows = []
+    for cell, result in zip(cells, results, strict=True):
+        row = {"cell": cell.name}
+        row.update({col: get(cell.config) for col, get in CONFIG_COLUMNS.items()})
+        row.update({k: cell.values.get(k, _config_value(cell.config, k)) for k in extra})
+        row.update(result.metrics)
+        rows.append(row)
+    return rows
+
+
+def _config_value(config, dotted: str):
+    value = config
+    for part in dotted.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def settings(rows: Sequence[dict]) -> list[tuple]:
+    """The distinct settings (map, vehicles, planner, grouping and any other axis) in the rows' order."""
+    keys = setting_keys(rows)
+    return list(dict.fromkeys(tuple(r[k] for k in keys) for r in rows))
+
+
+def setting_keys(rows: Sequence[dict]) -> list[str]:
+    """The columns that name a setting: map, vehicles, planner, grouping and the grid's dotted keys."""
+    return [k for k in rows[0] if k in SETTING or "." in k] if rows else list(SETTING)
+
+
+def write_rows_csv(path: Path, rows: Sequence[dict]) -> None:
+    out = io.StringIO()
+    if rows:
+        writer = csv.DictWriter(out, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    path.write_text(out.getvalue(), encoding="utf-8")
+
+
+def write_parquet(path: Path, rows: Sequence[dict]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    clean = [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()} for r in rows]
+    pq.write_table(pa.Table.from_pylist(clean), path)
+
+
+def write_tables(run_dir: Path, experiment: Experiment, cells: Sequence[Cell], results: Sequence[EpisodeResult]):
+    """cells.csv/.parquet, summary.csv, paired.csv and Table I (one section per setting)."""
+    rows = cell_rows(experiment, cells, results)
+    write_rows_csv(run_dir / "cells.csv", rows)
+    write_parquet(run_dir / "cells.parquet", rows)
+    write_rows_csv(run_dir / "summary.csv", summary_rows(rows, setting_keys(rows)))
+    write_rows_csv(run_dir / "paired.csv", paired_rows(rows, setting_keys(rows)))
+    keys = setting_keys(rows)
+    groups = settings(rows)
+    md, tex = [], []
+    for setting in groups:
+        members = [res for row, res in zip(rows, results, strict=True) if tuple(row[k] for k in keys) == setting]
+        if len(groups) > 1:
+            title = ", ".join(f"{k} {v}" for k, v in zip(keys, setting, strict=True) if v != "")
+            md.append(f"### {title}\n")
+            tex.append(f"% {title}")
+        md.append(table1_markdown(members) + "\n")
+        tex.append(table1_latex(members))
+    (run_dir / "table1.md").write_text("\n".join(md), encoding="utf-8")
+    (run_dir / "table1.tex").write_text("\n".join(tex), encoding="utf-8")
+    if len(groups) == 1:
+        (run_dir / "table1.csv").write_text(table1_csv(results), encoding="utf-8")
+    else:  # the long table, setting columns first
+        write_rows_csv(run_dir / "table1.csv", rows)
+    return rows

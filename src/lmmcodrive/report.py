@@ -1,0 +1,522 @@
+"""``report.html``: one page with everything a run measured, that opens offline from the run directory.
+
+Tables and plots are inline (plots are PNG data URIs, also saved under ``plots/``); the Fig. 4 BEV pair, the
+animation and the images the model was shown are files of the run directory that the page links, so the page
+stays small. Sections: Table I for every setting (map, fleet size, planner, grouping), means with 95 % confidence
+intervals and paired differences between methods, wait and completion time distributions, the graph-evolution
+ablation (planner time per MPC round per grouping, model latency apart, collisions, grouping recall), per-round
+timing over an episode, the Fig. 4 pair, the animation, and for LMM runs every decision with its image, prompt,
+answer, retrieved examples, fallback, tokens and latency.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import io
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import yaml
+
+from lmmcodrive.errors import ConfigError
+
+NAMES = {"fcfs": "FCFS", "df": "DF", "hungarian": "Hungarian", "lmm": "LMMCoDrive"}
+ANIMATION_FRAMES = 300  # at most this many frames in the report's animation (every k-th round)
+ANIMATION_SIZE = 360
+
+
+def _read_csv(path: Path) -> list[dict]:
+    if not path.is_file() or path.stat().st_size == 0:
+        return []
+    with path.open(newline="", encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+def _num(v) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _fmt(v, digits: int = 2) -> str:
+    x = _num(v)
+    if math.isnan(x):
+        return "n/a" if v in ("", None, "nan") else html.escape(str(v))
+    return f"{x:.{digits}f}"
+
+
+def _e(text) -> str:
+    return html.escape(str(text))
+
+
+class _Page:
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = run_dir
+        self.parts: list[str] = []
+        self.plots = run_dir / "plots"
+
+    def h(self, level: int, text: str, anchor: str | None = None) -> None:
+        a = f' id="{_e(anchor)}"' if anchor else ""
+        self.parts.append(f"<h{level}{a}>{_e(text)}</h{level}>")
+
+    def p(self, text: str) -> None:
+        self.parts.append(f"<p>{text}</p>")
+
+    def raw(self, text: str) -> None:
+        self.parts.append(text)
+
+    def figure(self, fig, name: str, caption: str) -> None:
+        """Save ``fig`` as plots/<name>.png and inline it."""
+        import matplotlib.pyplot as plt
+
+        self.plots.mkdir(exist_ok=True)
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        data = buf.getvalue()
+        (self.plots / f"{name}.png").write_bytes(data)
+        uri = "data:image/png;base64," + base64.b64encode(data).decode("ascii")
+        self.parts.append(
+            f'<figure class="plot" data-plot="{_e(name)}"><img alt="{_e(caption)}" src="{uri}">'
+            f"<figcaption>{_e(caption)}</figcaption></figure>"
+        )
+
+    def table(self, head: list[str], rows: list[list[str]], cls: str = "", attrs: list[list[str]] | None = None):
+        out = [
+            f'<table class="{cls}"><thead><tr>' + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr></thead><tbody>"
+        ]
+        for i, row in enumerate(rows):
+            cells = []
+            for j, v in enumerate(row):
+                a = attrs[i][j] if attrs is not None else ""
+                cells.append(f"<td{a}>{v}</td>")
+            out.append("<tr>" + "".join(cells) + "</tr>")
+        out.append("</tbody></table>")
+        self.parts.append("".join(out))
+
+
+_CSS = """
+body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:2em auto;max-width:1200px;padding:0 1em;
+color:#222;line-height:1.4}
+h1{margin-bottom:.2em} h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:2em}
+table{border-collapse:collapse;margin:.8em 0;font-size:.9em} th,td{border:1px solid #ccc;padding:.25em .5em;
+text-align:right} th{background:#f3f3f3} td:first-child,th:first-child{text-align:left}
+figure{margin:1em 0} figure img{max-width:100%} figcaption{font-size:.85em;color:#555}
+.meta{color:#555;font-size:.9em} pre{background:#f7f7f7;padding:.5em;overflow-x:auto;font-size:.8em;
+white-space:pre-wrap} details{margin:.4em 0} .decision{border:1px solid #ddd;padding:.5em;margin:.5em 0}
+.decision img{max-width:320px;float:right;margin-left:1em} .fallback{color:#a40000} .pair img{max-width:48%}
+nav a{margin-right:1em}
+"""
+
+
+def _setting_key(row: dict) -> tuple:
+    return tuple(row.get(k, "") for k in _setting_cols(row))
+
+
+def _setting_cols(row: dict) -> list[str]:
+    return [k for k in row if k in ("map", "vehicles", "planner", "grouping") or "." in k]
+
+
+def _setting_label(row: dict) -> str:
+    parts = [f"{row['map']}", f"{row['vehicles']} CAVs", f"planner {row['planner']}"]
+    if row.get("grouping"):
+        parts.append(f"grouping {row['grouping']}")
+    parts += [f"{k} {row[k]}" for k in row if "." in k]
+    return ", ".join(parts)
+
+
+def write_report(run_dir: str | Path, animation: bool = True) -> Path:
+    """Write ``report.html`` (and ``plots/*.png``, ``animation.gif``) into a finished run directory."""
+    run_dir = Path(run_dir)
+    rows = _read_csv(run_dir / "cells.csv")
+    if not rows:
+        raise ConfigError(f"{run_dir}: no cells.csv (not a finished run; finish it with --resume {run_dir})")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    page = _Page(run_dir)
+    meta = json.loads((run_dir / "run.json").read_text(encoding="utf-8")) if (run_dir / "run.json").is_file() else {}
+    experiment = {}
+    if (run_dir / "experiment.yaml").is_file():
+        experiment = yaml.safe_load((run_dir / "experiment.yaml").read_text(encoding="utf-8")) or {}
+    title = f"lmmcodrive report: {experiment.get('name') or run_dir.name}"
+    page.h(1, title)
+    page.p(
+        f'<span class="meta">run directory {_e(run_dir.name)}; command <code>{_e(meta.get("command", "?"))}</code>; '
+        f"lmmcodrive {_e(meta.get('lmmcodrive_version', '?'))} at {_e(meta.get('git_revision') or 'unknown revision')}"
+        f"; started {_e(meta.get('started_utc', '?'))} UTC; {len(rows)} cells</span>"
+    )
+    page.raw(
+        '<nav><a href="#table1">Table I</a><a href="#stats">Statistics</a><a href="#distributions">Distributions</a>'
+        '<a href="#ablation">Grouping ablation</a><a href="#timing">Timing</a><a href="#bev">BEV</a>'
+        '<a href="#lmm">LMM decisions</a></nav>'
+    )
+    _table1(page, rows)
+    _statistics(page, run_dir)
+    requests = {r["cell"]: _read_csv(run_dir / "episodes" / r["cell"] / "requests.csv") for r in rows}
+    rounds = {r["cell"]: _read_csv(run_dir / "episodes" / r["cell"] / "rounds.csv") for r in rows}
+    lmm_logs = {r["cell"]: _read_jsonl(run_dir / "episodes" / r["cell"] / "lmm.jsonl") for r in rows}
+    _distributions(page, rows, requests)
+    _ablation(page, rows, rounds, lmm_logs)
+    _timing(page, rows, rounds)
+    _bev(page, run_dir, rows, animation)
+    _decisions(page, run_dir, rows, lmm_logs)
+    body = "\n".join(page.parts)
+    text = (
+        f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{_e(title)}</title>'
+        f'<link rel="icon" href="data:,"><style>{_CSS}</style></head><body>\n{body}\n</body></html>\n'
+    )
+    out = run_dir / "report.html"
+    out.write_text(text, encoding="utf-8")
+    return out
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        line = line.strip()
+        if line:
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:  # a line cut by an interrupted write: shown as such, not dropped silently
+                out.append({"kind": "?", "errors": ["unreadable log line"], "fallback": "unreadable"})
+    return out
+
+
+def _by_setting(rows: list[dict]) -> dict[tuple, list[dict]]:
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for r in rows:
+        groups[_setting_key(r)].append(r)
+    return groups
+
+
+def _table1(page: _Page, rows: list[dict]) -> None:
+    page.h(2, "Table I: task completion time [s]", "table1")
+    page.p(
+        "T<sub>atc</sub>, T<sub>stc</sub>, T<sub>mtc</sub>: mean, standard deviation and maximum of drop-off minus "
+        "request time over the delivered requests of an episode, in simulated seconds."
+    )
+    for members in _by_setting(rows).values():
+        page.h(3, _setting_label(members[0]))
+        episodes = sorted({int(r["episode"]) for r in members})
+        methods = list(dict.fromkeys(r["method"] for r in members))
+        cell = {(r["method"], int(r["episode"])): r for r in members}
+        head = ["Method"] + [f"Ep{e} {c}" for e in episodes for c in ("T_atc", "T_stc", "T_mtc")]
+        body, attrs = [], []
+        for m in methods:
+            line, att = [_e(NAMES.get(m, m))], [""]
+            for e in episodes:
+                r = cell.get((m, e))
+                for c in ("T_atc", "T_stc", "T_mtc"):
+                    line.append(_fmt(r[c]) if r else "")
+                    att.append(f' data-cell="{_e(r["cell"])}" data-metric="{c}"' if r else "")
+            body.append(line)
+            attrs.append(att)
+        page.table(head, body, "table1", attrs)
+        head = ["Method", "episode", "served", "requests", "collisions", "deadlocks", "wait mean [s]", "planner ms"]
+        body, attrs = [], []
+        for r in members:
+            body.append(
+                [_e(NAMES.get(r["method"], r["method"])), r["episode"]]
+                + [
+                    _fmt(r[k], 0 if k != "wait_mean" and k != "planner_ms_median" else 2)
+                    for k in ("served", "requests", "collisions", "deadlocks", "wait_mean", "planner_ms_median")
+                ]
+            )
+            attrs.append(
+                ["", ""]
+                + [
+                    f' data-cell="{_e(r["cell"])}" data-metric="{k}"'
+                    for k in ("served", "requests", "collisions", "deadlocks", "wait_mean", "planner_ms_median")
+                ]
+            )
+        page.raw("<details><summary>served, safety and timing per episode</summary>")
+        page.table(head, body, "episodes", attrs)
+        page.raw("</details>")
+
+
+def _statistics(page: _Page, run_dir: Path) -> None:
+    page.h(2, "Means over episodes with 95 % confidence intervals", "stats")
+    summary = _read_csv(run_dir / "summary.csv")
+    if summary:
+        metrics = [m for m in ("T_atc", "wait_mean", "served", "collisions", "planner_ms_median") if m in summary[0]]
+        head = ["setting", "method", "episodes", *metrics]
+        body = []
+        for r in summary:
+            line = [_e(_setting_label(r)), _e(NAMES.get(r["method"], r["method"])), r["episodes"]]
+            for m in metrics:
+                lo, hi = _num(r[f"{m}_ci_low"]), _num(r[f"{m}_ci_high"])
+                ci = "" if math.isnan(lo) else f" [{lo:.2f}, {hi:.2f}]"
+                line.append(_fmt(r[m]) + ci)
+            body.append(line)
+        page.table(head, body, "summary")
+        page.p("Student's t interval over the episodes (one seed each); n/a with fewer than two episodes.")
+    paired = _read_csv(run_dir / "paired.csv")
+    if paired:
+        page.h(3, "Paired differences on the same episodes (second minus first)")
+        head = ["setting", "metric", "methods", "mean difference", "95 % CI", "n", "p (paired t)"]
+        body = []
+        for r in paired:
+            lo, hi = _num(r["ci_low"]), _num(r["ci_high"])
+            real = not math.isnan(lo) and (lo > 0 or hi < 0)
+            ci = "n/a" if math.isnan(lo) else f"[{lo:.2f}, {hi:.2f}]" + (" *" if real else "")
+            body.append(
+                [
+                    _e(_setting_label(r)),
+                    _e(r["metric"]),
+                    _e(f"{r['b']} - {r['a']}"),
+                    _fmt(r["diff"]),
+                    ci,
+                    r["n"],
+                    _fmt(r["p"], 3),
+                ]
+            )
+        page.table(head, body, "paired")
+        page.p("* the interval excludes zero: the difference is larger than the spread between episodes explains.")
+
+
+def _distributions(page: _Page, rows: list[dict], requests: dict[str, list[dict]]) -> None:
+    import matplotlib.pyplot as plt
+
+    page.h(2, "Wait and completion time distributions", "distributions")
+    for n, members in enumerate(_by_setting(rows).values()):
+        methods = list(dict.fromkeys(r["method"] for r in members))
+        waits, tcs = [], []
+        for m in methods:
+            reqs = [q for r in members if r["method"] == m for q in requests[r["cell"]]]
+            waits.append(
+                [_num(q["pickup_time"]) - _num(q["time"]) for q in reqs if not math.isnan(_num(q["pickup_time"]))]
+            )
+            tcs.append(
+                [_num(q["dropoff_time"]) - _num(q["time"]) for q in reqs if not math.isnan(_num(q["dropoff_time"]))]
+            )
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+        labels = [NAMES.get(m, m) for m in methods]
+        for ax, data, name in ((axes[0], waits, "wait [s]"), (axes[1], tcs, "task completion time [s]")):
+            if any(len(d) for d in data):
+                ax.boxplot([d if d else [math.nan] for d in data], tick_labels=labels, showfliers=True)
+            ax.set_ylabel(name)
+            ax.grid(axis="y", alpha=0.3)
+        fig.suptitle(_setting_label(members[0]), fontsize=10)
+        page.figure(
+            fig, f"distributions-{n + 1}", f"Wait and completion times over all episodes: {_setting_label(members[0])}"
+        )
+
+
+def _ablation(page: _Page, rows: list[dict], rounds: dict, lmm_logs: dict) -> None:
+    import matplotlib.pyplot as plt
+
+    page.h(2, "Graph-evolution ablation", "ablation")
+    page.p(
+        "Planner computation time per MPC round under each grouping method (the paper's box plot); the model's "
+        "latency for LMM groupings is shown apart, not in the planner's time. Recall: of the pairs of vehicles that "
+        "came within the collision margin in a round's executed steps, the share that were planned in one group."
+    )
+    by: dict[tuple, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
+    for r in rows:
+        if r.get("grouping"):
+            by[(r["map"], r["vehicles"], r["planner"])][r["grouping"]].append(r)
+    shown = 0
+    for (map_, vehicles, planner), groupings in by.items():
+        names = list(groupings)
+        times, latency, collisions, recall = [], [], [], []
+        for g in names:
+            cells = groupings[g]
+            times.append([_num(x["planner_s"]) * 1000 for c in cells for x in rounds[c["cell"]]])
+            latency.append(
+                [
+                    _num(x.get("latency")) * 1000
+                    for c in cells
+                    for x in lmm_logs[c["cell"]]
+                    if x.get("kind") == "group" and x.get("latency") is not None
+                ]
+            )
+            collisions.append(sum(_num(c["collisions"]) for c in cells))
+            close = sum(_num(x.get("close_pairs", 0)) for c in cells for x in rounds[c["cell"]])
+            grouped = sum(_num(x.get("close_pairs_grouped", 0)) for c in cells for x in rounds[c["cell"]])
+            recall.append(grouped / close if close else math.nan)
+        has_latency = any(latency)
+        fig, axes = plt.subplots(1, 3 + has_latency, figsize=(4 * (3 + has_latency), 3.8))
+        axes[0].boxplot([t if t else [math.nan] for t in times], tick_labels=names, showfliers=False)
+        axes[0].set_ylabel("planner time per MPC round [ms]")
+        axes[0].set_title("computation time")
+        k = 1
+        if has_latency:
+            axes[1].boxplot([v if v else [math.nan] for v in latency], tick_labels=names, showfliers=False)
+            axes[1].set_ylabel("model latency per grouping call [ms]")
+            axes[1].set_title("LMM latency (apart)")
+            k = 2
+        axes[k].bar(names, collisions, color="#c44")
+        axes[k].set_ylabel("collisions (all episodes)")
+        axes[k].set_title("collisions")
+        axes[k + 1].bar(names, [0 if math.isnan(x) else x for x in recall], color="#48a")
+        axes[k + 1].set_ylim(0, 1.05)
+        axes[k + 1].set_ylabel("recall of close pairs in one group")
+        axes[k + 1].set_title("grouping quality")
+        for ax in axes:
+            ax.grid(axis="y", alpha=0.3)
+        label = f"{map_}, {vehicles} CAVs, planner {planner}"
+        fig.suptitle(label, fontsize=10)
+        page.figure(fig, f"ablation-{shown + 1}", f"Grouping ablation: {label}")
+        body = []
+        for g, t, c, rc in zip(names, times, collisions, recall, strict=True):
+            med = sorted(t)[len(t) // 2] if t else math.nan
+            body.append([_e(g), str(len(t)), _fmt(med), _fmt(c, 0), _fmt(rc, 3)])
+        page.table(["grouping", "rounds", "median planner ms", "collisions", "recall"], body, "ablation")
+        shown += 1
+    if not shown:
+        page.p("No cooperative cells in this run (planner independent).")
+
+
+def _timing(page: _Page, rows: list[dict], rounds: dict) -> None:
+    import matplotlib.pyplot as plt
+
+    page.h(2, "Per-round timing over an episode", "timing")
+    first = rows[0]["episode"]
+    chosen = [r for r in rows if r["episode"] == first]
+    fig, ax = plt.subplots(figsize=(10, 3.6))
+    for r in chosen[:12]:
+        rs = rounds[r["cell"]]
+        ax.plot([_num(x["time"]) for x in rs], [_num(x["planner_s"]) * 1000 for x in rs], lw=0.8, label=r["cell"])
+    ax.set_xlabel("simulated time [s]")
+    ax.set_ylabel("planner time per round [ms]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=3)
+    page.figure(fig, "timing", f"Planner time per MPC round, episode {first} of each setting and method")
+
+
+def _bev(page: _Page, run_dir: Path, rows: list[dict], animation: bool) -> None:
+    page.h(2, "Bird's-eye views", "bev")
+    recorded = [r for r in rows if (run_dir / "episodes" / r["cell"] / "frames.npz").is_file()]
+    if recorded and not (run_dir / "bev_initial.png").is_file():
+        save_fig4(run_dir, recorded[0]["cell"])
+    pair = sorted(p.name for p in run_dir.glob("bev_*.png") if "-" not in p.stem)
+    if pair:
+        page.p(
+            "The paper's Fig. 4 pair: the scheduling BEV of the first episode at the start and after "
+            f"{_e(pair[-1].removeprefix('bev_round').removesuffix('.png'))} MPC rounds (as the LMM sees it)."
+        )
+        page.raw('<div class="pair">' + "".join(f'<img src="{_e(n)}" alt="{_e(n)}">' for n in pair) + "</div>")
+        texts = [run_dir / n.replace(".png", ".txt") for n in pair]
+        for t in texts:
+            if t.is_file():
+                page.raw(
+                    f"<details><summary>{_e(t.name)}</summary><pre>{_e(t.read_text(encoding='utf-8'))}</pre></details>"
+                )
+    gif = run_dir / "animation.gif"
+    if recorded and animation and not gif.is_file():
+        _animate(run_dir, recorded[0]["cell"], gif)
+    if gif.is_file():
+        page.p(
+            f"Animation of {_e(recorded[0]['cell'] if recorded else 'the first episode')} (one frame per "
+            f"MPC round, every {_e(_stride_note(run_dir))})."
+        )
+        page.raw('<img class="animation" src="animation.gif" alt="animation of an episode">')
+    if not pair and not gif.is_file():
+        page.p("No recorded episodes (render.record: false).")
+
+
+def _stride_note(run_dir: Path) -> str:
+    note = run_dir / "plots" / "animation.json"
+    if note.is_file():
+        k = json.loads(note.read_text(encoding="utf-8")).get("stride", 1)
+        return "round" if k == 1 else f"{k}th round"
+    return "round"
+
+
+def _load_cell_config(run_dir: Path, cell: str):
+    from lmmcodrive.config import ExperimentConfig, apply_overrides
+    from lmmcodrive.experiment.grid import _apply
+
+    config = apply_overrides(ExperimentConfig(), yaml.safe_load((run_dir / "config.yaml").read_text(encoding="utf-8")))
+    info_path = run_dir / "episodes" / cell / "cell.json"
+    if info_path.is_file():
+        values = json.loads(info_path.read_text(encoding="utf-8")).get("values", {})
+        config = _apply(config, values)
+    return config
+
+
+def save_fig4(run_dir: Path, cell: str, frames=None, config=None) -> None:
+    """The paper's Fig. 4 pair: the scheduling prompt (BEV and text, exactly as the LMM dispatcher sends them) of
+    the initial scene and of the scene after ``render.fig4_round`` rounds of ``cell`` (its frames, or read back)."""
+    from lmmcodrive.experiment.frames import load_frames
+    from lmmcodrive.maps import load_map
+    from lmmcodrive.render.bev import BEVRenderer
+    from lmmcodrive.schedule.lmm import schedule_prompt
+
+    config = config or _load_cell_config(run_dir, cell)
+    if frames is None:
+        path = run_dir / "episodes" / cell / "frames.npz"
+        if not path.is_file():
+            return
+        frames = load_frames(path, load_map(config.map.name, step=config.map.step))
+    renderer = BEVRenderer()
+    k = min(config.render.fig4_round, len(frames) - 1)
+    for name, frame in (("bev_initial", frames[0]), (f"bev_round{k}", frames[k])):
+        prompt = schedule_prompt(frame, config, renderer)
+        for j, (png, _) in enumerate(prompt.images):  # a tiled prompt: bev_initial.png, bev_initial-2.png, ...
+            (run_dir / (f"{name}.png" if j == 0 else f"{name}-{j + 1}.png")).write_bytes(png)
+        text = f"[system]\n{prompt.system}\n\n[user, with the image, template {prompt.template.label}]\n{prompt.user}"
+        (run_dir / f"{name}.txt").write_text(text + "\n", encoding="utf-8")
+
+
+def _animate(run_dir: Path, cell: str, out: Path) -> None:
+    from lmmcodrive.experiment.frames import load_frames
+    from lmmcodrive.maps import load_map
+    from lmmcodrive.render.animate import write_animation
+    from lmmcodrive.render.bev import BEVConfig
+
+    config = _load_cell_config(run_dir, cell)
+    frames = load_frames(run_dir / "episodes" / cell / "frames.npz", load_map(config.map.name, step=config.map.step))
+    stride = max(1, math.ceil(len(frames) / ANIMATION_FRAMES))
+    size = ANIMATION_SIZE
+    write_animation(frames[::stride], out, BEVConfig(width=size, height=size, font_size=10), fps=config.render.fps)
+    (run_dir / "plots").mkdir(exist_ok=True)
+    (run_dir / "plots" / "animation.json").write_text(json.dumps({"cell": cell, "stride": stride}) + "\n")
+
+
+def _decisions(page: _Page, run_dir: Path, rows: list[dict], logs: dict[str, list[dict]]) -> None:
+    page.h(2, "LMM decisions", "lmm")
+    asked = [r for r in rows if logs[r["cell"]]]
+    if not asked:
+        page.p("No cell of this run asked a model.")
+        return
+    for r in asked:
+        lines = logs[r["cell"]]
+        fallbacks = sum(1 for x in lines if x.get("fallback"))
+        tokens = sum((x.get("prompt_tokens") or 0) + (x.get("completion_tokens") or 0) for x in lines)
+        page.raw(
+            f"<details><summary>{_e(r['cell'])}: {len(lines)} calls, {fallbacks} fallbacks, {tokens} tokens</summary>"
+        )
+        for x in lines:
+            imgs = "".join(
+                f'<img loading="lazy" src="episodes/{_e(r["cell"])}/{_e(name)}" alt="image shown to the model">'
+                for name in x.get("images") or []
+                if (run_dir / "episodes" / r["cell"] / name).is_file()
+            )
+            fb = f'<span class="fallback">fallback: {_e(x["fallback"])}</span> ' if x.get("fallback") else ""
+            lat = x.get("latency")
+            head = (
+                f"t = {_fmt(x.get('time'), 1)} s, {_e(x.get('kind'))}, {fb}"
+                f"latency {_fmt(lat * 1000 if lat is not None else None, 0)} ms, tokens "
+                f"{_e(x.get('prompt_tokens'))} + {_e(x.get('completion_tokens'))}"
+                f"{', replayed' if x.get('replayed') else ''}; retrieved {_e(x.get('retrieved') or [])}"
+            )
+            parts = [f'<div class="decision">{imgs}<b>{head}</b>']
+            if x.get("prompt"):
+                parts.append(f"<details><summary>prompt</summary><pre>{_e(x['prompt'])}</pre></details>")
+            parts.append(f"<pre>{_e(x.get('response') or '')}</pre>")
+            if x.get("decision") is not None:
+                parts.append(f"<div>decision: <code>{_e(json.dumps(x['decision']))}</code></div>")
+            if x.get("errors"):
+                parts.append(f'<div class="fallback">errors: {_e("; ".join(map(str, x["errors"])))}</div>')
+            parts.append('<div style="clear:both"></div></div>')
+            page.raw("".join(parts))
+        page.raw("</details>")
