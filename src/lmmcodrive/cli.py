@@ -405,7 +405,8 @@ def _say_calls(console, model_cells, runtime) -> None:
     console.print(
         f"LMM {where['model']} at {where['endpoint_host'] or '(replay: no network)'}: {len(model_cells)} "
         f"{'cell asks' if len(model_cells) == 1 else 'cells ask'} it, at most {max(c['schedule'] for c in calls)} "
-        f"scheduling and {max(c['group'] for c in calls)} grouping calls per cell, {sum(c['total'] for c in calls)} in all before repairs (cache hits are free; spend guard "
+        f"scheduling and {max(c['group'] for c in calls)} grouping calls per cell, {sum(c['total'] for c in calls)} "
+        "in all before repairs (cache hits are free; spend guard "
         f"lmm.max_calls {config.lmm.max_calls}); cache {where['cache'] or 'off'} ({config.lmm.cache_mode})",
         markup=False,
         highlight=False,
