@@ -360,7 +360,7 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
         extra = {"lmm": runtime.describe()} if runtime is not None else {}
         extra["executor"] = {"name": executor, "jobs": jobs, "ray_address": getattr(args, "ray_address", None)}
         if not resume:
-            write_run_metadata(run_dir, experiment.base, " ".join(["lmmcodrive", *sys.argv[1:]]), extra)
+            write_run_metadata(run_dir, experiment.base, " ".join(["lmmcodrive", *args.argv]), extra)
             save_experiment(experiment, run_dir / "experiment.yaml")
         if runtime is not None:
             _say_calls(console, model_cells, runtime)
@@ -610,7 +610,7 @@ def cmd_map(args: argparse.Namespace) -> int:
     if config.preview.trips < 1:
         raise ConfigError("--trips must be at least 1")
     run_dir = create_run_dir(args.runs_dir, f"map-{Path(config.map.name).stem}", args.out)
-    write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *sys.argv[1:]]))
+    write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *args.argv]))
     summary = run_preview(config, run_dir)
     table = Table(title=f"lmmcodrive map: {summary['map']}", show_header=False)
     for key, value in summary.items():
@@ -723,7 +723,9 @@ def cmd_maps(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv  # the command as given, for run.json
     logging.basicConfig(
         level=logging.INFO if args.__dict__.get("verbose") else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",

@@ -46,7 +46,7 @@ def _num(v) -> float:
 def _fmt(v, digits: int = 2) -> str:
     x = _num(v)
     if math.isnan(x):
-        return "n/a" if v in ("", None, "nan") else html.escape(str(v))
+        return "n/a" if v is None or isinstance(v, float) or str(v).lower() in ("", "nan") else html.escape(str(v))
     return f"{x:.{digits}f}"
 
 

@@ -82,7 +82,8 @@ class Experiment:
     def cells(self) -> list[Cell]:
         """Every combination of the axes' values, in the grid's order (the last axis varies fastest), with the
         method and episode axes innermost so that a map's cells run together."""
-        order = sorted(self.axes, key=lambda a: (a in ("schedule.methods", "episode.episodes"), 0))
+        inner = {"schedule.methods": 1, "episode.episodes": 2}
+        order = sorted(self.axes, key=lambda a: inner.get(a, 0))
         varying = {a for a in order if len(self.axes[a]) > 1}
         cells: list[Cell] = []
         seen: dict[str, dict] = {}
@@ -130,7 +131,8 @@ def _cell_name(order, combo, varying, config: ExperimentConfig) -> str:
     parts = []
     for axis, part in zip(order, combo, strict=True):
         if axis in varying and axis not in ("schedule.methods", "episode.episodes"):
-            parts.extend(_token(k, v) for k, v in part.items() if k not in ("schedule.methods", "episode.episodes"))
+            named = [(k, v) for k, v in part.items() if k not in ("schedule.methods", "episode.episodes")]
+            parts.extend(_token(k, v) for k, v in named[:1])  # a linked axis is named by its first key
     parts += [
         _token("schedule.methods", config.schedule.methods[0]),
         _token("episode.episodes", config.episode.episodes[0]),

@@ -27,6 +27,7 @@ import os
 import shutil
 import tempfile
 import threading
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -106,6 +107,7 @@ class _Resources:
         self._given_runtime = runtime
         self._given_scenario = scenario
         self.budget_share = budget_share
+        self._warm: set[str] = set()
 
     def scenario(self, config: ExperimentConfig) -> Scenario:
         from lmmcodrive.experiment.compare import build_scenario
@@ -116,6 +118,34 @@ class _Resources:
         if key not in self._scenarios:
             self._scenarios[key] = build_scenario(config)
         return self._scenarios[key]
+
+    def warm_up(self, config: ExperimentConfig) -> None:
+        """Once per process and planner: plan one round of a throwaway world, all its vehicles in one group, so
+        that loading the compiled kernels (about half a second in a new process) is not timed as a cell's first
+        MPC round. The cell's own world, planner and random numbers are untouched."""
+        import numpy as np
+
+        from lmmcodrive.plan.planner import make_planner
+        from lmmcodrive.sim.demand import generate_requests
+        from lmmcodrive.sim.world import World
+
+        if config.planner.name in self._warm:
+            return
+        self._warm.add(config.planner.name)
+        scenario = self.scenario(config)
+        rng = np.random.default_rng(0)
+        requests = generate_requests(scenario.points, scenario.distances, rng, config.demand)
+        world = World(scenario.network, scenario.router, config, requests, rng, scenario.points)
+        problem = world.planning_problem()
+        if config.planner.name != "independent" and len(problem.x0) > 1:
+            problem = dataclasses.replace(problem, groups=(np.arange(len(problem.x0)),))
+        planner = make_planner(config.planner, config.vehicle)
+        try:
+            planner.plan(problem)
+        finally:
+            close = getattr(planner, "close", None)
+            if close is not None:
+                close()
 
     def runtime(self, config: ExperimentConfig, run: str):
         if self._given_runtime is not None:
@@ -153,6 +183,7 @@ def run_cell(
     from lmmcodrive.schedule import make_dispatcher
 
     config = cell.config
+    resources.warm_up(config)
     if work.exists():  # left by an interrupted run: the cell starts again
         shutil.rmtree(work)
     work.mkdir(parents=True)
@@ -192,6 +223,15 @@ def _init_worker(queue, budget_share: int) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's to handle: it cancels and stops us
+    parent = os.getppid()
+
+    def watch() -> None:  # a driver killed outright (SIGKILL) takes its workers with it: no orphan runs on
+        while True:
+            time.sleep(0.5)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
     _WORKER["queue"] = queue
     _WORKER["resources"] = _Resources(budget_share=budget_share)
 

@@ -1,0 +1,160 @@
+"""The same grid gives the same cells run here, in the process pool and as Ray tasks; cells.csv and cells.parquet
+hold every cell's metrics; a grid killed mid-run resumes to the same tables."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from lmmcodrive.experiment.execute import run_experiment
+from lmmcodrive.experiment.grid import experiment_from_dict
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+GRID = {
+    "name": "tiny",
+    "base": {
+        "fleet": {"vehicles": 3},
+        "demand": {"initial_requests": 3, "duration": 10.0, "wave_max": 2},
+        "episode": {"time_cap": 20.0},
+        "render": {"record": False},
+    },
+    "grid": {"groupings": ["manhattan", "none"], "methods": ["df", "fcfs"], "episodes": [1, 2]},
+}
+WALL = ("planner_ms", "_s")  # wall-clock columns differ from run to run
+
+
+def _untimed(rows):
+    return [{k: v for k, v in r.items() if not any(w in k for w in WALL)} for r in rows]
+
+
+def _csv(path):
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _cells(run_dir):
+    out = {}
+    for d in sorted((run_dir / "episodes").iterdir()):
+        metrics = json.loads((d / "metrics.json").read_text())
+        rounds = _csv(d / "rounds.csv")
+        out[d.name] = (_untimed([metrics])[0], _untimed(rounds), (d / "requests.csv").read_text())
+    return out
+
+
+@pytest.fixture(scope="module")
+def serial_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("serial")
+    run_experiment(experiment_from_dict(GRID), out, executor="serial")
+    return out
+
+
+def test_the_pool_gives_the_cells_of_a_serial_run(serial_run, tmp_path):
+    results = run_experiment(experiment_from_dict(GRID), tmp_path, executor="pool", jobs=2)
+    assert len(results) == 8
+    assert _cells(tmp_path) == _cells(serial_run)
+    assert _untimed(_csv(tmp_path / "cells.csv")) == _untimed(_csv(serial_run / "cells.csv"))
+    assert (tmp_path / "table1.md").read_text() == (serial_run / "table1.md").read_text()
+
+
+def test_cells_csv_and_parquet_hold_every_cell(serial_run):
+    import pyarrow.parquet as pq
+
+    rows = _csv(serial_run / "cells.csv")
+    assert [r["cell"] for r in rows][:3] == ["manhattan-df-ep1", "manhattan-df-ep2", "manhattan-fcfs-ep1"]
+    table = pq.read_table(serial_run / "cells.parquet").to_pylist()
+    assert len(rows) == len(table) == 8
+    for row, rec in zip(rows, table, strict=True):
+        metrics = json.loads((serial_run / "episodes" / row["cell"] / "metrics.json").read_text())
+        assert (row["map"], row["grouping"], row["method"], int(row["episode"])) == (
+            rec["map"],
+            rec["grouping"],
+            rec["method"],
+            rec["episode"],
+        )
+        for key in ("T_atc", "served", "collisions", "requests", "vehicle_km"):
+            assert float(row[key]) == pytest.approx(metrics[key], nan_ok=True)
+            assert (rec[key] is None and metrics[key] != metrics[key]) or rec[key] == pytest.approx(metrics[key])
+    summary = _csv(serial_run / "summary.csv")
+    assert {(r["grouping"], r["method"]) for r in summary} == {
+        ("manhattan", "df"),
+        ("manhattan", "fcfs"),
+        ("none", "df"),
+        ("none", "fcfs"),
+    }
+    paired = _csv(serial_run / "paired.csv")
+    assert {(r["grouping"], r["a"], r["b"], r["metric"]) for r in paired} >= {("manhattan", "df", "fcfs", "wait_mean")}
+    md = (serial_run / "table1.md").read_text()
+    assert "### map gridtown, vehicles 3, planner admm, grouping manhattan" in md and "grouping none" in md
+
+
+def test_ray_tasks_give_the_cells_of_the_pool(serial_run, tmp_path):
+    pytest.importorskip("ray", reason='Ray is an optional extra: pip install "lmmcodrive[ray]"')
+    run_experiment(experiment_from_dict(GRID), tmp_path, executor="ray", jobs=2)
+    assert _cells(tmp_path) == _cells(serial_run)
+    assert _untimed(_csv(tmp_path / "cells.csv")) == _untimed(_csv(serial_run / "cells.csv"))
+    assert not [p for p in (tmp_path / "episodes").iterdir() if p.name.endswith(".partial")]
+
+
+def _cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "lmmcodrive", *args], cwd=ROOT, capture_output=True, text=True, timeout=600
+    )
+
+
+def test_a_killed_grid_resumes_to_the_same_tables(serial_run, tmp_path):
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(GRID))
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "lmmcodrive",
+            "experiment",
+            str(path),
+            "--jobs",
+            "2",
+            "--out",
+            str(killed),
+            "--no-report",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 300
+    while not [p for p in killed.glob("episodes/*/metrics.json") if not p.parent.name.startswith(".")]:
+        assert proc.poll() is None, "the grid ended before it could be killed"
+        assert time.time() < deadline
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)  # the driver dies outright; its workers follow it
+    proc.wait(30)
+    time.sleep(1.5)
+    snapshot = sorted(p.name for p in (killed / "episodes").iterdir())
+    time.sleep(1.5)
+    assert sorted(p.name for p in (killed / "episodes").iterdir()) == snapshot  # no orphan worker goes on
+    finished = [n for n in snapshot if not n.startswith(".")]
+    assert 1 <= len(finished) < 8 and not (killed / "cells.csv").exists()
+    for name in finished:
+        assert (killed / "episodes" / name / "metrics.json").is_file()
+    kept = {n: (killed / "episodes" / n / "metrics.json").stat().st_mtime_ns for n in finished}
+
+    again = _cli("experiment", str(path), "--out", str(killed))
+    assert again.returncode == 2 and "--resume" in again.stderr
+    resumed = _cli("experiment", "--resume", str(killed), "--jobs", "2", "--no-report")
+    assert resumed.returncode == 0, resumed.stderr
+    assert _cells(killed) == _cells(serial_run)
+    assert (killed / "table1.md").read_text() == (serial_run / "table1.md").read_text()
+    assert not [p for p in (killed / "episodes").iterdir() if p.name.endswith(".partial")]
+    assert {n: (killed / "episodes" / n / "metrics.json").stat().st_mtime_ns for n in finished} == kept

@@ -1,0 +1,150 @@
+"""report.html in a real headless browser (Debian's chromium and chromium-driver, driven by selenium): it loads
+from the run directory with no network and no console error, its tables equal cells.csv, every image (plots, the
+Fig. 4 pair, the animation, the images the model was shown) is there, and a screenshot is kept as an artefact."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+
+from lmmcodrive.cli import main
+from tests.lmm.server import reading_model
+from tests.support import REPO
+
+pytestmark = pytest.mark.slow
+
+ARTIFACTS = Path(os.environ.get("LMMCODRIVE_TEST_ARTIFACTS", REPO / "test-artifacts"))
+
+
+def _browser():
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    driver = shutil.which("chromedriver")
+    if not chromium or not driver:
+        why = "needs Debian's chromium and chromium-driver (apt-get install chromium chromium-driver)"
+        if os.environ.get("CI"):
+            pytest.fail(f"the report test {why}; .ci/run installs them")
+        pytest.skip(f"the report test {why}")
+    webdriver = pytest.importorskip("selenium.webdriver", reason="needs selenium (the test extra)")
+    options = webdriver.ChromeOptions()
+    options.binary_location = chromium
+    for arg in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--window-size=1280,2400",
+        "--disable-dev-shm-usage",
+    ):
+        options.add_argument(arg)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    from selenium.webdriver.chrome.service import Service
+
+    return webdriver.Chrome(service=Service(driver), options=options)
+
+
+@pytest.fixture(scope="module")
+def lmm_run(tmp_path_factory):
+    """A small grid with LMM scheduling and grouping cells, run through the CLI against a scripted server."""
+    from tests.lmm.conftest import SECRET
+    from tests.lmm.server import ScriptedServer
+
+    tmp = tmp_path_factory.mktemp("report")
+    server = ScriptedServer(reading_model, 300.0)
+    old = {k: os.environ.get(k) for k in ("OPENAI_API_KEY", "XDG_CACHE_HOME", "OPENAI_BASE_URL")}
+    os.environ.update(OPENAI_API_KEY=SECRET, XDG_CACHE_HOME=str(tmp / "xdg"))
+    os.environ.pop("OPENAI_BASE_URL", None)
+    try:
+        exp = {
+            "name": "report-test",
+            "base": {
+                "fleet": {"vehicles": 3},
+                "demand": {"initial_requests": 3, "duration": 10.0, "wave_max": 2},
+                "episode": {"time_cap": 70.0},
+                "lmm": {"base_url": server.url, "group_every": 5},
+            },
+            "grid": {"groupings": ["manhattan", "none", "lmm"], "methods": ["df", "lmm"], "episodes": [1, 2]},
+        }
+        path = tmp / "exp.yaml"
+        path.write_text(yaml.safe_dump(exp))
+        out = tmp / "run"
+        assert main(["experiment", str(path), "--out", str(out), "--jobs", "2"]) == 0
+        return out
+    finally:
+        server.close()
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def test_the_report_loads_offline_and_shows_what_the_run_measured(lmm_run):
+    report = lmm_run / "report.html"
+    assert report.is_file() and (lmm_run / "plots" / "ablation-1.png").is_file()
+    text = report.read_text()
+    assert "lmmcodrive experiment" in text  # the command as given
+    assert "http://" not in text.replace(">http://", "") and "https://" not in text  # nothing fetched
+    rows = {r["cell"]: r for r in csv.DictReader((lmm_run / "cells.csv").open(newline=""))}
+    browser = _browser()
+    try:
+        browser.get(report.as_uri())
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        browser.save_screenshot(str(ARTIFACTS / "report.png"))
+        errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+        assert not errors, errors
+        cells = browser.execute_script(
+            "return [...document.querySelectorAll('td[data-cell]')].map(td => [td.dataset.cell, td.dataset.metric,"
+            " td.textContent])"
+        )
+        assert len(cells) >= len(rows) * 3
+        for cell, metric, shown in cells:
+            value = float(rows[cell][metric])
+            if math.isnan(value):
+                assert shown == "n/a", (cell, metric, shown)
+            else:
+                assert float(shown) == pytest.approx(value, abs=0.006), (cell, metric, shown)
+        # plots inline; the Fig. 4 pair, the animation and (in closed <details>, loaded lazily) the model's images
+        # are files: open everything and load it all now
+        browser.execute_script(
+            "document.querySelectorAll('details').forEach(d => d.open = true);"
+            "document.querySelectorAll('img[loading=lazy]').forEach(i => i.loading = 'eager')"
+        )
+        images = browser.execute_script(
+            "return [...document.images].map(i => [i.getAttribute('src').slice(0, 40), i.complete, i.naturalWidth])"
+        )
+        import time
+
+        deadline = time.time() + 30
+        while not all(ok and w > 0 for _, ok, w in images) and time.time() < deadline:
+            time.sleep(0.2)
+            images = browser.execute_script(
+                "return [...document.images].map(i => [i.getAttribute('src').slice(0,40), i.complete, i.naturalWidth])"
+            )
+        assert all(ok and w > 0 for _, ok, w in images), [i for i in images if not (i[1] and i[2] > 0)]
+        srcs = [s for s, _, _ in images]
+        assert sum(s.startswith("data:image/png") for s in srcs) >= 4  # distributions, ablation, timing
+        assert "animation.gif" in srcs and "bev_initial.png" in srcs
+        assert any(s.startswith("episodes/") and "/images/" in s for s in srcs)  # what the model saw
+        decisions = browser.execute_script("return document.querySelectorAll('.decision').length")
+        logged = sum(
+            len((lmm_run / "episodes" / c / "lmm.jsonl").read_text().splitlines())
+            for c in rows
+            if (lmm_run / "episodes" / c / "lmm.jsonl").is_file()
+        )
+        assert decisions == logged > 0
+        ablation = browser.execute_script(
+            "return [...document.querySelectorAll('table.ablation tbody tr')].map(r => r.cells[0].textContent)"
+        )
+        assert ablation == ["manhattan", "none", "lmm"]
+    finally:
+        browser.quit()
+
+
+def test_report_of_an_unfinished_run_is_a_clear_error(tmp_path, capsys):
+    assert main(["report", str(tmp_path)]) == 2
+    assert "no cells.csv" in capsys.readouterr().err
