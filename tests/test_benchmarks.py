@@ -19,6 +19,11 @@ ROOT = Path(__file__).resolve().parents[1]
         ("render.py", ["--frames", "2"], {"results"}),
         ("fleet.py", ["--time-cap", "5"], {"results"}),
         ("towns.py", ["--episodes", "1", "--methods", "df", "--time-cap", "3", "--duration", "0"], {"rows", "summary"}),
+        (
+            "experiment.py",
+            ["--map", "gridtown", "--episodes", "1", "--time-cap", "5", "--executors", "serial,pool"],
+            {"results"},
+        ),
         ("retrieval.py", ["--sizes", "100", "--rounds", "2", "--queries", "2"], {"embedders", "sizes"}),
         ("lmm_overhead.py", ["--time-cap", "12"], {"schedule_ms", "group_ms", "episode_manhattan", "episode_lmm"}),
         (

@@ -158,3 +158,30 @@ def test_a_killed_grid_resumes_to_the_same_tables(serial_run, tmp_path):
     assert (killed / "table1.md").read_text() == (serial_run / "table1.md").read_text()
     assert not [p for p in (killed / "episodes").iterdir() if p.name.endswith(".partial")]
     assert {n: (killed / "episodes" / n / "metrics.json").stat().st_mtime_ns for n in finished} == kept
+
+
+def test_ctrl_c_stops_the_pool_and_leaves_no_cell_taken_as_finished(tmp_path):
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(GRID))
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lmmcodrive", "experiment", str(path), "--jobs", "2", "--out", str(out), "--no-report"],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 300
+    while not [p for p in out.glob("episodes/.*.partial")]:
+        assert proc.poll() is None and time.time() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in err
+    snapshot = sorted(p.name for p in (out / "episodes").iterdir())
+    time.sleep(2.0)
+    assert sorted(p.name for p in (out / "episodes").iterdir()) == snapshot  # the workers stopped
+    for name in snapshot:
+        if not name.startswith("."):
+            assert (out / "episodes" / name / "metrics.json").is_file()
+    assert not (out / "cells.csv").exists()

@@ -468,10 +468,14 @@ def _run_pool(todo, run_dir, results, progress, jobs) -> None:
             if progress.cell_done:
                 progress.cell_done(by_name[name], results[name])
     except BaseException:
+        workers = list((getattr(pool, "_processes", None) or {}).values())
         pool.shutdown(wait=False, cancel_futures=True)
-        for proc in list(getattr(pool, "_processes", {}).values()):  # a running cell is left as .partial
+        for proc in workers:  # a running cell is left as .partial
             with contextlib.suppress(Exception):
                 proc.terminate()
+        for proc in workers:
+            with contextlib.suppress(Exception):
+                proc.join(timeout=5)
         raise
     else:
         pool.shutdown(wait=True)
@@ -495,7 +499,7 @@ def _run_ray(todo, run_dir, results, progress, address) -> None:
                 ignore_reinit_error=True,
                 log_to_driver=False,
                 include_dashboard=False,
-                runtime_env={"env_vars": _ray_env()},
+                runtime_env={"env_vars": _ray_env(address)},
                 **kwargs,
             )
         except Exception as exc:  # ConnectionError and Ray's own errors: say where, in one line
@@ -532,8 +536,13 @@ def _run_ray(todo, run_dir, results, progress, address) -> None:
             ray.shutdown()
 
 
-def _ray_env() -> dict:
-    keep = ("OPENAI_API_KEY", "OPENAI_BASE_URL", "LMMCODRIVE_MAPS", "XDG_CACHE_HOME", "OPENBLAS_CORETYPE")
+def _ray_env(address: str | None) -> dict:
+    """Variables a cluster's workers get from the driver: where maps are and the endpoint (never the API key,
+    which Ray would keep in its session files; a cluster's nodes need OPENAI_API_KEY set themselves). A local
+    instance's workers inherit the driver's environment."""
+    if not address:
+        return {}
+    keep = ("OPENAI_BASE_URL", "LMMCODRIVE_MAPS", "OPENBLAS_CORETYPE")
     return {k: os.environ[k] for k in keep if k in os.environ}
 
 
