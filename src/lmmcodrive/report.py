@@ -75,6 +75,7 @@ class _Page:
         import matplotlib.pyplot as plt
 
         self.plots.mkdir(exist_ok=True)
+        fig.tight_layout()
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
         plt.close(fig)

@@ -280,8 +280,8 @@ def _ray_cell(cell: Cell, run: str, shipped: dict | None) -> dict:
                 lmm=dataclasses.replace(config.lmm, cache=str(cache_path)),
                 memory=dataclasses.replace(config.memory, path=str(memory_path)),
             )
-        resources = _Resources()
-        work = tmp_p / "cell"
+        resources = _WORKER.setdefault("resources", _Resources())  # a Ray worker runs many tasks: keep its
+        work = tmp_p / "cell"  # scenarios and warm kernels; its LMM runtimes are the task's own (its copies)
         try:
             run_cell(dataclasses.replace(cell, config=config), work, resources, run)
         finally:
