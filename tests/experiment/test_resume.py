@@ -15,7 +15,20 @@ import pytest
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[2]
-ARGS = ["--methods", "df,fcfs", "--episodes", "1,2", "--vehicles", "3", "--duration", "10", "--time-cap", "25"]
+ARGS = [
+    "--methods",
+    "df,fcfs",
+    "--episodes",
+    "1,2",
+    "--vehicles",
+    "3",
+    "--duration",
+    "10",
+    "--time-cap",
+    "25",
+    "--jobs",
+    "1",
+]  # one episode after another, so that df-ep1 is finished when df-ep2 is (the pool: test_executors)
 
 
 def _cli(*args, **kw):
