@@ -23,3 +23,7 @@ class LMMError(LMMCoDriveError):
 
 class ReplayMiss(LMMError):
     """Replay mode met a decision that is not in the record/replay cache."""
+
+
+class ExperimentError(LMMCoDriveError):
+    """An experiment could not finish (a worker died, a Ray task failed); its finished cells are kept."""

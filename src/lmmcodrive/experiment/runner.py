@@ -24,6 +24,7 @@ import csv
 import dataclasses
 import json
 import os
+import platform
 import shutil
 import tempfile
 import threading
@@ -32,7 +33,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from lmmcodrive.config import ExperimentConfig, to_dict
-from lmmcodrive.errors import ConfigError
+from lmmcodrive.errors import ConfigError, ExperimentError
 from lmmcodrive.experiment.episode import EpisodeResult, Scenario, run_episode
 from lmmcodrive.experiment.grid import Cell
 
@@ -75,10 +76,11 @@ def _write_rows(path: Path, rows: list[dict]) -> None:
         writer.writerows(rows)
 
 
-def write_cell_files(out: Path, cell: Cell, result: EpisodeResult) -> None:
-    """The files of a finished cell into ``out`` (metrics.json last)."""
+def write_cell_files(out: Path, cell: Cell, result: EpisodeResult, wall_s: float | None = None) -> None:
+    """The files of a finished cell into ``out`` (metrics.json last); ``wall_s``: how long the episode ran."""
     out.mkdir(parents=True, exist_ok=True)
-    info = {"name": cell.name, "method": result.method, "episode": result.episode, "values": cell.values}
+    info = {"name": cell.name, "method": result.method, "episode": result.episode, "values": cell.values,
+            "wall_s": wall_s, "host": platform.node(), "pid": os.getpid()}  # fmt: skip
     (out / "cell.json").write_text(json.dumps(info, indent=2, default=str) + "\n", encoding="utf-8")
     _write_rows(out / "requests.csv", result.requests)
     _write_rows(out / "rounds.csv", result.rounds)
@@ -192,6 +194,7 @@ def run_cell(
         session = resources.runtime(config, run).session(cell.name, work / "lmm.jsonl")
         session.image_dir = work / "images"
     planner = make_planner(config.planner, config.vehicle)
+    started = time.perf_counter()
     try:
         dispatcher = make_dispatcher(cell.method, session=session, config=config)
         result = run_episode(
@@ -210,7 +213,7 @@ def run_cell(
             close()
         if session is not None:
             session.close()
-    write_cell_files(work, cell, result)
+    write_cell_files(work, cell, result, round(time.perf_counter() - started, 3))
     return result
 
 
@@ -463,7 +466,13 @@ def _run_pool(todo, run_dir, results, progress, jobs) -> None:
     try:
         futures = [pool.submit(_pool_cell, _batch_planner(c), str(run_dir), run_dir.name) for c in todo]
         for fut in cf.as_completed(futures):
-            name = fut.result()
+            try:
+                name = fut.result()
+            except cf.process.BrokenProcessPool:
+                raise ExperimentError(
+                    f"a worker process died (killed, or out of memory) while running cells of {run_dir}; the finished "
+                    f"cells are kept: --resume {run_dir} runs the others"
+                ) from None
             results[name] = load_cell(run_dir, name)
             if progress.cell_done:
                 progress.cell_done(by_name[name], results[name])
