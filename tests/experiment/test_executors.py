@@ -185,3 +185,23 @@ def test_ctrl_c_stops_the_pool_and_leaves_no_cell_taken_as_finished(tmp_path):
         if not name.startswith("."):
             assert (out / "episodes" / name / "metrics.json").is_file()
     assert not (out / "cells.csv").exists()
+
+
+def test_a_worker_that_dies_stops_the_run_with_a_clear_error(tmp_path):
+    import multiprocessing
+    import threading
+
+    from lmmcodrive.errors import ExperimentError
+
+    def kill_a_worker():
+        deadline = time.time() + 120
+        while not list(tmp_path.glob("episodes/.*.partial")) and time.time() < deadline:
+            time.sleep(0.05)
+        os.kill(multiprocessing.active_children()[0].pid, signal.SIGKILL)
+
+    killer = threading.Thread(target=kill_a_worker, daemon=True)
+    killer.start()
+    with pytest.raises(ExperimentError, match=r"a worker process died.*--resume"):
+        run_experiment(experiment_from_dict(GRID), tmp_path, executor="pool", jobs=2)
+    killer.join(5)
+    assert not (tmp_path / "cells.csv").exists()
