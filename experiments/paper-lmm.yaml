@@ -1,5 +1,6 @@
 # paper.yaml with the LMM: its scheduling rows beside the baselines, and its groupings in the ablation.
-#   lmmcodrive experiment experiments/paper-lmm.yaml --lmm-... (endpoint: $OPENAI_BASE_URL or lmm.base_url below)
+#   lmmcodrive experiment experiments/paper-lmm.yaml --lmm-base-url http://localhost:8000/v1 --lmm-model NAME
+# (or $OPENAI_BASE_URL, or lmm.base_url below; OPENAI_API_KEY for OpenAI itself)
 # Check the endpoint first with `lmmcodrive lmm check`; --dry-run prints how many calls the grid may make.
 name: paper-lmm
 description: Town10HD, 10 CAVs, episodes 1-4; FCFS, DF, Hungarian, LMM; grouping manhattan, all, none, lmm.

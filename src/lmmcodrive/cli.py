@@ -169,13 +169,14 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument(
         "file", nargs="?", metavar="FILE.yaml", help="experiment file: base: and grid: (docs/experiments.md)"
     )
-    ex.add_argument("--out", metavar="DIR", help="run directory to write (default: runs/<time>-<name>)")
+    ex.add_argument("--out", metavar="DIR", help="run directory to write (default: runs/<time>-<name>-<maps>)")
     ex.add_argument("--runs-dir", default="runs", metavar="DIR", help="where new run directories go (default: runs)")
     ex.add_argument("--resume", metavar="RUN_DIR", help="finish an interrupted experiment: finished cells are kept")
     ex.add_argument(
         "--dry-run", action="store_true", help="list the cells (and the model calls of LMM cells); run none"
     )
     _add_execution(ex)
+    _add_lmm(ex)
     ex.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
     ex.set_defaults(func=cmd_experiment)
 
@@ -553,21 +554,36 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from lmmcodrive.errors import ConfigError
     from lmmcodrive.experiment.grid import experiment_from_dict, load_experiment
 
+    flags = {d: getattr(args, d) for d in _LMM_FLAGS if getattr(args, d, None) is not None}
     if args.resume:
-        if args.file or args.out:
-            raise ConfigError("--resume uses the run's own experiment.yaml; drop FILE and --out")
+        if args.file or args.out or flags:
+            dropped = ["FILE"] * bool(args.file) + ["--out"] * bool(args.out)
+            dropped += [f"--{d.replace('_', '-')}" for d in flags]
+            raise ConfigError(f"--resume uses the run's own experiment.yaml; drop {', '.join(dropped)}")
         source = Path(args.resume) / "experiment.yaml"
         if not source.is_file():
             raise ConfigError(f"--resume {args.resume}: not an experiment run directory (no experiment.yaml)")
         experiment = experiment_from_dict(yaml.safe_load(source.read_text(encoding="utf-8")))
         args.out = args.resume
     elif args.file:
-        experiment = load_experiment(args.file)
+        experiment = load_experiment(args.file, _overrides(flags))
     else:
         raise ConfigError("experiment: name an experiment file (FILE.yaml) or --resume RUN_DIR")
     if args.dry_run:
         return _dry_run(experiment, args)
     return _run_grid(args, experiment, experiment.name, with_map_picture=False)
+
+
+#: the LMM and memory options an experiment takes from the command line (over its base: section)
+_LMM_FLAGS = ("lmm_base_url", "lmm_model", "lmm_cache", "lmm_cache_mode", "memory", "retrieval", "top_k")
+
+
+def _overrides(flags: dict) -> dict:
+    out: dict = {}
+    for dest, value in flags.items():
+        section, key = _FLAGS[dest]
+        out.setdefault(section, {})[key] = value
+    return out
 
 
 def _dry_run(experiment, args) -> int:
@@ -584,6 +600,14 @@ def _dry_run(experiment, args) -> int:
             total += calls["total"]
             line += f"\tLMM: <= {calls['schedule']} scheduling + {calls['group']} grouping calls"
         print(line)
+    asking = [c for c in cells if needs_model(c.config, c.method)]
+    if asking:
+        from lmmcodrive.lmm.client import endpoint_host
+        from lmmcodrive.lmm.runtime import resolve_base_url
+
+        lmm = asking[0].config.lmm
+        where = endpoint_host(resolve_base_url(lmm)) or "OpenAI"
+        print(f"LMM {lmm.model} at {where}, cache {lmm.cache or 'default'} ({lmm.cache_mode})")
     print(f"{len(cells)} cells, {executor} with {jobs} job{'s' if jobs > 1 else ''}; "
           f"model calls at most {total} before repairs (cache hits are free)")  # fmt: skip
     return 0

@@ -99,14 +99,26 @@ def test_dry_run_lists_cells_and_model_calls(tmp_path, capsys):
             }
         )
     )
-    assert main(["experiment", str(path), "--dry-run"]) == 0
+    assert main(["experiment", str(path), "--dry-run", "--lmm-model", "vl-7b", "--lmm-base-url", "http://h:8/v1"]) == 0
     out = capsys.readouterr().out.splitlines()
+    assert "LMM vl-7b at h:8, cache default (record)" in out  # flags go over the file's base:
     assert out[0].startswith("df-ep1\t") and "LMM" not in out[0]
     assert out[2].startswith("lmm-ep1\t") and "<= 10 scheduling + 0 grouping calls" in out[2]
     assert out[-1].startswith("4 cells,") and "model calls at most 20" in out[-1]
     assert not (tmp_path / "runs").exists()
 
 
-def test_experiment_needs_a_file_or_resume(capsys):
+def test_experiment_needs_a_file_or_resume(capsys, tmp_path):
     assert main(["experiment"]) == 2
     assert "name an experiment file" in capsys.readouterr().err
+    assert main(["experiment", "--resume", str(tmp_path), "--lmm-model", "m"]) == 2
+    assert "drop --lmm-model" in capsys.readouterr().err
+
+
+def test_experiment_yaml_of_a_run_keeps_no_credentials(tmp_path):
+    from lmmcodrive.experiment.grid import save_experiment
+
+    exp = experiment_from_dict({"base": {"lmm": {"base_url": "https://user:pw@host:8/v1?api-key=s3"}}, "grid": {}})
+    save_experiment(exp, tmp_path / "experiment.yaml")
+    text = (tmp_path / "experiment.yaml").read_text()
+    assert "host:8" in text and "pw" not in text and "s3" not in text

@@ -206,8 +206,9 @@ def experiment_from_dict(data: Any, name: str = "experiment") -> Experiment:
     return experiment
 
 
-def load_experiment(path: str | Path) -> Experiment:
-    """Read an experiment file (see the module docstring)."""
+def load_experiment(path: str | Path, overrides: dict | None = None) -> Experiment:
+    """Read an experiment file (see the module docstring); ``overrides`` (nested, e.g. from command-line flags)
+    go over its ``base:``."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: no such experiment file")
@@ -215,6 +216,13 @@ def load_experiment(path: str | Path) -> Experiment:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    if overrides:
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping with base: and grid:")
+        base = dict(data.get("base") or {})
+        for section, values in overrides.items():
+            base[section] = {**(base.get(section) or {}), **values}
+        data = {**data, "base": base}
     return experiment_from_dict(data, path.stem)
 
 
@@ -230,8 +238,13 @@ def comparison(config: ExperimentConfig, name: str = "compare") -> Experiment:
 
 def save_experiment(experiment: Experiment, path: Path) -> None:
     """``experiment.yaml`` of a run: the file as given (base and grid), to resume it."""
+    from lmmcodrive.lmm.client import redact_url
+
     data = dict(experiment.source)
     data.setdefault("name", experiment.name)
+    lmm = (data.get("base") or {}).get("lmm")
+    if isinstance(lmm, dict) and lmm.get("base_url"):  # never credentials or query strings on disk
+        data["base"] = {**data["base"], "lmm": {**lmm, "base_url": redact_url(lmm["base_url"])}}
     path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
 
 
