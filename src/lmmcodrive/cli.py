@@ -637,6 +637,8 @@ def cmd_map(args: argparse.Namespace) -> int:
     write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *args.argv]))
     summary = run_preview(config, run_dir)
     table = Table(title=f"lmmcodrive map: {summary['map']}", show_header=False)
+    table.add_column("key", no_wrap=True)  # keys stay whole: scripts and users grep for them
+    table.add_column("value", overflow="fold")
     for key, value in summary.items():
         table.add_row(key, str(value))
     console = Console()
