@@ -44,7 +44,13 @@ def test_run_on_builtin_town_writes_picture_and_summary(tmp_path):
 def test_run_by_name_through_maps_env(tmp_path):
     maps_dir = shared_map("Town10HD").parent
     out = lmmcodrive(
-        "map", "--map", "Town10HD", "--out", str(tmp_path), "--trips", "2",
+        "map",
+        "--map",
+        "Town10HD",
+        "--out",
+        str(tmp_path),
+        "--trips",
+        "2",
         env={"LMMCODRIVE_MAPS": str(maps_dir), "COLUMNS": "60"},  # a narrow terminal must not split the keys
     )
     assert out.returncode == 0, out.stderr

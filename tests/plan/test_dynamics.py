@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lmmcodrive.plan.dynamics import VehicleParams, jacobians, rollout, step
+from lmmcodrive.plan.dynamics import VehicleParams, clip_inputs, jacobians, rollout, rollout_applied, step
 
 P = VehicleParams()
 
@@ -50,3 +50,21 @@ def test_jacobians_match_finite_differences(rng):
         e[j] = h
         fd = (step(x, u + e, P) - step(x, u - e, P)) / (2 * h)
         assert np.allclose(B[:, :, j], fd, atol=1e-6)
+
+
+def test_rollout_is_clip_then_step_at_every_step():
+    """The vectorised rollout is exactly ``clip_inputs`` then ``step``, one step at a time: inputs beyond their
+    bounds, hard braking that would reverse, and a batch of several leading dimensions."""
+    rng = np.random.default_rng(3)
+    x0 = np.concatenate([rng.normal(0, 50, (2, 5, 2)), rng.uniform(-3, 3, (2, 5, 1)), rng.uniform(0, 6, (2, 5, 1))], -1)
+    U = rng.normal(0, 1, (2, 5, 15, 2)) * [0.8, 8.0]
+    U[0, :, :, 1] = -8.0  # full braking: these cars stop within the horizon
+    X, applied = rollout_applied(x0, U, P)
+    x = x0
+    for t in range(U.shape[-2]):
+        u = clip_inputs(U[..., t, :], x, P)
+        assert np.array_equal(applied[..., t, :], u)
+        x = step(x, u, P)
+        assert np.array_equal(X[..., t + 1, :], x)
+    assert (X[..., 3] >= 0).all()
+    assert (applied[..., 1] > np.clip(U[..., 1], P.accel_min, P.accel_max)).any()  # the speed floor acted

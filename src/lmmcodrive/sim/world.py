@@ -45,6 +45,10 @@ class Status(IntEnum):
     OCCUPIED = 2
 
 
+# Plain ints for the per-step loops (an IntEnum member lookup costs a metaclass __getattr__ each time).
+_FREE, _ASSIGNED, _OCCUPIED = int(Status.FREE), int(Status.ASSIGNED), int(Status.OCCUPIED)
+
+
 @dataclass
 class RequestRecord:
     """What happened to one request; times [s], distances [m]; NaN until it happens."""
@@ -345,15 +349,16 @@ class World:
         idx = self.active
         dt, steps = self.config.vehicle.dt, self.config.planner.execute
         changed: set[int] = set()
+        watch, targets = self._event_targets()
         for k in range(1, steps + 1):
             new = self.x.copy()
             new[idx] = plan.X[:, k]
             moved = np.linalg.norm(new[:, :2] - self.x[:, :2], axis=1)
             self.odometer += moved
-            self.empty_odometer += np.where(self.status == Status.OCCUPIED, 0.0, moved)
+            self.empty_odometer += np.where(self.status == _OCCUPIED, 0.0, moved)
             self.x = new
             t = self.time + k * dt
-            changed |= self._events(t)
+            changed |= self._events(t, watch, targets)
             self._check_collisions(t)
         self.U[idx] = shift_inputs(plan.U, steps)
         self.time = round(self.time + steps * dt, 9)
@@ -362,30 +367,45 @@ class World:
         for i in sorted(changed):
             self._on_event(i)
 
-    def _events(self, t: float) -> set[int]:
+    def _event_targets(self) -> tuple[np.ndarray, np.ndarray]:
+        """The vehicles that can reach a point this round and those points ``(M, 2)``: the pick-up of an assigned
+        vehicle, the drop-off of an occupied one, the route's end of a cruising one. They stay fixed within a
+        round: a vehicle whose task changes waits in ``_replan`` for its new route until the next round."""
+        watch = [int(i) for i in np.flatnonzero((self.status != _FREE) | ~self.parked) if int(i) not in self._replan]
+        targets = np.empty((len(watch), 2))
+        for row, i in enumerate(watch):
+            if self.status[i] == _ASSIGNED:
+                point = self._by_id[int(self.task[i])].origin
+                targets[row] = point.x, point.y
+            elif self.status[i] == _OCCUPIED:
+                point = self._by_id[int(self.task[i])].destination
+                targets[row] = point.x, point.y
+            else:
+                targets[row] = self.routes[i].xy[-1]
+        return np.asarray(watch, dtype=int), targets
+
+    def _events(self, t: float, watch: np.ndarray, targets: np.ndarray) -> set[int]:
+        """Pick-ups and drop-offs at time ``t``: a vehicle of ``watch`` within ``pickup_radius`` of its target."""
         radius = self.config.schedule.pickup_radius
-        changed = set()
-        for i in np.flatnonzero((self.status != Status.FREE) | ~self.parked):
-            i = int(i)
+        changed: set[int] = set()
+        if len(watch) == 0:
+            return changed
+        gap = np.hypot(self.x[watch, 0] - targets[:, 0], self.x[watch, 1] - targets[:, 1])
+        for row in np.flatnonzero(gap <= radius + 1e-6):  # candidates; the exact test is the scalar one below
+            i = int(watch[row])
             if i in self._replan:
                 continue
-            if self.status[i] == Status.ASSIGNED:
-                target = self._by_id[int(self.task[i])].origin
-            elif self.status[i] == Status.OCCUPIED:
-                target = self._by_id[int(self.task[i])].destination
-            else:
-                route = self.routes[i]
-                target = LanePoint(-1, 0.0, float(route.xy[-1, 0]), float(route.xy[-1, 1]), 0.0)
-            if math.hypot(self.x[i, 0] - target.x, self.x[i, 1] - target.y) <= radius:
-                rec = self.records.get(int(self.task[i]))
-                if self.status[i] == Status.ASSIGNED:
-                    rec.pickup_time = t
-                    self.status[i] = Status.OCCUPIED
-                elif self.status[i] == Status.OCCUPIED:
-                    rec.dropoff_time = t
-                    self.status[i] = Status.FREE
-                self._replan.add(i)
-                changed.add(i)
+            if math.hypot(self.x[i, 0] - targets[row, 0], self.x[i, 1] - targets[row, 1]) > radius:
+                continue
+            rec = self.records.get(int(self.task[i]))
+            if self.status[i] == _ASSIGNED:
+                rec.pickup_time = t
+                self.status[i] = _OCCUPIED
+            elif self.status[i] == _OCCUPIED:
+                rec.dropoff_time = t
+                self.status[i] = _FREE
+            self._replan.add(i)
+            changed.add(i)
         return changed
 
     def _on_event(self, i: int) -> None:
@@ -461,14 +481,18 @@ class World:
         c = self.footprint_centres()
         a, b = self._pairs
         v = self.config.vehicle
-        overlap = boxes_overlap(c[a], self.x[a, 2], c[b], self.x[b, 2], v.length, v.width)
+        distance = np.linalg.norm(c[a] - c[b], axis=1)
+        # Boxes whose centres are farther apart than their diagonal cannot touch: only the others are tested.
+        near = np.flatnonzero(distance <= math.hypot(v.length, v.width) + 1e-6)
+        overlap = np.zeros(len(a), dtype=bool)
+        if len(near):
+            an, bn = a[near], b[near]
+            overlap[near] = boxes_overlap(c[an], self.x[an, 2], c[bn], self.x[bn, 2], v.length, v.width)
         for k in np.flatnonzero(overlap & ~self._overlap):
             self.collisions.events.append((t, int(a[k]), int(b[k])))
         self._overlap = overlap
         self.collisions.overlap_steps += int(overlap.sum())
-        self.collisions.min_distance = min(
-            self.collisions.min_distance, float(np.linalg.norm(c[a] - c[b], axis=1).min())
-        )
+        self.collisions.min_distance = min(self.collisions.min_distance, float(distance.min()))
 
     # -- end ------------------------------------------------------------------------------------------------
 
