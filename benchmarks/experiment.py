@@ -5,7 +5,9 @@ starts its instance): start-up is part of the time. The three must give the same
 but wall times) or the script fails.
 
 Goals (issue: experiments): the pool >= 1.8x serial on 2 cores, Ray within 15 % of the pool; the grid's wall time
-beside them (the aim: 60 s or less).
+beside them (the aim: 60 s or less). Beside each wall time: the sum of the cells' own wall times (``cell.json``), the
+longest cell, and what is neither (wall time minus the cells' sum over the jobs: start-up, shutdown and workers
+idle at the end of the grid).
 
     python benchmarks/experiment.py [--map Town10HD] [--episodes 1-4] [--jobs N] [--executors serial,pool,ray]
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import tempfile
 import time
@@ -71,7 +74,18 @@ def main() -> None:
             run_experiment(experiment, out, executor=executor, jobs=jobs)
             wall = time.perf_counter() - t
             tables[executor] = _untimed(out / "cells.csv")
-            results.append({"executor": executor, "jobs": jobs, "cells": cells, "wall_s": wall})
+            cell_s = [json.loads(p.read_text())["wall_s"] for p in sorted(out.glob("episodes/*/cell.json"))]
+            results.append(
+                {
+                    "executor": executor,
+                    "jobs": jobs,
+                    "cells": cells,
+                    "wall_s": wall,
+                    "cells_s": sum(cell_s),
+                    "longest_cell_s": max(cell_s),
+                    "overhead_s": wall - sum(cell_s) / jobs,
+                }
+            )
             print(f"{executor}: {wall:.1f} s", flush=True)
     first = next(iter(tables.values()))
     for name, table in tables.items():
@@ -82,12 +96,23 @@ def main() -> None:
     for r in results:
         r["speedup_vs_serial"] = serial / r["wall_s"] if serial else None
         r["ratio_to_pool"] = r["wall_s"] / pool if pool else None
-    rows = [[r["executor"], r["jobs"], r["cells"], f"{r['wall_s']:.1f}",
+    rows = [[r["executor"], r["jobs"], r["cells"], f"{r['wall_s']:.1f}", f"{r['cells_s']:.1f}",
+             f"{r['longest_cell_s']:.1f}", f"{r['overhead_s']:.1f}",
              f"{r['speedup_vs_serial']:.2f}" if r["speedup_vs_serial"] else "",
              f"{r['ratio_to_pool']:.2f}" if r["ratio_to_pool"] else ""] for r in results]  # fmt: skip
     print_table(
         f"Paper baseline grid on {Path(map_name).stem} ({cells} cells, {os.cpu_count()} cores)",
-        ["executor", "jobs", "cells", "wall s", "speed-up vs serial", "time / pool"],
+        [
+            "executor",
+            "jobs",
+            "cells",
+            "wall s",
+            "sum of cells s",
+            "longest cell s",
+            "wall - cells / jobs s",
+            "speed-up vs serial",
+            "time / pool",
+        ],
         rows,
     )
     write_json("experiment", {"map": Path(map_name).stem, "results": results}, args.out)

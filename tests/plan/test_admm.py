@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lmmcodrive.config import VehicleConfig
+from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.admm_agents import make_agents, run_agents
 from lmmcodrive.plan.collision import EllipseModel, pair_values
@@ -30,6 +32,18 @@ def min_l(X):
     return float(pair_values(X, all_pairs(len(X)))[:, 1:].min())
 
 
+def boxes_touch(X) -> bool:
+    """Whether the footprints the world checks (``VehicleConfig``'s 4.8 x 2.0 m boxes around the footprint centre)
+    of any two vehicles overlap at any planned step: the safety criterion itself, which ``l >= 0`` alone does not
+    imply (boxes can touch up to ``l = 0.160``, docs/architecture.md)."""
+    v = VehicleConfig()
+    centre = X[..., :2] + v.center_offset * np.stack((np.cos(X[..., 2]), np.sin(X[..., 2])), -1)
+    a, b = all_pairs(len(X)).T
+    ca, cb = centre[a, 1:].reshape(-1, 2), centre[b, 1:].reshape(-1, 2)
+    ya, yb = X[a, 1:, 2].reshape(-1), X[b, 1:, 2].reshape(-1)
+    return bool(boxes_overlap(ca, ya, cb, yb, v.length, v.width).any())
+
+
 #: ADMM on DESIGN's problem (no braking tails): the problem IPOPT solves too.
 NO_TAILS = admm.ADMMSettings(tail_time=0.0)
 WITH_TAILS = admm.ADMMSettings(tail_time=2.4)
@@ -52,6 +66,9 @@ def solved():
 def test_uncoordinated_plans_violate_the_constraint(name, solved):
     independent, _, _ = solved[name]
     assert min_l(independent.X) < 0.0
+    # the boxes check sees the contact too, except head-on, where the uncoordinated plans enter the ellipse
+    # (l = -0.07) but stop short of touching within the horizon
+    assert boxes_touch(independent.X) == (name != "head_on")
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
@@ -61,6 +78,7 @@ def test_admm_keeps_constraints_and_bounds(name, tails, solved):
     res = solved[name][2 if tails else 1]
     assert res.status == ("converged",)
     assert min_l(res.X) >= EPS - CONSTRAINT_TOLERANCE
+    assert not boxes_touch(res.X)
     assert (res.U >= P.u_lower - 1e-12).all() and (res.U <= P.u_upper + 1e-12).all()
     assert np.allclose(res.X, rollout(x0, res.U, P))  # every plan is an exact rollout of bounded inputs
 
