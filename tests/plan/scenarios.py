@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from lmmcodrive.config import VehicleConfig
+from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.maps.network import LanePoint
 from lmmcodrive.plan.reference import make_window, stack_windows
 from lmmcodrive.routing import _make_route
@@ -36,3 +38,15 @@ SCENARIOS = {
     # opposite directions in adjacent lanes that are too close (2.2 m apart)
     "head_on": scenario([(0, 0), (30, 2.2)], [(1, 0), (-1, 0)], [9, 9]),
 }
+
+
+def boxes_touch(X) -> bool:
+    """Whether the footprints the world checks (``VehicleConfig``'s 4.8 x 2.0 m boxes around the footprint centre)
+    of any two vehicles overlap at any planned step: the safety criterion itself, which ``l >= 0`` alone does not
+    imply (boxes can touch up to ``l = 0.160``, docs/architecture.md)."""
+    v = VehicleConfig()
+    centre = X[..., :2] + v.center_offset * np.stack((np.cos(X[..., 2]), np.sin(X[..., 2])), -1)
+    a, b = np.triu_indices(len(X), k=1)
+    ca, cb = centre[a, 1:].reshape(-1, 2), centre[b, 1:].reshape(-1, 2)
+    ya, yb = X[a, 1:, 2].reshape(-1), X[b, 1:, 2].reshape(-1)
+    return bool(boxes_overlap(ca, ya, cb, yb, v.length, v.width).any())

@@ -6,14 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lmmcodrive.config import VehicleConfig
-from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.admm_agents import make_agents, run_agents
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.dynamics import VehicleParams, rollout
 from lmmcodrive.plan.reference import nearest_on_window
-from tests.plan.scenarios import SCENARIOS
+from tests.plan.scenarios import SCENARIOS, boxes_touch
 
 P = VehicleParams()
 EPS = EllipseModel().eps
@@ -30,18 +28,6 @@ def all_pairs(n):
 
 def min_l(X):
     return float(pair_values(X, all_pairs(len(X)))[:, 1:].min())
-
-
-def boxes_touch(X) -> bool:
-    """Whether the footprints the world checks (``VehicleConfig``'s 4.8 x 2.0 m boxes around the footprint centre)
-    of any two vehicles overlap at any planned step: the safety criterion itself, which ``l >= 0`` alone does not
-    imply (boxes can touch up to ``l = 0.160``, docs/architecture.md)."""
-    v = VehicleConfig()
-    centre = X[..., :2] + v.center_offset * np.stack((np.cos(X[..., 2]), np.sin(X[..., 2])), -1)
-    a, b = all_pairs(len(X)).T
-    ca, cb = centre[a, 1:].reshape(-1, 2), centre[b, 1:].reshape(-1, 2)
-    ya, yb = X[a, 1:, 2].reshape(-1), X[b, 1:, 2].reshape(-1)
-    return bool(boxes_overlap(ca, ya, cb, yb, v.length, v.width).any())
 
 
 #: ADMM on DESIGN's problem (no braking tails): the problem IPOPT solves too.

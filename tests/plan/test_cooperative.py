@@ -13,7 +13,7 @@ from lmmcodrive.plan.collision import pair_values
 from lmmcodrive.plan.dynamics import rollout
 from lmmcodrive.plan.planner import PlanningProblem, make_planner, vehicle_params
 from lmmcodrive.plan.reference import RefWindow
-from tests.plan.scenarios import SCENARIOS
+from tests.plan.scenarios import SCENARIOS, boxes_touch
 
 
 def _two_groups_and_a_single() -> PlanningProblem:
@@ -43,6 +43,7 @@ def test_admm_planner_solves_groups_and_plans_singletons_alone():
     assert result.info["coupled_pairs"] == 2  # one pair in each group of two
     for g in problem.groups[:2]:
         assert pair_values(result.X[g], np.array([[0, 1]]))[:, 1:].min() >= 0.0
+        assert not boxes_touch(result.X[g])  # l >= 0 alone lets boxes touch (up to l = 0.160)
     alone = make_planner(_config(name="independent").planner, c.vehicle)
     single = alone.plan(
         dataclasses.replace(
@@ -118,6 +119,7 @@ def test_a_failed_ipopt_solve_is_counted_and_replaced_by_a_checked_plan():
     assert np.array_equal(result.X, rollout(x0, result.U, p))
     assert (result.U >= p.u_lower).all() and (result.U <= p.u_upper).all()
     assert pair_values(result.X, np.array([[0, 1]]))[:, 1:].min() >= 0.0
+    assert not boxes_touch(result.X)
 
 
 @pytest.mark.parametrize("episode", [1, 2])
