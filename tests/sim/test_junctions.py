@@ -71,9 +71,9 @@ def test_next_crossing_and_held_speeds():
     assert v[18] == 0.0 and v[30] == 0.0 and np.all(np.diff(v[5:19]) <= 0) and v[5] == np.sqrt(2 * 3.0 * 13.0)
 
 
-def _four_way_approaches(network, before: float = 20.0):
-    """For one four-way junction of the built-in town: per incoming lane, a start ``before`` metres before the
-    junction and a goal 20 m past it straight across."""
+def _four_way_approaches(network):
+    """For one four-way junction of the built-in town: per incoming lane, a start 20 m before the junction and a
+    goal 20 m past it straight across."""
     from lmmcodrive.geometry import wrap_to_pi
 
     segs = network.segments
@@ -94,7 +94,7 @@ def _four_way_approaches(network, before: float = 20.0):
                 (c for s, c in pairs if s is seg), key=lambda c: abs(float(wrap_to_pi(c.yaw[-1] - c.yaw[0])))
             )
             exit_lane = segs[straight.successors[0]]
-            trips.append((seg.point_at(seg.length - before), exit_lane.point_at(20.0)))
+            trips.append((seg.point_at(seg.length - 20.0), exit_lane.point_at(20.0)))
         return trips
     raise AssertionError("the built-in town has no four-way junction")
 
