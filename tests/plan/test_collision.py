@@ -49,3 +49,34 @@ def test_the_default_grouping_margin_links_every_pair_whose_constraint_can_be_ac
     linked = np.abs(rotated).sum(-1) < grouping.margin
     assert near.sum() > 1000 and linked[near].all()
     assert not (np.abs(rotated).sum(-1) < 8.55)[near].all()  # the ellipse length alone is not enough
+
+
+def flip(x: np.ndarray) -> np.ndarray:
+    """The state a reversing car is planned in: heading + pi, speed -v (``RefWindow.orient`` = -1)."""
+    out = np.array(x, dtype=float)
+    out[..., 2] += np.pi
+    out[..., 3] *= -1.0
+    return out
+
+
+def test_a_reversing_cars_flipped_state_keeps_its_footprint_in_the_constraint():
+    """A car planned in its flipped state with orientation -1 has the same constraint values and gradients as in
+    its own state: the circles and the ellipse stay on its real footprint."""
+    from lmmcodrive.plan.collision import ellipse_rows
+
+    X = random_pairs(5000, 9.0, seed=3)
+    X[0, :, 2] = np.random.default_rng(4).uniform(-np.pi, np.pi, X.shape[1])
+    a, b = X[0], X[1]
+    plain = ellipse_rows(a, b), ellipse_rows(b, a)
+    flipped = ellipse_rows(flip(a), b, oa=-1.0), ellipse_rows(b, flip(a), ob=-1.0)
+    for p, f in zip(plain, flipped, strict=True):
+        for u, w in zip(p, f, strict=True):
+            np.testing.assert_allclose(w, u, atol=1e-9)
+    # without the orientation, the flipped state's footprint would be mirrored: 2.4 m behind the real one
+    assert np.abs(ellipse_rows(flip(a), b)[0] - plain[0][0]).max() > 0.5
+    pairs = np.array([[0, 1]])
+    np.testing.assert_allclose(
+        pair_values(np.stack((flip(a), b)), pairs, orient=np.array([-1.0, 1.0])),
+        pair_values(X, pairs),
+        atol=1e-9,
+    )

@@ -270,6 +270,7 @@ def linearize(
         np.ascontiguousarray(ref.xy, dtype=float),
         np.ascontiguousarray(ref.room, dtype=float),
         ref.steer_reference(U.shape[1]),
+        np.ascontiguousarray(ref.orient, dtype=float),
         np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2),
         E,
         JE,
@@ -331,6 +332,7 @@ def score(X, U, ref: RefWindow, labels, pairs, n_groups: int, w: ilqr.TrackingWe
         pairs,
         labels[pairs[:, 0]],
         n_groups,
+        np.ascontiguousarray(ref.orient, dtype=float),
         _ellipse_params(s),
         s.penalty_offset,
     )

@@ -51,10 +51,12 @@ def _dynamics(ca, x, u, p: VehicleParams):
     )
 
 
-def _ellipse_sq(ca, xa, xb, d: float, m: EllipseModel):
-    """``||S R(theta_b)(c_a - m_b)||^2`` for the circle of a at offset ``d``."""
-    cx = xa[0] + d * ca.cos(xa[2]) - xb[0] - m.center_offset * ca.cos(xb[2])
-    cy = xa[1] + d * ca.sin(xa[2]) - xb[1] - m.center_offset * ca.sin(xb[2])
+def _ellipse_sq(ca, xa, xb, d: float, m: EllipseModel, ob: float = 1.0):
+    """``||S R(theta_b)(c_a - m_b)||^2`` for the circle of a at offset ``d`` (already oriented: ``d`` times a's
+    ``RefWindow.orient``); ``ob`` orients b's ellipse centre."""
+    co = m.center_offset * ob
+    cx = xa[0] + d * ca.cos(xa[2]) - xb[0] - co * ca.cos(xb[2])
+    cy = xa[1] + d * ca.sin(xa[2]) - xb[1] - co * ca.sin(xb[2])
     lx = (ca.cos(xb[2]) * cx + ca.sin(xb[2]) * cy) / m.semi_axes[0]
     ly = (-ca.sin(xb[2]) * cx + ca.cos(xb[2]) * cy) / m.semi_axes[1]
     return lx**2 + ly**2
@@ -98,7 +100,9 @@ def solve(
                 opti.subject_to(Xs[i][:, t + 1] == _dynamics(ca, Xs[i][:, t], Us[i][:, t], p))
             opti.subject_to(opti.bounded(p.u_lower[0], Us[i][0, :], p.u_upper[0]))
             opti.subject_to(opti.bounded(p.u_lower[1], Us[i][1, :], p.u_upper[1]))
-            opti.subject_to(Xs[i][3, 1:] >= 0)  # no reversing, as in the rollouts of the other planners
+            # no reversing in the model, as in the rollouts of the other planners (a reversing car's state is
+            # flipped: RefWindow.orient)
+            opti.subject_to(Xs[i][3, 1:] >= 0)
             for t in range(T + 1):
                 nx, ny = -np.sin(yaw[i, t]), np.cos(yaw[i, t])
                 lat = nx * (Xs[i][0, t] - foot[i, t, 0]) + ny * (Xs[i][1, t] - foot[i, t, 1])
@@ -114,12 +118,15 @@ def solve(
             opti.set_initial(Xs[i], X[i].T)
             opti.set_initial(Us[i], U[i].T)
         bound = (1.0 + model.eps) ** 2
+        o = np.asarray(ref.orient, dtype=float)
         for a in range(n):
             for b in range(a + 1, n):
                 for t in range(1, T + 1):
                     for d in model.circle_offsets:
-                        opti.subject_to(_ellipse_sq(ca, Xs[a][:, t], Xs[b][:, t], d, model) >= bound)
-                        opti.subject_to(_ellipse_sq(ca, Xs[b][:, t], Xs[a][:, t], d, model) >= bound)
+                        ab = _ellipse_sq(ca, Xs[a][:, t], Xs[b][:, t], d * o[a], model, o[b])
+                        ba = _ellipse_sq(ca, Xs[b][:, t], Xs[a][:, t], d * o[b], model, o[a])
+                        opti.subject_to(ab >= bound)
+                        opti.subject_to(ba >= bound)
         opti.minimize(cost)
         opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "max_iter": max_iter, "sb": "yes", "tol": 1e-6})
         t_solve = time.perf_counter()

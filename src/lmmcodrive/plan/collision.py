@@ -10,6 +10,10 @@ semi-axes ``(3 + 1.275, 1.1 + 1.275)`` [m]::
 ``m_b = p_b + center_offset * (cos theta_b, sin theta_b)`` (the footprint the circles of a cover too), not on b's
 rear axle; with a semi-major axis of 3 m centred on the axle, b's front would stick out of its own ellipse.
 Both orders (a, b) and (b, a) are constrained for every coupled pair.
+
+A car that reverses is planned in its flipped state (heading + pi, speed -v; ``RefWindow.orient`` = -1), in which
+the model drives it forwards; its offsets ``d`` and ``center_offset`` then change sign, so that the circles and
+the ellipse stay on its real footprint (the ellipse itself is symmetric under a half turn).
 """
 
 from __future__ import annotations
@@ -38,15 +42,27 @@ def _flat(xa: np.ndarray, xb: np.ndarray):
     return a, b, shape[:-1]
 
 
-def ellipse_value(xa: np.ndarray, xb: np.ndarray, model: EllipseModel = EllipseModel()) -> np.ndarray:
-    """``l`` for every circle of a against b's ellipse: ``xa, xb: (..., 4)`` -> ``(..., 2)`` (one per circle)."""
+def _orient(o, lead: tuple[int, ...]) -> np.ndarray:
+    """Footprint orientations broadcast to the states' leading shape, flat (``None``: +1, no car reverses)."""
+    if o is None:
+        return np.ones(int(np.prod(lead, dtype=int)))
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(o, dtype=float), lead), dtype=float).reshape(-1)
+
+
+def ellipse_value(
+    xa: np.ndarray, xb: np.ndarray, model: EllipseModel = EllipseModel(), oa=None, ob=None
+) -> np.ndarray:
+    """``l`` for every circle of a against b's ellipse: ``xa, xb: (..., 4)`` -> ``(..., 2)`` (one per circle).
+    ``oa, ob``: footprint orientations broadcastable to ``...`` (+1 by default; -1 for a car reversing with its
+    state flipped, ``RefWindow.orient``)."""
     a, b, lead = _flat(xa, xb)
     d, inv = np.asarray(model.circle_offsets, float), 1.0 / np.asarray(model.semi_axes, float)
-    return kernels.ellipse_rows(a, b, d, inv, model.center_offset, False)[0].reshape(*lead, 2)
+    value = kernels.ellipse_rows(a, b, d, inv, model.center_offset, _orient(oa, lead), _orient(ob, lead), False)[0]
+    return value.reshape(*lead, 2)
 
 
-def ellipse_rows(xa: np.ndarray, xb: np.ndarray, model: EllipseModel = EllipseModel()):
-    """Values and gradients of ``l`` (compiled, ``plan.kernels.ellipse_rows``).
+def ellipse_rows(xa: np.ndarray, xb: np.ndarray, model: EllipseModel = EllipseModel(), oa=None, ob=None):
+    """Values and gradients of ``l`` (compiled, ``plan.kernels.ellipse_rows``); ``oa, ob`` as in ``ellipse_value``.
 
     Returns:
         ``l: (..., 2)``; ``dla: (..., 2, 4)`` and ``dlb: (..., 2, 4)``, the gradients with respect to the states
@@ -54,11 +70,18 @@ def ellipse_rows(xa: np.ndarray, xb: np.ndarray, model: EllipseModel = EllipseMo
     """
     a, b, lead = _flat(xa, xb)
     d, inv = np.asarray(model.circle_offsets, float), 1.0 / np.asarray(model.semi_axes, float)
-    value, dla, dlb = kernels.ellipse_rows(a, b, d, inv, model.center_offset, True)
+    value, dla, dlb = kernels.ellipse_rows(
+        a, b, d, inv, model.center_offset, _orient(oa, lead), _orient(ob, lead), True
+    )
     return value.reshape(*lead, 2), dla.reshape(*lead, 2, 4), dlb.reshape(*lead, 2, 4)
 
 
-def pair_values(X: np.ndarray, pairs: np.ndarray, model: EllipseModel = EllipseModel()) -> np.ndarray:
-    """``l`` for both orders and both circles: ``X: (N, T+1, 4)``, ``pairs: (P, 2)`` -> ``(P, T+1, 4)``."""
+def pair_values(
+    X: np.ndarray, pairs: np.ndarray, model: EllipseModel = EllipseModel(), orient: np.ndarray | None = None
+) -> np.ndarray:
+    """``l`` for both orders and both circles: ``X: (N, T+1, 4)``, ``pairs: (P, 2)`` -> ``(P, T+1, 4)``;
+    ``orient: (N,)`` the footprint orientations (+1 by default)."""
     a, b = X[pairs[:, 0]], X[pairs[:, 1]]
-    return np.concatenate([ellipse_value(a, b, model), ellipse_value(b, a, model)], axis=-1)
+    o = np.ones(len(X)) if orient is None else np.asarray(orient, dtype=float)
+    oa, ob = o[pairs[:, 0], None], o[pairs[:, 1], None]
+    return np.concatenate([ellipse_value(a, b, model, oa, ob), ellipse_value(b, a, model, ob, oa)], axis=-1)

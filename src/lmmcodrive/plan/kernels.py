@@ -251,16 +251,20 @@ def _clear_distance(d, inv, center_offset, level):
 
 
 @nb.njit(**_JIT)
-def _ellipse_into(xa, xb, d, inv, center_offset, gradients, value, dla, dlb):
+def _ellipse_into(xa, xb, d, inv, center_offset, oa, ob, gradients, value, dla, dlb):
     """``l`` of a's two circles against b's ellipse for single states ``xa, xb: (4,)`` into ``value: (2,)`` and,
-    if ``gradients``, the gradients into ``dla, dlb: (2, 4)`` (only position and heading entries are written)."""
+    if ``gradients``, the gradients into ``dla, dlb: (2, 4)`` (only position and heading entries are written).
+    ``oa, ob`` (+1 or -1) orient each car's footprint along its state's heading: -1 for a car whose state is
+    flipped while it reverses (``RefWindow.orient``), so its circles and ellipse centre lie behind the state."""
     ca, sa = np.cos(xa[2]), np.sin(xa[2])
     cb, sb = np.cos(xb[2]), np.sin(xb[2])
+    center_offset = center_offset * ob
     mx = xb[0] + center_offset * cb
     my = xb[1] + center_offset * sb
     for c in range(2):
-        dx = xa[0] + d[c] * ca - mx
-        dy = xa[1] + d[c] * sa - my
+        dc = d[c] * oa
+        dx = xa[0] + dc * ca - mx
+        dy = xa[1] + dc * sa - my
         lx = cb * dx + sb * dy
         ly = -sb * dx + cb * dy
         ex, ey = lx * inv[0], ly * inv[1]
@@ -271,7 +275,7 @@ def _ellipse_into(xa, xb, d, inv, center_offset, gradients, value, dla, dlb):
             gdx = gx * cb - gy * sb
             gdy = gx * sb + gy * cb
             dla[c, 0], dla[c, 1] = gdx, gdy
-            dla[c, 2] = d[c] * (-gdx * sa + gdy * ca)
+            dla[c, 2] = dc * (-gdx * sa + gdy * ca)
             dlb[c, 0], dlb[c, 1] = -gdx, -gdy
             dm = center_offset * (gdx * sb - gdy * cb)
             dr = gx * (-sb * dx + cb * dy) + gy * (-cb * dx - sb * dy)
@@ -279,10 +283,11 @@ def _ellipse_into(xa, xb, d, inv, center_offset, gradients, value, dla, dlb):
 
 
 @nb.njit(**_JIT)
-def ellipse_rows(xa, xb, d, inv, center_offset, gradients):
+def ellipse_rows(xa, xb, d, inv, center_offset, oa, ob, gradients):
     """``l`` of vehicle a's circles (offsets ``d: (2,)``) against b's ellipse (inverse semi-axes ``inv: (2,)``,
-    centred ``center_offset`` ahead of b) for states ``xa, xb: (M, 4)``: ``l: (M, 2)`` and, if ``gradients``, the
-    gradients ``dla, dlb: (M, 2, 4)`` (else empty arrays). See ``plan.collision``."""
+    centred ``center_offset`` ahead of b) for states ``xa, xb: (M, 4)`` with footprint orientations ``oa, ob:
+    (M,)`` (``_ellipse_into``): ``l: (M, 2)`` and, if ``gradients``, the gradients ``dla, dlb: (M, 2, 4)`` (else
+    empty arrays). See ``plan.collision``."""
     M = xa.shape[0]
     value = np.empty((M, 2))
     G = M if gradients else 0
@@ -292,9 +297,9 @@ def ellipse_rows(xa, xb, d, inv, center_offset, gradients):
     scratch_b = np.zeros((2, 4))
     for m in range(M):
         if gradients:
-            _ellipse_into(xa[m], xb[m], d, inv, center_offset, True, value[m], dla[m], dlb[m])
+            _ellipse_into(xa[m], xb[m], d, inv, center_offset, oa[m], ob[m], True, value[m], dla[m], dlb[m])
         else:
-            _ellipse_into(xa[m], xb[m], d, inv, center_offset, False, value[m], scratch_a, scratch_b)
+            _ellipse_into(xa[m], xb[m], d, inv, center_offset, oa[m], ob[m], False, value[m], scratch_a, scratch_b)
     return value, dla, dlb
 
 
@@ -438,14 +443,15 @@ def tail_states(xT, owner, xy, yaw, taus, decel):
 
 
 @nb.njit(**_JIT)
-def linearize(X, U, foot, yaw, vref, wxy, room, steer, pairs, E, JE, dt, L, limits, q, r, road, ellipse):
+def linearize(X, U, foot, yaw, vref, wxy, room, steer, orient, pairs, E, JE, dt, L, limits, q, r, road, ellipse):
     """Every array of one outer iteration's linearisation (``admm.Linearization``), in one pass.
 
     ``X: (N, T+1, 4)``, ``U: (N, T, 2)``; ``foot, yaw, vref`` the references at every state (``ilqr.evaluate``);
     ``pairs: (P, 2)``; ``E: (N, J, 4)``, ``JE: (N, J, 4, 4)`` the braking tails (J may be 0);
     ``limits = (steer_max, accel_min, accel_max, steer_margin, accel_margin)``; ``q: (4,)``, ``r: (2,)`` the
     tracking weights; ``wxy: (N, W, 2)`` the reference windows and ``room: (N, W, 2)`` their lateral room (right,
-    left) [m], interpolated at each state's foot; ``steer: (N, T)`` the steering reference [rad];
+    left) [m], interpolated at each state's foot; ``steer: (N, T)`` the steering reference [rad]; ``orient: (N,)``
+    each car's footprint orientation (+1, or -1 while it reverses: ``_ellipse_into``);
     ``road = (activation, speed_activation)``;
     ``ellipse = (d0, d1, 1/a, 1/b, center_offset, eps, activation)``. Pair rows ``R = T + J`` per pair: steps
     1..T, then the tail states (rows on state T through ``JE``). A tail row is active only while its ``l`` falls
@@ -527,8 +533,8 @@ def linearize(X, U, foot, yaw, vref, wxy, room, steer, pairs, E, JE, dt, L, limi
                 xa, xb = E[a, rr - T], E[b, rr - T]
             if rr < T - 1 and (xa[0] - xb[0]) ** 2 + (xa[1] - xb[1]) ** 2 > reach * reach:
                 continue
-            _ellipse_into(xa, xb, d, inv, co, True, v1, da1, db1)  # a's circles against b's ellipse
-            _ellipse_into(xb, xa, d, inv, co, True, v2, da2, db2)  # b's circles against a's ellipse
+            _ellipse_into(xa, xb, d, inv, co, orient[a], orient[b], True, v1, da1, db1)  # a's circles, b's ellipse
+            _ellipse_into(xb, xa, d, inv, co, orient[b], orient[a], True, v2, da2, db2)  # b's circles, a's ellipse
             for c in range(2):
                 for i in range(4):
                     ga[c, i], gb[c, i] = -da1[c, i], -db1[c, i]
@@ -693,9 +699,9 @@ def admm_inner(lin, pairs, dual, sigma, rho, mu, iters):
 
 
 @nb.njit(**_JIT)
-def pair_penalty(X, E, pairs, ellipse, offset):
+def pair_penalty(X, E, pairs, orient, ellipse, offset):
     """``sum min(l - offset, 0)^2`` per candidate and pair ``(nA, P)`` over steps 1..T and the tail states, for
-    ``X: (nA, N, T+1, 4)``, ``E: (nA, N, J, 4)``; ``ellipse`` as in ``linearize``."""
+    ``X: (nA, N, T+1, 4)``, ``E: (nA, N, J, 4)``; ``orient, ellipse`` as in ``linearize``."""
     nA, T = X.shape[0], X.shape[2] - 1
     P, nJ = pairs.shape[0], E.shape[2]
     d = np.array([ellipse[0], ellipse[1]])
@@ -720,8 +726,8 @@ def pair_penalty(X, E, pairs, ellipse, offset):
                 dx, dy = xa[0] - xb[0], xa[1] - xb[1]
                 if dx * dx + dy * dy > reach2:
                     continue
-                _ellipse_into(xa, xb, d, inv, co, False, v1, scratch_a, scratch_b)
-                _ellipse_into(xb, xa, d, inv, co, False, v2, scratch_a, scratch_b)
+                _ellipse_into(xa, xb, d, inv, co, orient[a], orient[b], False, v1, scratch_a, scratch_b)
+                _ellipse_into(xb, xa, d, inv, co, orient[b], orient[a], False, v2, scratch_a, scratch_b)
                 for c in range(2):
                     s += min(v1[c] - offset, 0.0) ** 2 + min(v2[c] - offset, 0.0) ** 2
             out[al, p] = s
@@ -729,12 +735,15 @@ def pair_penalty(X, E, pairs, ellipse, offset):
 
 
 @nb.njit(**_JIT)
-def score_candidates(X, U, xy, yaw, v, steer, q, r, taus, decel, labels, pairs, pair_labels, n_groups, ellipse, offset):
+def score_candidates(
+    X, U, xy, yaw, v, steer, q, r, taus, decel, labels, pairs, pair_labels, n_groups, orient, ellipse, offset
+):
     """The line search's evaluation of candidate trajectories ``X: (nA, N, T+1, 4)``, ``U: (nA, N, T, 2)`` in one
     pass: the references at every state (``nearest_on_polylines``), the tracking cost (``ilqr.evaluate``, steering
     reference ``steer: (N, T)``), the
     braking tails (``tail_states``) and the collision penalty of ``pairs`` (``pair_penalty``), summed per group
-    (``labels: (N,)``, ``pair_labels: (P,)``). Returns the cost ``(nA, N)``, its group sums ``(nA, G)``, the
+    (``labels: (N,)``, ``pair_labels: (P,)``; footprint orientations ``orient: (N,)`` as in ``linearize``).
+    Returns the cost ``(nA, N)``, its group sums ``(nA, G)``, the
     penalty's group sums ``(nA, G)``, the references ``foot (nA, N, T+1, 2)``, ``yaw``, ``v (nA, N, T+1)`` and the
     tails ``E (nA, N, J, 4)``, ``dE/dx_T (nA, N, J, 4, 4)``, which the next linearisation reuses."""
     nA, N, T1 = X.shape[0], X.shape[1], X.shape[2]
@@ -763,7 +772,7 @@ def score_candidates(X, U, xy, yaw, v, steer, q, r, taus, decel, labels, pairs, 
             cost_g[al, labels[n]] += cost[al, n]
         if nJ > 0:
             E[al], JE[al] = tail_states(X[al, :, T1 - 1].copy(), owner, xy, yaw, taus, decel)
-    pen = pair_penalty(X, E, pairs, ellipse, offset)
+    pen = pair_penalty(X, E, pairs, orient, ellipse, offset)
     for al in range(nA):
         for p in range(pairs.shape[0]):
             pen_g[al, pair_labels[p]] += pen[al, p]

@@ -52,13 +52,17 @@ class RefWindow:
     """Reference windows of ``N`` vehicles: ``xy: (N, W, 2)`` [m], ``yaw: (N, W)`` [rad], ``v: (N, W)`` [m/s], and
     ``room: (N, W, 2)`` [m], the lateral room right (negative) and left of each point that the road rows keep (by
     default a 2 m car in a 3.5 m lane, ``routing.DEFAULT_CORRIDOR``), and ``steer: (N, T)`` [rad], the steering
-    that follows the path's curvature at each step of the horizon (``steer_along``; empty: ``u_ref = 0``)."""
+    that follows the path's curvature at each step of the horizon (``steer_along``; empty: ``u_ref = 0``), and
+    ``orient: (N,)``, +1 for a car whose footprint lies ahead of its state's rear axle along its heading, -1 for a
+    car that reverses: the world hands the planner its state flipped (heading + pi, speed -v, so that the model
+    drives it "forward" along a window that leads backwards) and the collision rows mirror its footprint."""
 
     xy: np.ndarray
     yaw: np.ndarray
     v: np.ndarray
     room: np.ndarray | None = None
     steer: np.ndarray | None = None
+    orient: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.room is None:
@@ -66,10 +70,14 @@ class RefWindow:
             object.__setattr__(self, "room", np.broadcast_to(default, (*self.yaw.shape, 2)).copy())
         if self.steer is None:
             object.__setattr__(self, "steer", np.zeros((self.yaw.shape[0], 0)))
+        if self.orient is None:
+            object.__setattr__(self, "orient", np.ones(self.yaw.shape[0]))
 
     def take(self, index: np.ndarray) -> RefWindow:
         """The windows of the vehicles at ``index`` (an int array)."""
-        return RefWindow(self.xy[index], self.yaw[index], self.v[index], self.room[index], self.steer[index])
+        return RefWindow(
+            self.xy[index], self.yaw[index], self.v[index], self.room[index], self.steer[index], self.orient[index]
+        )
 
     def steer_reference(self, horizon: int) -> np.ndarray:
         """The steering reference ``u_ref[0]`` per step ``(N, horizon)`` [rad] (zeros when none was set: DESIGN)."""
@@ -95,7 +103,8 @@ def make_window(
 
 def stack_windows(windows: list[RefWindow]) -> RefWindow:
     """Concatenate windows of equal size into one batch."""
-    return RefWindow(*(np.concatenate([getattr(w, f) for w in windows]) for f in ("xy", "yaw", "v", "room", "steer")))
+    fields = ("xy", "yaw", "v", "room", "steer", "orient")
+    return RefWindow(*(np.concatenate([getattr(w, f) for w in windows]) for f in fields))
 
 
 def steer_along(
