@@ -3,7 +3,8 @@ built-in town and CARLA's Town10HD, Town01, Town02 and Town04 (and any ``--map F
 and the independent planner side by side.
 
 Per episode: delivered / requested, collisions, deadlocks (knots of cars standing >= 10 s with somewhere to go;
-``lmmcodrive.sim.deadlock``) and the longest, vehicle-km, T_atc, planner ms per round. Goals (issue: every town):
+``lmmcodrive.sim.deadlock``) and the longest, back-offs (cars that reversed out of a knot, ``lmmcodrive.sim.backoff``),
+vehicle-km, T_atc, planner ms per round. Goals (issue: every town):
 every town delivers at least 95 % of its requests in episodes 1-3, zero ADMM collisions, no deadlock over 30 s.
 
     python benchmarks/towns.py [--map FILE.xodr ...] [--methods df,hungarian] [--episodes 1,2,3,4]
@@ -24,6 +25,8 @@ from lmmcodrive.plan.planner import make_planner
 from lmmcodrive.schedule import make_dispatcher
 
 _SCENARIOS: dict = {}
+#: Per-episode columns of the table after delivered / requested.
+COLUMNS = ("collisions", "deadlocks", "deadlock_max_s", "backoffs", "vehicle_km", "T_atc", "planner_ms_median")
 
 
 def cell(args: tuple) -> dict:
@@ -53,6 +56,7 @@ def cell(args: tuple) -> dict:
         "collisions": m["collisions"],
         "deadlocks": m["deadlocks"],
         "deadlock_max_s": m["deadlock_max_s"],
+        "backoffs": m["backoffs"],
         "vehicle_km": m["vehicle_km"],
         "T_atc": m["T_atc"],
         "planner_ms_median": m["planner_ms_median"],
@@ -80,6 +84,7 @@ def summarize(rows: list[dict]) -> list[list[object]]:
                 sum(r["collisions"] for r in mine),
                 sum(r["deadlocks"] for r in mine),
                 max(r["deadlock_max_s"] for r in mine),
+                sum(r["backoffs"] for r in mine),
             ]
         )
     return out
@@ -116,20 +121,31 @@ def main() -> None:
     else:
         rows = [cell(c) for c in cells]
     wall = time.perf_counter() - t
-    header = ["map", "planner", "method", "ep", "delivered", "collisions", "deadlocks", "longest s", "veh-km"]
+    header = ["map", "planner", "method", "ep", "delivered", "collisions", "deadlocks", "longest s", "back-offs"]
+    header += ["veh-km"]
     header += ["T_atc", "planner ms"]
     table = print_table(
         "Towns: 10 CAVs, every episode",
         header,
         [
             [r["map"], r["planner"], r["method"], r["episode"], f"{r['delivered']}/{r['requests']}"]
-            + [r[k] for k in ("collisions", "deadlocks", "deadlock_max_s", "vehicle_km", "T_atc", "planner_ms_median")]
+            + [r[k] for k in COLUMNS]
             for r in rows
         ],
     )
     summary = print_table(
         "Towns: per map and planner",
-        ["map", "planner", "episodes", "delivered ep 1-3", "delivered", "collisions", "deadlocks", "longest s"],
+        [
+            "map",
+            "planner",
+            "episodes",
+            "delivered ep 1-3",
+            "delivered",
+            "collisions",
+            "deadlocks",
+            "longest s",
+            "back-offs",
+        ],
         summarize(rows),
     )
     write_json("towns", {"rows": rows, "wall_s": wall, "table": table, "summary": summary}, args.out)

@@ -89,3 +89,39 @@ def released_world(config, seed: int):
                   sc.points)  # fmt: skip
     world.release_requests()
     return world
+
+
+def four_way_approaches(network, lane: str = "kerb"):
+    """For one four-way junction of the built-in town: per incoming arm, a start 20 m before the junction and a goal
+    20 m past it straight across, on the arm's kerb lane (``lane="kerb"``) or the lane next to the opposite
+    direction (``"inner"``: on a junction of a two-lane and a four-lane road the four straight paths then cross on
+    a square 3.5 m across)."""
+    from lmmcodrive.geometry import wrap_to_pi
+
+    segs = network.segments
+    by_junction: dict[int, list] = {}
+    for seg in segs:
+        if seg.is_junction:
+            continue
+        for c in seg.successors:
+            if segs[c].is_junction:
+                by_junction.setdefault(segs[c].junction_id, []).append((seg, segs[c]))
+    for pairs in by_junction.values():
+        incoming: dict = {}
+        for seg, _ in pairs:
+            if lane == "kerb" and not seg.is_rightmost:
+                continue
+            best = incoming.get(seg.lane_id.road)
+            if best is None or abs(seg.lane_id.lane) < abs(best.lane_id.lane):
+                incoming[seg.lane_id.road] = seg
+        if len(incoming) != 4:
+            continue
+        trips = []
+        for seg in incoming.values():
+            straight = min(
+                (c for s, c in pairs if s is seg), key=lambda c: abs(float(wrap_to_pi(c.yaw[-1] - c.yaw[0])))
+            )
+            exit_lane = segs[straight.successors[0]]
+            trips.append((seg.point_at(seg.length - 20.0), exit_lane.point_at(20.0)))
+        return trips
+    raise AssertionError("the built-in town has no four-way junction")

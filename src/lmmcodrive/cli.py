@@ -478,6 +478,7 @@ def _print_results(experiment, cells, results, run_dir, label, asked_model) -> N
             f"{cell.name}: served {m['served']}/{m['requests']}, collisions {m['collisions']}, "
             f"deadlocks {m['deadlocks']} (longest {m['deadlock_max_s']:.0f} s), "
             f"planner {m['planner_ms_median']:.1f} ms/round (median)"
+            + (f", back-offs {m['backoffs']}" if m.get("backoffs") else "")
             + (f", routes rejoined {m['rejoins']}" if m.get("rejoins") else "")
             + (
                 f", LMM calls {m['lmm_calls']} ({m['lmm_replayed']} replayed), fallbacks {m['lmm_fallbacks']}"

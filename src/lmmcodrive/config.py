@@ -187,12 +187,15 @@ class FleetConfig:
         spawn_separation: smallest distance between initial vehicle positions [m].
         junction_gate: a vehicle does not enter a junction where its path would cross that of a vehicle that is
             inside or arrived before it, or whose exit is blocked (``lmmcodrive.sim.junctions``); false: no gate.
+        backoff: once a knot of stalled cars has lasted 10 s, one of its cars that stands in another's way and
+            has room behind it reverses a few metres and yields (``lmmcodrive.sim.backoff``); false: knots stay.
     """
 
     vehicles: int = 10
     idle_policy: str = "cruise"
     spawn_separation: float = 20.0
     junction_gate: bool = True
+    backoff: bool = True
 
 
 @dataclass(frozen=True)

@@ -386,3 +386,28 @@ def test_score(offset, heading):
         assert np.allclose(sc.group_penalty[c], want, atol=1e-12)
         if c == 0:
             assert (per_pair > 0).any() and (per_pair == 0).any()  # near and far pairs are both exercised
+
+
+def steer_positions_numpy(s_route, speeds, s0, v0, horizon, dt, accel_max):
+    """The loop of ``reference.steer_along`` before ``kernels.steer_positions``."""
+    s = np.empty(horizon)
+    here, v = float(s0), float(v0)
+    for t in range(horizon):
+        s[t] = here
+        limit = float(np.interp(here, s_route, speeds))
+        v = min(max(v, 0.0) + accel_max * dt, max(limit, 0.5))
+        here += v * dt
+    return s
+
+
+def test_steer_positions_are_the_numpy_loop_to_the_bit():
+    from lmmcodrive.plan import kernels
+
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        n = int(rng.integers(3, 200))
+        s_route = np.concatenate([[0.0], np.cumsum(rng.uniform(0.3, 1.5, n - 1))])
+        speeds = rng.uniform(0.0, 10.0, n)
+        s0, v0 = float(rng.uniform(0.0, s_route[-1] + 5.0)), float(rng.uniform(0.0, 12.0))  # also past the end
+        got = kernels.steer_positions(s_route, speeds, s0, v0, 15, 0.1, 3.0)
+        assert np.array_equal(got, steer_positions_numpy(s_route, speeds, s0, v0, 15, 0.1, 3.0))

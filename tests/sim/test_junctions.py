@@ -71,34 +71,6 @@ def test_next_crossing_and_held_speeds():
     assert v[18] == 0.0 and v[30] == 0.0 and np.all(np.diff(v[5:19]) <= 0) and v[5] == np.sqrt(2 * 3.0 * 13.0)
 
 
-def _four_way_approaches(network):
-    """For one four-way junction of the built-in town: per incoming lane, a start 20 m before the junction and a
-    goal 20 m past it straight across."""
-    from lmmcodrive.geometry import wrap_to_pi
-
-    segs = network.segments
-    by_junction: dict[int, list] = {}
-    for seg in segs:
-        if seg.is_junction:
-            continue
-        for c in seg.successors:
-            if segs[c].is_junction:
-                by_junction.setdefault(segs[c].junction_id, []).append((seg, segs[c]))
-    for pairs in by_junction.values():
-        incoming = {seg.lane_id.road: seg for seg, _ in pairs if seg.is_rightmost}  # one kerb lane per arm
-        if len(incoming) != 4:
-            continue
-        trips = []
-        for seg in incoming.values():
-            straight = min(
-                (c for s, c in pairs if s is seg), key=lambda c: abs(float(wrap_to_pi(c.yaw[-1] - c.yaw[0])))
-            )
-            exit_lane = segs[straight.successors[0]]
-            trips.append((seg.point_at(seg.length - 20.0), exit_lane.point_at(20.0)))
-        return trips
-    raise AssertionError("the built-in town has no four-way junction")
-
-
 def test_four_cars_crossing_one_junction_all_get_through(town):
     """Four cars reach a four-way junction of the built-in town at the same time, each going straight across (every
     path crosses two others): with the gate they go one after another (paths that do not cross together), none
@@ -107,12 +79,12 @@ def test_four_cars_crossing_one_junction_all_get_through(town):
     from lmmcodrive.plan.grouping import make_grouping
     from lmmcodrive.plan.planner import make_planner
     from lmmcodrive.sim.world import World
-    from tests.support import small_config
+    from tests.support import four_way_approaches, small_config
 
     config = small_config(fleet={"vehicles": 4})
     scenario = build_scenario(config)
     world = World(scenario.network, scenario.router, config, [], np.random.default_rng(0), scenario.points)
-    trips = _four_way_approaches(scenario.network)
+    trips = four_way_approaches(scenario.network)
     for i, (start, goal) in enumerate(trips):
         world.x[i] = [start.x, start.y, start.yaw, 6.0]
         world._set_route(i, goal, 8.0)

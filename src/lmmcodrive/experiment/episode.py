@@ -46,10 +46,11 @@ class EpisodeResult:
     frames: FrameLog | None = None
 
 
-def close_pairs(X: np.ndarray, groups, steps: int, margin: float) -> tuple[int, int]:
+def close_pairs(X: np.ndarray, groups, steps: int, margin: float, orient: np.ndarray | None = None) -> tuple[int, int]:
     """The pairs of vehicles that come within the collision margin (``l < margin`` for either circle, either
     order) in the ``steps`` executed states of this round's plans, and how many of them were in one group: the
-    grouping's recall is their ratio (``groups`` None: every vehicle planned alone)."""
+    grouping's recall is their ratio (``groups`` None: every vehicle planned alone). ``orient``: the footprint
+    orientations of the plan's states (``RefWindow.orient``; -1 for a car planned flipped while it reverses)."""
     n = len(X)
     if n < 2:
         return 0, 0
@@ -61,7 +62,7 @@ def close_pairs(X: np.ndarray, groups, steps: int, margin: float) -> tuple[int, 
     if not near.any():
         return 0, 0
     pairs = np.column_stack((a[near], b[near]))
-    low = pair_values(states, pairs).min(axis=(1, 2)) < margin
+    low = pair_values(states, pairs, orient=orient).min(axis=(1, 2)) < margin
     pairs = pairs[low]
     if not len(pairs):
         return 0, 0
@@ -135,7 +136,9 @@ def run_episode(
             problem = dataclasses.replace(problem, groups=grouping.partition(world.grouping_snapshot()).groups)
             group_s = time.perf_counter() - t
         result = planner.plan(problem)
-        close, grouped = close_pairs(result.X, problem.groups, config.planner.execute, config.planner.collision_margin)
+        close, grouped = close_pairs(
+            result.X, problem.groups, config.planner.execute, config.planner.collision_margin, problem.ref.orient
+        )
         world.execute(result)
         if reflector is not None:
             reflector.on_round(world)
@@ -173,6 +176,7 @@ def run_episode(
     metrics["rejoins"] = world.rejoins
     metrics["failed_solves"] = sum(r["failed_solves"] for r in rounds)  # groups whose solver failed (fallback plan)
     metrics.update(world.deadlocks.summary(world.time))
+    metrics["backoffs"] = world.backoffs  # cars that reversed out of a knot (sim.backoff)
     metrics.update(lmm.metrics() if lmm is not None else empty_metrics())
     metrics["lmm_lessons"] = len(reflector.lessons) if reflector is not None else 0
     if experience is not None:

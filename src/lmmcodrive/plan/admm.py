@@ -11,7 +11,11 @@ constraint rows ``G w + k <= 0`` in three kinds of blocks:
   where ``v < speed_activation`` and the vehicle brakes (vehicles stop, they do not reverse; the rollouts clip
   ``a >= -v / dt`` to match);
 - pair rows (per coupled pair, steps 1..T): ``eps - l <= 0`` for a's two circles against b's ellipse and b's two
-  circles against a's ellipse (``plan.collision``), active only where ``l < activation``;
+  circles against a's ellipse (``plan.collision``), active only where ``l < activation``. A car that reverses out
+  of a deadlock (``RefWindow.orient`` -1, ``sim.backoff``) keeps ``l >= reverse_margin`` (0) instead with the cars
+  of its knot (the same ``RefWindow.knot``), which hold still meanwhile: sliding back past the nose of a car that
+  stands beside it takes its front circle through that car's ellipse well clear of its box (``l`` 0.02 at a
+  1.7 m gap in the four-car knot of the tests), and with ``eps`` it could not move at all;
 - braking-tail rows (per coupled pair, with ``tail_time > 0``): the same rows for the states both vehicles would
   reach ``tau = tail_step, 2 tail_step, ..`` seconds after the horizon braking at ``tail_decel`` along their
   references (``braking_tails``), linearised onto the terminal states. A plan that keeps them leaves every car of
@@ -93,6 +97,7 @@ class ADMMSettings:
     tail_time: float = _DEFAULTS.tail_time
     tail_step: float = 0.3
     tail_decel: float = _DEFAULTS.tail_decel
+    reverse_margin: float = 0.0
     model: EllipseModel = field(default_factory=EllipseModel)
 
     @cached_property
@@ -250,7 +255,7 @@ def coupled_pairs(X: np.ndarray, labels: np.ndarray, distance: float, E: np.ndar
 def _ellipse_params(s: ADMMSettings) -> np.ndarray:
     m = s.model
     inv = (1.0 / m.semi_axes[0], 1.0 / m.semi_axes[1])
-    return np.array([*m.circle_offsets, *inv, m.center_offset, m.eps, s.activation])
+    return np.array([*m.circle_offsets, *inv, m.center_offset, m.eps, s.activation, s.reverse_margin])
 
 
 def linearize(
@@ -271,6 +276,7 @@ def linearize(
         np.ascontiguousarray(ref.room, dtype=float),
         ref.steer_reference(U.shape[1]),
         np.ascontiguousarray(ref.orient, dtype=float),
+        np.ascontiguousarray(ref.knot, dtype=np.int64),
         np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2),
         E,
         JE,

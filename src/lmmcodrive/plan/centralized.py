@@ -72,6 +72,7 @@ def solve(
     ref_updates: int = 3,
     max_iter: int = 500,
     road: bool = True,
+    reverse_margin: float = 0.0,
 ) -> CentralizedResult:
     """Solve jointly for all vehicles of one group, starting from ``U0`` (warm start). With ``road``, each
     vehicle's lateral offset from its reference stays within the window's room (``ref.room``), as the ADMM's
@@ -117,10 +118,12 @@ def solve(
                     cost += r[0] * (Us[i][0, t] - steer[i, t]) ** 2 + r[1] * Us[i][1, t] ** 2
             opti.set_initial(Xs[i], X[i].T)
             opti.set_initial(Us[i], U[i].T)
-        bound = (1.0 + model.eps) ** 2
-        o = np.asarray(ref.orient, dtype=float)
+        o, knot = np.asarray(ref.orient, dtype=float), np.asarray(ref.knot)
         for a in range(n):
             for b in range(a + 1, n):
+                # a reversing car and the cars of its knot keep l >= reverse_margin, as in the ADMM (plan.admm)
+                backing = knot[a] >= 0 and knot[a] == knot[b] and min(o[a], o[b]) < 0
+                bound = (1.0 + (reverse_margin if backing else model.eps)) ** 2
                 for t in range(1, T + 1):
                     for d in model.circle_offsets:
                         ab = _ellipse_sq(ca, Xs[a][:, t], Xs[b][:, t], d * o[a], model, o[b])

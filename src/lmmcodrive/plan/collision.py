@@ -49,9 +49,7 @@ def _orient(o, lead: tuple[int, ...]) -> np.ndarray:
     return np.ascontiguousarray(np.broadcast_to(np.asarray(o, dtype=float), lead), dtype=float).reshape(-1)
 
 
-def ellipse_value(
-    xa: np.ndarray, xb: np.ndarray, model: EllipseModel = EllipseModel(), oa=None, ob=None
-) -> np.ndarray:
+def ellipse_value(xa: np.ndarray, xb: np.ndarray, model: EllipseModel = EllipseModel(), oa=None, ob=None) -> np.ndarray:
     """``l`` for every circle of a against b's ellipse: ``xa, xb: (..., 4)`` -> ``(..., 2)`` (one per circle).
     ``oa, ob``: footprint orientations broadcastable to ``...`` (+1 by default; -1 for a car reversing with its
     state flipped, ``RefWindow.orient``)."""

@@ -106,8 +106,9 @@ class ConditionalManhattan:
         """Links from the states ``snapshot.x: (N, 4)``; groups are their connected components."""
         x = snapshot.x
         d = np.abs(x[:, None, 0] - x[None, :, 0]) + np.abs(x[:, None, 1] - x[None, :, 1])
-        v = np.maximum(x[:, 3], 0.0)
-        same_way = np.abs(wrap_to_pi(x[:, None, 2] - x[None, :, 2])) < np.pi / 4
+        v = np.abs(x[:, 3])
+        motion = x[:, 2] + np.where(x[:, 3] < 0.0, np.pi, 0.0)  # a car backing off moves against its heading
+        same_way = np.abs(wrap_to_pi(motion[:, None] - motion[None, :])) < np.pi / 4
         reach = np.where(same_way, np.maximum(v[:, None], v[None, :]), v[:, None] + v[None, :]) * self.span
         reach = reach + self.margin
         adjacency = d < reach

@@ -193,6 +193,22 @@ def feedback_rollout(X, U, K, k, alphas, dt, L, steer_max, accel_min, accel_max)
 
 
 @nb.njit(**_JIT)
+def steer_positions(s_route, speeds, s0, v0, horizon, dt, accel_max):
+    """Arc lengths ``(horizon,)`` [m] along a route (``s_route``, target speeds ``speeds`` at its points) at which a
+    car starting at ``s0`` with speed ``v0`` is at each step, accelerating at ``accel_max`` at most towards the
+    speed profile (at least 0.5 m/s): the loop of ``plan.reference.steer_along``, with numpy's interpolation
+    rule, so the positions are the same to the bit."""
+    s = np.empty(horizon)
+    here, v = s0, v0
+    for t in range(horizon):
+        s[t] = here
+        limit = np.interp(here, s_route, speeds)
+        v = min(max(v, 0.0) + accel_max * dt, max(limit, 0.5))
+        here += v * dt
+    return s
+
+
+@nb.njit(**_JIT)
 def _nearest_piece(px, py, xy):
     """The piece ``lo`` of polyline ``xy: (W, 2)`` nearest to ``(px, py)`` among the two meeting at the nearest
     vertex, the fraction ``t`` along it and the foot ``(fx, fy)``; the earlier piece wins ties."""
@@ -443,7 +459,7 @@ def tail_states(xT, owner, xy, yaw, taus, decel):
 
 
 @nb.njit(**_JIT)
-def linearize(X, U, foot, yaw, vref, wxy, room, steer, orient, pairs, E, JE, dt, L, limits, q, r, road, ellipse):
+def linearize(X, U, foot, yaw, vref, wxy, room, steer, orient, knot, pairs, E, JE, dt, L, limits, q, r, road, ellipse):
     """Every array of one outer iteration's linearisation (``admm.Linearization``), in one pass.
 
     ``X: (N, T+1, 4)``, ``U: (N, T, 2)``; ``foot, yaw, vref`` the references at every state (``ilqr.evaluate``);
@@ -451,12 +467,15 @@ def linearize(X, U, foot, yaw, vref, wxy, room, steer, orient, pairs, E, JE, dt,
     ``limits = (steer_max, accel_min, accel_max, steer_margin, accel_margin)``; ``q: (4,)``, ``r: (2,)`` the
     tracking weights; ``wxy: (N, W, 2)`` the reference windows and ``room: (N, W, 2)`` their lateral room (right,
     left) [m], interpolated at each state's foot; ``steer: (N, T)`` the steering reference [rad]; ``orient: (N,)``
-    each car's footprint orientation (+1, or -1 while it reverses: ``_ellipse_into``);
+    each car's footprint orientation (+1, or -1 while it reverses: ``_ellipse_into``) and ``knot: (N,)`` the
+    back-off it takes part in (-1: none; ``RefWindow.knot``): a pair of a reversing car and a car of the same
+    back-off keeps ``l >= ellipse[7]``, every other pair ``l >= ellipse[5]``;
     ``road = (activation, speed_activation)``;
-    ``ellipse = (d0, d1, 1/a, 1/b, center_offset, eps, activation)``. Pair rows ``R = T + J`` per pair: steps
-    1..T, then the tail states (rows on state T through ``JE``). A tail row is active only while its ``l`` falls
-    from step T on: beyond its minimum a tail has passed through the other car's, and the linearisation there
-    points the wrong way (from a rollout in which two cars pass through each other it would ask for more speed)."""
+    ``ellipse = (d0, d1, 1/a, 1/b, center_offset, eps, activation, reverse_margin)``. Pair rows ``R = T + J`` per
+    pair: steps 1..T, then the tail states (rows on state T through ``JE``). A tail row is active only while its
+    ``l`` falls from step T on: beyond its minimum a tail has passed through the other car's, and the linearisation
+    there points the wrong way (from a rollout in which two cars pass through each other it would ask for more
+    speed)."""
     N, T = U.shape[0], U.shape[1]
     P, nJ = pairs.shape[0], E.shape[1]
     R = T + nJ
@@ -513,7 +532,7 @@ def linearize(X, U, foot, yaw, vref, wxy, room, steer, orient, pairs, E, JE, dt,
     kp = np.zeros((P, R, 4))
     d = np.array([ellipse[0], ellipse[1]])
     inv = np.array([ellipse[2], ellipse[3]])
-    co, eps, act = ellipse[4], ellipse[5], ellipse[6]
+    co, eps_all, act, relaxed = ellipse[4], ellipse[5], ellipse[6], ellipse[7]
     v1, v2 = np.empty(2), np.empty(2)
     da1, db1 = np.zeros((2, 4)), np.zeros((2, 4))
     da2, db2 = np.zeros((2, 4)), np.zeros((2, 4))
@@ -525,6 +544,8 @@ def linearize(X, U, foot, yaw, vref, wxy, room, steer, orient, pairs, E, JE, dt,
     reach = _clear_distance(d, inv, co, act)
     for p in range(P):
         a, b = pairs[p, 0], pairs[p, 1]
+        backing = knot[a] >= 0 and knot[a] == knot[b] and (orient[a] < 0.0 or orient[b] < 0.0)
+        eps = relaxed if backing else eps_all
         closing[:] = True
         for rr in range(R):
             if rr < T:

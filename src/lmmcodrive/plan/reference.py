@@ -55,7 +55,9 @@ class RefWindow:
     that follows the path's curvature at each step of the horizon (``steer_along``; empty: ``u_ref = 0``), and
     ``orient: (N,)``, +1 for a car whose footprint lies ahead of its state's rear axle along its heading, -1 for a
     car that reverses: the world hands the planner its state flipped (heading + pi, speed -v, so that the model
-    drives it "forward" along a window that leads backwards) and the collision rows mirror its footprint."""
+    drives it "forward" along a window that leads backwards) and the collision rows mirror its footprint; and
+    ``knot: (N,)``, the back-off a car takes part in (-1: none): a reversing car and the cars of the knot it backs
+    out of share an id, and only their pairs keep the reversing margin (``plan.admm``)."""
 
     xy: np.ndarray
     yaw: np.ndarray
@@ -63,6 +65,7 @@ class RefWindow:
     room: np.ndarray | None = None
     steer: np.ndarray | None = None
     orient: np.ndarray | None = None
+    knot: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.room is None:
@@ -72,11 +75,19 @@ class RefWindow:
             object.__setattr__(self, "steer", np.zeros((self.yaw.shape[0], 0)))
         if self.orient is None:
             object.__setattr__(self, "orient", np.ones(self.yaw.shape[0]))
+        if self.knot is None:
+            object.__setattr__(self, "knot", np.full(self.yaw.shape[0], -1, dtype=np.int64))
 
     def take(self, index: np.ndarray) -> RefWindow:
         """The windows of the vehicles at ``index`` (an int array)."""
         return RefWindow(
-            self.xy[index], self.yaw[index], self.v[index], self.room[index], self.steer[index], self.orient[index]
+            self.xy[index],
+            self.yaw[index],
+            self.v[index],
+            self.room[index],
+            self.steer[index],
+            self.orient[index],
+            self.knot[index],
         )
 
     def steer_reference(self, horizon: int) -> np.ndarray:
@@ -88,22 +99,30 @@ class RefWindow:
         return np.ascontiguousarray(self.steer, dtype=float)
 
 
+def window_arrays(
+    route: Route, speeds: np.ndarray, progress: int, back: int, size: int, car_width: float = VehicleConfig().width
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The points ``(size, 2)``, headings, target speeds ``(size,)`` and lateral room ``(size, 2)`` of a window of
+    ``size`` route points starting ``back`` points behind index ``progress`` (``make_window``)."""
+    idx = np.clip(np.arange(progress - back, progress - back + size), 0, len(route.xy) - 1)
+    v = speeds[idx].copy()
+    v[np.arange(progress - back, progress - back + size) >= len(route.xy)] = 0.0
+    return route.xy[idx], route.yaw[idx], v, lateral_room(route.corridor[idx], car_width)
+
+
 def make_window(
     route: Route, speeds: np.ndarray, progress: int, back: int, size: int, car_width: float = VehicleConfig().width
 ) -> RefWindow:
     """Window of ``size`` route points starting ``back`` points behind index ``progress`` (padded at the ends:
     beyond the route's end the last point repeats with target speed 0), with the room that ``route``'s corridor
     leaves a car ``car_width`` [m] wide. Returns a batch of one."""
-    idx = np.clip(np.arange(progress - back, progress - back + size), 0, len(route.xy) - 1)
-    v = speeds[idx].copy()
-    v[np.arange(progress - back, progress - back + size) >= len(route.xy)] = 0.0
-    room = lateral_room(route.corridor[idx], car_width)
-    return RefWindow(route.xy[idx][None], route.yaw[idx][None], v[None], room[None])
+    xy, yaw, v, room = window_arrays(route, speeds, progress, back, size, car_width)
+    return RefWindow(xy[None], yaw[None], v[None], room[None])
 
 
 def stack_windows(windows: list[RefWindow]) -> RefWindow:
     """Concatenate windows of equal size into one batch."""
-    fields = ("xy", "yaw", "v", "room", "steer", "orient")
+    fields = ("xy", "yaw", "v", "room", "steer", "orient", "knot")
     return RefWindow(*(np.concatenate([getattr(w, f) for w in windows]) for f in fields))
 
 
@@ -122,13 +141,15 @@ def steer_along(
     driving from route point ``progress`` at ``v0`` [m/s] towards the speed profile ``speeds`` (accelerating at
     ``accel_max`` at most): ``atan(wheelbase * kappa)``, within the steering bound. The planners' input cost is
     then ``r (u - u_ref)^2`` with this ``u_ref``, so steering that the path needs costs nothing."""
-    s = np.empty(horizon)
-    here, v = float(route.s[progress]), float(v0)
-    for t in range(horizon):
-        s[t] = here
-        limit = float(np.interp(here, route.s, speeds))
-        v = min(max(v, 0.0) + accel_max * dt, max(limit, 0.5))
-        here += v * dt
+    s = kernels.steer_positions(
+        np.ascontiguousarray(route.s, dtype=float),
+        np.ascontiguousarray(speeds, dtype=float),
+        float(route.s[progress]),
+        float(v0),
+        int(horizon),
+        float(dt),
+        float(accel_max),
+    )
     kappa = np.interp(s, route.s, route.curvature)
     return np.clip(np.arctan(wheelbase * kappa), -steer_max, steer_max)
 

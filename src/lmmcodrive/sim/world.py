@@ -28,8 +28,9 @@ from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.maps.network import LanePoint, RoadNetwork, sample_lane_points
 from lmmcodrive.pathfit import drivable_route
 from lmmcodrive.plan.planner import PlanningProblem, PlanResult, shift_inputs
-from lmmcodrive.plan.reference import MIN_ROOM, RefWindow, make_window, speed_profile, stack_windows, steer_along
-from lmmcodrive.routing import Route, Router
+from lmmcodrive.plan.reference import MIN_ROOM, RefWindow, speed_profile, steer_along, window_arrays
+from lmmcodrive.routing import Route, Router, _make_route
+from lmmcodrive.sim.backoff import BackoffRule, Footprints, blocked_by, choose
 from lmmcodrive.sim.deadlock import DeadlockTracker
 from lmmcodrive.sim.demand import Request
 from lmmcodrive.sim.junctions import JunctionGate, held_speeds, next_crossing
@@ -68,12 +69,39 @@ class RequestRecord:
 
 
 @dataclass
+class Manoeuvre:
+    """A car's back-off (``sim.backoff``): while ``reversing`` it drives its back path, then it yields; the knot it
+    resolves; the cars it stood in the way of or was stopped by (they hold while it reverses, and it yields until
+    they have moved on) and where they were when it began to yield; the route it left, its speeds and its progress
+    there; when it started and when this phase did [s]."""
+
+    knot: int
+    conflicts: tuple[int, ...]
+    route: Route
+    speeds: np.ndarray
+    progress: int
+    start: float
+    since: float
+    reversing: bool = True
+    conflicts_xy: np.ndarray | None = None
+
+
+@dataclass
 class CollisionLog:
     """Collision accounting: events (a pair starts to overlap), pair-steps overlapping, minimum centre distance."""
 
     events: list[tuple[float, int, int]] = field(default_factory=list)
     overlap_steps: int = 0
     min_distance: float = math.inf
+
+
+def flip_states(x: np.ndarray) -> np.ndarray:
+    """States ``(..., 4)`` with heading + pi and speed -v (wrapped into [-pi, pi)): a reversing car's state as the
+    planner sees it, and back (the map is its own inverse)."""
+    out = np.array(x, dtype=float)
+    out[..., 2] = (out[..., 2] + 2.0 * np.pi) % (2.0 * np.pi) - np.pi
+    out[..., 3] = -out[..., 3]
+    return out
 
 
 def spawn_points(network: RoadNetwork, rng: np.random.Generator, n: int, separation: float) -> list[LanePoint]:
@@ -141,6 +169,10 @@ class World:
         self.junction_of: list[np.ndarray | None] = [None] * n
         self.holds: dict[int, float] = {}  # this round: vehicle -> metres ahead at which it holds (sim.junctions)
         self._last_rejoin = np.full(n, -np.inf)
+        self.backoff = BackoffRule() if config.fleet.backoff else None
+        self.manoeuvres: dict[int, Manoeuvre] = {}  # car -> its back-off (sim.backoff)
+        self.reversing = np.zeros(n, dtype=bool)  # planned in the flipped state (RefWindow.orient = -1)
+        self.backoffs = 0  # back-offs started
         for i in range(n):
             self._become_free(i)
 
@@ -157,6 +189,10 @@ class World:
         return route.length
 
     def _assign_route(self, i: int, route: Route, speeds: np.ndarray) -> None:
+        if self.reversing[i]:  # a new task while it backs off: the route it takes once it has (sim.backoff)
+            m = self.manoeuvres[i]
+            m.route, m.speeds, m.progress = route, speeds, 0
+            return
         self.routes[i], self.speeds[i] = route, speeds
         self.junction_of[i] = self.router.junction_ids(route.xy) if self.gate is not None else None
         self.progress[i] = 0
@@ -280,6 +316,8 @@ class World:
         rule = self.gate.rule
         crossings = []
         for i in index:
+            if int(i) in self.manoeuvres:  # backing off or yielding (sim.backoff): neither granted nor held
+                continue
             route = self.routes[i]
             look = rule.approach + self.x[i, 3] ** 2 / (2 * rule.brake)
             c = next_crossing(int(i), route.xy, route.s, self.junction_of[i], int(self.progress[i]), look)
@@ -287,6 +325,14 @@ class World:
                 crossings.append(c)
         standing = self.x[(self.x[:, 3] < rule.stand), :2]
         self.holds = self.gate.decide(self.time, crossings, self.x[:, 3], standing)
+
+    def _hold_yielding(self) -> None:
+        """While a car backs off, the cars it stood in the way of or was stopped by hold where they stand; once it
+        has, it holds while it yields (``sim.backoff``)."""
+        for i, m in self.manoeuvres.items():
+            for j in m.conflicts if m.reversing else (i,):
+                if self.routes[j] is not None and j not in self._replan:
+                    self.holds[j] = 0.0
 
     def _target_speeds(self, i: int) -> np.ndarray:
         if i not in self.holds:
@@ -297,27 +343,38 @@ class World:
     def reference_windows(self, index: np.ndarray) -> RefWindow:
         p, v = self.config.planner, self.config.vehicle
         self._gate_junctions(index)
-        wins = []
-        for i in index:
+        self._hold_yielding()
+        n, size = len(index), p.window_size
+        xy, yaw, speed, room = np.empty((n, size, 2)), np.empty((n, size)), np.empty((n, size)), np.empty((n, size, 2))
+        steer = np.empty((n, p.horizon if p.steer_reference else 0))
+        for row, i in enumerate(index):
             progress = int(self.progress[i])
             self._window_start[i] = progress - p.window_back
             speeds = self._target_speeds(int(i))
-            win = make_window(self.routes[i], speeds, progress, p.window_back, p.window_size, v.width)
+            xy[row], yaw[row], speed[row], room[row] = window_arrays(
+                self.routes[i], speeds, progress, p.window_back, size, v.width
+            )
             if p.steer_reference:
-                steer = steer_along(
+                steer[row] = steer_along(
                     self.routes[i],
                     speeds,
                     progress,
-                    float(self.x[i, 3]),
+                    abs(float(self.x[i, 3])),  # a reversing car's speed in its flipped state
                     p.horizon,
                     v.dt,
                     v.wheelbase,
                     v.steer_max,
                     v.accel_max,
                 )
-                win = dataclasses.replace(win, steer=steer[None])
-            wins.append(win)
-        return stack_windows(wins)
+        orient = np.where(self.reversing[index], -1.0, 1.0)
+        ref = RefWindow(xy, yaw, speed, room, steer, orient)
+        if not self.reversing.any():
+            return ref
+        knot = np.full(len(self.x), -1, dtype=np.int64)  # a reversing car and the cars of its knot (plan.admm)
+        for i, m in self.manoeuvres.items():
+            if m.reversing:
+                knot[[i, *m.conflicts]] = m.knot
+        return dataclasses.replace(ref, knot=knot[index])
 
     def grouping_snapshot(self) -> GroupingSnapshot:
         """What a grouping sees: the active vehicles (rows in the order of ``active``, as in ``planning_problem``)
@@ -342,7 +399,13 @@ class World:
     def planning_problem(self) -> PlanningProblem:
         """The MPC problem of the active vehicles (rows in the order of ``active``)."""
         idx = self.active
-        return PlanningProblem(self.x[idx].copy(), self.U[idx].copy(), self.reference_windows(idx))
+        return PlanningProblem(self.planner_states(idx), self.U[idx].copy(), self.reference_windows(idx))
+
+    def planner_states(self, idx: np.ndarray) -> np.ndarray:
+        """The states ``(len(idx), 4)`` the planner sees: a reversing car's flipped (heading + pi, speed -v), in
+        which the model drives it forwards along its back path (``RefWindow.orient`` -1 keeps its footprint)."""
+        x = self.x[idx].copy()
+        return np.where(self.reversing[idx, None], flip_states(x), x) if self.reversing.any() else x
 
     def execute(self, plan: PlanResult) -> None:
         """Advance T_e steps along ``plan`` (rows: ``active`` vehicles), recording events and collisions."""
@@ -350,9 +413,12 @@ class World:
         dt, steps = self.config.vehicle.dt, self.config.planner.execute
         changed: set[int] = set()
         watch, targets = self._event_targets()
+        X = plan.X
+        if self.reversing.any():  # back to the cars' own frame
+            X = np.where(self.reversing[idx, None, None], flip_states(X), X)
         for k in range(1, steps + 1):
             new = self.x.copy()
-            new[idx] = plan.X[:, k]
+            new[idx] = X[:, k]
             moved = np.linalg.norm(new[:, :2] - self.x[:, :2], axis=1)
             self.odometer += moved
             self.empty_odometer += np.where(self.status == _OCCUPIED, 0.0, moved)
@@ -363,15 +429,21 @@ class World:
         self.U[idx] = shift_inputs(plan.U, steps)
         self.time = round(self.time + steps * dt, 9)
         self._update_progress(idx)
-        self.deadlocks.update(self.time, self.footprint_centres(), self.x[:, 3], self.route_left())
+        self.deadlocks.update(self.time, self.footprint_centres(), np.abs(self.x[:, 3]), self.route_left())
         for i in sorted(changed):
             self._on_event(i)
+        if self.backoff is not None:
+            self._resolve_knots()
 
     def _event_targets(self) -> tuple[np.ndarray, np.ndarray]:
         """The vehicles that can reach a point this round and those points ``(M, 2)``: the pick-up of an assigned
         vehicle, the drop-off of an occupied one, the route's end of a cruising one. They stay fixed within a
         round: a vehicle whose task changes waits in ``_replan`` for its new route until the next round."""
-        watch = [int(i) for i in np.flatnonzero((self.status != _FREE) | ~self.parked) if int(i) not in self._replan]
+        watch = [
+            int(i)
+            for i in np.flatnonzero(((self.status != _FREE) | ~self.parked) & ~self.reversing)
+            if int(i) not in self._replan
+        ]
         targets = np.empty((len(watch), 2))
         for row, i in enumerate(watch):
             if self.status[i] == _ASSIGNED:
@@ -432,7 +504,7 @@ class World:
         no connector reaches and stands farther than ``routing.rejoin_distance`` off is routed again."""
         rc = self.config.routing
         period = _REJOIN_ROUNDS * self.config.planner.execute * self.config.vehicle.dt
-        if self.x[i, 3] >= 1.0 or i in self._replan or self.parked[i]:
+        if self.x[i, 3] >= 1.0 or i in self._replan or self.parked[i] or i in self.manoeuvres:
             return
         if self.time - self._last_rejoin[i] < period - 1e-9:
             return
@@ -493,6 +565,109 @@ class World:
         self._overlap = overlap
         self.collisions.overlap_steps += int(overlap.sum())
         self.collisions.min_distance = min(self.collisions.min_distance, float(distance.min()))
+
+    # -- deadlocks: back off and yield (sim.backoff) -----------------------------------------------------------
+
+    def _footprints(self) -> Footprints:
+        v = self.config.vehicle
+        return Footprints(self.footprint_centres(), self.x[:, 2].copy(), v.length, v.width)
+
+    def path_ahead(self, i: int, look: float, step: float) -> tuple[np.ndarray, np.ndarray]:
+        """Rear-axle points ``(M, 2)`` and headings ``(M,)`` of car ``i``'s route ``step``, ``2 step`` .. ``look``
+        metres ahead of its progress."""
+        route = self.routes[i]
+        s0 = float(route.s[min(int(self.progress[i]), len(route.s) - 1)])
+        s = np.minimum(s0 + np.arange(step, look + 1e-9, step), route.length)
+        xy = np.column_stack((np.interp(s, route.s, route.xy[:, 0]), np.interp(s, route.s, route.xy[:, 1])))
+        return xy, np.interp(s, route.s, np.unwrap(route.yaw))
+
+    def _on_road(self, xy: np.ndarray) -> bool:
+        p = self.router.project(np.asarray(xy, dtype=float))
+        return math.hypot(p.x - xy[0], p.y - xy[1]) <= self.backoff.road_reach
+
+    def _resolve_knots(self) -> None:
+        """End the back-offs that are done, and start one in each knot that has lasted ``backoff.after`` seconds
+        and has none going."""
+        rule, v = self.backoff, self.config.vehicle
+        for i, m in list(self.manoeuvres.items()):
+            if m.reversing:
+                self._reverse_step(i, m)
+            elif self.routes[i] is None or self.time - m.since >= rule.hold - 1e-9 or self._yielded(i, m):
+                del self.manoeuvres[i]
+        # a knot waits while one of its cars reverses, and ``cooldown`` seconds after, while it yields
+        busy = {m.knot for m in self.manoeuvres.values() if m.reversing or self.time - m.since < rule.cooldown - 1e-9}
+        for knot in self.deadlocks.open:
+            if knot.id in busy or self.time - knot.start < rule.after - 1e-9:
+                continue
+            members = [i for i in sorted(knot.members) if i not in self.manoeuvres and i not in self._replan]
+            paths = {i: self.path_ahead(i, rule.look, rule.step) for i in members if self.routes[i] is not None}
+            picked = choose(members, self.x, paths, self._footprints(), v.center_offset, rule, self._on_road)
+            if picked is not None:
+                self._start_backoff(picked[0], picked[1], knot.id)
+
+    def _yielded(self, i: int, m: Manoeuvre) -> bool:
+        """A car that backed off has yielded once its path ahead is clear and the cars it stood in the way of or
+        was stopped by have moved ``backoff.moved`` metres since it began to yield."""
+        if self._blocked(i).any():
+            return False
+        if not m.conflicts:
+            return True
+        moved = np.linalg.norm(self.x[list(m.conflicts), :2] - m.conflicts_xy, axis=1)
+        return bool((moved >= self.backoff.moved - 1e-9).all())
+
+    def _blocked(self, i: int) -> np.ndarray:
+        rule = self.backoff
+        path = self.path_ahead(i, rule.look, rule.step)
+        return blocked_by(i, *path, self._footprints(), self.config.vehicle.center_offset, rule.margin)
+
+    def _start_backoff(self, i: int, distance: float, knot: int) -> None:
+        """Car ``i`` reverses ``distance`` [m] straight back: its route becomes the back path, in its flipped
+        frame (heading + pi), driven at up to ``backoff.speed``."""
+        rule, p = self.backoff, self.config.planner
+        others = frozenset(next(k.members for k in self.deadlocks.open if k.id == knot) - {i})
+        stopped_by = set(np.flatnonzero(self._blocked(i)).tolist())
+        in_way_of = {j for j in others if self.routes[j] is not None and self._blocked(j)[i]}
+        conflicts = tuple(sorted(stopped_by | in_way_of))
+        self.manoeuvres[i] = Manoeuvre(
+            knot, conflicts, self.routes[i], self.speeds[i], int(self.progress[i]), self.time, self.time
+        )
+        back = np.array([-math.cos(self.x[i, 2]), -math.sin(self.x[i, 2])])
+        d = np.arange(0.0, distance + 1e-9, rule.step)
+        old = self.routes[i]
+        path = _make_route(self.x[i, :2] + d[:, None] * back, old.segments, old.start, old.goal)
+        self.routes[i], self.speeds[i] = path, speed_profile(path, rule.speed, p.a_lat, p.a_dec)
+        self.junction_of[i] = None
+        self.progress[i] = 0
+        self.x[i, 3] = 0.0  # at a standstill (|v| <= backoff.standstill)
+        self.U[i] = 0.0
+        self.reversing[i] = True
+        self.backoffs += 1
+
+    def _reverse_step(self, i: int, m: Manoeuvre) -> None:
+        """A reversing car: brake at the timeout; once it stands at the end of its back path (or after the
+        timeout), back into its own frame, a connector into the route it left, and yield."""
+        rule = self.backoff
+        late = self.time - m.start >= rule.timeout - 1e-9
+        if late:
+            self.speeds[i] = np.zeros_like(self.speeds[i])
+        if abs(float(self.x[i, 3])) > rule.standstill or (self.route_left()[i] > rule.step and not late):
+            return
+        self.reversing[i] = False
+        self.x[i, 3] = 0.0
+        self.U[i] = 0.0
+        route, v = m.route, self.config.vehicle
+        lo = max(0, m.progress - 2 * self.config.planner.window_size)
+        near = lo + int(np.argmin(np.sum((route.xy[lo : m.progress + 1] - self.x[i, :2]) ** 2, axis=1)))
+        target = self.config.routing.curvature_ratio * np.tan(v.steer_max) / v.wheelbase
+        joined = connect_from_pose(route, self.x[i, :3], near, target, 0.5 * v.width + MIN_ROOM)
+        v_max = self.config.planner.v_cruise if self.status[i] == Status.FREE else self.config.planner.v_ref
+        if joined is not None:
+            p = self.config.planner
+            self._assign_route(i, joined, speed_profile(joined, v_max, p.a_lat, p.a_dec))
+        else:
+            self._set_route(i, route.goal, v_max)
+        m.reversing, m.since = False, self.time
+        m.conflicts_xy = self.x[list(m.conflicts), :2].copy()
 
     # -- end ------------------------------------------------------------------------------------------------
 
