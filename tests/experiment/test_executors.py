@@ -161,8 +161,11 @@ def test_a_killed_grid_resumes_to_the_same_tables(serial_run, tmp_path):
 
 
 def test_ctrl_c_stops_the_pool_and_leaves_no_cell_taken_as_finished(tmp_path):
+    # cells three times as long as GRID's, so that on a loaded machine the run is still going when the signal comes
+    # (with 20 s episodes, under load, the whole run once ended before it, exit status 0)
+    grid = {**GRID, "base": {**GRID["base"], "episode": {"time_cap": 60.0}}}
     path = tmp_path / "tiny.yaml"
-    path.write_text(yaml.safe_dump(GRID))
+    path.write_text(yaml.safe_dump(grid))
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "lmmcodrive", "experiment", str(path), "--jobs", "2", "--out", str(out), "--no-report"],
