@@ -161,11 +161,8 @@ def test_a_killed_grid_resumes_to_the_same_tables(serial_run, tmp_path):
 
 
 def test_ctrl_c_stops_the_pool_and_leaves_no_cell_taken_as_finished(tmp_path):
-    # cells three times as long as GRID's, so that on a loaded machine the run is still going when the signal comes
-    # (with 20 s episodes, under load, the whole run once ended before it, exit status 0)
-    grid = {**GRID, "base": {**GRID["base"], "episode": {"time_cap": 60.0}}}
     path = tmp_path / "tiny.yaml"
-    path.write_text(yaml.safe_dump(grid))
+    path.write_text(yaml.safe_dump(GRID))
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "lmmcodrive", "experiment", str(path), "--jobs", "2", "--out", str(out), "--no-report"],
@@ -173,6 +170,9 @@ def test_ctrl_c_stops_the_pool_and_leaves_no_cell_taken_as_finished(tmp_path):
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
+        # a test run started in the background (``cmd &``, nohup) ignores SIGINT, and an ignored signal stays
+        # ignored across exec: the run would never see the Ctrl-C (it then finished with exit status 0)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.time() + 300
     while not [p for p in out.glob("episodes/.*.partial")]:
