@@ -18,7 +18,11 @@ ROOT = Path(__file__).resolve().parents[1]
         ("routing.py", ["--pairs", "10"], {"results"}),
         ("render.py", ["--frames", "2"], {"results"}),
         ("fleet.py", ["--time-cap", "5"], {"results"}),
-        ("towns.py", ["--episodes", "1", "--methods", "df", "--time-cap", "3", "--duration", "0"], {"rows", "summary"}),
+        (
+            "towns.py",
+            ["--generated", "--episodes", "1", "--methods", "df", "--time-cap", "3", "--duration", "0"],
+            {"rows", "summary"},
+        ),
         (
             "experiment.py",
             ["--map", "gridtown", "--episodes", "1", "--time-cap", "5", "--executors", "serial,pool"],

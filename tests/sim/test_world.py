@@ -263,3 +263,36 @@ def test_a_short_episode_on_each_carla_town_moves_and_delivers(name):
     m = result.metrics
     assert m["served"] >= 1
     assert (odometers[-1] > 300.0).all(), odometers[-1]  # every car covered real distance
+
+
+@pytest.mark.slow
+def test_a_town_nobody_tuned_on_drives_with_every_default(tmp_path):
+    """A town generated with other parameters than the built-in one (3.1 m lanes, 30 junctions 75 m apart, 10 m
+    corners), with no setting changed: the cars move, requests are delivered, the ADMM keeps them apart and no knot
+    forms. (``benchmarks/towns.py --generated`` runs whole episodes on it: every request delivered.)"""
+    from lmmcodrive.maps.town import TownSpec, generate_town
+
+    spec = TownSpec(
+        columns=6, rows=5, block=75.0, junction_radius=12.0, corner_radius=10.0, lane_width=3.1, wide_row=-1
+    )
+    path = tmp_path / "narrowtown.xodr"
+    path.write_text(generate_town(spec), encoding="utf-8")
+    config = apply_overrides(
+        ExperimentConfig(),
+        {"map": {"name": str(path)}, "demand": {"duration": 60.0}, "episode": {"time_cap": 200.0}},
+    )
+    scenario = build_scenario(config)
+    assert min(float(seg.width.min()) for seg in scenario.network.segments) == pytest.approx(3.1, abs=0.01)
+    odometers = []
+    result = run_episode(
+        scenario,
+        config,
+        DistanceFirst(),
+        make_planner(config.planner, config.vehicle),
+        1,
+        on_round=lambda w: odometers.append(w.odometer.copy()),
+    )
+    m = result.metrics
+    assert m["served"] >= 0.8 * m["requests"], m  # 21 of 24: the last requests of 60 s are under way at 200 s
+    assert (odometers[-1] > 300.0).all(), odometers[-1]
+    assert m["collisions"] == 0 and m["deadlocks"] == 0, m
