@@ -101,6 +101,8 @@ def test_cells_csv_and_parquet_hold_every_cell(serial_run):
 def test_ray_tasks_give_the_cells_of_the_pool(serial_run, tmp_path):
     pytest.importorskip("ray", reason='Ray is an optional extra: pip install "lmmcodrive[ray]"')
     run_experiment(experiment_from_dict(GRID), tmp_path, executor="ray", jobs=2)
+    # a local instance's workers run at the driver's priority, not Ray's default nice 15
+    assert {json.loads(p.read_text())["nice"] for p in tmp_path.glob("episodes/*/cell.json")} == {os.nice(0)}
     assert _cells(tmp_path) == _cells(serial_run)
     assert _untimed(_csv(tmp_path / "cells.csv")) == _untimed(_csv(serial_run / "cells.csv"))
     assert not [p for p in (tmp_path / "episodes").iterdir() if p.name.endswith(".partial")]

@@ -77,10 +77,11 @@ def _write_rows(path: Path, rows: list[dict]) -> None:
 
 
 def write_cell_files(out: Path, cell: Cell, result: EpisodeResult, wall_s: float | None = None) -> None:
-    """The files of a finished cell into ``out`` (metrics.json last); ``wall_s``: how long the episode ran."""
+    """The files of a finished cell into ``out`` (metrics.json last); ``wall_s``: how long the episode ran, beside
+    the host, process and its niceness (``nice``: a cell timed at a lower priority is not comparable)."""
     out.mkdir(parents=True, exist_ok=True)
     info = {"name": cell.name, "method": result.method, "episode": result.episode, "values": cell.values,
-            "wall_s": wall_s, "host": platform.node(), "pid": os.getpid()}  # fmt: skip
+            "wall_s": wall_s, "host": platform.node(), "pid": os.getpid(), "nice": os.nice(0)}  # fmt: skip
     (out / "cell.json").write_text(json.dumps(info, indent=2, default=str) + "\n", encoding="utf-8")
     _write_rows(out / "requests.csv", result.requests)
     _write_rows(out / "rounds.csv", result.rounds)
@@ -504,13 +505,14 @@ def _run_ray(todo, run_dir, results, progress, address) -> None:
     if not ray.is_initialized():
         kwargs = {"address": address} if address else {"num_cpus": os.cpu_count() or 1}
         try:
-            ray.init(
-                ignore_reinit_error=True,
-                log_to_driver=False,
-                include_dashboard=False,
-                runtime_env={"env_vars": _ray_env(address)},
-                **kwargs,
-            )
+            with _local_ray_environ(address):
+                ray.init(
+                    ignore_reinit_error=True,
+                    log_to_driver=False,
+                    include_dashboard=False,
+                    runtime_env={"env_vars": _ray_env(address)},
+                    **kwargs,
+                )
         except Exception as exc:  # ConnectionError and Ray's own errors: say where, in one line
             raise ConfigError(f"--executor ray: cannot start or reach Ray ({address or 'local'}): {exc}") from None
         started = True
@@ -543,6 +545,22 @@ def _run_ray(todo, run_dir, results, progress, address) -> None:
     finally:
         if started:
             ray.shutdown()
+
+
+@contextlib.contextmanager
+def _local_ray_environ(address: str | None):
+    """While a local Ray instance starts: its workers at the driver's priority (``RAY_worker_niceness=0``, unless
+    the user set it). Ray starts workers at nice 15 to keep its own daemons responsive on a shared node; on an
+    instance started for this run the cells are the work, and at nice 15 they ran 25 % slower beside the daemons
+    (docs/performance.md). A cluster's raylets keep their own setting."""
+    if address or "RAY_worker_niceness" in os.environ:
+        yield
+        return
+    os.environ["RAY_worker_niceness"] = "0"
+    try:
+        yield
+    finally:
+        os.environ.pop("RAY_worker_niceness", None)
 
 
 def _ray_env(address: str | None) -> dict:
