@@ -40,7 +40,9 @@ GENERATED = {
     "widetown": TownSpec(columns=4, rows=4, block=160.0, junction_radius=20.0, corner_radius=18.0, wide_row=2),
 }
 #: Per-episode columns of the table after delivered / requested.
-COLUMNS = ("collisions", "deadlocks", "deadlock_max_s", "backoffs", "vehicle_km", "T_atc", "planner_ms_median")
+COLUMNS = (
+    "collisions", "deadlocks", "deadlock_max_s", "backoffs", "retries", "vehicle_km", "T_atc", "planner_ms_median"
+)  # fmt: skip
 
 
 def cell(args: tuple) -> dict:
@@ -71,6 +73,7 @@ def cell(args: tuple) -> dict:
         "deadlocks": m["deadlocks"],
         "deadlock_max_s": m["deadlock_max_s"],
         "backoffs": m["backoffs"],
+        "retries": m["retries"],
         "vehicle_km": m["vehicle_km"],
         "T_atc": m["T_atc"],
         "planner_ms_median": m["planner_ms_median"],
@@ -99,6 +102,7 @@ def summarize(rows: list[dict]) -> list[list[object]]:
                 sum(r["deadlocks"] for r in mine),
                 max(r["deadlock_max_s"] for r in mine),
                 sum(r["backoffs"] for r in mine),
+                sum(r["retries"] for r in mine),
             ]
         )
     return out
@@ -144,6 +148,7 @@ def main() -> None:
         rows = [cell(c) for c in cells]
     wall = time.perf_counter() - t
     header = ["map", "planner", "method", "ep", "delivered", "collisions", "deadlocks", "longest s", "back-offs"]
+    header += ["retries"]
     header += ["veh-km"]
     header += ["T_atc", "planner ms"]
     table = print_table(
@@ -167,6 +172,7 @@ def main() -> None:
             "deadlocks",
             "longest s",
             "back-offs",
+            "retries",
         ],
         summarize(rows),
     )

@@ -479,6 +479,7 @@ def _print_results(experiment, cells, results, run_dir, label, asked_model) -> N
             f"deadlocks {m['deadlocks']} (longest {m['deadlock_max_s']:.0f} s), "
             f"planner {m['planner_ms_median']:.1f} ms/round (median)"
             + (f", back-offs {m['backoffs']}" if m.get("backoffs") else "")
+            + (f", plans retried {m['retries']}" if m.get("retries") else "")
             + (f", routes rejoined {m['rejoins']}" if m.get("rejoins") else "")
             + (
                 f", LMM calls {m['lmm_calls']} ({m['lmm_replayed']} replayed), fallbacks {m['lmm_fallbacks']}"

@@ -139,6 +139,10 @@ class PlannerConfig:
             ``tail_decel`` [m/s^2] along its route (0 s: no tails, DESIGN). See docs/architecture.md.
         penalty_per_vehicle, penalty_offset: a group stops once ``sum min(l - offset, 0)^2 < penalty_per_vehicle * n``
             (DESIGN §10: offset 0, 0.05 per vehicle).
+        retry_offset: a group whose accepted plan has two footprints (``VehicleConfig``'s boxes) touching at a
+            planned step is solved again with this ``penalty_offset`` (its stopping rule and line search count
+            ``l`` below it as a violation; boxes can touch up to ``l = 0.160``), and the retry is kept where its
+            closest pair is farther apart (0: no retry). See docs/architecture.md.
         parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool: for ADMM one batched
             solve per worker over a share of the groups, for IPOPT one task per group; same plans either way);
             workers: pool size (0: the number of cores).
@@ -172,6 +176,7 @@ class PlannerConfig:
     tail_decel: float = 5.0
     penalty_per_vehicle: float = 0.05
     penalty_offset: float = 0.0
+    retry_offset: float = 0.16
     parallel: str = "batch"
     workers: int = 0
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +11,8 @@ import pytest
 from lmmcodrive.config import ExperimentConfig, apply_overrides
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.plan.collision import pair_values
-from lmmcodrive.plan.dynamics import rollout
+from lmmcodrive.plan.cooperative import ADMMPlanner, closest_pair, closest_pair_value, footprints_touch
+from lmmcodrive.plan.dynamics import rollout, rollout_applied
 from lmmcodrive.plan.planner import PlanningProblem, make_planner, vehicle_params
 from lmmcodrive.plan.reference import RefWindow
 from tests.plan.scenarios import SCENARIOS, boxes_touch
@@ -151,3 +153,56 @@ def test_braking_tails_cannot_brake_harder_than_the_car():
     with pytest.raises(ConfigError, match=r"planner\.tail_decel"):
         make_planner(config.planner, config.vehicle)
     make_planner(_config(name="admm", tail_decel=6.0, tail_time=0.0).planner, config.vehicle)  # no tails: unused
+
+
+DATA = Path(__file__).parent / "data"
+
+
+def _lane_change_group() -> PlanningProblem:
+    """Town10HD, DF, episode 3, the MPC round at 310 s (the group of cars 0, 2, 7 and 9, as the world handed it to
+    the planner): car 7 (row 2) changes lanes into the lane of car 0 (row 0) while car 0 is alongside, 2.75 m
+    apart at 9-10 m/s. Before the retry this round's plan was accepted with ``l = -0.035`` and the two collided at
+    310.9 s."""
+    d = np.load(DATA / "town10hd_df3_lane_change.npz")
+    ref = RefWindow(**{k.removeprefix("ref_"): d[k] for k in d.files if k.startswith("ref_")})
+    return PlanningProblem(d["x0"], d["U0"], ref, (np.arange(len(d["x0"])),))
+
+
+def test_a_plan_whose_footprints_touch_is_solved_again_and_the_cars_kept_apart():
+    problem = _lane_change_group()
+    c = ExperimentConfig()
+    orient = problem.ref.orient
+    first = make_planner(dataclasses.replace(c.planner, retry_offset=0.0), c.vehicle).plan(problem)
+    assert boxes_touch(first.X) and footprints_touch(first.X, orient, c.vehicle)  # what the episode executed
+    assert closest_pair(first.X, orient, ADMMPlanner(c.planner, c.vehicle).model) == (0, 2)
+    planner = make_planner(c.planner, c.vehicle)
+    result = planner.plan(problem)
+    assert result.info["retries"] == 1 and result.info["status"][0].startswith("retried:")
+    assert not boxes_touch(result.X) and not footprints_touch(result.X, orient, c.vehicle)
+    assert closest_pair_value(result.X, orient, planner.model) > closest_pair_value(first.X, orient, planner.model)
+    X, _ = rollout_applied(problem.x0, result.U, vehicle_params(c.vehicle))
+    assert np.allclose(X, result.X)  # a plan the cars can drive: the rollout of its own inputs
+
+
+def test_plans_that_keep_their_footprints_apart_are_not_solved_again():
+    c = _config(name="admm")
+    result = make_planner(c.planner, c.vehicle).plan(_two_groups_and_a_single())
+    assert not boxes_touch(result.X[:2]) and not boxes_touch(result.X[2:4])
+    assert result.info["retries"] == 0 and not any(s.startswith("retr") for s in result.info["status"])
+
+
+def test_footprints_touch_is_the_worlds_box_check_and_mirrors_a_reversing_car():
+    rng = np.random.default_rng(3)
+    v = ExperimentConfig().vehicle
+    seen = set()
+    for _ in range(300):
+        X = np.zeros((3, 4, 4))
+        X[..., :2] = rng.uniform(0.0, 9.0, (3, 4, 2))
+        X[..., 2] = rng.uniform(-np.pi, np.pi, (3, 4))
+        touch = footprints_touch(X, np.ones(3), v)
+        assert touch == boxes_touch(X)
+        seen.add(touch)
+        flipped = X.copy()  # car 1 reversing: the world's flipped state, heading + pi, its box behind the axle
+        flipped[1, :, 2] += np.pi
+        assert footprints_touch(flipped, np.array([1.0, -1.0, 1.0]), v) == touch
+    assert seen == {True, False}

@@ -155,6 +155,7 @@ def run_episode(
                 "max_group": max(sizes),
                 "collisions": len(world.collisions.events),
                 "failed_solves": int(result.info.get("failed_solves", 0)),
+                "retries": int(result.info.get("retries", 0)),
                 "min_gap": world.min_gap(),
                 "close_pairs": close,
                 "close_pairs_grouped": grouped,
@@ -175,6 +176,7 @@ def run_episode(
     )
     metrics["rejoins"] = world.rejoins
     metrics["failed_solves"] = sum(r["failed_solves"] for r in rounds)  # groups whose solver failed (fallback plan)
+    metrics["retries"] = sum(r["retries"] for r in rounds)  # groups solved again: footprints touched (retry_offset)
     metrics.update(world.deadlocks.summary(world.time))
     metrics["backoffs"] = world.backoffs  # cars that reversed out of a knot (sim.backoff)
     metrics.update(lmm.metrics() if lmm is not None else empty_metrics())

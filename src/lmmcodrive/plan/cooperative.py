@@ -10,6 +10,8 @@ groups), for IPOPT one task per group; serial when there is one group.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -18,8 +20,9 @@ import numpy as np
 
 from lmmcodrive.config import PlannerConfig, VehicleConfig
 from lmmcodrive.errors import ConfigError
+from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.plan import admm, centralized, ilqr
-from lmmcodrive.plan.collision import EllipseModel
+from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.dynamics import rollout_applied
 from lmmcodrive.plan.planner import PlanningProblem, PlanResult, vehicle_params
 
@@ -59,6 +62,48 @@ def _solve_admm_batch(args):
         n_pairs = int(np.sum(pair_group == k))
         out.append((res.X[rows], res.U[rows], res.outer_iterations[k], res.status[k], n_pairs, res.wall_time))
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair ``i < j`` of ``n`` vehicles (``np.triu_indices`` takes 50 us, more than the check itself)."""
+    a, b = np.triu_indices(n, k=1)
+    a.setflags(write=False)
+    b.setflags(write=False)
+    return a, b
+
+
+def footprints_touch(X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig) -> bool:
+    """Whether the world's footprints (``vehicle``'s boxes) of two of the vehicles ``X: (n, T+1, 4)`` overlap at
+    a planned step after the first (``orient: (n,)``, ``RefWindow.orient``: -1 for a car reversing in a flipped
+    state, whose box centre lies behind its reference point)."""
+    n = len(X)
+    if n < 2:
+        return False
+    yaw = X[:, 1:, 2]
+    off = vehicle.center_offset * np.asarray(orient, dtype=float)[:, None]
+    centre = X[:, 1:, :2] + off[..., None] * np.stack((np.cos(yaw), np.sin(yaw)), -1)
+    a, b = _pairs(n)
+    d = centre[a] - centre[b]
+    near = np.einsum("ptk,ptk->pt", d, d) <= vehicle.length**2 + vehicle.width**2  # within the boxes' diagonal
+    if not near.any():
+        return False
+    p, t = np.nonzero(near)
+    ya, yb = yaw[a[p], t], yaw[b[p], t]
+    return bool(boxes_overlap(centre[a[p], t], ya, centre[b[p], t], yb, vehicle.length, vehicle.width).any())
+
+
+def closest_pair_value(X: np.ndarray, orient: np.ndarray, model: EllipseModel) -> float:
+    """The smallest ``l`` of any pair of ``X: (n, T+1, 4)`` at any step after the first."""
+    a, b = _pairs(len(X))
+    return float(pair_values(X[:, 1:], np.column_stack((a, b)), model, orient).min())
+
+
+def closest_pair(X: np.ndarray, orient: np.ndarray, model: EllipseModel) -> tuple[int, int]:
+    """The pair ``(i, j)`` of ``X: (n, T+1, 4)`` with the smallest ``l`` at a step after the first."""
+    a, b = _pairs(len(X))
+    worst = int(pair_values(X[:, 1:], np.column_stack((a, b)), model, orient).min(axis=(1, 2)).argmin())
+    return int(a[worst]), int(b[worst])
 
 
 def _shares(sizes: list[int], n: int) -> list[list[int]]:
@@ -164,6 +209,7 @@ class _GroupPlanner:
             info["status"].append(status)
             info["group_seconds"].append(secs)
         info["failed_solves"] = sum(1 for st in info["status"] if str(st).startswith("fallback:"))
+        info["retries"] = sum(1 for st in info["status"] if str(st).startswith(("retried:", "retry-kept-first:")))
         return PlanResult(X, U, iterations, time.perf_counter() - t0, tuple(len(g) for g in groups), info)
 
     def close(self) -> None:
@@ -173,21 +219,75 @@ class _GroupPlanner:
 
 
 class ADMMPlanner(_GroupPlanner):
-    """Decentralized consensus ADMM per group (``plan.admm``)."""
+    """Decentralized consensus ADMM per group (``plan.admm``), with one retry for a group whose accepted plan lets
+    two footprints touch (``planner.retry_offset``)."""
 
     name = "admm"
 
     def __init__(self, planner: PlannerConfig, vehicle: VehicleConfig) -> None:
         super().__init__(planner, vehicle)
         self.settings = admm_settings(planner, vehicle)
+        self.vehicle = vehicle
+        strict = planner.retry_offset > self.settings.penalty_offset
+        self.retry_settings = (
+            dataclasses.replace(self.settings, penalty_offset=planner.retry_offset) if strict else None
+        )
+        self.model = EllipseModel(eps=planner.collision_margin)
 
-    def _batch_args(self, problem, groups: list[np.ndarray]):
+    def _batch_args(self, problem, groups: list[np.ndarray], settings: admm.ADMMSettings | None = None):
         idx = np.concatenate(groups)
         labels = np.concatenate([np.full(len(g), k) for k, g in enumerate(groups)])
         ref = problem.ref.take(idx)
-        return (problem.x0[idx], problem.U0[idx], ref, labels, self.params, self.weights, self.settings)
+        return (problem.x0[idx], problem.U0[idx], ref, labels, self.params, self.weights, settings or self.settings)
 
     def _start_groups(self, problem, multi):
+        collect = self._start_first(problem, multi)
+        if self.retry_settings is None:
+            return collect
+        return lambda: self._retry_touching(problem, multi, collect())
+
+    def _retry_touching(self, problem, multi, results):
+        """Solve again, with the strict stopping rule, the groups whose plan lets footprints touch after the
+        current state, from three warm starts (the round's own, and each car of the closest pair braking at full
+        force throughout: ADMM is a local method, and which car gives way decides which local solution it finds),
+        in one batched call; keep the best of the plans: footprints apart first, then the closest pair's ``l``."""
+        orient = problem.ref.orient
+        touching = [k for k, g in enumerate(multi) if footprints_touch(results[k][0], orient[g], self.vehicle)]
+        if not touching:
+            return results
+        groups, starts, owner = [], [], []
+        for k in touching:
+            g = multi[k]
+            i, j = closest_pair(results[k][0], orient[g], self.model)
+            for brake in (None, i, j):
+                U0 = problem.U0[g].copy()
+                if brake is not None:
+                    U0[brake, :, 1] = self.params.accel_min
+                groups.append(g)
+                starts.append(U0)
+                owner.append(k)
+        args = list(self._batch_args(problem, groups, self.retry_settings))
+        args[1] = np.concatenate(starts)
+        retry = _solve_admm_batch(tuple(args))
+        out = list(results)
+        best = {k: (self._rank(results[k][0], multi[k], orient), None) for k in touching}
+        for k, r in zip(owner, retry, strict=True):
+            rank = self._rank(r[0], multi[k], orient)
+            if rank > best[k][0]:
+                best[k] = (rank, r)
+        for k in touching:
+            chosen = best[k][1]
+            if chosen is None:
+                out[k] = (*results[k][:3], f"retry-kept-first:{results[k][3]}", *results[k][4:])
+            else:
+                Xr, Ur, it, status, n_pairs, secs = chosen
+                out[k] = (Xr, Ur, max(int(it), int(results[k][2])), f"retried:{status}", n_pairs, secs)
+        return out
+
+    def _rank(self, X, g, orient) -> tuple[bool, float]:
+        return (not footprints_touch(X, orient[g], self.vehicle), closest_pair_value(X, orient[g], self.model))
+
+    def _start_first(self, problem, multi):
         if not self._pooled(len(multi)):
             return lambda: _solve_admm_batch(self._batch_args(problem, multi))
         shares = _shares([len(g) for g in multi], self.workers)
