@@ -170,6 +170,36 @@ def test_decentralized_agents_equal_the_batched_form():
     assert np.allclose(aU, dU, atol=1e-12) and np.allclose(aX, dX, atol=1e-12)
 
 
+def test_obstacle_rows_of_the_agents_equal_the_batched_form():
+    """With cars keeping clear of fixed trajectories too (their own rows, no partner), the agents still equal the
+    batched, compiled iterations; and the obstacle rows change the step."""
+    lin, pairs, obstacles = _linearised_with_obstacles("four_way")
+    assert lin.ko.any()
+    s = admm.ADMMSettings()
+    st = admm.DualState.zeros(4, len(pairs), lin.ku.shape[1], lin.kp.shape[1], len(obstacles.pairs))
+    dX, dU, _, _, _, _ = admm.admm_iterations(lin, st, pairs, s, 25, obstacles.pairs)
+    aX, aU = run_agents(make_agents(lin, pairs, obstacles.pairs), 25, s)
+    assert np.allclose(aU, dU, atol=1e-12) and np.allclose(aX, dX, atol=1e-12)
+    lin0, _ = _linearised("four_way")
+    st0 = admm.DualState.zeros(4, len(pairs), lin.ku.shape[1], lin.kp.shape[1])
+    _, dU0, _, _, _, _ = admm.admm_iterations(lin0, st0, pairs, s, 25)
+    assert np.abs(dU0 - dU).max() > 1e-3
+
+
+def _linearised_with_obstacles(name):
+    """A scenario linearised with two fixed trajectories: each of the first two cars keeps clear of a copy of
+    the other's initial rollout, 2 m closer."""
+    x0, U, ref = SCENARIOS[name]
+    s = WITH_TAILS
+    X = rollout(x0, U, P)
+    E, _ = admm.braking_tails(X[:, -1], ref, s)
+    pairs = admm.coupled_pairs(X, np.zeros(len(X), int), s.couple_distance, E)
+    shift = np.array([2.0, 0.0, 0.0, 0.0])
+    fixed = np.stack([X[1] - shift, X[0] + shift])
+    obstacles = admm.Obstacles(fixed, np.stack([E[1], E[0]]), np.ones(2), np.array([[0, 0], [1, 1]]))
+    return admm.linearize(X, U, ref, pairs, P, ilqr.TrackingWeights(), s, obstacles=obstacles), pairs, obstacles
+
+
 def test_an_agent_touches_only_its_rows():
     lin, pairs = _linearised("four_way")
     agents = make_agents(lin, pairs)

@@ -180,8 +180,9 @@ def nearest_numpy(points, ref):
     return foot, yaw, v
 
 
-def linearize_numpy(X, U, ref, pairs, p, w, s):
-    """``admm.linearize`` without braking tails, as written in numpy before ``kernels.linearize``."""
+def linearize_numpy(X, U, ref, pairs, p, w, s, obstacles=None):
+    """``admm.linearize`` without braking tails, as written in numpy before ``kernels.linearize``; obstacle rows
+    (``obstacles``: ``admm.Obstacles``) are a pair's rows of the car against the fixed states."""
     A, B = jacobians(X[:, :-1], U, p)
     _, refs = ilqr.evaluate(X, U, ref, w)
     lx, lxx, lu, luu = ilqr.quadratise(X, U, refs, w, ilqr.input_reference(ref, U.shape[1]))
@@ -205,15 +206,22 @@ def linearize_numpy(X, U, ref, pairs, p, w, s):
     kr = np.stack((lateral - room[..., 1], room[..., 0] - lateral, -X[:, 1:, 3]), -1)
     kr[..., :2] *= active[..., None]
     kr[..., 2] *= slow
-    xa, xb = X[pairs[:, 0], 1:], X[pairs[:, 1], 1:]
+    Ga, Gb, kp = _pair_rows_numpy(X[pairs[:, 0], 1:], X[pairs[:, 1], 1:], s)
+    if obstacles is None:
+        obstacles = admm.Obstacles.none(U.shape[1], 0)
+    o = obstacles.pairs
+    Go, _, ko = _pair_rows_numpy(X[o[:, 0], 1:], obstacles.X[o[:, 1], 1:], s)
+    return A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp, Go, ko
+
+
+def _pair_rows_numpy(xa, xb, s):
     l1, da1, db1 = ellipse_rows_numpy(xa, xb, s.model)
     l2, da2, db2 = ellipse_rows_numpy(xb, xa, s.model)
     lval = np.concatenate([l1, l2], -1)
     on = lval < s.activation
     Ga = -np.concatenate([da1, db2], axis=-2) * on[..., None]
     Gb = -np.concatenate([db1, da2], axis=-2) * on[..., None]
-    kp = (s.model.eps - lval) * on
-    return A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp
+    return Ga, Gb, (s.model.eps - lval) * on
 
 
 # --- comparisons ---
@@ -308,12 +316,32 @@ def test_linearize(name, heading):
     s = admm.ADMMSettings(tail_time=0.0)
     w = ilqr.TrackingWeights(q=(1.0, 1.0, heading, 0.1))
     pairs = admm.coupled_pairs(X, np.zeros(len(X), int), s.couple_distance)
-    got = admm.linearize(X, U, ref, pairs, P, w, s).arrays()
-    want = linearize_numpy(X, U, ref, pairs, P, w, s)
+    # every car also keeps clear of a fixed trajectory: the next car's, shifted by a metre
+    fixed = np.roll(X, -1, axis=0) + np.array([1.0, -0.5, 0.0, 0.0])
+    opairs = np.column_stack((np.arange(len(X)), np.arange(len(X))))
+    obstacles = admm.Obstacles(fixed, np.zeros((len(X), 0, 4)), np.ones(len(X)), opairs)
+    got = admm.linearize(X, U, ref, pairs, P, w, s, obstacles=obstacles).arrays()
+    want = linearize_numpy(X, U, ref, pairs, P, w, s, obstacles)
     for g, w in zip(got, want, strict=True):
         assert g.shape == w.shape and np.allclose(g, w, atol=1e-12)
-    if name == "four_way":  # input, road and pair rows are all exercised
-        assert got[7].any() and got[8].any() and got[10].any()
+    if name == "four_way":  # input, road, pair and obstacle rows are all exercised
+        assert got[7].any() and got[8].any() and got[10].any() and got[13].any()
+
+
+def test_obstacle_rows_are_the_pair_rows_of_a_car_against_a_fixed_plan():
+    """A car's rows against an obstacle that moves exactly as its pair partner are that pair's rows of the car
+    (``Ga``, all of ``k``), braking tails included; the partner's side is not there."""
+    X, U, ref = _perturbed("four_way", 7)
+    s = admm.ADMMSettings(tail_time=2.4)
+    pairs = admm.coupled_pairs(X, np.zeros(4, int), s.couple_distance, admm.braking_tails(X[:, -1], ref, s)[0])
+    E, _ = admm.braking_tails(X[:, -1], ref, s)
+    obstacles = admm.Obstacles(
+        X[pairs[:, 1]], E[pairs[:, 1]], np.ones(len(pairs)), np.column_stack((pairs[:, 0], np.arange(len(pairs))))
+    )
+    lin = admm.linearize(X, U, ref, pairs, P, ilqr.TrackingWeights(), s, obstacles=obstacles)
+    T = U.shape[1]
+    assert lin.kp[:, T:].any()  # tail rows are exercised
+    assert np.allclose(lin.Go, lin.Ga, atol=1e-12) and np.allclose(lin.ko, lin.kp, atol=1e-12)
 
 
 def test_braking_tail_on_a_straight_road():

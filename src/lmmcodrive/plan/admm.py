@@ -20,7 +20,11 @@ constraint rows ``G w + k <= 0`` in three kinds of blocks:
   reach ``tau = tail_step, 2 tail_step, ..`` seconds after the horizon braking at ``tail_decel`` along their
   references (``braking_tails``), linearised onto the terminal states. A plan that keeps them leaves every car of
   the group a way to stop without contact, which the next round can take (the 1.5 s horizon is shorter than the
-  2 s a car needs to stop from 10 m/s). A tail row counts only while its ``l`` falls along the tail.
+  2 s a car needs to stop from 10 m/s). A tail row counts only while its ``l`` falls along the tail;
+- obstacle rows (per vehicle and ``Obstacles`` pair): the same pair rows and tail rows against a trajectory the
+  vehicle cannot change, linearised with respect to the vehicle alone and held by it alone, as its own rows
+  (``c = 1 / sigma``, the whole ``k``, no message): a follower against its leader's worst case
+  (``plan.coupling``).
 
 The linearised problem ``min sum_i f_i(w_i) s.t. sum_i (G_i w_i + k_i) <= 0`` is solved through its dual. Each
 vehicle keeps copies ``y, z`` and multipliers ``p, s`` of the rows it appears in only (its own rows, and the rows of
@@ -136,6 +140,40 @@ class ADMMResult:
     wall_time: float
 
 
+@dataclass(frozen=True)
+class Obstacles:
+    """Trajectories that some vehicles plan against and cannot change (``plan.coupling``: a follower against its
+    leader's worst case): states ``X: (M, T+1, 4)``, their braking-tail states ``E: (M, J, 4)`` at the settings'
+    ``tail_taus`` after the horizon, footprint orientations ``orient: (M,)`` (``RefWindow.orient``), and ``pairs:
+    (O, 2)``, each a vehicle row and the obstacle it keeps clear of. A vehicle holds the rows of its obstacle pairs
+    alone, as it holds its input and road rows."""
+
+    X: np.ndarray
+    E: np.ndarray
+    orient: np.ndarray
+    pairs: np.ndarray
+
+    @classmethod
+    def none(cls, T: int, J: int) -> Obstacles:
+        """No obstacle, for a horizon of ``T`` steps and ``J`` tail states."""
+        return cls(np.zeros((0, T + 1, 4)), np.zeros((0, J, 4)), np.zeros(0), np.zeros((0, 2), dtype=np.int64))
+
+    def take(self, rows: np.ndarray) -> Obstacles:
+        """The obstacle pairs of the vehicles ``rows`` (an index array; a vehicle may appear more than once),
+        renumbered as positions in ``rows``."""
+        position, k = np.nonzero(np.asarray(rows)[:, None] == self.pairs[None, :, 0])
+        return Obstacles(self.X, self.E, self.orient, np.column_stack((position, self.pairs[k, 1])).astype(np.int64))
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """``(X, E, orient, pairs)`` as the kernels take them."""
+        return (
+            np.ascontiguousarray(self.X, dtype=float),
+            np.ascontiguousarray(self.E, dtype=float),
+            np.ascontiguousarray(self.orient, dtype=float),
+            np.ascontiguousarray(self.pairs, dtype=np.int64).reshape(-1, 2),
+        )
+
+
 @dataclass
 class Linearization:
     """One outer iteration's linear-quadratic data (see the module docstring for the row layout)."""
@@ -153,6 +191,8 @@ class Linearization:
     Ga: np.ndarray  # (P, R, 4, 4) pair rows wrt the first vehicle: steps 1..T, then R - T tail rows (on state T)
     Gb: np.ndarray  # (P, R, 4, 4) wrt the second
     kp: np.ndarray  # (P, R, 4)
+    Go: np.ndarray  # (O, R, 4, 4) obstacle rows wrt their car (steps 1..T, then the tail rows)
+    ko: np.ndarray  # (O, R, 4)
 
     def arrays(self) -> tuple[np.ndarray, ...]:
         return tuple(getattr(self, f.name) for f in fields(self))
@@ -166,7 +206,7 @@ class Linearization:
 @dataclass
 class DualState:
     """Per-row copies: own rows ``(N, T, 4)`` inputs and ``(N, T, 3)`` state; pair rows ``(P, 2, R, 4)``, side 0
-    held by ``pairs[:, 0]`` and side 1 by ``pairs[:, 1]``."""
+    held by ``pairs[:, 0]`` and side 1 by ``pairs[:, 1]``; obstacle rows ``(O, R, 4)``, held by their car."""
 
     yu: np.ndarray
     zu: np.ndarray
@@ -178,33 +218,28 @@ class DualState:
     zp: np.ndarray
     pp: np.ndarray
     sp: np.ndarray
+    yo: np.ndarray
+    zo: np.ndarray
+    so: np.ndarray
 
     @classmethod
-    def zeros(cls, n: int, n_pairs: int, T: int, R: int | None = None) -> DualState:
+    def zeros(cls, n: int, n_pairs: int, T: int, R: int | None = None, n_obstacle_pairs: int = 0) -> DualState:
         """All zero; ``R`` pair-row steps (default ``T``: no tail rows)."""
         R = T if R is None else R
         z = np.zeros
-        return cls(
-            z((n, T, 4)),
-            z((n, T, 4)),
-            z((n, T, 4)),
-            z((n, T, 3)),
-            z((n, T, 3)),
-            z((n, T, 3)),
-            z((n_pairs, 2, R, 4)),
-            z((n_pairs, 2, R, 4)),
-            z((n_pairs, 2, R, 4)),
-            z((n_pairs, 2, R, 4)),
-        )
+        own = [z((n, T, 4)) for _ in range(3)] + [z((n, T, kernels.NR)) for _ in range(3)]
+        shared = [z((n_pairs, 2, R, 4)) for _ in range(4)]
+        return cls(*own, *shared, *(z((n_obstacle_pairs, R, 4)) for _ in range(3)))
 
     def arrays(self) -> tuple[np.ndarray, ...]:
         return tuple(getattr(self, f.name) for f in fields(self))
 
-    def take(self, vehicles: np.ndarray, pairs: np.ndarray) -> DualState:
-        """The state of a subset: boolean masks over vehicles and pairs."""
+    def take(self, vehicles: np.ndarray, pairs: np.ndarray, obstacle_pairs: np.ndarray) -> DualState:
+        """The state of a subset: boolean masks over vehicles, pairs and obstacle pairs."""
         own = (self.yu, self.zu, self.su, self.yr, self.zr, self.sr)
         shared = (self.yp, self.zp, self.pp, self.sp)
-        return DualState(*(a[vehicles] for a in own), *(a[pairs] for a in shared))
+        fixed = (self.yo, self.zo, self.so)
+        return DualState(*(a[vehicles] for a in own), *(a[pairs] for a in shared), *(a[obstacle_pairs] for a in fixed))
 
     def reset_multipliers(self, lin: Linearization, slack: bool = True) -> None:
         """Start an outer iteration: ``p = 0``; ``s = 0`` (DESIGN) or, with ``slack``, ``s`` at its fixed-point
@@ -217,12 +252,13 @@ class DualState:
         dominates the step. See docs/architecture.md."""
         self.pp[:] = 0.0
         if not slack:
-            self.su[:] = self.sr[:] = self.sp[:] = 0.0
+            self.su[:] = self.sr[:] = self.sp[:] = self.so[:] = 0.0
             return
         self.su = np.minimum(lin.ku, 0.0) * (self.zu == 0.0)
         self.sr = np.minimum(lin.kr, 0.0) * (self.zr == 0.0)
         self.sp = 0.5 * np.minimum(lin.kp, 0.0)[:, None] * (self.zp == 0.0)
-        self.yu, self.yr, self.yp = self.zu.copy(), self.zr.copy(), self.zp.copy()
+        self.so = np.minimum(lin.ko, 0.0) * (self.zo == 0.0)
+        self.yu, self.yr, self.yp, self.yo = self.zu.copy(), self.zr.copy(), self.zp.copy(), self.zo.copy()
 
 
 def braking_tails(XT: np.ndarray, ref: RefWindow, s: ADMMSettings) -> tuple[np.ndarray, np.ndarray]:
@@ -259,13 +295,24 @@ def _ellipse_params(s: ADMMSettings) -> np.ndarray:
 
 
 def linearize(
-    X, U, ref: RefWindow, pairs, p: VehicleParams, w: ilqr.TrackingWeights, s: ADMMSettings, refs=None, tails=None
+    X,
+    U,
+    ref: RefWindow,
+    pairs,
+    p: VehicleParams,
+    w: ilqr.TrackingWeights,
+    s: ADMMSettings,
+    refs=None,
+    tails=None,
+    obstacles: Obstacles | None = None,
 ):
     """Dynamics, cost model and constraint rows around ``(X, U)`` (compiled, ``plan.kernels.linearize``), with
-    the pair rows of the braking tails of ``X``'s terminal states when ``s.tail_time > 0``. ``refs = (foot, yaw,
-    v_ref)`` at every state and ``tails = (E, dE/dx_T)``, when given, are those of ``X`` (from ``score``)."""
+    the pair rows of the braking tails of ``X``'s terminal states when ``s.tail_time > 0``, and the rows of the
+    ``obstacles`` pairs. ``refs = (foot, yaw, v_ref)`` at every state and ``tails = (E, dE/dx_T)``, when given,
+    are those of ``X`` (from ``score``)."""
     foot, yaw, vref = nearest_on_window(X[..., :2], ref) if refs is None else refs
     E, JE = braking_tails(X[:, -1], ref, s) if tails is None else tails
+    obstacles = obstacles or Obstacles.none(U.shape[1], E.shape[1])
     arrays = kernels.linearize(
         np.ascontiguousarray(X, dtype=float),
         np.ascontiguousarray(U, dtype=float),
@@ -280,6 +327,7 @@ def linearize(
         np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2),
         E,
         JE,
+        *obstacles.arrays(),
         p.dt,
         p.wheelbase,
         np.array([p.steer_max, p.accel_min, p.accel_max, *s.input_activation], dtype=float),
@@ -291,12 +339,23 @@ def linearize(
     return Linearization(*arrays)
 
 
-def admm_iterations(lin: Linearization, st: DualState, pairs: np.ndarray, s: ADMMSettings, iters: int):
+def admm_iterations(
+    lin: Linearization,
+    st: DualState,
+    pairs: np.ndarray,
+    s: ADMMSettings,
+    iters: int,
+    obstacle_pairs: np.ndarray | None = None,
+):
     """``iters`` ADMM iterations of every vehicle (steps 2-5, batched and compiled: ``plan.kernels.admm_inner``);
     ``st`` is updated in place. Returns the last primal step ``dX: (N, T+1, 4)``, ``dU: (N, T, 2)``, its LQR
     feedback ``K, k``, and the consensus and dual residuals of every iteration."""
     pairs = np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2)
-    return kernels.admm_inner(lin.arrays(), pairs, st.arrays(), s.sigma, s.rho, s.mu, iters)
+    opairs = np.zeros((0, 2), dtype=np.int64) if obstacle_pairs is None else obstacle_pairs
+    opairs = np.ascontiguousarray(opairs, dtype=np.int64).reshape(-1, 2)
+    if len(opairs) != len(lin.ko):
+        raise ValueError(f"{len(lin.ko)} obstacle pairs were linearised, {len(opairs)} given")
+    return kernels.admm_inner(lin.arrays(), pairs, opairs, st.arrays(), s.sigma, s.rho, s.mu, iters)
 
 
 @dataclass(frozen=True)
@@ -317,12 +376,24 @@ class Scores:
         return tuple(a[choice, rows] for a in self.refs), tuple(a[choice, rows] for a in self.tails)
 
 
-def score(X, U, ref: RefWindow, labels, pairs, n_groups: int, w: ilqr.TrackingWeights, s: ADMMSettings) -> Scores:
-    """Tracking cost, collision penalty (``kernels.pair_penalty`` of ``pairs``, by the group of their first vehicle) and
-    the data the next linearisation needs, of candidates ``X: (nA, N, T+1, 4)``, ``U: (nA, N, T, 2)`` in groups
-    ``labels: (N,)`` (compiled, ``plan.kernels.score_candidates``)."""
+def score(
+    X,
+    U,
+    ref: RefWindow,
+    labels,
+    pairs,
+    n_groups: int,
+    w: ilqr.TrackingWeights,
+    s: ADMMSettings,
+    obstacles: Obstacles | None = None,
+) -> Scores:
+    """Tracking cost, collision penalty (``kernels.pair_penalty`` of ``pairs``, by the group of their first vehicle,
+    and of the ``obstacles`` pairs, by the group of their vehicle) and the data the next linearisation needs, of
+    candidates ``X: (nA, N, T+1, 4)``, ``U: (nA, N, T, 2)`` in groups ``labels: (N,)`` (compiled,
+    ``plan.kernels.score_candidates``)."""
     pairs = np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2)
     labels = np.asarray(labels, dtype=np.int64)
+    OX, OE, oorient, opairs = (obstacles or Obstacles.none(U.shape[-2], len(s.tail_taus))).arrays()
     cost, cost_g, pen_g, foot, yaw, v, E, JE = kernels.score_candidates(
         np.ascontiguousarray(X, dtype=float),
         np.ascontiguousarray(U, dtype=float),
@@ -341,6 +412,10 @@ def score(X, U, ref: RefWindow, labels, pairs, n_groups: int, w: ilqr.TrackingWe
         np.ascontiguousarray(ref.orient, dtype=float),
         _ellipse_params(s),
         s.penalty_offset,
+        OX,
+        OE,
+        opairs,
+        oorient,
     )
     return Scores(cost, cost_g, pen_g, (foot, yaw, v), (E, JE))
 
@@ -360,9 +435,12 @@ def solve(
     p: VehicleParams,
     w: ilqr.TrackingWeights = ilqr.TrackingWeights(),
     s: ADMMSettings = ADMMSettings(),
+    obstacles: Obstacles | None = None,
 ) -> ADMMResult:
-    """Plan the vehicles ``x0: (N, 4)`` in the groups given by ``labels: (N,)`` from inputs ``U0: (N, T, 2)``."""
+    """Plan the vehicles ``x0: (N, 4)`` in the groups given by ``labels: (N,)`` from inputs ``U0: (N, T, 2)``;
+    the vehicles of ``obstacles.pairs`` also keep clear of those fixed trajectories."""
     t_start = time.perf_counter()
+    obstacles = obstacles or Obstacles.none(U0.shape[1], len(s.tail_taus))
     _, groups = np.unique(np.asarray(labels), return_inverse=True)
     n_in = int(groups.max()) + 1 if len(groups) else 0
     X, U = rollout_applied(x0, U0, p)
@@ -376,8 +454,8 @@ def solve(
     i, j = np.triu_indices(len(x0), k=1)
     group_pairs = np.column_stack((i, j))[labels[i] == labels[j]].astype(int)
     size = np.bincount(labels, minlength=n_groups)
-    st = DualState.zeros(len(x0), len(pairs), U.shape[1], U.shape[1] + len(s.tail_taus))
-    sc = score(X[None], U[None], ref, labels, group_pairs, n_groups, w, s)
+    st = DualState.zeros(len(x0), len(pairs), U.shape[1], U.shape[1] + len(s.tail_taus), len(obstacles.pairs))
+    sc = score(X[None], U[None], ref, labels, group_pairs, n_groups, w, s, obstacles)
     Jg, penalty_g = sc.group_cost[0], sc.group_penalty[0]
     refs, tails = sc.pick(np.zeros(len(x0), dtype=int))
     active = np.ones(n_groups, dtype=bool)
@@ -390,14 +468,14 @@ def solve(
     # others' iterations cost what they would alone). ``work`` maps working rows to the caller's vehicles.
     X_out, U_out, full_ref, work = X.copy(), U.copy(), ref, np.arange(len(x0))
     while active.any():
-        lin = linearize(X, U, ref, pairs, p, w, s, refs, tails)
+        lin = linearize(X, U, ref, pairs, p, w, s, refs, tails, obstacles)
         st.reset_multipliers(lin, s.slack_start)
-        _, _, K, k, cons, dual = admm_iterations(lin, st, pairs, s, s.admm_iters)
+        _, _, K, k, cons, dual = admm_iterations(lin, st, pairs, s, s.admm_iters, obstacles.pairs)
         inner += s.admm_iters
         cons_hist.extend(cons)
         dual_hist.extend(dual)
         Xn, Un = ilqr.feedback_rollout(X, U, K, k, alphas, p)
-        sc = score(Xn, Un, ref, labels, group_pairs, n_groups, w, s)
+        sc = score(Xn, Un, ref, labels, group_pairs, n_groups, w, s, obstacles)
         Jn_g, pen = sc.group_cost, sc.group_penalty  # (nA, G)
         order = np.lexsort((Jn_g, np.round(pen, 12)), axis=0)[0]  # smallest penalty, then smallest cost
         pick = order[labels]
@@ -418,7 +496,8 @@ def solve(
             X_out[work[~keep]], U_out[work[~keep]] = X[~keep], U[~keep]
             remap = np.cumsum(keep) - 1
             pair_keep = keep[pairs[:, 0]]
-            st = st.take(keep, pair_keep)
+            st = st.take(keep, pair_keep, keep[obstacles.pairs[:, 0]])
+            obstacles = obstacles.take(np.flatnonzero(keep))
             pairs = remap[pairs[pair_keep]].reshape(-1, 2)
             group_pairs = remap[group_pairs[keep[group_pairs[:, 0]]]].reshape(-1, 2)
             X, U, labels, work = X[keep], U[keep], labels[keep], work[keep]

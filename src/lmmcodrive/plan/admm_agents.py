@@ -1,7 +1,8 @@
 """The ADMM iteration of ``plan.admm`` written as one agent per vehicle with explicit messages.
 
-Each ``VehicleAgent`` holds only its own linearisation (dynamics, cost model, own rows), its copies of the rows of
-the pairs it belongs to, and the multipliers of those rows. The only messages are the agent's ``y`` copies of
+Each ``VehicleAgent`` holds only its own linearisation (dynamics, cost model, own rows, the rows against fixed
+obstacles it keeps clear of), its copies of the rows of the pairs it belongs to, and the multipliers of those
+rows. The only messages are the agent's ``y`` copies of
 shared pair rows, sent to the pair partner before each iteration. ``run_agents`` drives a set of agents for a
 number of iterations, exchanging messages through a dictionary as a network would; the result is the same as the
 batched, compiled ``admm.admm_iterations`` (a test checks this), so the batched form is a faithful, faster
@@ -73,6 +74,17 @@ class PairSide:
 
 
 @dataclass
+class ObstacleRows:
+    """An agent's rows against one fixed trajectory (``admm.Obstacles``): held by the agent alone, like its own."""
+
+    G: np.ndarray  # (R, 4, 4)
+    k: np.ndarray  # (R, 4)
+    y: np.ndarray
+    z: np.ndarray
+    s: np.ndarray
+
+
+@dataclass
 class VehicleAgent:
     """One vehicle's local ADMM state (own rows and its sides of pair rows)."""
 
@@ -85,6 +97,7 @@ class VehicleAgent:
     zr: np.ndarray
     sr: np.ndarray
     sides: list[PairSide] = field(default_factory=list)
+    obstacles: list[ObstacleRows] = field(default_factory=list)
     factor: object = None
 
     def outbox(self) -> dict[int, np.ndarray]:
@@ -111,6 +124,14 @@ class VehicleAgent:
             lx[0] += plx
             lxx[0] += plxx
             rps.append(r)
+        ros = []
+        for ob in self.obstacles:
+            ob.s += s.sigma * (ob.y - ob.z)
+            r = s.sigma * ob.z - ob.s + ob.k
+            olx, olxx = pair_terms(ob.G, r, 1.0 / s.sigma, rows, T)
+            lx[0] += olx
+            lxx[0] += olxx
+            ros.append(r)
         dX, dU, _, _, self.factor = lqr_step(self.lin, i, (lx, lxx, lu, luu), self.factor, s.mu)
         self.yu = (1.0 / s.sigma) * (ru + self.lin.ou[self.index] * np.einsum("ri,ti->tr", _GU, dU[0]))
         self.yr = (1.0 / s.sigma) * (rr + np.einsum("tri,ti->tr", self.lin.Gr[self.index], dX[0, 1:]))
@@ -119,15 +140,19 @@ class VehicleAgent:
         for side, r in zip(self.sides, rps, strict=True):
             side.y = cp * (r + np.einsum("tri,ti->tr", side.G, dX[0, rows]))
             side.z = np.maximum(0.0, side.y + side.s / s.sigma)
+        for ob, r in zip(self.obstacles, ros, strict=True):
+            ob.y = (1.0 / s.sigma) * (r + np.einsum("tri,ti->tr", ob.G, dX[0, rows]))
+            ob.z = np.maximum(0.0, ob.y + ob.s / s.sigma)
         return dX[0], dU[0]
 
 
-def make_agents(lin: Linearization, pairs: np.ndarray) -> list[VehicleAgent]:
-    """Agents for every vehicle of a linearisation, all copies and multipliers zero."""
+def make_agents(lin: Linearization, pairs: np.ndarray, obstacle_pairs: np.ndarray | None = None) -> list[VehicleAgent]:
+    """Agents for every vehicle of a linearisation (with its ``obstacle_pairs``, ``admm.Obstacles.pairs``), all
+    copies and multipliers zero."""
     n, T = lin.ku.shape[:2]
     R = lin.kp.shape[1]
     agents = [
-        VehicleAgent(i, lin, *(np.zeros((T, 4)) for _ in range(3)), *(np.zeros((T, 3)) for _ in range(3)))
+        VehicleAgent(i, lin, *(np.zeros((T, 4)) for _ in range(3)), *(np.zeros((T, kernels.NR)) for _ in range(3)))
         for i in range(n)
     ]
     for k, (a, b) in enumerate(pairs):
@@ -135,6 +160,8 @@ def make_agents(lin: Linearization, pairs: np.ndarray) -> list[VehicleAgent]:
             agents[me].sides.append(
                 PairSide(k, int(partner), G, 0.5 * lin.kp[k], *(np.zeros((R, 4)) for _ in range(4)))
             )
+    for o, (a, _) in enumerate(np.zeros((0, 2), dtype=int) if obstacle_pairs is None else obstacle_pairs):
+        agents[a].obstacles.append(ObstacleRows(lin.Go[o], lin.ko[o], *(np.zeros((R, 4)) for _ in range(3))))
     return agents
 
 

@@ -15,6 +15,8 @@ import numba as nb
 import numpy as np
 
 _JIT = {"cache": True, "nogil": True, "fastmath": False}
+#: State rows per vehicle and step: road left, road right, speed (``linearize``).
+NR = 3
 
 
 @nb.njit(**_JIT)
@@ -459,7 +461,79 @@ def tail_states(xT, owner, xy, yaw, taus, decel):
 
 
 @nb.njit(**_JIT)
-def linearize(X, U, foot, yaw, vref, wxy, room, steer, orient, knot, pairs, E, JE, dt, L, limits, q, r, road, ellipse):
+def _pair_rows(Xa, Ea, JEa, Xb, Eb, JEb, oa, ob, eps, both, d, inv, co, act, reach, Ga, Gb, kp, scratch, rows):
+    """The ``R = T + J`` row blocks of one pair (``linearize``): car a's states ``Xa: (T+1, 4)``, tail ``Ea: (J,
+    4)`` with Jacobians ``JEa: (J, 4, 4)``, the same of b; into ``Ga, Gb: (R, 4, 4)``, ``kp: (R, 4)``. With
+    ``both`` false, b is a fixed trajectory (an obstacle: ``linearize``'s ``OX``) and only a's rows are written
+    (``Gb`` is not touched)."""
+    T, nJ = Xa.shape[0] - 1, Ea.shape[0]
+    v1, v2, da1, db1, da2, db2 = scratch
+    ga, gb, prev, closing = rows
+    closing[:] = True
+    for rr in range(T + nJ):
+        if rr < T:
+            xa, xb = Xa[rr + 1], Xb[rr + 1]
+        else:
+            xa, xb = Ea[rr - T], Eb[rr - T]
+        if rr < T - 1 and (xa[0] - xb[0]) ** 2 + (xa[1] - xb[1]) ** 2 > reach * reach:
+            continue
+        _ellipse_into(xa, xb, d, inv, co, oa, ob, True, v1, da1, db1)  # a's circles, b's ellipse
+        _ellipse_into(xb, xa, d, inv, co, ob, oa, True, v2, da2, db2)  # b's circles, a's ellipse
+        for c in range(2):
+            for i in range(4):
+                ga[c, i], gb[c, i] = -da1[c, i], -db1[c, i]
+                ga[2 + c, i], gb[2 + c, i] = -db2[c, i], -da2[c, i]
+        for row in range(4):
+            val = v1[row] if row < 2 else v2[row - 2]
+            if rr >= T:  # a tail row counts while l still falls along the tail (the approach, not beyond)
+                closing[row] = closing[row] and val < prev[row]
+            prev[row] = val
+            if val >= act or not closing[row]:
+                continue
+            kp[rr, row] = eps - val
+            for i in range(4):
+                if rr < T:
+                    Ga[rr, row, i] = ga[row, i]
+                    if both:
+                        Gb[rr, row, i] = gb[row, i]
+                else:  # a tail row: through the tail's Jacobian onto the terminal state
+                    sa, sb = 0.0, 0.0
+                    for m in range(4):
+                        sa += ga[row, m] * JEa[rr - T, m, i]
+                        if both:
+                            sb += gb[row, m] * JEb[rr - T, m, i]
+                    Ga[rr, row, i] = sa
+                    if both:
+                        Gb[rr, row, i] = sb
+
+
+@nb.njit(**_JIT)
+def linearize(
+    X,
+    U,
+    foot,
+    yaw,
+    vref,
+    wxy,
+    room,
+    steer,
+    orient,
+    knot,
+    pairs,
+    E,
+    JE,
+    OX,
+    OE,
+    oorient,
+    opairs,
+    dt,
+    L,
+    limits,
+    q,
+    r,
+    road,
+    ellipse,
+):
     """Every array of one outer iteration's linearisation (``admm.Linearization``), in one pass.
 
     ``X: (N, T+1, 4)``, ``U: (N, T, 2)``; ``foot, yaw, vref`` the references at every state (``ilqr.evaluate``);
@@ -475,7 +549,10 @@ def linearize(X, U, foot, yaw, vref, wxy, room, steer, orient, knot, pairs, E, J
     pair: steps 1..T, then the tail states (rows on state T through ``JE``). A tail row is active only while its
     ``l`` falls from step T on: beyond its minimum a tail has passed through the other car's, and the linearisation
     there points the wrong way (from a rollout in which two cars pass through each other it would ask for more
-    speed)."""
+    speed). Obstacle rows: ``opairs: (O, 2)`` (car, obstacle) against fixed trajectories ``OX: (M, T+1, 4)`` with
+    tail states ``OE: (M, J, 4)`` and footprint orientations ``oorient: (M,)`` (a car that plans against another's
+    plan it cannot change, ``plan.coupling``), the same ``R`` rows wrt the car only: ``Go: (O, R, 4, 4)``,
+    ``ko: (O, R, 4)``."""
     N, T = U.shape[0], U.shape[1]
     P, nJ = pairs.shape[0], E.shape[1]
     R = T + nJ
@@ -487,8 +564,8 @@ def linearize(X, U, foot, yaw, vref, wxy, room, steer, orient, knot, pairs, E, J
     luu = np.zeros((N, T, 2, 2))
     ku = np.empty((N, T, 4))
     ou = np.empty((N, T, 4))
-    Gr = np.zeros((N, T, 3, 4))
-    kr = np.zeros((N, T, 3))
+    Gr = np.zeros((N, T, NR, 4))
+    kr = np.zeros((N, T, NR))
     steer_max, accel_min, accel_max, m_steer, m_accel = limits
     road_act, speed_act = road
     W = wxy.shape[1]
@@ -530,15 +607,14 @@ def linearize(X, U, foot, yaw, vref, wxy, room, steer, orient, knot, pairs, E, J
     Ga = np.zeros((P, R, 4, 4))
     Gb = np.zeros((P, R, 4, 4))
     kp = np.zeros((P, R, 4))
+    n_obs = opairs.shape[0]
+    Go = np.zeros((n_obs, R, 4, 4))
+    ko = np.zeros((n_obs, R, 4))
     d = np.array([ellipse[0], ellipse[1]])
     inv = np.array([ellipse[2], ellipse[3]])
     co, eps_all, act, relaxed = ellipse[4], ellipse[5], ellipse[6], ellipse[7]
-    v1, v2 = np.empty(2), np.empty(2)
-    da1, db1 = np.zeros((2, 4)), np.zeros((2, 4))
-    da2, db2 = np.zeros((2, 4)), np.zeros((2, 4))
-    ga, gb = np.zeros((4, 4)), np.zeros((4, 4))
-    prev = np.empty(4)
-    closing = np.empty(4, dtype=np.bool_)
+    scratch = (np.empty(2), np.empty(2), np.zeros((2, 4)), np.zeros((2, 4)), np.zeros((2, 4)), np.zeros((2, 4)))
+    rows = (np.zeros((4, 4)), np.zeros((4, 4)), np.empty(4), np.empty(4, dtype=np.bool_))
     # States farther apart than ``reach`` have l >= act in both orders: no row, and before step T (where the tails'
     # ``closing`` test starts) nothing to compute.
     reach = _clear_distance(d, inv, co, act)
@@ -546,51 +622,32 @@ def linearize(X, U, foot, yaw, vref, wxy, room, steer, orient, knot, pairs, E, J
         a, b = pairs[p, 0], pairs[p, 1]
         backing = knot[a] >= 0 and knot[a] == knot[b] and (orient[a] < 0.0 or orient[b] < 0.0)
         eps = relaxed if backing else eps_all
-        closing[:] = True
-        for rr in range(R):
-            if rr < T:
-                xa, xb = X[a, rr + 1], X[b, rr + 1]
-            else:
-                xa, xb = E[a, rr - T], E[b, rr - T]
-            if rr < T - 1 and (xa[0] - xb[0]) ** 2 + (xa[1] - xb[1]) ** 2 > reach * reach:
-                continue
-            _ellipse_into(xa, xb, d, inv, co, orient[a], orient[b], True, v1, da1, db1)  # a's circles, b's ellipse
-            _ellipse_into(xb, xa, d, inv, co, orient[b], orient[a], True, v2, da2, db2)  # b's circles, a's ellipse
-            for c in range(2):
-                for i in range(4):
-                    ga[c, i], gb[c, i] = -da1[c, i], -db1[c, i]
-                    ga[2 + c, i], gb[2 + c, i] = -db2[c, i], -da2[c, i]
-            for row in range(4):
-                val = v1[row] if row < 2 else v2[row - 2]
-                if rr >= T:  # a tail row counts while l still falls along the tail (the approach, not beyond)
-                    closing[row] = closing[row] and val < prev[row]
-                prev[row] = val
-                if val >= act or not closing[row]:
-                    continue
-                kp[p, rr, row] = eps - val
-                for i in range(4):
-                    if rr < T:
-                        Ga[p, rr, row, i], Gb[p, rr, row, i] = ga[row, i], gb[row, i]
-                    else:  # a tail row: through the tail's Jacobian onto the terminal state
-                        sa, sb = 0.0, 0.0
-                        for m in range(4):
-                            sa += ga[row, m] * JE[a, rr - T, m, i]
-                            sb += gb[row, m] * JE[b, rr - T, m, i]
-                        Ga[p, rr, row, i], Gb[p, rr, row, i] = sa, sb
-    return A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp
+        _pair_rows(
+            X[a], E[a], JE[a], X[b], E[b], JE[b], orient[a], orient[b], eps, True, d, inv, co, act, reach,
+            Ga[p], Gb[p], kp[p], scratch, rows,
+        )  # fmt: skip
+    for o in range(n_obs):
+        a, m = opairs[o, 0], opairs[o, 1]
+        _pair_rows(
+            X[a], E[a], JE[a], OX[m], OE[m], JE[a], orient[a], oorient[m], eps_all, False, d, inv, co, act, reach,
+            Go[o], Go[o], ko[o], scratch, rows,
+        )  # fmt: skip
+    return A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp, Go, ko
 
 
 @nb.njit(**_JIT)
-def admm_inner(lin, pairs, dual, sigma, rho, mu, iters):
+def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
     """``iters`` ADMM iterations (steps 2-5 of ``plan.admm``) of every vehicle, batched; the copies and multipliers
-    ``dual = (yu, zu, su, yr, zr, sr, yp, zp, pp, sp)`` are updated in place. The augmented Hessians do not change
-    between iterations, so the Riccati matrix recursion runs once. Returns the last primal step ``dX, dU``, its
-    feedback ``K, k`` and, per iteration, the consensus residual ``max |y_a - y_b|`` over pair rows and the dual
-    residual ``sigma max |z - z_prev|``."""
-    A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp = lin
-    yu, zu, su, yr, zr, sr, yp, zp, pp, sp = dual
+    ``dual = (yu, zu, su, yr, zr, sr, yp, zp, pp, sp, yo, zo, so)`` are updated in place. Obstacle rows
+    (``opairs``, car first) are the car's own, like its input and road rows (``c = 1 / sigma``, no partner). The
+    augmented Hessians do not change between iterations, so the Riccati matrix recursion runs once. Returns the
+    last primal step ``dX, dU``, its feedback ``K, k`` and, per iteration, the consensus residual ``max |y_a -
+    y_b|`` over pair rows and the dual residual ``sigma max |z - z_prev|``."""
+    A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp, Go, ko = lin
+    yu, zu, su, yr, zr, sr, yp, zp, pp, sp, yo, zo, so = dual
     N, T = lu.shape[0], lu.shape[1]
     P, R = Ga.shape[0], Ga.shape[1]
+    n_obs = Go.shape[0]
     c = 1.0 / sigma
     cp = 1.0 / (sigma + 2.0 * rho)
     lxx_a = lxx.copy()
@@ -602,7 +659,7 @@ def admm_inner(lin, pairs, dual, sigma, rho, mu, iters):
             for i in range(4):
                 for j in range(4):
                     s = 0.0
-                    for row in range(3):
+                    for row in range(NR):
                         s += Gr[n, t, row, i] * Gr[n, t, row, j]
                     lxx_a[n, t + 1, i, j] += c * s
     for p in range(P):
@@ -617,12 +674,23 @@ def admm_inner(lin, pairs, dual, sigma, rho, mu, iters):
                         for row in range(4):
                             s += G[rr, row, i] * G[rr, row, j]
                         lxx_a[n, st, i, j] += cp * s
+    for o in range(n_obs):
+        n = opairs[o, 0]
+        for rr in range(R):
+            st = min(rr + 1, T)
+            for i in range(4):
+                for j in range(4):
+                    s = 0.0
+                    for row in range(4):
+                        s += Go[o, rr, row, i] * Go[o, rr, row, j]
+                    lxx_a[n, st, i, j] += c * s
     K, inv_quu, qxu = riccati_factor(A, B, lxx_a, luu_a, np.full(N, mu))
     lx_a = np.empty_like(lx)
     lu_a = np.empty_like(lu)
     ru = np.empty_like(ku)
     rr_ = np.empty_like(kr)
     rp = np.empty((P, 2, R, 4))
+    ro = np.empty((n_obs, R, 4))
     cons = np.zeros(iters)
     dres = np.zeros(iters)
     k = np.zeros((N, T, 2))
@@ -650,9 +718,14 @@ def admm_inner(lin, pairs, dual, sigma, rho, mu, iters):
                 for i in range(4):
                     su[n, t, i] += sigma * (yu[n, t, i] - zu[n, t, i])
                     ru[n, t, i] = sigma * zu[n, t, i] - su[n, t, i] + ku[n, t, i]
-                for i in range(3):
+                for i in range(NR):
                     sr[n, t, i] += sigma * (yr[n, t, i] - zr[n, t, i])
                     rr_[n, t, i] = sigma * zr[n, t, i] - sr[n, t, i] + kr[n, t, i]
+        for o in range(n_obs):
+            for rr in range(R):
+                for row in range(4):
+                    so[o, rr, row] += sigma * (yo[o, rr, row] - zo[o, rr, row])
+                    ro[o, rr, row] = sigma * zo[o, rr, row] - so[o, rr, row] + ko[o, rr, row]
         # 4. primal step: own rows and the pair rows each vehicle holds, then one LQR vector pass
         lx_a[:] = lx
         for n in range(N):
@@ -662,7 +735,7 @@ def admm_inner(lin, pairs, dual, sigma, rho, mu, iters):
                 lu_a[n, t, 1] = lu[n, t, 1] + c * (o[2] * ru[n, t, 2] - o[3] * ru[n, t, 3])
                 for i in range(4):
                     s = 0.0
-                    for row in range(3):
+                    for row in range(NR):
                         s += Gr[n, t, row, i] * rr_[n, t, row]
                     lx_a[n, t + 1, i] += c * s
         for p in range(P):
@@ -676,6 +749,15 @@ def admm_inner(lin, pairs, dual, sigma, rho, mu, iters):
                         for row in range(4):
                             s += G[rr, row, i] * rp[p, side, rr, row]
                         lx_a[n, st, i] += cp * s
+        for o in range(n_obs):
+            n = opairs[o, 0]
+            for rr in range(R):
+                st = min(rr + 1, T)
+                for i in range(4):
+                    s = 0.0
+                    for row in range(4):
+                        s += Go[o, rr, row, i] * ro[o, rr, row]
+                    lx_a[n, st, i] += c * s
         k = riccati_solve(A, B, inv_quu, qxu, lx_a, lu_a)
         dX, dU = lqr_forward(A, B, K, k)
         # 5. copies and their projections
@@ -688,7 +770,7 @@ def admm_inner(lin, pairs, dual, sigma, rho, mu, iters):
                     z = max(0.0, yu[n, t, i] + su[n, t, i] / sigma)
                     dz = max(dz, abs(z - zu[n, t, i]))
                     zu[n, t, i] = z
-                for row in range(3):
+                for row in range(NR):
                     s = rr_[n, t, row]
                     for i in range(4):
                         s += Gr[n, t, row, i] * dX[n, t + 1, i]
@@ -714,21 +796,55 @@ def admm_inner(lin, pairs, dual, sigma, rho, mu, iters):
             for rr in range(R):
                 for row in range(4):
                     gap = max(gap, abs(yp[p, 0, rr, row] - yp[p, 1, rr, row]))
+        for o in range(n_obs):
+            n = opairs[o, 0]
+            for rr in range(R):
+                st = min(rr + 1, T)
+                for row in range(4):
+                    s = ro[o, rr, row]
+                    for i in range(4):
+                        s += Go[o, rr, row, i] * dX[n, st, i]
+                    yo[o, rr, row] = c * s
+                    z = max(0.0, yo[o, rr, row] + so[o, rr, row] / sigma)
+                    dz = max(dz, abs(z - zo[o, rr, row]))
+                    zo[o, rr, row] = z
         cons[it] = gap
         dres[it] = sigma * dz
     return dX, dU, K, k, cons, dres
 
 
 @nb.njit(**_JIT)
-def pair_penalty(X, E, pairs, orient, ellipse, offset):
+def _penalty_of(Xa, Ea, Xb, Eb, oa, ob, d, inv, co, offset, reach2, v1, v2, scratch_a, scratch_b):
+    """``sum min(l - offset, 0)^2`` of one pair over steps 1..T and the tail states (``pair_penalty``)."""
+    T, nJ = Xa.shape[0] - 1, Ea.shape[0]
+    s = 0.0
+    for rr in range(T + nJ):
+        if rr < T:
+            xa, xb = Xa[rr + 1], Xb[rr + 1]
+        else:
+            xa, xb = Ea[rr - T], Eb[rr - T]
+        dx, dy = xa[0] - xb[0], xa[1] - xb[1]
+        if dx * dx + dy * dy > reach2:
+            continue
+        _ellipse_into(xa, xb, d, inv, co, oa, ob, False, v1, scratch_a, scratch_b)
+        _ellipse_into(xb, xa, d, inv, co, ob, oa, False, v2, scratch_a, scratch_b)
+        for c in range(2):
+            s += min(v1[c] - offset, 0.0) ** 2 + min(v2[c] - offset, 0.0) ** 2
+    return s
+
+
+@nb.njit(**_JIT)
+def pair_penalty(X, E, pairs, orient, ellipse, offset, OX, OE, opairs, oorient):
     """``sum min(l - offset, 0)^2`` per candidate and pair ``(nA, P)`` over steps 1..T and the tail states, for
-    ``X: (nA, N, T+1, 4)``, ``E: (nA, N, J, 4)``; ``orient, ellipse`` as in ``linearize``."""
-    nA, T = X.shape[0], X.shape[2] - 1
-    P, nJ = pairs.shape[0], E.shape[2]
+    ``X: (nA, N, T+1, 4)``, ``E: (nA, N, J, 4)``; ``orient, ellipse`` as in ``linearize``; and per candidate and
+    obstacle pair ``(nA, O)`` against the fixed trajectories ``OX, OE`` (``linearize``)."""
+    nA = X.shape[0]
+    P, n_obs = pairs.shape[0], opairs.shape[0]
     d = np.array([ellipse[0], ellipse[1]])
     inv = np.array([ellipse[2], ellipse[3]])
     co = ellipse[4]
     out = np.zeros((nA, P))
+    out_o = np.zeros((nA, n_obs))
     v1, v2 = np.empty(2), np.empty(2)
     scratch_a, scratch_b = np.zeros((2, 4)), np.zeros((2, 4))
     # States farther apart than ``reach`` have l >= offset in both orders and add nothing (exact; most pairs of a
@@ -738,32 +854,49 @@ def pair_penalty(X, E, pairs, orient, ellipse, offset):
     for al in range(nA):
         for p in range(P):
             a, b = pairs[p, 0], pairs[p, 1]
-            s = 0.0
-            for rr in range(T + nJ):
-                if rr < T:
-                    xa, xb = X[al, a, rr + 1], X[al, b, rr + 1]
-                else:
-                    xa, xb = E[al, a, rr - T], E[al, b, rr - T]
-                dx, dy = xa[0] - xb[0], xa[1] - xb[1]
-                if dx * dx + dy * dy > reach2:
-                    continue
-                _ellipse_into(xa, xb, d, inv, co, orient[a], orient[b], False, v1, scratch_a, scratch_b)
-                _ellipse_into(xb, xa, d, inv, co, orient[b], orient[a], False, v2, scratch_a, scratch_b)
-                for c in range(2):
-                    s += min(v1[c] - offset, 0.0) ** 2 + min(v2[c] - offset, 0.0) ** 2
-            out[al, p] = s
-    return out
+            out[al, p] = _penalty_of(
+                X[al, a], E[al, a], X[al, b], E[al, b], orient[a], orient[b], d, inv, co, offset, reach2, v1, v2,
+                scratch_a, scratch_b,
+            )  # fmt: skip
+        for o in range(n_obs):
+            a, m = opairs[o, 0], opairs[o, 1]
+            out_o[al, o] = _penalty_of(
+                X[al, a], E[al, a], OX[m], OE[m], orient[a], oorient[m], d, inv, co, offset, reach2, v1, v2,
+                scratch_a, scratch_b,
+            )  # fmt: skip
+    return out, out_o
 
 
 @nb.njit(**_JIT)
 def score_candidates(
-    X, U, xy, yaw, v, steer, q, r, taus, decel, labels, pairs, pair_labels, n_groups, orient, ellipse, offset
+    X,
+    U,
+    xy,
+    yaw,
+    v,
+    steer,
+    q,
+    r,
+    taus,
+    decel,
+    labels,
+    pairs,
+    pair_labels,
+    n_groups,
+    orient,
+    ellipse,
+    offset,
+    OX,
+    OE,
+    opairs,
+    oorient,
 ):
     """The line search's evaluation of candidate trajectories ``X: (nA, N, T+1, 4)``, ``U: (nA, N, T, 2)`` in one
     pass: the references at every state (``nearest_on_polylines``), the tracking cost (``ilqr.evaluate``, steering
     reference ``steer: (N, T)``), the
     braking tails (``tail_states``) and the collision penalty of ``pairs`` (``pair_penalty``), summed per group
-    (``labels: (N,)``, ``pair_labels: (P,)``; footprint orientations ``orient: (N,)`` as in ``linearize``).
+    (``labels: (N,)``, ``pair_labels: (P,)``; footprint orientations ``orient: (N,)`` as in ``linearize``), with
+    the penalty of the obstacle pairs ``opairs`` (against ``OX, OE``, ``linearize``) in the group of their car.
     Returns the cost ``(nA, N)``, its group sums ``(nA, G)``, the
     penalty's group sums ``(nA, G)``, the references ``foot (nA, N, T+1, 2)``, ``yaw``, ``v (nA, N, T+1)`` and the
     tails ``E (nA, N, J, 4)``, ``dE/dx_T (nA, N, J, 4, 4)``, which the next linearisation reuses."""
@@ -793,8 +926,10 @@ def score_candidates(
             cost_g[al, labels[n]] += cost[al, n]
         if nJ > 0:
             E[al], JE[al] = tail_states(X[al, :, T1 - 1].copy(), owner, xy, yaw, taus, decel)
-    pen = pair_penalty(X, E, pairs, orient, ellipse, offset)
+    pen, pen_o = pair_penalty(X, E, pairs, orient, ellipse, offset, OX, OE, opairs, oorient)
     for al in range(nA):
         for p in range(pairs.shape[0]):
             pen_g[al, pair_labels[p]] += pen[al, p]
+        for o in range(opairs.shape[0]):
+            pen_g[al, labels[opairs[o, 0]]] += pen_o[al, o]
     return cost, cost_g, pen_g, foot, fyaw, fv, E, JE
