@@ -131,6 +131,9 @@ class PlannerConfig:
         window_back, window_size: reference window around the vehicle's route progress [route points].
         grouping: graph evolution each round for cooperative planners: manhattan, all, none.
         grouping_margin: added to the Manhattan reach [m] (0: the paper's rule; see plan/grouping.py).
+        coupling: what a pair that the grouping links needs (``admm`` only): ``typed`` (a car queued behind another
+            keeps clear of its worst case alone, cars whose paths stay apart need nothing, the rest plan jointly;
+            ``plan.coupling``) or ``joint`` (every linked pair plans jointly, as in the paper).
         sigma, rho, admm_iters, min_outer, max_outer, admm_tol: consensus ADMM parameters (DESIGN §10).
         slack_start: each ADMM outer iteration starts ``s`` at the rows' slack (true) or at 0 (DESIGN).
         collision_margin: eps of the collision constraint ``l >= eps`` (DESIGN §10), for ADMM and IPOPT alike.
@@ -143,6 +146,9 @@ class PlannerConfig:
             planned step is solved again with this ``penalty_offset`` (its stopping rule and line search count
             ``l`` below it as a violation; boxes can touch up to ``l = 0.160``), and the retry is kept where its
             closest pair is farther apart (0: no retry). See docs/architecture.md.
+        retry_work: a round's retry runs at most this many vehicle-iterations (outer iterations times the cars it
+            solves, three warm starts each), and never fewer iterations than the first solve took: a group of
+            four gets all 200, a group of a hundred 8, so a retry cannot make a round of a large group explode.
         parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool: for ADMM one batched
             solve per worker over a share of the groups, for IPOPT one task per group; same plans either way);
             workers: pool size (0: the number of cores).
@@ -164,6 +170,7 @@ class PlannerConfig:
     window_size: int = 45
     grouping: str = "manhattan"
     grouping_margin: float = 19.5
+    coupling: str = "typed"
     sigma: float = 0.05
     rho: float = 0.002
     admm_iters: int = 2
@@ -177,6 +184,7 @@ class PlannerConfig:
     penalty_per_vehicle: float = 0.05
     penalty_offset: float = 0.0
     retry_offset: float = 0.16
+    retry_work: int = 2400
     parallel: str = "batch"
     workers: int = 0
 
@@ -189,7 +197,9 @@ class FleetConfig:
         vehicles: number of CAVs.
         idle_policy: ``cruise`` (free vehicles drive random routes at ``v_cruise``) or ``park`` (they wait at the
             kerb, off the lane, until assigned).
-        spawn_separation: smallest distance between initial vehicle positions [m].
+        spawn_separation: distance between initial vehicle positions on the kerb lanes [m]; where the fleet does
+            not fit that far apart it starts closer, down to a car length and a metre (on every driving lane at
+            that), and past that one line says how many fit.
         junction_gate: a vehicle does not enter a junction where its path would cross that of a vehicle that is
             inside or arrived before it, or whose exit is blocked (``lmmcodrive.sim.junctions``); false: no gate.
         backoff: once a knot of stalled cars has lasted 10 s, one of its cars that stands in another's way and

@@ -32,6 +32,10 @@ def validate(config: ExperimentConfig) -> None:
     """Reject settings that cannot run, naming the dotted path."""
     checks = [
         (config.fleet.vehicles >= 1, "fleet.vehicles: need at least one vehicle"),
+        (
+            config.fleet.spawn_separation >= config.vehicle.length + 1.0,
+            f"fleet.spawn_separation: at least a car length and a metre ({config.vehicle.length + 1.0:g} m)",
+        ),
         (config.fleet.idle_policy in ("cruise", "park"), "fleet.idle_policy: must be 'cruise' or 'park'"),
         (1 <= config.planner.execute <= config.planner.horizon, "planner.execute: must be in 1..planner.horizon"),
         (
@@ -50,6 +54,8 @@ def validate(config: ExperimentConfig) -> None:
         (len(config.episode.episodes) > 0, "episode.episodes: name at least one episode"),
         (len(config.schedule.methods) > 0, "schedule.methods: name at least one method"),
         (config.planner.parallel in ("batch", "process"), "planner.parallel: must be 'batch' or 'process'"),
+        (config.planner.coupling in ("typed", "joint"), "planner.coupling: must be 'typed' or 'joint'"),
+        (config.planner.retry_work >= 1, "planner.retry_work: at least one vehicle-iteration"),
         (
             len(config.planner.q) == 4 and len(config.planner.r) == 2,
             "planner.q: four state weights (p_x, p_y, theta, v); planner.r: two input weights (delta, a)",

@@ -15,6 +15,7 @@ from lmmcodrive.lmm.reflection import Reflector
 from lmmcodrive.lmm.session import LMMSession, empty_metrics
 from lmmcodrive.maps.network import LanePoint, RoadNetwork
 from lmmcodrive.plan.collision import EllipseModel, pair_values
+from lmmcodrive.plan.coupling import CouplingRule, couple
 from lmmcodrive.plan.grouping import make_grouping
 from lmmcodrive.plan.planner import Planner
 from lmmcodrive.routing import Router
@@ -46,11 +47,19 @@ class EpisodeResult:
     frames: FrameLog | None = None
 
 
-def close_pairs(X: np.ndarray, groups, steps: int, margin: float, orient: np.ndarray | None = None) -> tuple[int, int]:
+def close_pairs(
+    X: np.ndarray,
+    groups,
+    steps: int,
+    margin: float,
+    orient: np.ndarray | None = None,
+    follow: np.ndarray | None = None,
+) -> tuple[int, int]:
     """The pairs of vehicles that come within the collision margin (``l < margin`` for either circle, either
-    order) in the ``steps`` executed states of this round's plans, and how many of them were in one group: the
-    grouping's recall is their ratio (``groups`` None: every vehicle planned alone). ``orient``: the footprint
-    orientations of the plan's states (``RefWindow.orient``; -1 for a car planned flipped while it reverses)."""
+    order) in the ``steps`` executed states of this round's plans, and how many of them were coordinated (in one
+    group, or one following the other: ``follow``, ``plan.coupling``): the grouping's recall is their ratio
+    (``groups`` None: every vehicle planned alone). ``orient``: the footprint orientations of the plan's states
+    (``RefWindow.orient``; -1 for a car planned flipped while it reverses)."""
     n = len(X)
     if n < 2:
         return 0, 0
@@ -69,7 +78,12 @@ def close_pairs(X: np.ndarray, groups, steps: int, margin: float, orient: np.nda
     label = np.arange(n)
     for k, g in enumerate(groups or ()):
         label[np.asarray(g, int)] = n + k
-    return len(pairs), int(np.sum(label[pairs[:, 0]] == label[pairs[:, 1]]))
+    together = label[pairs[:, 0]] == label[pairs[:, 1]]
+    if follow is not None and len(follow):
+        linked = np.zeros((n, n), dtype=bool)
+        linked[follow[:, 0], follow[:, 1]] = linked[follow[:, 1], follow[:, 0]] = True
+        together |= linked[pairs[:, 0], pairs[:, 1]]
+    return len(pairs), int(np.sum(together))
 
 
 def run_episode(
@@ -104,6 +118,8 @@ def run_episode(
         if cooperative
         else None
     )
+    typed = config.planner.name == "admm" and config.planner.coupling == "typed"
+    rule = CouplingRule.of(config.planner, config.vehicle) if typed else None
     next_dispatch = 0.0
     rounds: list[dict] = []
     experience = lmm.experience if lmm is not None else experience
@@ -130,14 +146,20 @@ def run_episode(
             dispatch_s += time.perf_counter() - t
             next_dispatch += period
         problem = world.planning_problem()
-        group_s = 0.0
+        group_s, kinds = 0.0, {"joint": 0, "follow": 0}
         if grouping is not None:
             t = time.perf_counter()
-            problem = dataclasses.replace(problem, groups=grouping.partition(world.grouping_snapshot()).groups)
+            problem, coupling = couple(problem, grouping.partition(world.grouping_snapshot()).groups, rule)
+            kinds = coupling.kinds
             group_s = time.perf_counter() - t
         result = planner.plan(problem)
         close, grouped = close_pairs(
-            result.X, problem.groups, config.planner.execute, config.planner.collision_margin, problem.ref.orient
+            result.X,
+            problem.groups,
+            config.planner.execute,
+            config.planner.collision_margin,
+            problem.ref.orient,
+            problem.follow,
         )
         world.execute(result)
         if reflector is not None:
@@ -159,6 +181,8 @@ def run_episode(
                 "min_gap": world.min_gap(),
                 "close_pairs": close,
                 "close_pairs_grouped": grouped,
+                "joint_pairs": kinds["joint"],
+                "follow_pairs": kinds["follow"],
             }
         )
         if frames is not None:

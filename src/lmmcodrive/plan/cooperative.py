@@ -1,11 +1,13 @@
 """Cooperative planners for a partition into groups: ``admm`` (DESIGN §10) and ``centralized`` (IPOPT).
 
 Vehicles alone in their group plan with the batched iLQR of the independent planner (there is nothing to
-coordinate); groups of two or more are solved by the group solver. With ``parallel = "batch"`` all groups go to one
-batched ADMM call (a converged group is frozen while the others continue, so each group's answer is the one it would
-get alone); with ``parallel = "process"`` a process pool sized to the cores takes them: for ADMM, one batched call
-per worker over a share of the groups balanced by size (per-task overhead would otherwise dominate many small
-groups), for IPOPT one task per group; serial when there is one group.
+coordinate); groups of two or more are solved by the group solver. For ``admm``, a vehicle that follows another
+(``problem.follow``, ``plan.coupling``) keeps clear of its leader's worst case (``coupling.worst_case``) through
+obstacle rows, so it is solved by ADMM even when it is alone in its group. With ``parallel = "batch"`` all groups
+go to one batched ADMM call (a converged group is frozen while the others continue, so each group's answer is the
+one it would get alone); with ``parallel = "process"`` a process pool sized to the cores takes them: for ADMM, one
+batched call per worker over a share of the groups balanced by size (per-task overhead would otherwise dominate
+many small groups), for IPOPT one task per group; serial when there is one group.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from lmmcodrive.errors import ConfigError
 from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.collision import EllipseModel, pair_values
+from lmmcodrive.plan.coupling import worst_case
 from lmmcodrive.plan.dynamics import rollout_applied
 from lmmcodrive.plan.planner import PlanningProblem, PlanResult, vehicle_params
 
@@ -51,10 +54,10 @@ def admm_settings(config: PlannerConfig, vehicle: VehicleConfig | None = None) -
 
 
 def _solve_admm_batch(args):
-    """Groups ``labels: (N,)`` (0..G-1, contiguous rows) in one batched ADMM call; per group (X, U, iterations,
-    status, coupled pairs, seconds of the whole call)."""
-    x0, U0, ref, labels, p, w, s = args
-    res = admm.solve(x0, U0, ref, labels, p, w, s)
+    """Groups ``labels: (N,)`` (0..G-1, contiguous rows) in one batched ADMM call, with the obstacles of their
+    followers; per group (X, U, iterations, status, coupled pairs, seconds of the whole call)."""
+    x0, U0, ref, labels, p, w, s, obstacles = args
+    res = admm.solve(x0, U0, ref, labels, p, w, s, obstacles)
     pair_group = labels[res.pairs[:, 0]]
     out = []
     for k in range(int(labels.max()) + 1):
@@ -157,6 +160,10 @@ class _GroupPlanner:
     def _group_fn(self):
         raise NotImplementedError
 
+    def _solved_alone(self, problem: PlanningProblem) -> np.ndarray:
+        """Rows that the group solver takes even when alone in their group (none here)."""
+        return np.zeros(0, dtype=int)
+
     def _start_groups(self, problem: PlanningProblem, multi: list[np.ndarray]):
         """Start solving the multi-vehicle groups: a pool works on them while the caller plans the singletons.
         Returns a callable giving per-group (X, U, iterations, status, coupled pairs, seconds)."""
@@ -186,9 +193,16 @@ class _GroupPlanner:
         groups = problem.groups or tuple(np.array([i]) for i in range(n))
         X = np.empty((n, problem.U0.shape[1] + 1, 4))
         U = np.empty_like(problem.U0)
-        singles = np.array([int(g[0]) for g in groups if len(g) == 1], dtype=int)
-        multi = [np.asarray(g, dtype=int) for g in groups if len(g) > 1]
-        info = {"group_sizes": [len(g) for g in groups], "status": [], "group_seconds": [], "coupled_pairs": 0}
+        grouped = set(self._solved_alone(problem).tolist())
+        singles = np.array([int(g[0]) for g in groups if len(g) == 1 and int(g[0]) not in grouped], dtype=int)
+        multi = [np.asarray(g, dtype=int) for g in groups if len(g) > 1 or int(g[0]) in grouped]
+        info = {
+            "group_sizes": [len(g) for g in groups],
+            "status": [],
+            "group_seconds": [],
+            "coupled_pairs": 0,
+            "follow_pairs": len(problem.follow),
+        }
         iterations = 0
         group_results = self._start_groups(problem, multi) if multi else (lambda: [])
         if len(singles):
@@ -234,23 +248,52 @@ class ADMMPlanner(_GroupPlanner):
         )
         self.model = EllipseModel(eps=planner.collision_margin)
 
-    def _batch_args(self, problem, groups: list[np.ndarray], settings: admm.ADMMSettings | None = None):
+    def _solved_alone(self, problem: PlanningProblem) -> np.ndarray:
+        """Followers: they keep clear of their leaders' worst case through the ADMM's obstacle rows."""
+        return np.unique(problem.follow[:, 0])
+
+    def _obstacles(self, problem: PlanningProblem) -> admm.Obstacles:
+        """The worst case of every leader of ``problem.follow`` (braking at full force from now along its
+        reference), and the follower-leader pairs as (follower row, obstacle)."""
+        s, T = self.settings, problem.U0.shape[1]
+        if not len(problem.follow):
+            return admm.Obstacles.none(T, len(s.tail_taus))
+        leaders, which = np.unique(problem.follow[:, 1], return_inverse=True)
+        ref = problem.ref.take(leaders)
+        X, E = worst_case(problem.x0[leaders], ref, T, self.params.dt, s.tail_taus, -self.params.accel_min)
+        pairs = np.column_stack((problem.follow[:, 0], which)).astype(np.int64)
+        return admm.Obstacles(X, E, ref.orient, pairs)
+
+    def _batch_args(self, problem, groups: list[np.ndarray], obstacles: admm.Obstacles, settings=None):
         idx = np.concatenate(groups)
         labels = np.concatenate([np.full(len(g), k) for k, g in enumerate(groups)])
         ref = problem.ref.take(idx)
-        return (problem.x0[idx], problem.U0[idx], ref, labels, self.params, self.weights, settings or self.settings)
+        return (
+            problem.x0[idx],
+            problem.U0[idx],
+            ref,
+            labels,
+            self.params,
+            self.weights,
+            settings or self.settings,
+            obstacles.take(idx),
+        )
 
     def _start_groups(self, problem, multi):
-        collect = self._start_first(problem, multi)
+        obstacles = self._obstacles(problem)
+        collect = self._start_first(problem, multi, obstacles)
         if self.retry_settings is None:
             return collect
-        return lambda: self._retry_touching(problem, multi, collect())
+        return lambda: self._retry_touching(problem, multi, obstacles, collect())
 
-    def _retry_touching(self, problem, multi, results):
+    def _retry_touching(self, problem, multi, obstacles, results):
         """Solve again, with the strict stopping rule, the groups whose plan lets footprints touch after the
         current state, from three warm starts (the round's own, and each car of the closest pair braking at full
         force throughout: ADMM is a local method, and which car gives way decides which local solution it finds),
-        in one batched call; keep the best of the plans: footprints apart first, then the closest pair's ``l``."""
+        in one batched call; keep the best of the plans: footprints apart first, then the closest pair's ``l``.
+        The call's outer iterations are at most ``planner.retry_work`` vehicle-iterations over the cars it solves
+        (all 200 for a group of four, 8 for one of a hundred), and never fewer than the first solve took, so a
+        retry costs a bounded amount whatever the group's size."""
         orient = problem.ref.orient
         touching = [k for k, g in enumerate(multi) if footprints_touch(results[k][0], orient[g], self.vehicle)]
         if not touching:
@@ -266,7 +309,10 @@ class ADMMPlanner(_GroupPlanner):
                 groups.append(g)
                 starts.append(U0)
                 owner.append(k)
-        args = list(self._batch_args(problem, groups, self.retry_settings))
+        cap = max(self.config.retry_work // len(np.concatenate(groups)), *(int(results[k][2]) for k in touching))
+        cap = max(self.settings.min_outer, min(cap, self.retry_settings.max_outer))
+        settings = dataclasses.replace(self.retry_settings, max_outer=cap)
+        args = list(self._batch_args(problem, groups, obstacles, settings))
         args[1] = np.concatenate(starts)
         retry = _solve_admm_batch(tuple(args))
         out = list(results)
@@ -287,11 +333,11 @@ class ADMMPlanner(_GroupPlanner):
     def _rank(self, X, g, orient) -> tuple[bool, float]:
         return (not footprints_touch(X, orient[g], self.vehicle), closest_pair_value(X, orient[g], self.model))
 
-    def _start_first(self, problem, multi):
+    def _start_first(self, problem, multi, obstacles):
         if not self._pooled(len(multi)):
-            return lambda: _solve_admm_batch(self._batch_args(problem, multi))
+            return lambda: _solve_admm_batch(self._batch_args(problem, multi, obstacles))
         shares = _shares([len(g) for g in multi], self.workers)
-        tasks = [self._batch_args(problem, [multi[k] for k in share]) for share in shares]
+        tasks = [self._batch_args(problem, [multi[k] for k in share], obstacles) for share in shares]
         futures = [self._pool.submit(_solve_admm_batch, t) for t in tasks]
 
         def collect():
