@@ -175,9 +175,9 @@ def test_compare_with_the_admm_planner_and_grouping(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "planner: admm, grouping: manhattan" in out.stdout
     rounds = (tmp_path / "episodes" / "df-ep1" / "rounds.csv").read_text().splitlines()
-    assert rounds[0].split(",")[-8:] == [
+    assert rounds[0].split(",")[-10:] == [
         "groups", "max_group", "collisions", "failed_solves", "retries", "min_gap", "close_pairs",
-        "close_pairs_grouped",
+        "close_pairs_grouped", "joint_pairs", "follow_pairs",
     ]  # fmt: skip
 
 
@@ -187,7 +187,7 @@ def test_compare_with_the_admm_planner_and_grouping(tmp_path):
         (["--duration", "-1"], "demand.duration"),
         (["--time-cap", "0"], "episode.time_cap"),
         (["--out", "/proc/lmmcodrive-cannot-be-here"], "cannot create the run directory"),
-        (["--vehicles", "500"], "500 vehicles need spawn points"),
+        (["--vehicles", "5000"], "5000 vehicles do not fit"),
     ],
 )
 def test_bad_options_are_one_line_errors(flags, needle, tmp_path):

@@ -296,3 +296,24 @@ def test_a_town_nobody_tuned_on_drives_with_every_default(tmp_path):
     assert m["served"] >= 0.8 * m["requests"], m  # 21 of 24: the last requests of 60 s are under way at 200 s
     assert (odometers[-1] > 300.0).all(), odometers[-1]
     assert m["collisions"] == 0 and m["deadlocks"] == 0, m
+
+
+def test_a_fleet_that_does_not_fit_20_m_apart_starts_closer(town):
+    """``--vehicles N`` on its own: spawn points shrink their separation to fit, never below a car length and a
+    metre; where the fleet fits as asked, the points are the ones asked for; past the map's capacity one error says
+    how many fit."""
+    from lmmcodrive.errors import ConfigError
+    from lmmcodrive.maps.network import sample_lane_points
+    from lmmcodrive.sim.world import spawn_points
+
+    asked = sample_lane_points(town, np.random.default_rng(3), 10, min_separation=20.0, partial=True)
+    same = spawn_points(town, np.random.default_rng(3), 10, 20.0, 5.8)
+    assert [(p.x, p.y) for p in same] == [(p.x, p.y) for p in asked]
+    fits = len(sample_lane_points(town, np.random.default_rng(0), 400, min_separation=20.0, partial=True))
+    n = fits + 60
+    points = spawn_points(town, np.random.default_rng(0), n, 20.0, 5.8)
+    xy = np.array([(p.x, p.y) for p in points])
+    gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(n) * 1e9
+    assert len(points) == n and gaps.min() >= 5.8 - 1e-9
+    with pytest.raises(ConfigError, match=r"fleet.vehicles: 5000 vehicles do not fit on .*: \d+ fit 5.8 m apart"):
+        spawn_points(town, np.random.default_rng(0), 5000, 20.0, 5.8)

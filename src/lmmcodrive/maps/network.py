@@ -208,12 +208,15 @@ def sample_lane_points(
         raise MapError(f"{network.source}: no lane outside junctions is long enough to place points on")
     usable = np.array([seg.length - 2 * margin for seg in pool])
     points: list[LanePoint] = []
+    xy = np.empty((n, 2))
     for _ in range(max_tries):
         if len(points) == n:
             return points
         seg = pool[rng.choice(len(pool), p=usable / usable.sum())]
         p = seg.point_at(margin + rng.uniform(0.0, seg.length - 2 * margin))
-        if all(np.hypot(p.x - q.x, p.y - q.y) >= min_separation for q in points):
+        k = len(points)
+        if (np.hypot(p.x - xy[:k, 0], p.y - xy[:k, 1]) >= min_separation).all():
+            xy[k] = p.x, p.y
             points.append(p)
     if partial:
         return points

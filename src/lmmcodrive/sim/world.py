@@ -16,6 +16,7 @@ they are counted, not prevented.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -38,6 +39,12 @@ from lmmcodrive.sim.recovery import connect_from_pose, off_route
 from lmmcodrive.sim.snapshot import DispatchSnapshot, GroupingSnapshot, WorldSnapshot
 
 _REJOIN_ROUNDS = 10  # a vehicle is routed again from where it stands at most once in this many MPC rounds
+log = logging.getLogger(__name__)
+
+
+def min_spawn_separation(vehicle) -> float:
+    """The least distance between start positions [m]: a car length and a metre."""
+    return vehicle.length + 1.0
 
 
 class Status(IntEnum):
@@ -104,14 +111,29 @@ def flip_states(x: np.ndarray) -> np.ndarray:
     return out
 
 
-def spawn_points(network: RoadNetwork, rng: np.random.Generator, n: int, separation: float) -> list[LanePoint]:
-    """Start positions of ``n`` vehicles, ``separation`` [m] apart; ``ConfigError`` saying how many fit."""
-    points = sample_lane_points(network, rng, n, min_separation=separation, partial=True)
-    if len(points) < n:
-        raise ConfigError(
-            f"fleet.vehicles: {n} vehicles need spawn points {separation:g} m apart on the kerb lanes of "
-            f"{network.name}; only {len(points)} fit (ask for fewer vehicles or a smaller fleet.spawn_separation)"
-        )
+def spawn_points(
+    network: RoadNetwork, rng: np.random.Generator, n: int, separation: float, floor: float | None = None
+) -> list[LanePoint]:
+    """Start positions of ``n`` vehicles on the kerb lanes, ``separation`` [m] apart. Where that many do not fit,
+    the separation shrinks (by a fifth at a time) down to ``floor`` [m] (default ``separation``: no shrinking), and
+    at the floor every driving lane is used; ``ConfigError`` saying how many fit if they still do not."""
+    floor = separation if floor is None else min(floor, separation)
+    gap = separation
+    while True:
+        points = sample_lane_points(network, rng, n, min_separation=gap, partial=True)
+        if len(points) == n:
+            break
+        if gap <= floor + 1e-9:
+            points = sample_lane_points(network, rng, n, min_separation=floor, kerb_only=False, partial=True)
+            if len(points) == n:
+                break
+            raise ConfigError(
+                f"fleet.vehicles: {n} vehicles do not fit on {network.name}: {len(points)} fit {floor:g} m apart "
+                f"(the least spawn separation, a car length and a metre) on its driving lanes; ask for fewer vehicles"
+            )
+        gap = max(floor, 0.8 * gap)
+    if gap < separation:
+        log.info("%d vehicles on %s start %.3g m apart (fleet.spawn_separation %g)", n, network.name, gap, separation)
     return points
 
 
@@ -147,7 +169,7 @@ class World:
         self.pending: list[int] = []
         self.time = 0.0
         n = config.fleet.vehicles
-        spawn = spawn_points(network, rng, n, config.fleet.spawn_separation)
+        spawn = spawn_points(network, rng, n, config.fleet.spawn_separation, min_spawn_separation(config.vehicle))
         self.x = np.array([[p.x, p.y, p.yaw, 0.0] for p in spawn])
         self.status = np.full(n, Status.FREE, dtype=int)
         self.task = np.full(n, -1)
