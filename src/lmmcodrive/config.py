@@ -300,6 +300,10 @@ class LMMConfig:
         max_failures: consecutive failed calls (retries spent) that open the circuit breaker; cooldown:
             simulated seconds it stays open (the fallback decides meanwhile).
         max_calls, max_tokens: spend guard per run (calls and total tokens; beyond them the fallback decides).
+        prompt_budget: the most prompt tokens a question should take, images and few-shot examples included, as
+            OpenAI counts them (4 characters of text a token, images by their tiles): a decision whose full text
+            is longer takes the large-fleet form (``render.text``: a line per vehicle, the nearest free vehicles
+            per request), and few-shot examples that would not fit are left out, the least similar first.
         group_every: MPC rounds between LMM grouping calls (the last partition is reused in between).
         latency: ``wait`` (the world waits for the answer, as in the paper) or ``simulated`` (the fleet drives on
             and the answer applies after its measured latency in simulated time).
@@ -328,6 +332,7 @@ class LMMConfig:
     cooldown: float = 60.0
     max_calls: int = 5000
     max_tokens: int = 20_000_000
+    prompt_budget: int = 8000
     group_every: int = 1
     latency: str = "wait"
     cache: str | None = None

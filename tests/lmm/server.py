@@ -188,10 +188,28 @@ def question_text(body: dict) -> str:
     return ""
 
 
+_NEAREST = re.compile(r"^(R\d+): (.*)$")
+
+
 def read_distances(text: str) -> tuple[list[str], dict[str, list[float]]]:
-    """The request columns and vehicle rows of the prompt's distance table."""
+    """The request columns and vehicle rows of the prompt's distance table (in the large-fleet form, a line per
+    request with its nearest free vehicles; the pairs it does not list are unknown, ``inf``)."""
     lines = text.splitlines()
     for k, line in enumerate(lines):
+        if line.startswith("Driving distance") and "nearest free vehicles" in line:
+            known: dict[tuple[str, str], float] = {}
+            cols = []
+            for row in lines[k + 1 :]:
+                m = _NEAREST.match(row)
+                if not m:
+                    break
+                cols.append(m[1])
+                for part in m[2].split(", "):
+                    v, _, d = part.partition(" ")
+                    if v.startswith("V") and d:
+                        known[(v, m[1])] = float(d)
+            vehicles = sorted({v for v, _ in known}, key=lambda v: int(v[1:]))
+            return cols, {v: [known.get((v, r), float("inf")) for r in cols] for v in vehicles}
         if line.startswith("Driving distance"):
             cols = lines[k + 1].split()
             rows = {}
@@ -216,7 +234,7 @@ def nearest_assignment(text: str) -> dict:
     return {"reasoning": "nearest free vehicle first", "assignments": out}
 
 
-_POS = re.compile(r"^(V\d+): \w+, at \((-?[\d.]+), (-?[\d.]+)\)", re.M)
+_POS = re.compile(r"^(V\d+)(?:: \w+, at | \w+ )\((-?[\d.]+), (-?[\d.]+)\)", re.M)
 
 
 def close_groups(text: str, reach: float = 25.0) -> dict:

@@ -32,25 +32,30 @@ from lmmcodrive.sim.snapshot import GroupingSnapshot, WorldSnapshot
 
 
 def group_prompt(scene: WorldSnapshot, config: ExperimentConfig, renderer: BEVRenderer) -> Prompt:
-    """The question of one graph-evolution decision."""
+    """The question of one graph-evolution decision: the full text when it fits ``lmm.prompt_budget``, else the
+    large-fleet form (``render.text.grouping_message(compact=True)``)."""
     c = config.lmm
     horizon = config.planner.horizon * config.vehicle.dt
     frames, images = framed_images(scene, c, renderer, "graph")
     template = load_template("group")
-    user = template.render(
-        frame=frame_text(frames, scene, "graph"), decision=grouping_message(scene, horizon), horizon=f"{horizon:g}"
-    )
-    return Prompt(
-        kind="group",
-        template=template,
-        system=system_message(scene.network, "graph"),
-        user=user,
-        schema=GROUP_SCHEMA,
-        images=images,
-        detail=c.detail,
-        scene=scene,
-        frames=frames,
-    )
+    frame = frame_text(frames, scene, "graph")
+    for compact in (False, True):
+        prompt = Prompt(
+            kind="group",
+            template=template,
+            system=system_message(scene.network, "graph"),
+            user=template.render(
+                frame=frame, decision=grouping_message(scene, horizon, compact), horizon=f"{horizon:g}"
+            ),
+            schema=GROUP_SCHEMA,
+            images=images,
+            detail=c.detail,
+            scene=scene,
+            frames=frames,
+        )
+        if prompt.estimated_tokens() <= c.prompt_budget:
+            break
+    return prompt
 
 
 def decode_groups(text: str | None, vehicle_ids) -> tuple[list[list[int]], int]:

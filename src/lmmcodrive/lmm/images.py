@@ -20,6 +20,7 @@ import base64
 import hashlib
 import io
 import math
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -158,6 +159,20 @@ def framed_images(snap: WorldSnapshot, lmm, renderer: BEVRenderer, variant: str)
 #: edges: a 128-colour palette (fast octree) looks the same, encodes in a third of the time of RGB and is about a
 #: quarter of the size (docs/performance.md).
 PALETTE = 128
+
+
+def image_tokens(png: bytes, detail: str = "auto") -> int:
+    """What an image costs in prompt tokens by OpenAI's documented rule: 85 with ``detail: low``, else 85 plus 170
+    per 512 px tile once scaled to fit 2048 px and its shorter side to 768 px (other servers count their own way;
+    this is the estimate the prompt budget, ``lmm.prompt_budget``, is kept by)."""
+    if detail == "low":
+        return 85
+    width, height = struct.unpack(">II", png[16:24])  # the PNG header's IHDR chunk
+    scale = min(1.0, 2048 / max(width, height))
+    width, height = width * scale, height * scale
+    scale = min(1.0, 768 / min(width, height))
+    width, height = width * scale, height * scale
+    return 85 + 170 * math.ceil(width / 512) * math.ceil(height / 512)
 
 
 def png_bytes(image: np.ndarray) -> bytes:

@@ -33,6 +33,7 @@ def validate_lmm(config: LMMConfig) -> None:
         (config.cooldown >= 0, "lmm.cooldown: must be 0 or more simulated seconds"),
         (config.max_calls >= 0 and config.max_tokens >= 0, "lmm.max_calls and lmm.max_tokens: must be 0 or more"),
         (64 <= config.image_size <= 4096, "lmm.image_size: must be 64..4096 px"),
+        (config.prompt_budget >= 1000, "lmm.prompt_budget: at least 1000 tokens"),
         (config.detail in ("auto", "low", "high"), "lmm.detail: must be auto, low or high"),
         (config.frame_min > 0 and config.frame_margin >= 0, "lmm.frame_min must be positive, frame_margin >= 0"),
         (

@@ -22,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -34,7 +35,7 @@ from lmmcodrive.config import LMMConfig
 from lmmcodrive.errors import LMMError, ReplayMiss
 from lmmcodrive.lmm.cache import AnswerCache, cache_key
 from lmmcodrive.lmm.client import Completion, LMMClient
-from lmmcodrive.lmm.images import data_url
+from lmmcodrive.lmm.images import data_url, image_tokens
 from lmmcodrive.lmm.parse import AnswerError
 from lmmcodrive.lmm.prompts import Template, load_template
 
@@ -68,6 +69,16 @@ class Prompt:
             url = f"image:{key}" if keyed else data_url(png)
             parts.append({"type": "image_url", "image_url": {"url": url, "detail": self.detail}})
         return parts
+
+    def estimated_tokens(self) -> int:
+        """The prompt's size in tokens as OpenAI counts it: a token per 4 characters of text, and each image by its
+        tiles (``images.image_tokens``), few-shot examples included."""
+        chars = len(self.system) + len(self.user)
+        tokens = sum(image_tokens(png, self.detail) for png, _ in self.images)
+        for ex in self.examples:
+            chars += len(ex.user_text()) + len(ex.record["response"])
+            tokens += image_tokens(ex.image, self.detail) if ex.image is not None else 0
+        return tokens + math.ceil(chars / 4)
 
     def messages(self, keyed: bool = False) -> list[dict]:
         """Chat messages (system, a user/assistant pair per few-shot example, the question); ``keyed``: images
@@ -206,6 +217,8 @@ class LMMSession:
             return self._fall_back(prompt, time, "circuit_open", 0.0, 0)
         if self.experience is not None and prompt.kind in ("schedule", "group"):
             prompt.examples = self.experience.retrieve(prompt, time, self.episode)
+            while prompt.examples and prompt.estimated_tokens() > self.config.prompt_budget:
+                prompt.examples = prompt.examples[:-1]  # the least similar example goes first
         self._retrieved = [ex.record["id"] for ex in prompt.examples]
         self._shown = {"prompt": prompt.user, "images": self._save_images(prompt)}
         self._memory_id = None

@@ -35,6 +35,15 @@ class EllipseModel:
     eps: float = 0.2  # DESIGN: 0.1, which lets the corners of 4.8 x 2.0 m boxes touch (docs/architecture.md)
 
 
+def stand_off(model: EllipseModel = EllipseModel()) -> float:
+    """How far behind a car's rear axle [m] another car's rear axle stands, in line with it and facing the same
+    way, when the closer order of the pair is at ``l = eps``: the follower's front circle against the leader's
+    ellipse, or the leader's rear circle against the follower's ellipse (6.61 m with the defaults)."""
+    reach = (1.0 + model.eps) * model.semi_axes[0]
+    front, rear = max(model.circle_offsets), min(model.circle_offsets)
+    return max(front - model.center_offset + reach, model.center_offset - rear + reach)
+
+
 def _flat(xa: np.ndarray, xb: np.ndarray):
     shape = np.broadcast_shapes(xa.shape, xb.shape)
     a = np.ascontiguousarray(np.broadcast_to(xa, shape), dtype=float).reshape(-1, 4)

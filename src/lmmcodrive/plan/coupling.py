@@ -11,15 +11,19 @@ horizon and its braking tails (``reach``):
   ``path_gap`` (3 m: two 2 m cars on their paths keep 1 m between their sides) of each other. No rows: each car's
   road rows keep it in its lane.
 - **follow** (one-way): the leader's rear axle lies on the follower's path ahead (within ``follow_lateral`` of it,
-  heading along it within ``follow_heading``) and not the other way round. The follower keeps clear of the leader's
-  *worst case*: braking at full force from its current state along its own path (``worst_case``). A car cannot
+  heading along it within ``follow_heading``), not the other way round, and far enough ahead that the follower can
+  stop behind wherever the leader could stop (``stand_off`` plus the difference of their braking distances at
+  ``brake``, less ``gap_slack``). The follower keeps clear of the leader's *worst case*: braking at full force from
+  its current state along its own path (``worst_case``). A car cannot
   stop harder than that and never reverses on its own, so wherever the leader's plan takes it, it is at or beyond
   that point of its path: the follower's plan needs nothing from the leader's, and both plan at once. This is the
   safe-speed rule of traffic simulation's car-following (Gipps; SUMO's Krauss model), written as the ADMM's
   obstacle rows (``admm.Obstacles``): the rows of the pair, held by the follower alone. The leader has no row.
-- **joint**: everything else: paths that cross or merge, a car changing lanes beside another, pairs with a car
-  that backs off out of a knot (``RefWindow.orient``, ``RefWindow.knot``). These are planned together by consensus
-  ADMM, in the connected components of the joint pairs.
+- **joint**: everything else: paths that cross or merge, a car changing lanes beside another (the car ahead on
+  its path but only a metre ahead: traced on Town10HD, DF episode 4 at 516 s, such a pair taken as one-way left
+  the lane-changer no plan that kept clear, and the two touched), a follower too close to stop behind its leader's
+  worst case, pairs with a car that backs off out of a knot (``RefWindow.orient``, ``RefWindow.knot``). These are
+  planned together by consensus ADMM, in the connected components of the joint pairs.
 
 A one-way coupling asks more room than a joint one: the follower must be able to stop behind wherever the leader
 could stop, about a second of headway plus the standstill gap at speed, where a joint plan lets two cars drive
@@ -36,6 +40,7 @@ from scipy.spatial import cKDTree
 from lmmcodrive.config import PlannerConfig, VehicleConfig
 from lmmcodrive.geometry import wrap_to_pi
 from lmmcodrive.plan import kernels
+from lmmcodrive.plan.collision import EllipseModel, stand_off
 from lmmcodrive.plan.grouping import components
 from lmmcodrive.plan.planner import PlanningProblem
 from lmmcodrive.plan.reference import RefWindow
@@ -44,13 +49,17 @@ from lmmcodrive.plan.reference import RefWindow
 @dataclass(frozen=True)
 class CouplingRule:
     """Thresholds of the classification (module docstring): ``path_gap``, ``follow_lateral`` [m],
-    ``follow_heading`` [rad]; the reach of a car over the horizon: ``horizon`` [s], ``accel`` [m/s^2] from its
-    speed, then its braking tail, ``tail_time`` [s] at ``tail_decel`` [m/s^2]; ``front`` and ``rear`` [m], its
-    footprint ahead of and behind its rear axle."""
+    ``follow_heading`` [rad]; ``brake`` [m/s^2], the hardest braking, ``stand_off`` [m], the rear-axle gap of two
+    cars in line at the collision margin (``collision.stand_off``), ``gap_slack`` [m]; the reach of a car over the
+    horizon: ``horizon`` [s], ``accel`` [m/s^2] from its speed, then its braking tail, ``tail_time`` [s] at
+    ``tail_decel`` [m/s^2]; ``front`` and ``rear`` [m], its footprint ahead of and behind its rear axle."""
 
     path_gap: float = 3.0
     follow_lateral: float = 1.0
     follow_heading: float = 0.6
+    brake: float = 5.0
+    stand_off: float = stand_off()
+    gap_slack: float = 0.5
     horizon: float = 1.5
     accel: float = 3.0
     tail_time: float = 2.4
@@ -62,6 +71,8 @@ class CouplingRule:
     def of(cls, planner: PlannerConfig, vehicle: VehicleConfig) -> CouplingRule:
         """The reach of the configured horizon, braking tails and footprint."""
         return cls(
+            brake=-vehicle.accel_min,
+            stand_off=stand_off(EllipseModel(eps=planner.collision_margin)),
             horizon=planner.horizon * vehicle.dt,
             accel=vehicle.accel_max,
             tail_time=planner.tail_time,
@@ -139,14 +150,20 @@ def classify(x0: np.ndarray, ref: RefWindow, candidates: np.ndarray, rule: Coupl
     a, b = owner[close[:, 0]], owner[close[:, 1]]
     near = np.zeros((n, n), dtype=bool)
     near[a, b] = near[b, a] = True
-    # on_path[i, j]: j's rear axle is on i's path ahead of i, heading along it
+    # on_path[i, j]: j's rear axle is on i's path ahead of i, heading along it; gap[i, j]: how far ahead [m]
     on_path = np.zeros((n, n), dtype=bool)
+    gap = np.full((n, n), np.inf)
     heading = x0[:, 2]
     for j, hits in enumerate(tree.query_ball_point(x0[:, :2], rule.follow_lateral)):
         hits = np.asarray(hits, dtype=int)
         hits = hits[(owner[hits] != j) & (ahead[hits] > 0.0)]
         hits = hits[np.abs(wrap_to_pi(heading[j] - yaw[hits])) < rule.follow_heading]
         on_path[owner[hits], j] = True
+        np.minimum.at(gap[:, j], owner[hits], ahead[hits])
+    # a follower must be able to stop behind wherever its leader could stop
+    v = np.maximum(x0[:, 3], 0.0)
+    room = rule.stand_off + (v[:, None] ** 2 - v[None, :] ** 2) / (2.0 * rule.brake) - rule.gap_slack
+    on_path &= gap >= room
     i, j = candidates[:, 0], candidates[:, 1]
     special = (ref.orient[i] < 0) | (ref.orient[j] < 0) | ((ref.knot[i] >= 0) & (ref.knot[i] == ref.knot[j]))
     i_follows = on_path[i, j] & ~on_path[j, i] & ~special

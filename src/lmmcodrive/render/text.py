@@ -98,8 +98,15 @@ def _vehicle_line(snap: WorldSnapshot, i: int) -> str:
     return line + "."
 
 
-def decision_message(snap: WorldSnapshot) -> str:
-    """Every vehicle, every pending request, and route distances from free vehicles to requests."""
+def decision_message(snap: WorldSnapshot, nearest: int | None = None) -> str:
+    """Every vehicle, every pending request, and route distances from free vehicles to requests.
+
+    With ``nearest``, the form for a large fleet, whose full text would not fit a prompt (at 100 CAVs and 100
+    requests the full table alone has 10,000 entries): each vehicle on one short line, and for each request the
+    driving distances of its ``nearest`` closest free vehicles only. Every free vehicle and every request is still
+    listed, and any free vehicle may still take any request."""
+    if nearest is not None:
+        return _compact_decision(snap, nearest)
     lines = [f"Time {snap.time:.1f} s.", "", f"Vehicles ({len(snap.x)}):"]
     lines += [_vehicle_line(snap, i) for i in range(len(snap.x))]
     lines += ["", f"Pending requests ({len(snap.request_ids)}):"]
@@ -118,22 +125,67 @@ def decision_message(snap: WorldSnapshot) -> str:
     return "\n".join(lines)
 
 
-def grouping_message(snap: WorldSnapshot, horizon: float) -> str:
+def _short_vehicle_line(snap: WorldSnapshot, i: int) -> str:
+    """``V3 free (12.0, -5.1) 90 deg 4.0 m/s`` and, for a busy vehicle, where it is going."""
+    x, y, yaw, v = snap.x[i]
+    line = f"V{int(snap.vehicle_ids[i])} {STATUS_NAMES[int(snap.status[i])]} ({x:.0f}, {y:.0f}) "
+    line += f"{round(math.degrees(yaw)) % 360} deg {v:.0f} m/s"
+    if np.isfinite(snap.target_xy[i]).all():
+        line += f" to pick up at ({snap.target_xy[i][0]:.0f}, {snap.target_xy[i][1]:.0f})"
+    if np.isfinite(snap.destination_xy[i]).all():
+        line += f" to D{int(snap.vehicle_ids[i])} ({snap.destination_xy[i][0]:.0f}, {snap.destination_xy[i][1]:.0f})"
+    return line
+
+
+def _compact_decision(snap: WorldSnapshot, nearest: int) -> str:
+    free = np.flatnonzero(snap.status == 0)
+    lines = [
+        f"Time {snap.time:.1f} s. A large fleet: each vehicle on one line (id, state, position, heading, speed).",
+        "",
+        f"Free vehicles ({len(free)}):",
+    ]
+    lines += [_short_vehicle_line(snap, i) for i in free]
+    busy = np.flatnonzero(snap.status != 0)
+    lines += ["", f"Busy vehicles ({len(busy)}), not to be assigned:"]
+    lines += [_short_vehicle_line(snap, i) for i in busy] or ["none."]
+    lines += ["", f"Pending requests ({len(snap.request_ids)}), position and waiting time:"]
+    lines += [
+        f"R{int(r)} ({xy[0]:.0f}, {xy[1]:.0f}) {w:.0f} s"
+        for r, xy, w in zip(snap.request_ids, snap.request_xy, snap.request_wait, strict=True)
+    ] or ["none."]
+    if snap.free_distance is not None and len(free) and len(snap.request_ids):
+        k = min(nearest, len(free))
+        lines += ["", f"Driving distance [m] to each pending request from its {k} nearest free vehicles:"]
+        d = np.where(np.isfinite(snap.free_distance), snap.free_distance, np.inf)
+        for col, rid in enumerate(snap.request_ids):
+            order = np.argsort(d[:, col], kind="stable")[:k]
+            near = [
+                f"V{int(snap.vehicle_ids[free[row]])} {d[row, col]:.0f}" for row in order if np.isfinite(d[row, col])
+            ]
+            lines.append(f"R{int(rid)}: " + (", ".join(near) if near else "no free vehicle can reach it"))
+    return "\n".join(lines)
+
+
+def grouping_message(snap: WorldSnapshot, horizon: float, compact: bool = False) -> str:
     """Every vehicle that plans this round, where its path leads within ``horizon`` [s], and the closest other
-    vehicles (centre distances), for graph evolution."""
+    vehicles (centre distances), for graph evolution; ``compact``: the same on one short line per vehicle (a large
+    fleet), the neighbours within 30 m only."""
     lines = [f"Time {snap.time:.1f} s. Planning horizon {horizon:.1f} s.", "", f"Vehicles ({len(snap.x)}):"]
     centres = snap.centres
     for i in range(len(snap.x)):
-        line = _vehicle_line(snap, i)[:-1]
+        line = _short_vehicle_line(snap, i) if compact else _vehicle_line(snap, i)[:-1]
         if snap.planned_xy is not None and len(snap.planned_xy[i]):
             end = snap.planned_xy[i][-1]
-            line += f", path ahead ends at ({end[0]:.1f}, {end[1]:.1f})"
+            line += (
+                f", path to ({end[0]:.0f}, {end[1]:.0f})"
+                if compact
+                else (f", path ahead ends at ({end[0]:.1f}, {end[1]:.1f})")
+            )
         if len(snap.x) > 1:
             d = np.linalg.norm(centres - centres[i], axis=1)
             d[i] = np.inf
-            near = np.argsort(d)[:3]
-            line += "; nearest: " + ", ".join(
-                f"V{int(snap.vehicle_ids[j])} {d[j]:.0f} m" for j in near if np.isfinite(d[j])
-            )
-        lines.append(line + ".")
+            near = [j for j in np.argsort(d)[:3] if np.isfinite(d[j]) and (not compact or d[j] <= 30.0)]
+            if near or not compact:
+                line += "; nearest: " + ", ".join(f"V{int(snap.vehicle_ids[j])} {d[j]:.0f} m" for j in near)
+        lines.append(line + ("" if compact else "."))
     return "\n".join(lines)

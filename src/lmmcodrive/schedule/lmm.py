@@ -2,7 +2,9 @@
 
 Every scheduling period with free vehicles and pending requests, the model gets the system message, the scheduling
 BEV framed on the vehicles and requests (``lmm.images``), and the per-decision text (``render.text``: every vehicle,
-every request, the route-distance table from free vehicles to requests) with the task; it answers
+every request, the route-distance table from free vehicles to requests; for a fleet whose full text would exceed
+``lmm.prompt_budget``, a line per vehicle and the distances from each request's nearest free vehicles) with the
+task; it answers
 ``{"reasoning", "assignments": [{"request", "vehicle"}]}``. The answer is validated like any dispatcher's
 (``validate_assignment``) and also refuses a request twice; a partial answer is fine, an empty one while vehicles
 and requests both wait is a fallback of its own (``empty``). An unusable answer gets one repair turn, then DF
@@ -30,28 +32,36 @@ from lmmcodrive.schedule.base import AssignmentError, validate_assignment
 from lmmcodrive.schedule.baselines import DistanceFirst
 from lmmcodrive.sim.snapshot import DispatchSnapshot, WorldSnapshot
 
+#: The large-fleet forms of the decision text tried in turn when the full one exceeds ``lmm.prompt_budget``: the
+#: driving distances from the 3 nearest free vehicles per request, then from the nearest only.
+NEAREST = (3, 1)
+
 
 def schedule_prompt(scene: WorldSnapshot, config: ExperimentConfig, renderer: BEVRenderer) -> Prompt:
-    """The question of one scheduling decision (``scene`` with its free-vehicle distances)."""
+    """The question of one scheduling decision (``scene`` with its free-vehicle distances): the full text
+    (``render.text.decision_message``) when the prompt fits ``lmm.prompt_budget``, else the first large-fleet form
+    that does (or the last, ``NEAREST``)."""
     c = config.lmm
     frames, images = framed_images(scene, c, renderer, "schedule")
     template = load_template("schedule")
-    user = template.render(
-        frame=frame_text(frames, scene, "schedule"),
-        decision=decision_message(scene),
-        period=f"{config.schedule.period:g}",
-    )
-    return Prompt(
-        kind="schedule",
-        template=template,
-        system=system_message(scene.network, "schedule"),
-        user=user,
-        schema=SCHEDULE_SCHEMA,
-        images=images,
-        detail=c.detail,
-        scene=scene,
-        frames=frames,
-    )
+    frame = frame_text(frames, scene, "schedule")
+    for nearest in (None, *NEAREST):
+        prompt = Prompt(
+            kind="schedule",
+            template=template,
+            system=system_message(scene.network, "schedule"),
+            user=template.render(
+                frame=frame, decision=decision_message(scene, nearest), period=f"{config.schedule.period:g}"
+            ),
+            schema=SCHEDULE_SCHEMA,
+            images=images,
+            detail=c.detail,
+            scene=scene,
+            frames=frames,
+        )
+        if prompt.estimated_tokens() <= c.prompt_budget:
+            break
+    return prompt
 
 
 def decode_assignment(text: str | None, snapshot: DispatchSnapshot) -> dict[int, int]:
