@@ -138,6 +138,23 @@ def test_record_then_replay_gives_the_same_answers_without_the_network(serve, tm
         replay.ask(_prompt("never asked"), 20.0, _decode)
 
 
+def test_another_model_on_the_same_cache_file_asks_its_own_question(serve, tmp_path):
+    """Answers are cached per model: a second session with another model name on the same cache file sends the
+    question again and replays nothing (two models never share answers)."""
+    server = serve(lambda b, n: f'{{"vehicles": {n + 1}}}')
+    first = _session(server, tmp_path)
+    assert first.ask(_prompt("a"), 0, _decode).decision == 1
+    first.close()
+    config = LMMConfig(base_url=server.url, model="another-model")
+    client = LMMClient(server.url, "another-model", retries=0, sleep=lambda s: None)
+    other = LMMSession(config, client, AnswerCache(tmp_path / "cache.sqlite"), RunBudget(10, 10**6), "lmm-ep1")
+    assert other.ask(_prompt("a"), 0, _decode).decision == 2
+    assert len(server.requests) == 2 and server.requests[1]["model"] == "another-model"
+    assert other.metrics()["lmm_replayed"] == 0
+    again = _session(server, tmp_path)  # the first model's answer is still there for it
+    assert again.ask(_prompt("a"), 0, _decode).decision == 1 and len(server.requests) == 2
+
+
 def test_the_key_depends_on_the_image_data_not_on_png_bytes(serve, tmp_path):
     server = serve(lambda b, n: '{"vehicles": 3}')
     s = _session(server, tmp_path)

@@ -32,6 +32,42 @@ def test_text_lists_exactly_the_snapshot():
     assert np.allclose(table, snap.free_distance, atol=0.5)
 
 
+def _table(text):
+    """The distance table of a decision text as ``({vehicle id: distances}, [request ids])``."""
+    lines = text.splitlines()
+    k = next(n for n, line in enumerate(lines) if line.startswith("Driving distance"))
+    columns = [int(c[1:]) for c in lines[k + 1].split()]
+    rows = {}
+    for line in lines[k + 2 :]:
+        label, *cells = line.split()
+        rows[int(label[1:])] = [float(c) for c in cells]
+    return rows, columns
+
+
+def test_each_distance_row_is_the_distances_of_the_vehicle_it_names():
+    """The model reads each row by its label: every row names a free vehicle, each free vehicle has one row, and
+    the row is that vehicle's own distances (with one vehicle busy, so that rows and ids do not line up by
+    accident)."""
+    world = _world()
+    snapshot = world.dispatch_snapshot()
+    world.apply_assignment({int(snapshot.request_ids[0]): int(snapshot.vehicle_ids[2])})
+    snap = world.snapshot(with_distances=True)
+    free = snap.vehicle_ids[snap.status == 0]
+    rows, columns = _table(decision_message(snap))
+    assert sorted(rows) == sorted(int(v) for v in free) and 2 not in rows
+    assert columns == [int(r) for r in snap.request_ids]
+    for row, v in enumerate(free):
+        assert np.allclose(rows[int(v)], snap.free_distance[row], atol=0.5), v
+    # the large-fleet form names, for each request, its nearest free vehicles and their own distances
+    compact = decision_message(snap, nearest=2)
+    for col, r in enumerate(snap.request_ids):
+        (line,) = re.findall(rf"^R{r}: (.*)$", compact, re.M)
+        named = [(int(v[1:]), float(d)) for v, d in (part.split() for part in line.split(", "))]
+        nearest = np.argsort(snap.free_distance[:, col], kind="stable")[:2]
+        assert [v for v, _ in named] == [int(free[k]) for k in nearest]
+        assert all(abs(d - snap.free_distance[list(free).index(v), col]) <= 0.5 for v, d in named)
+
+
 def test_text_after_assignment_names_states_and_destinations():
     world = _world()
     world.apply_assignment(DistanceFirst().assign(world.dispatch_snapshot()))

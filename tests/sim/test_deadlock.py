@@ -42,3 +42,13 @@ def test_arrived_or_parked_cars_are_not_stalled():
     tracker = DeadlockTracker(DeadlockRule(min_duration=1.0))
     _run(tracker, [([[0, 0], [3, 0]], [0.0, 0.0], [2.0, np.nan])] * 5)
     assert tracker.summary(5.0)["deadlocks"] == 0
+
+
+def test_by_default_a_knot_counts_once_it_has_lasted_10_s():
+    """The default rule (``DeadlockRule()``): two cars standing nose to nose 9 s are no deadlock, 10 s are one."""
+    for seconds, count in ((9, 0), (10, 1)):
+        tracker = DeadlockTracker()
+        pos = [[0, 0], [5, 0]]
+        frames = [(pos, [0.0, 0.0], [30.0, 30.0])] * (seconds + 1) + [(pos, [4.0, 4.0], [30.0, 30.0])]
+        _run(tracker, frames)
+        assert tracker.summary(float(seconds + 2))["deadlocks"] == count, seconds
