@@ -127,9 +127,9 @@ def test_a_failed_ipopt_solve_is_counted_and_replaced_by_a_checked_plan():
 @pytest.mark.parametrize("episode", [1, 2])
 def test_a_full_town10hd_episode_with_admm_and_manhattan_grouping_has_no_collision(episode):
     """10 CAVs, DF dispatch, DESIGN's demand, every default (ADMM with braking tails, Manhattan grouping, junction
-    gate). Asserted: no collision, every request delivered, and groups of three or more did form, in episodes 1
-    and 2, about 15 s each. Episodes 3 and 4 and the other towns are measured by ``benchmarks/towns.py`` instead
-    (docs/performance.md, "Towns": there DF episode 3 has one collision, which is why it is not asserted here)."""
+    gate, typed coupling). Asserted: no collision, every request delivered, and cars were coupled, both jointly
+    (groups of two or more) and one-way (followers), in episodes 1 and 2, about 15 s each. Episodes 3 and 4 and the
+    other towns are measured by ``benchmarks/towns.py`` instead (docs/performance.md, "Towns")."""
     from lmmcodrive.experiment.compare import build_scenario
     from lmmcodrive.experiment.episode import run_episode
     from lmmcodrive.schedule import make_dispatcher
@@ -145,7 +145,8 @@ def test_a_full_town10hd_episode_with_admm_and_manhattan_grouping_has_no_collisi
     m = result.metrics
     assert m["collisions"] == 0
     assert m["served"] == m["requests"]  # and nobody waits for ever: every request is delivered
-    assert max(r["max_group"] for r in result.rounds) >= 3  # the grouping did join cars
+    assert max(r["max_group"] for r in result.rounds) >= 2  # the grouping did join cars
+    assert sum(r["follow_pairs"] for r in result.rounds) > 0 and sum(r["joint_pairs"] for r in result.rounds) > 0
 
 
 def test_braking_tails_cannot_brake_harder_than_the_car():

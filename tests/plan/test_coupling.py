@@ -1,5 +1,5 @@
-"""Kinds of coupling: followers plan against their leader's worst case, cars whose paths stay apart need nothing,
-the rest plan jointly; the follower's plan keeps clear of wherever the leader can be."""
+"""Kinds of coupling: followers and cars that yield at a crossing plan after their leader, against its plan; cars
+whose paths stay apart need nothing; the rest plan jointly; orders that go round are broken."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from lmmcodrive.config import PlannerConfig, VehicleConfig
 from lmmcodrive.plan import admm
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.cooperative import ADMMPlanner
-from lmmcodrive.plan.coupling import CouplingRule, candidate_pairs, classify, couple, worst_case
+from lmmcodrive.plan.coupling import CouplingRule, _ordered_groups, candidate_pairs, classify, couple, worst_case
 from lmmcodrive.plan.dynamics import VehicleParams
 from lmmcodrive.plan.planner import PlanningProblem
 from tests.plan.scenarios import boxes_touch, scenario
@@ -29,19 +29,46 @@ def test_a_queue_in_one_lane_is_a_chain_of_followers():
     c = classify(x0, ref, _all_pairs(3), RULE)
     assert sorted(map(tuple, c.follow.tolist())) == [(0, 1), (0, 2), (1, 2)]  # each follows the cars ahead
     assert c.joint == 0 and all(len(g) == 1 for g in c.groups)
+    level = {int(g[0]): int(k) for g, k in zip(c.groups, c.levels, strict=True)}
+    assert level == {2: 0, 1: 1, 0: 2}  # solved front to back
 
 
-def test_crossing_paths_plan_jointly_and_oncoming_lanes_need_nothing():
-    x0, _, ref = scenario([(-13, -1.75), (1.75, -13)], [(1, 0), (0, 1)], [8, 8])
+def test_at_a_crossing_the_car_that_gets_there_later_yields_and_two_that_cannot_stop_plan_jointly():
+    # car 0 is 13 m from the crossing at 8 m/s, car 1 30 m from it at 8 m/s: car 1 yields (it follows car 0)
+    x0, _, ref = scenario([(-13, -1.75), (1.75, -30)], [(1, 0), (0, 1)], [8, 8])
+    c = classify(x0, ref, _all_pairs(2), RULE)
+    assert c.follow.tolist() == [[1, 0]] and c.kinds["ordered"] == 1 and c.joint == 0
+    assert [len(g) for g in c.groups] == [1, 1] and c.levels[[len(g) for g in c.groups].index(1)] >= 0
+    level = {int(g[0]): int(k) for g, k in zip(c.groups, c.levels, strict=True)}
+    assert level[0] < level[1]  # the leader's group is solved first
+    # both 9 m from it at 10 m/s: neither can stop short of it any more
+    x0, _, ref = scenario([(-9, -1.75), (1.75, -9)], [(1, 0), (0, 1)], [10, 10])
     c = classify(x0, ref, _all_pairs(2), RULE)
     assert c.joint == 1 and len(c.follow) == 0 and [len(g) for g in c.groups] == [2]
+
+
+def test_oncoming_lanes_need_nothing_unless_too_close():
     # oncoming cars in lanes 3.5 m apart: their paths never come within 3 m
     x0, _, ref = scenario([(0, -1.75), (30, 1.75)], [(1, 0), (-1, 0)], [9, 9])
     c = classify(x0, ref, _all_pairs(2), RULE)
-    assert c.kinds == {"joint": 0, "follow": 0, "independent": 1}
-    # too close (2.2 m, the head-on scenario): joint
+    assert c.kinds == {"joint": 0, "follow": 0, "ordered": 0, "independent": 1}
+    # too close (2.2 m, the head-on scenario), both at speed: joint
     x0, _, ref = scenario([(0, 0), (30, 2.2)], [(1, 0), (-1, 0)], [9, 9])
     assert classify(x0, ref, _all_pairs(2), RULE).joint == 1
+
+
+def test_orders_that_go_round_are_broken():
+    """Follow pairs on a cycle of groups leave the order (their followers then keep clear of the leaders' worst
+    case); ordered pairs on a cycle become one joint group."""
+    behind = np.array([[1, 0], [2, 1], [0, 2]])  # 1 follows 0, 2 follows 1, 0 follows 2: a ring
+    groups, levels, edges, merged = _ordered_groups(4, np.zeros((0, 2), int), behind, np.zeros((0, 2), int))
+    assert [len(g) for g in groups] == [1, 1, 1, 1] and len(edges) == 3 and merged == 0
+    ordered = behind.copy()
+    groups, levels, edges, merged = _ordered_groups(4, np.zeros((0, 2), int), np.zeros((0, 2), int), ordered)
+    assert sorted(len(g) for g in groups) == [1, 3] and len(edges) == 0 and merged == 3
+    # a chain keeps its order, one level per link
+    groups, levels, edges, merged = _ordered_groups(3, np.zeros((0, 2), int), np.array([[1, 0], [2, 1]]), ordered[:0])
+    assert {int(g[0]): int(k) for g, k in zip(groups, levels, strict=True)} == {0: 0, 1: 1, 2: 2}
 
 
 def test_a_car_backing_off_plans_jointly_with_its_neighbours():
@@ -81,26 +108,39 @@ def test_worst_case_is_full_braking_along_the_path():
 
 
 def _follower_and_leader():
-    # a car at 10 m/s, 18 m behind a car doing 4 m/s: the follower must brake
-    return scenario([(0, 0), (18, 0)], [(1, 0)] * 2, [10, 4], v_ref=[10.0, 10.0])
+    # a car at 10 m/s, 18 m behind a car that keeps 4 m/s: the follower must brake
+    return scenario([(0, 0), (18, 0)], [(1, 0)] * 2, [10, 4], v_ref=[10.0, 4.0])
 
 
-def test_a_follower_keeps_clear_of_the_leaders_worst_case_alone():
+def _clearance(follower_X, leader_X, ref, s):
+    """The smallest ``l`` between the follower's plan and a leader's trajectory, braking tails included."""
+    E, _ = admm.braking_tails(np.stack([follower_X[-1], leader_X[-1]]), ref, s)
+    seq = np.stack([np.concatenate([follower_X[1:], E[0]]), np.concatenate([leader_X[1:], E[1]])])
+    return pair_values(seq, np.array([[0, 1]]), EllipseModel(eps=0.2)).min()
+
+
+def test_a_follower_plans_after_its_leader_and_keeps_clear_of_its_plan():
+    x0, U0, ref = _follower_and_leader()
+    planner = ADMMPlanner(PlannerConfig(), VehicleConfig())
+    groups = (np.array([0]), np.array([1]))
+    problem = PlanningProblem(x0, U0, ref, groups=groups, follow=np.array([[0, 1]]), levels=np.array([1, 0]))
+    res = planner.plan(problem)
+    assert res.info["status"] and res.info["follow_pairs"] == 1 and res.info["levels"] == 1
+    assert _clearance(res.X[0], res.X[1], ref, planner.settings) >= planner.settings.obstacle_offset - 0.005
+    assert not boxes_touch(res.X)
+    # without the one-way coupling the follower, planning alone, would drive into the leader
+    alone = planner.plan(PlanningProblem(x0, U0, ref, groups=groups))
+    assert _clearance(alone.X[0], alone.X[1], ref, planner.settings) < 0.0
+
+
+def test_a_leader_not_yet_solved_counts_by_its_worst_case():
     x0, U0, ref = _follower_and_leader()
     planner = ADMMPlanner(PlannerConfig(), VehicleConfig())
     problem = PlanningProblem(x0, U0, ref, groups=(np.array([0]), np.array([1])), follow=np.array([[0, 1]]))
-    res = planner.plan(problem)
-    assert res.info["status"] and res.info["follow_pairs"] == 1  # the follower went to the ADMM, alone
     s = planner.settings
+    unsolved = planner._obstacles(problem, np.zeros((2, 16, 4)), np.zeros(2, dtype=bool))
     Xw, Ew = worst_case(x0[1:], ref.take(np.array([1])), 15, 0.1, s.tail_taus, 5.0)
-    E, _ = admm.braking_tails(res.X[:, -1], ref, s)
-    follower = np.concatenate([res.X[0, 1:], E[0]])[None]
-    leader = np.concatenate([Xw[0, 1:], Ew[0]])[None]
-    clearance = pair_values(np.concatenate([follower, leader]), np.array([[0, 1]]), EllipseModel(eps=0.2))
-    assert clearance.min() >= 0.2 - 0.02
-    # and against the leader's actual plan (it plans alone, ignoring the follower) the boxes never touch
-    assert not boxes_touch(res.X)
-    # without the one-way coupling the follower, planning alone, would drive into the leader's worst case
-    alone = planner.plan(PlanningProblem(x0, U0, ref, groups=(np.array([0]), np.array([1]))))
-    follower = np.concatenate([alone.X[0, 1:], admm.braking_tails(alone.X[:, -1], ref, s)[0][0]])[None]
-    assert pair_values(np.concatenate([follower, leader]), np.array([[0, 1]]), EllipseModel()).min() < 0.0
+    assert np.allclose(unsolved.X[0], Xw[0]) and np.allclose(unsolved.E[0], Ew[0])
+    plan = np.repeat(x0[None], 16, axis=0).transpose(1, 0, 2)  # a leader standing where it is
+    solved = planner._obstacles(problem, plan, np.array([False, True]))
+    assert np.allclose(solved.X[0], plan[1]) and unsolved.pairs.tolist() == solved.pairs.tolist() == [[0, 0]]

@@ -146,7 +146,7 @@ def run_episode(
             dispatch_s += time.perf_counter() - t
             next_dispatch += period
         problem = world.planning_problem()
-        group_s, kinds = 0.0, {"joint": 0, "follow": 0}
+        group_s, kinds = 0.0, {"joint": 0, "follow": 0, "ordered": 0}
         if grouping is not None:
             t = time.perf_counter()
             problem, coupling = couple(problem, grouping.partition(world.grouping_snapshot()).groups, rule)
@@ -183,6 +183,8 @@ def run_episode(
                 "close_pairs_grouped": grouped,
                 "joint_pairs": kinds["joint"],
                 "follow_pairs": kinds["follow"],
+                "ordered_pairs": kinds["ordered"],
+                "levels": int(result.info.get("levels", 1 if len(result.X) else 0)),
             }
         )
         if frames is not None:

@@ -24,7 +24,11 @@ constraint rows ``G w + k <= 0`` in three kinds of blocks:
 - obstacle rows (per vehicle and ``Obstacles`` pair): the same pair rows and tail rows against a trajectory the
   vehicle cannot change, linearised with respect to the vehicle alone and held by it alone, as its own rows
   (``c = 1 / sigma``, the whole ``k``, no message): a follower against its leader's worst case
-  (``plan.coupling``).
+  (``plan.coupling``). Their penalty in the line search and the stopping rule counts ``l`` below
+  ``obstacle_offset`` (0.16, where boxes can touch) as a violation, not below 0: a follower is in no group with its
+  leader, so the retry that checks a group's footprints never sees the pair, and a follower's plan accepted at
+  ``l = 0.015`` against its leader's worst case touched the leader's own plan (Town10HD, FCFS episode 2, 184 s: a
+  car merging 4 m behind a faster one whose plan drifted towards it within its lane).
 
 The linearised problem ``min sum_i f_i(w_i) s.t. sum_i (G_i w_i + k_i) <= 0`` is solved through its dual. Each
 vehicle keeps copies ``y, z`` and multipliers ``p, s`` of the rows it appears in only (its own rows, and the rows of
@@ -91,6 +95,7 @@ class ADMMSettings:
     tol: float = _DEFAULTS.admm_tol
     penalty_per_vehicle: float = _DEFAULTS.penalty_per_vehicle
     penalty_offset: float = _DEFAULTS.penalty_offset
+    obstacle_offset: float = _DEFAULTS.retry_offset
     alphas: tuple[float, ...] = (1.0, 0.5)
     activation: float = 0.5
     road_activation: float = 0.5
@@ -416,6 +421,7 @@ def score(
         OE,
         opairs,
         oorient,
+        max(s.penalty_offset, s.obstacle_offset),
     )
     return Scores(cost, cost_g, pen_g, (foot, yaw, v), (E, JE))
 

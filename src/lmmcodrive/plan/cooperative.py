@@ -2,8 +2,10 @@
 
 Vehicles alone in their group plan with the batched iLQR of the independent planner (there is nothing to
 coordinate); groups of two or more are solved by the group solver. For ``admm``, a vehicle that follows another
-(``problem.follow``, ``plan.coupling``) keeps clear of its leader's worst case (``coupling.worst_case``) through
-obstacle rows, so it is solved by ADMM even when it is alone in its group. With ``parallel = "batch"`` all groups
+(``problem.follow``, ``plan.coupling``) keeps clear of its leader through obstacle rows, so it is solved by ADMM
+even when it is alone in its group: the groups are solved level by level (``problem.levels``), and a follower keeps
+clear of its leader's plan, solved at an earlier level, or of the leader's worst case (``coupling.worst_case``)
+where the order had to be broken. With ``parallel = "batch"`` all groups
 go to one batched ADMM call (a converged group is frozen while the others continue, so each group's answer is the
 one it would get alone); with ``parallel = "process"`` a process pool sized to the cores takes them: for ADMM, one
 batched call per worker over a share of the groups balanced by size (per-task overhead would otherwise dominate
@@ -47,6 +49,7 @@ def admm_settings(config: PlannerConfig, vehicle: VehicleConfig | None = None) -
         tol=config.admm_tol,
         penalty_per_vehicle=config.penalty_per_vehicle,
         penalty_offset=config.penalty_offset,
+        obstacle_offset=config.retry_offset,
         tail_time=config.tail_time,
         tail_decel=config.tail_decel,
         model=EllipseModel(eps=config.collision_margin),
@@ -187,6 +190,22 @@ class _GroupPlanner:
     def workers(self) -> int:
         return self.config.workers or os.cpu_count() or 1
 
+    def _levels(self, problem: PlanningProblem, multi: list[np.ndarray]) -> list[list[int]]:
+        """The groups of ``multi`` (indices) level by level: by ``problem.levels`` (graph evolution's order, a
+        leader's group before its followers', ``plan.coupling``), all at once without it."""
+        if not multi:
+            return []
+        if problem.levels is None:
+            return [list(range(len(multi)))]
+        level_of = {int(g[0]): int(k) for g, k in zip(problem.groups, problem.levels, strict=True)}
+        level = np.array([level_of[int(g[0])] for g in multi])
+        return [np.flatnonzero(level == k).tolist() for k in np.unique(level)]
+
+    def _solve(self, problem: PlanningProblem, groups: list[np.ndarray], X: np.ndarray, solved: np.ndarray):
+        """Per group of ``groups`` (X, U, iterations, status, coupled pairs, seconds); ``X`` holds the plans of
+        the rows already ``solved`` (earlier levels)."""
+        return self._start_groups(problem, groups)()
+
     def plan(self, problem: PlanningProblem) -> PlanResult:
         t0 = time.perf_counter()
         n = len(problem.x0)
@@ -196,15 +215,17 @@ class _GroupPlanner:
         grouped = set(self._solved_alone(problem).tolist())
         singles = np.array([int(g[0]) for g in groups if len(g) == 1 and int(g[0]) not in grouped], dtype=int)
         multi = [np.asarray(g, dtype=int) for g in groups if len(g) > 1 or int(g[0]) in grouped]
+        levels = self._levels(problem, multi)
         info = {
             "group_sizes": [len(g) for g in groups],
             "status": [],
             "group_seconds": [],
             "coupled_pairs": 0,
             "follow_pairs": len(problem.follow),
+            "levels": len(levels),
         }
         iterations = 0
-        group_results = self._start_groups(problem, multi) if multi else (lambda: [])
+        solved = np.zeros(n, dtype=bool)
         if len(singles):
             res = ilqr.solve(
                 problem.x0[singles],
@@ -215,13 +236,19 @@ class _GroupPlanner:
                 self.ilqr_settings,
             )
             X[singles], U[singles] = res.X, res.U
+            solved[singles] = True
             iterations = res.iterations
-        for g, (Xg, Ug, it, status, n_pairs, secs) in zip(multi, group_results(), strict=True):
-            X[g], U[g] = Xg, Ug
-            iterations = max(iterations, int(it))
-            info["coupled_pairs"] += int(n_pairs)
-            info["status"].append(status)
-            info["group_seconds"].append(secs)
+        for level in levels:
+            batch = [multi[k] for k in level]
+            for g, (Xg, Ug, it, status, n_pairs, secs) in zip(
+                batch, self._solve(problem, batch, X, solved), strict=True
+            ):
+                X[g], U[g] = Xg, Ug
+                solved[g] = True
+                iterations = max(iterations, int(it))
+                info["coupled_pairs"] += int(n_pairs)
+                info["status"].append(status)
+                info["group_seconds"].append(secs)
         info["failed_solves"] = sum(1 for st in info["status"] if str(st).startswith("fallback:"))
         info["retries"] = sum(1 for st in info["status"] if str(st).startswith(("retried:", "retry-kept-first:")))
         return PlanResult(X, U, iterations, time.perf_counter() - t0, tuple(len(g) for g in groups), info)
@@ -252,17 +279,29 @@ class ADMMPlanner(_GroupPlanner):
         """Followers: they keep clear of their leaders' worst case through the ADMM's obstacle rows."""
         return np.unique(problem.follow[:, 0])
 
-    def _obstacles(self, problem: PlanningProblem) -> admm.Obstacles:
-        """The worst case of every leader of ``problem.follow`` (braking at full force from now along its
-        reference), and the follower-leader pairs as (follower row, obstacle)."""
+    def _solve(self, problem, groups, X, solved):
+        obstacles = self._obstacles(problem, X, solved)
+        collect = self._start_first(problem, groups, obstacles)
+        if self.retry_settings is None:
+            return collect()
+        return self._retry_touching(problem, groups, obstacles, collect())
+
+    def _obstacles(self, problem: PlanningProblem, X: np.ndarray, solved: np.ndarray) -> admm.Obstacles:
+        """What each follower of ``problem.follow`` keeps clear of: its leader's plan with that plan's braking tail
+        where the leader is already ``solved`` (``X``), else its worst case (braking at full force from now along
+        its reference), and the pairs (follower row, obstacle)."""
         s, T = self.settings, problem.U0.shape[1]
         if not len(problem.follow):
             return admm.Obstacles.none(T, len(s.tail_taus))
         leaders, which = np.unique(problem.follow[:, 1], return_inverse=True)
         ref = problem.ref.take(leaders)
-        X, E = worst_case(problem.x0[leaders], ref, T, self.params.dt, s.tail_taus, -self.params.accel_min)
+        Xo, Eo = worst_case(problem.x0[leaders], ref, T, self.params.dt, s.tail_taus, -self.params.accel_min)
+        known = solved[leaders]
+        if known.any():
+            Xo[known] = X[leaders[known]]
+            Eo[known] = admm.braking_tails(Xo[known, -1], ref.take(np.flatnonzero(known)), s)[0]
         pairs = np.column_stack((problem.follow[:, 0], which)).astype(np.int64)
-        return admm.Obstacles(X, E, ref.orient, pairs)
+        return admm.Obstacles(Xo, Eo, ref.orient, pairs)
 
     def _batch_args(self, problem, groups: list[np.ndarray], obstacles: admm.Obstacles, settings=None):
         idx = np.concatenate(groups)
@@ -278,13 +317,6 @@ class ADMMPlanner(_GroupPlanner):
             settings or self.settings,
             obstacles.take(idx),
         )
-
-    def _start_groups(self, problem, multi):
-        obstacles = self._obstacles(problem)
-        collect = self._start_first(problem, multi, obstacles)
-        if self.retry_settings is None:
-            return collect
-        return lambda: self._retry_touching(problem, multi, obstacles, collect())
 
     def _retry_touching(self, problem, multi, obstacles, results):
         """Solve again, with the strict stopping rule, the groups whose plan lets footprints touch after the

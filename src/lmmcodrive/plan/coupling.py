@@ -2,32 +2,42 @@
 
 Graph evolution links the pairs of vehicles at collision risk, and the paper plans every group of linked vehicles
 jointly. As a fleet grows, the links chain: at 100 CAVs on Town10HD the median largest group was 86 cars, and a
-round took seconds. Most links are not symmetric conflicts. A car queued behind another in its lane needs only to
-keep clear of it, whatever the car ahead plans; oncoming cars and cars in the next lane need nothing while both
-keep their lanes. So each linked pair is classified from the two cars' paths over what they can reach in the
-horizon and its braking tails (``reach``):
+round took seconds. Most links are not symmetric conflicts: a car queued behind another needs only to keep clear of
+it, a car that reaches a crossing later can wait for the one that gets there first, and oncoming cars or cars in
+the next lane need nothing while both keep their lanes. So each linked pair is classified from the two cars' paths
+over what they can reach in the horizon and its braking tails (``reach``):
 
 - **independent**: the two path pieces (each car's footprint now and its reference ahead) never come within
   ``path_gap`` (3 m: two 2 m cars on their paths keep 1 m between their sides) of each other. No rows: each car's
   road rows keep it in its lane.
-- **follow** (one-way): the leader's rear axle lies on the follower's path ahead (within ``follow_lateral`` of it,
+- **follow** (one-way, behind): the leader's rear axle lies on the follower's path ahead (within ``follow_lateral``,
   heading along it within ``follow_heading``), not the other way round, and far enough ahead that the follower can
   stop behind wherever the leader could stop (``stand_off`` plus the difference of their braking distances at
-  ``brake``, less ``gap_slack``). The follower keeps clear of the leader's *worst case*: braking at full force from
-  its current state along its own path (``worst_case``). A car cannot
-  stop harder than that and never reverses on its own, so wherever the leader's plan takes it, it is at or beyond
-  that point of its path: the follower's plan needs nothing from the leader's, and both plan at once. This is the
-  safe-speed rule of traffic simulation's car-following (Gipps; SUMO's Krauss model), written as the ADMM's
-  obstacle rows (``admm.Obstacles``): the rows of the pair, held by the follower alone. The leader has no row.
-- **joint**: everything else: paths that cross or merge, a car changing lanes beside another (the car ahead on
-  its path but only a metre ahead: traced on Town10HD, DF episode 4 at 516 s, such a pair taken as one-way left
-  the lane-changer no plan that kept clear, and the two touched), a follower too close to stop behind its leader's
-  worst case, pairs with a car that backs off out of a knot (``RefWindow.orient``, ``RefWindow.knot``). These are
-  planned together by consensus ADMM, in the connected components of the joint pairs.
+  ``brake``, less ``gap_slack``).
+- **ordered** (one-way, at a crossing or a merge): the paths come within ``path_gap``; the car that would reach
+  the conflict later (its distance there over its speed) and can still stop short of it yields, as does the only
+  one that can stop. Neither able to stop: joint.
+- **joint**: the rest (two cars both past stopping before their conflict, a follower too close to stop behind its
+  leader, pairs with a car that backs off out of a knot: ``RefWindow.orient``, ``RefWindow.knot``): planned together
+  by consensus ADMM, in the connected components of the joint pairs.
 
-A one-way coupling asks more room than a joint one: the follower must be able to stop behind wherever the leader
-could stop, about a second of headway plus the standstill gap at speed, where a joint plan lets two cars drive
-nose to tail. ``joint`` coupling (``planner.coupling: joint``) plans every linked pair jointly, as the paper does.
+The one-way pairs order the groups (P-DMPC's priorities): a follower's group is solved after its leader's, level by
+level (``levels``), and the follower keeps clear of the leader's plan and that plan's braking tail through the
+ADMM's obstacle rows (``admm.Obstacles``: the pair's rows, held by the follower alone; the leader has none). A
+round's time then grows with the number of levels and the largest joint group, not with the fleet. A cycle of one-way
+pairs between groups (cars queued all round a block, crossing orders that go round) cannot be ordered: its
+follow pairs leave the order (such a follower keeps clear of its leader's *worst case* instead, braking at full
+force from now along its path, ``worst_case``: a car cannot stop harder and never reverses on its own, so wherever
+its plan takes it, it is at or beyond that point, and the follower needs nothing from its plan, as the safe-speed
+rule of traffic simulation's car-following has it, Gipps, SUMO's Krauss), and a cycle of ordered pairs left is
+merged into one joint group.
+
+Why not every pair joint at 10 CAVs too: a merging or crossing pair planned jointly can settle on both cars
+stopping side by side (traced on a generated town, FCFS episode 2: a right turn and a left turn into one exit,
+265 s and 13 back-offs), where an order lets one go. Why the gap rule for followers: a lane-changer a metre behind
+the car it merges beside, taken as its follower, had no plan that kept clear, and the two touched (Town10HD, DF
+episode 4, 516 s). ``joint`` coupling (``planner.coupling: joint``) plans every linked pair jointly, as the paper
+does.
 """
 
 from __future__ import annotations
@@ -92,10 +102,19 @@ class Coupling:
     follow: np.ndarray
     joint: int
     independent: int
+    ordered: int = 0
+    levels: np.ndarray | None = None
 
     @property
     def kinds(self) -> dict[str, int]:
-        return {"joint": self.joint, "follow": len(self.follow), "independent": self.independent}
+        """Linked pairs by kind: ``follow`` counts every one-way pair (behind and ordered), ``ordered`` those at a
+        crossing or merge."""
+        return {
+            "joint": self.joint,
+            "follow": len(self.follow),
+            "ordered": self.ordered,
+            "independent": self.independent,
+        }
 
 
 def candidate_pairs(groups: tuple[np.ndarray, ...]) -> np.ndarray:
@@ -147,9 +166,13 @@ def classify(x0: np.ndarray, ref: RefWindow, candidates: np.ndarray, rule: Coupl
     points, owner, ahead, yaw = _path_pieces(x0, ref, rule)
     tree = cKDTree(points)
     close = tree.query_pairs(rule.path_gap, output_type="ndarray")
+    close = close[owner[close[:, 0]] != owner[close[:, 1]]]
     a, b = owner[close[:, 0]], owner[close[:, 1]]
-    near = np.zeros((n, n), dtype=bool)
-    near[a, b] = near[b, a] = True
+    # conflict[i, j]: where on i's path [m ahead of its rear axle] it first comes within path_gap of j's path
+    conflict = np.full((n, n), np.inf)
+    np.minimum.at(conflict, (a, b), ahead[close[:, 0]])
+    np.minimum.at(conflict, (b, a), ahead[close[:, 1]])
+    near = np.isfinite(conflict)
     # on_path[i, j]: j's rear axle is on i's path ahead of i, heading along it; gap[i, j]: how far ahead [m]
     on_path = np.zeros((n, n), dtype=bool)
     gap = np.full((n, n), np.inf)
@@ -168,12 +191,81 @@ def classify(x0: np.ndarray, ref: RefWindow, candidates: np.ndarray, rule: Coupl
     special = (ref.orient[i] < 0) | (ref.orient[j] < 0) | ((ref.knot[i] >= 0) & (ref.knot[i] == ref.knot[j]))
     i_follows = on_path[i, j] & ~on_path[j, i] & ~special
     j_follows = on_path[j, i] & ~on_path[i, j] & ~special
+    # crossing or merging paths: the car that can stop short of the conflict and would reach it later yields
+    rest = near[i, j] & ~i_follows & ~j_follows & ~special
+    si, sj = conflict[i, j], conflict[j, i]
+    stop_i = si - rule.front - v[i] ** 2 / (2.0 * rule.brake) > rule.gap_slack
+    stop_j = sj - rule.front - v[j] ** 2 / (2.0 * rule.brake) > rule.gap_slack
+    ti, tj = si / np.maximum(v[i], 1.0), sj / np.maximum(v[j], 1.0)
+    i_yields = rest & stop_i & (~stop_j | (ti > tj) | ((ti == tj) & (i > j)))
+    j_yields = rest & stop_j & ~i_yields
+    ordered = np.concatenate([np.column_stack((i, j))[i_yields], np.column_stack((j, i))[j_yields]])
     follow = np.concatenate([np.column_stack((i, j))[i_follows], np.column_stack((j, i))[j_follows]])
-    one_way = i_follows | j_follows
+    one_way = i_follows | j_follows | i_yields | j_yields
     joint = ~one_way & (near[i, j] | special)
-    _, labels = components(n, candidates[joint])
+    groups, levels, edges, merged = _ordered_groups(n, candidates[joint], follow.astype(int), ordered.astype(int))
+    n_joint = int(joint.sum()) + merged
+    return Coupling(groups, edges, n_joint, int((~one_way & ~joint).sum()), len(ordered) - merged, levels)
+
+
+def _ordered_groups(n: int, joint: np.ndarray, behind: np.ndarray, ordered: np.ndarray):
+    """Groups (components of the ``joint`` pairs), the level of each (a group is solved after the groups of its
+    leaders), the one-way edges (follower, leader) between groups, and how many one-way pairs became joint.
+
+    An ``ordered`` pair (a crossing or merge) must be solved in order: the follower plans against the leader's plan.
+    A ``behind`` pair may break the order (then the follower plans against its leader's worst case, which holds
+    whatever the leader plans). So the order is taken from every edge where it makes no cycle; a cycle of groups
+    (cars queued all round a block, crossing orders that go round) first drops its behind edges from the order,
+    and the ordered cycles left are merged into one joint group each."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    edges = np.concatenate([behind, ordered]).reshape(-1, 2)
+    is_ordered = np.concatenate([np.zeros(len(behind), bool), np.ones(len(ordered), bool)])
+    _, labels = components(n, joint)
+
+    def cycles(use):
+        k = int(labels.max()) + 1
+        ga, gb = labels[edges[:, 1]], labels[edges[:, 0]]  # the leader's group before the follower's
+        keep = use & (ga != gb)
+        graph = coo_matrix((np.ones(int(keep.sum())), (ga[keep], gb[keep])), shape=(k, k))
+        _, scc = connected_components(graph, directed=True, connection="strong")
+        return keep & (scc[ga] == scc[gb])  # edges inside a cycle
+
+    use = np.ones(len(edges), dtype=bool)
+    use &= ~(cycles(use) & ~is_ordered)  # behind edges on cycles leave the order
+    merge = cycles(use)  # ordered cycles: joint
+    merged = int(merge.sum())
+    if merged:
+        _, labels = components(n, np.concatenate([joint, edges[merge]]))
+    between = labels[edges[:, 0]] != labels[edges[:, 1]]
     groups = sorted((np.flatnonzero(labels == g) for g in np.unique(labels)), key=lambda g: (-len(g), g[0]))
-    return Coupling(tuple(groups), follow.astype(int), int(joint.sum()), int((~one_way & ~joint).sum()))
+    index = np.empty(n, dtype=int)
+    for k, g in enumerate(groups):
+        index[g] = k
+    order = use & between & ~cycles(use & between)
+    levels = _longest_path_levels(len(groups), index[edges[order, 1]], index[edges[order, 0]])
+    return tuple(groups), levels, edges[between].reshape(-1, 2), merged
+
+
+def _longest_path_levels(k: int, before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """The level ``(k,)`` of each node of a directed acyclic graph with edges ``before -> after``: 0 for a node
+    no edge enters, else one more than the highest level before it (Kahn's order)."""
+    level = np.zeros(k, dtype=int)
+    children: dict[int, list[int]] = {}
+    indegree = np.zeros(k, dtype=int)
+    for u, w in zip(before.tolist(), after.tolist(), strict=True):
+        children.setdefault(u, []).append(w)
+        indegree[w] += 1
+    ready = [u for u in range(k) if indegree[u] == 0]
+    while ready:
+        u = ready.pop()
+        for w in children.get(u, []):
+            level[w] = max(level[w], level[u] + 1)
+            indegree[w] -= 1
+            if indegree[w] == 0:
+                ready.append(w)
+    return level
 
 
 def worst_case(x0: np.ndarray, ref: RefWindow, steps: int, dt: float, taus: np.ndarray, decel: float):
@@ -194,4 +286,4 @@ def couple(problem: PlanningProblem, groups: tuple[np.ndarray, ...], rule: Coupl
         joint = len(candidate_pairs(groups))
         return replace(problem, groups=groups), Coupling(groups, np.zeros((0, 2), dtype=int), joint, 0)
     coupling = classify(problem.x0, problem.ref, candidate_pairs(groups), rule)
-    return replace(problem, groups=coupling.groups, follow=coupling.follow), coupling
+    return replace(problem, groups=coupling.groups, follow=coupling.follow, levels=coupling.levels), coupling

@@ -834,10 +834,11 @@ def _penalty_of(Xa, Ea, Xb, Eb, oa, ob, d, inv, co, offset, reach2, v1, v2, scra
 
 
 @nb.njit(**_JIT)
-def pair_penalty(X, E, pairs, orient, ellipse, offset, OX, OE, opairs, oorient):
+def pair_penalty(X, E, pairs, orient, ellipse, offset, OX, OE, opairs, oorient, obstacle_offset):
     """``sum min(l - offset, 0)^2`` per candidate and pair ``(nA, P)`` over steps 1..T and the tail states, for
     ``X: (nA, N, T+1, 4)``, ``E: (nA, N, J, 4)``; ``orient, ellipse`` as in ``linearize``; and per candidate and
-    obstacle pair ``(nA, O)`` against the fixed trajectories ``OX, OE`` (``linearize``)."""
+    obstacle pair ``(nA, O)`` against the fixed trajectories ``OX, OE`` (``linearize``), counting ``l`` below
+    ``obstacle_offset`` there."""
     nA = X.shape[0]
     P, n_obs = pairs.shape[0], opairs.shape[0]
     d = np.array([ellipse[0], ellipse[1]])
@@ -851,6 +852,8 @@ def pair_penalty(X, E, pairs, orient, ellipse, offset, OX, OE, opairs, oorient):
     # large group).
     reach = _clear_distance(d, inv, co, offset)
     reach2 = reach * reach if reach > 0.0 else 0.0
+    reach_o = _clear_distance(d, inv, co, obstacle_offset)
+    reach2_o = reach_o * reach_o if reach_o > 0.0 else 0.0
     for al in range(nA):
         for p in range(P):
             a, b = pairs[p, 0], pairs[p, 1]
@@ -861,7 +864,7 @@ def pair_penalty(X, E, pairs, orient, ellipse, offset, OX, OE, opairs, oorient):
         for o in range(n_obs):
             a, m = opairs[o, 0], opairs[o, 1]
             out_o[al, o] = _penalty_of(
-                X[al, a], E[al, a], OX[m], OE[m], orient[a], oorient[m], d, inv, co, offset, reach2, v1, v2,
+                X[al, a], E[al, a], OX[m], OE[m], orient[a], oorient[m], d, inv, co, obstacle_offset, reach2_o, v1, v2,
                 scratch_a, scratch_b,
             )  # fmt: skip
     return out, out_o
@@ -890,13 +893,15 @@ def score_candidates(
     OE,
     opairs,
     oorient,
+    obstacle_offset,
 ):
     """The line search's evaluation of candidate trajectories ``X: (nA, N, T+1, 4)``, ``U: (nA, N, T, 2)`` in one
     pass: the references at every state (``nearest_on_polylines``), the tracking cost (``ilqr.evaluate``, steering
     reference ``steer: (N, T)``), the
     braking tails (``tail_states``) and the collision penalty of ``pairs`` (``pair_penalty``), summed per group
     (``labels: (N,)``, ``pair_labels: (P,)``; footprint orientations ``orient: (N,)`` as in ``linearize``), with
-    the penalty of the obstacle pairs ``opairs`` (against ``OX, OE``, ``linearize``) in the group of their car.
+    the penalty of the obstacle pairs ``opairs`` (against ``OX, OE``, ``linearize``; ``l`` below
+    ``obstacle_offset`` counts) in the group of their car.
     Returns the cost ``(nA, N)``, its group sums ``(nA, G)``, the
     penalty's group sums ``(nA, G)``, the references ``foot (nA, N, T+1, 2)``, ``yaw``, ``v (nA, N, T+1)`` and the
     tails ``E (nA, N, J, 4)``, ``dE/dx_T (nA, N, J, 4, 4)``, which the next linearisation reuses."""
@@ -926,7 +931,7 @@ def score_candidates(
             cost_g[al, labels[n]] += cost[al, n]
         if nJ > 0:
             E[al], JE[al] = tail_states(X[al, :, T1 - 1].copy(), owner, xy, yaw, taus, decel)
-    pen, pen_o = pair_penalty(X, E, pairs, orient, ellipse, offset, OX, OE, opairs, oorient)
+    pen, pen_o = pair_penalty(X, E, pairs, orient, ellipse, offset, OX, OE, opairs, oorient, obstacle_offset)
     for al in range(nA):
         for p in range(pairs.shape[0]):
             pen_g[al, pair_labels[p]] += pen[al, p]

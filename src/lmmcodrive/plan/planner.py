@@ -25,13 +25,15 @@ from lmmcodrive.plan.reference import RefWindow
 class PlanningProblem:
     """One MPC round: ``x0: (N, 4)``, ``U0: (N, T, 2)``, ``ref`` windows of the N vehicles, ``groups`` (index
     arrays into 0..N-1, empty when the planner should decide or plan each vehicle alone), and ``follow: (F, 2)``,
-    one-way couplings (follower row, leader row; ``plan.coupling``) for a planner that takes them."""
+    one-way couplings (follower row, leader row; ``plan.coupling``) for a planner that takes them, and the level
+    of each group (``levels: (G,)``; a group is solved after the groups of its leaders; None: all at once)."""
 
     x0: np.ndarray
     U0: np.ndarray
     ref: RefWindow
     groups: tuple[np.ndarray, ...] = ()
     follow: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=int))
+    levels: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
