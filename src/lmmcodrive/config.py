@@ -202,6 +202,8 @@ class FleetConfig:
             that), and past that one line says how many fit.
         junction_gate: a vehicle does not enter a junction where its path would cross that of a vehicle that is
             inside or arrived before it, or whose exit is blocked (``lmmcodrive.sim.junctions``); false: no gate.
+        lane_change_gate: a vehicle starts a lane change only into a gap in the target lane, else it waits in its
+            own lane at the change's start (``lmmcodrive.sim.lanechange``); false: changes start where routed.
         backoff: once a knot of stalled cars has lasted 10 s, one of its cars that stands in another's way and
             has room behind it reverses a few metres and yields (``lmmcodrive.sim.backoff``); false: knots stay.
     """
@@ -210,6 +212,7 @@ class FleetConfig:
     idle_policy: str = "cruise"
     spawn_separation: float = 20.0
     junction_gate: bool = True
+    lane_change_gate: bool = True
     backoff: bool = True
 
 

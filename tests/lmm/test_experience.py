@@ -17,9 +17,11 @@ pytestmark = pytest.mark.slow
 
 def _compare(tmp_path, name, episode, *extra):
     out = tmp_path / name
+    config = tmp_path / "ungated.yaml"  # no junction or lane-change gate: the collision comes early
+    config.write_text("fleet: {junction_gate: false, lane_change_gate: false}\n")
     args = ["compare", "--methods", "lmm", "--planner", "independent", "--episodes", str(episode),
             "--duration", "30", "--time-cap", "30", "--out", str(out), "--lmm-cache", str(tmp_path / "cache.sqlite"),
-            "--memory", str(tmp_path / "memory.sqlite"), *extra]  # fmt: skip
+            "--memory", str(tmp_path / "memory.sqlite"), "--config", str(config), *extra]  # fmt: skip
     return main(args), out
 
 

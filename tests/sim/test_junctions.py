@@ -55,6 +55,14 @@ def test_a_car_whose_exit_is_blocked_waits():
     gate = JunctionGate(GateRule())
     standing = np.array([[9.0, -1.75]])  # a car stands 3 m past the exit of EAST
     assert gate.decide(0.0, [_crossing(0, EAST, 10.0)], np.zeros(1), standing) == {0: 8.0}
+    # with the path past the exit: a car on it blocks; one as close beside it (waiting at the junction's other
+    # entry, in the other lane) does not, nor does the car itself
+    past = np.column_stack((np.arange(6.0, 15.0), np.full(9, -1.75)))
+    crossing = Crossing(0, 7, 0, len(EAST), 10.0, EAST, past)
+    gate = JunctionGate(GateRule())
+    assert gate.decide(0.0, [crossing], np.zeros(3), standing, np.array([1])) == {0: 8.0}
+    beside = np.array([[9.0, 1.75], [9.0, -1.75]])
+    assert JunctionGate(GateRule()).decide(0.0, [crossing], np.zeros(3), beside, np.array([1, 0])) == {}
 
 
 def test_next_crossing_and_held_speeds():
@@ -102,3 +110,52 @@ def test_four_cars_crossing_one_junction_all_get_through(town):
     assert world.collisions.events == []
     assert (closest < config.schedule.pickup_radius).all(), closest  # every car got across
     assert world.deadlocks.summary(world.time)["deadlocks"] == 0
+
+
+def test_the_world_applies_a_hold_the_car_stops_before_the_entry_and_waits(town):
+    """Two cars reach a four-way junction of the built-in town on crossing paths, one ahead of the other: the
+    gate holds the second, its target speeds fall to 0 ``hold_back`` metres before the junction's entry, and it
+    stands there until the first has crossed; then it goes."""
+    from lmmcodrive.experiment.compare import build_scenario
+    from lmmcodrive.geometry import wrap_to_pi
+    from lmmcodrive.plan.coupling import CouplingRule, couple
+    from lmmcodrive.plan.grouping import make_grouping
+    from lmmcodrive.plan.planner import make_planner
+    from lmmcodrive.sim.world import World
+    from tests.support import four_way_approaches, small_config
+
+    config = small_config(fleet={"vehicles": 2})
+    scenario = build_scenario(config)
+    trips = four_way_approaches(scenario.network)
+    first = trips[0]
+    second = next(t for t in trips[1:] if abs(abs(float(wrap_to_pi(t[0].yaw - first[0].yaw))) - np.pi / 2) < 0.3)
+    world = World(scenario.network, scenario.router, config, [], np.random.default_rng(0), scenario.points)
+    # the first 8 m before the junction, crossing it at 3 m/s; the second 20 m before it at 7 m/s
+    for i, ((start, goal), speed, ahead) in enumerate(zip((first, second), (3.0, 7.0), (12.0, 0.0), strict=True)):
+        heading = np.array([np.cos(start.yaw), np.sin(start.yaw)])
+        world.x[i] = [*(np.array([start.x, start.y]) + ahead * heading), start.yaw, speed]
+        world._set_route(i, goal, 3.0 if i == 0 else 8.0)
+    planner = make_planner(config.planner, config.vehicle)
+    grouping = make_grouping("manhattan", config.vehicle.dt, config.planner.horizon, config.planner.grouping_margin)
+    rule = CouplingRule.of(config.planner, config.vehicle)
+    route, back = world.routes[1], config.planner.window_back
+    entry = float(route.s[np.flatnonzero(world.junction_of[1] >= 0)[0]])
+    held, waited, crossed = 0, 0, False
+    for _ in range(25):
+        problem = world.planning_problem()
+        progress = int(world.progress[1])
+        if 1 in world.holds:
+            held += 1
+            stop = float(route.s[progress]) + world.holds[1]
+            window = np.clip(progress - back + np.arange(problem.ref.v.shape[1]), 0, len(route.s) - 1)
+            assert stop <= entry - GateRule().hold_back + 1e-9
+            assert np.all(problem.ref.v[1][route.s[window] >= stop - 1e-9] == 0.0)  # target speed 0 from there
+        first_inside = world.junction_of[0][int(world.progress[0])] >= 0
+        problem, _ = couple(problem, grouping.partition(world.grouping_snapshot()).groups, rule)
+        world.execute(planner.plan(problem))
+        here = float(route.s[int(world.progress[1])])
+        if first_inside and 1 in world.holds:
+            assert here <= entry  # the held car stands outside while the first is inside
+            waited += abs(world.x[1, 3]) < 0.5
+        crossed |= here > entry + 10.0
+    assert held >= 2 and waited >= 1 and crossed and world.collisions.events == []

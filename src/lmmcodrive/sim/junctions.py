@@ -12,12 +12,18 @@ arrival. The gate does both, each round, before the planners run:
 - cars take the junction in the order they arrived in its approach zone (cars inside first): a car is granted
   unless its path through the junction passes within ``conflict`` metres of the path of a car granted before it
   (cars that enter from the same lane follow each other and do not conflict), or a car stands still within
-  ``exit_room`` metres past its exit (it could not leave);
+  ``exit_room`` metres past its exit, on its path (within ``lateral`` of it: not a car waiting at the
+  junction's other entries, which a radius around the exit point had also counted, so that two cars waiting
+  beside each other's exits held each other for good once holds were kept; it could not leave);
 - a car that is not granted holds ``hold_back`` metres before the entry: its target speed brakes to 0 there. A
-  car that can no longer stop before the entry at ``brake`` m/s^2 is granted (it is committed).
+  car that can no longer stop there at ``brake`` m/s^2 is granted (it is committed); a car held the round before
+  stays held while it can still stop short of the entry at ``hold_brake`` m/s^2. The planners track target speeds
+  late (a quadratic cost on the speed error), so a car told to stop at 3 m/s^2 runs on past the profile, and it
+  had been granted, committed, the round after: traced on the built-in town, a car held 13 m before a junction at
+  6 m/s entered it at 6 m/s a round later while the car it was held for crossed, which then had to stop for it.
 
 The gate only shapes target speeds; the planners still keep every pair apart. Its decisions are pure functions of
-the cars' routes and states, and arrival times are the only state carried between rounds.
+the cars' routes and states; arrival times and the cars held are the only state carried between rounds.
 """
 
 from __future__ import annotations
@@ -29,20 +35,25 @@ import numpy as np
 
 @dataclass(frozen=True)
 class GateRule:
-    """approach, conflict, exit_room, hold_back [m]; brake [m/s^2]; stand: a car slower than this [m/s] stands."""
+    """approach, conflict, exit_room, hold_back, lateral [m]; brake, hold_brake [m/s^2]; stand: a car slower than
+    this [m/s] stands."""
 
     approach: float = 15.0
     conflict: float = 3.0
     exit_room: float = 8.0
     hold_back: float = 2.0
     brake: float = 3.0
+    hold_brake: float = 4.5
+    lag: float = 0.8
     stand: float = 0.5
+    lateral: float = 1.5
 
 
 @dataclass(frozen=True)
 class Crossing:
     """Car ``car``'s next junction ``junction``: its route points ``[enter, leave)`` inside it, how far ahead the
-    entry is [m] (0 once inside) and the path through it ``(K, 2)`` [m]."""
+    entry is [m] (0 once inside), the path through it ``(K, 2)`` and its path past the exit ``(X, 2)`` [m] (empty:
+    the exit point alone)."""
 
     car: int
     junction: int
@@ -50,34 +61,61 @@ class Crossing:
     leave: int
     ahead: float
     path: np.ndarray
+    exit_path: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
 
-def next_crossing(car: int, xy: np.ndarray, s: np.ndarray, junction: np.ndarray, progress: int, look: float):
-    """The car's next junction run on its route from ``progress`` within ``look`` metres, or None."""
+def next_crossing(
+    car: int,
+    xy: np.ndarray,
+    s: np.ndarray,
+    junction: np.ndarray,
+    progress: int,
+    look: float,
+    exit_room: float = GateRule().exit_room,
+):
+    """The car's next junction run on its route from ``progress`` within ``look`` metres, or None; the crossing's
+    exit path runs ``exit_room`` metres past the junction. For a car inside, the run is taken from where it entered
+    (its identity across rounds) and its path from just behind the car: the way it has left behind no longer
+    conflicts with anyone's."""
+    first = progress
     if junction[progress] >= 0:  # inside one: back to where it entered
         j = int(junction[progress])
         enter = progress
         while enter > 0 and junction[enter - 1] == j:
             enter -= 1
+        first = max(enter, progress - 2)
     else:
         ahead = np.flatnonzero((junction[progress:] >= 0) & (s[progress:] - s[progress] <= look))
         if not len(ahead):
             return None
-        enter = progress + int(ahead[0])
+        enter = first = progress + int(ahead[0])
         j = int(junction[enter])
     leave = enter
     while leave < len(junction) and junction[leave] == j:
         leave += 1
-    return Crossing(car, j, enter, leave, max(0.0, float(s[enter] - s[progress])), xy[enter:leave])
+    past = (s >= s[leave - 1]) & (s <= s[leave - 1] + exit_room)
+    return Crossing(car, j, enter, leave, max(0.0, float(s[enter] - s[progress])), xy[first:leave], xy[past])
 
 
 def _conflict(a: Crossing, b: Crossing, rule: GateRule) -> bool:
-    """Whether two paths through one junction come within ``conflict`` metres; cars from the same entry lane follow
-    each other and do not conflict."""
-    if np.linalg.norm(a.path[0] - b.path[0]) < 1.0:
+    """Whether two paths through one junction come within ``conflict`` metres; cars that enter along each other's
+    path (from the same lane, or one already further along the other's way) follow each other and do not
+    conflict."""
+    d = np.linalg.norm(a.path[:, None] - b.path[None], axis=-1)
+    if d[0].min() < 1.0 or d[:, 0].min() < 1.0:
         return False
-    gap = np.linalg.norm(a.path[:, None] - b.path[None], axis=-1).min()
-    return bool(gap < rule.conflict)
+    return bool(d.min() < rule.conflict)
+
+
+def _exit_blocked(c: Crossing, standing_xy: np.ndarray, standing_ids: np.ndarray | None, rule: GateRule) -> bool:
+    """Whether a standing car other than ``c.car`` is on ``c``'s path within ``exit_room`` past its exit."""
+    if standing_ids is not None:
+        standing_xy = standing_xy[np.asarray(standing_ids) != c.car]
+    if not len(standing_xy):
+        return False
+    path = c.exit_path if len(c.exit_path) else c.path[-1:]
+    reach = rule.lateral if len(c.exit_path) else rule.exit_room
+    return bool((np.linalg.norm(standing_xy[:, None] - path[None], axis=-1).min(axis=1) < reach).any())
 
 
 @dataclass
@@ -87,13 +125,22 @@ class JunctionGate:
 
     rule: GateRule = field(default_factory=GateRule)
     arrived: dict[tuple[int, int], float] = field(default_factory=dict)
+    held: frozenset[int] = frozenset()  # the cars held by the last decision
 
-    def decide(self, time: float, crossings: list[Crossing], speed: np.ndarray, standing_xy: np.ndarray) -> dict:
+    def decide(
+        self,
+        time: float,
+        crossings: list[Crossing],
+        speed: np.ndarray,
+        standing_xy: np.ndarray,
+        standing_ids: np.ndarray | None = None,
+    ) -> dict:
         """``{car: hold distance ahead [m]}`` for the cars that must stop before their junction.
 
         Args:
             crossings: each taking-part car's next junction (``next_crossing``).
-            speed: ``(N,)`` [m/s] of every car; standing_xy: ``(S, 2)`` positions of cars standing still [m].
+            speed: ``(N,)`` [m/s] of every car; standing_xy: ``(S, 2)`` positions of cars standing still [m]
+                and ``standing_ids: (S,)`` which cars they are (a car does not block its own exit).
         """
         rule = self.rule
         live = {(c.car, c.junction) for c in crossings}
@@ -105,15 +152,17 @@ class JunctionGate:
         holds: dict[int, float] = {}
         for c in order:
             stop_at = c.ahead - rule.hold_back
-            committed = c.ahead <= 0 or speed[c.car] ** 2 / (2 * rule.brake) > stop_at
+            if c.car in self.held:  # told to stop: held while it can still stop short of the entry
+                committed = c.ahead <= 0 or speed[c.car] ** 2 / (2 * rule.hold_brake) > c.ahead
+            else:
+                committed = c.ahead <= 0 or speed[c.car] ** 2 / (2 * rule.brake) > stop_at
             blocked = any(_conflict(c, g, rule) for g in granted.get(c.junction, []))
-            if len(standing_xy):
-                exit_xy = c.path[-1]
-                blocked |= bool((np.linalg.norm(standing_xy - exit_xy, axis=1) < rule.exit_room).any())
+            blocked = blocked or _exit_blocked(c, standing_xy, standing_ids, rule)
             if blocked and not committed:
                 holds[c.car] = max(stop_at, 0.0)
             else:
                 granted.setdefault(c.junction, []).append(c)
+        self.held = frozenset(holds)
         return holds
 
 

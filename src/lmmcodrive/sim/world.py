@@ -34,7 +34,9 @@ from lmmcodrive.routing import Route, Router, _make_route
 from lmmcodrive.sim.backoff import BackoffRule, Footprints, blocked_by, choose
 from lmmcodrive.sim.deadlock import DeadlockTracker
 from lmmcodrive.sim.demand import Request
-from lmmcodrive.sim.junctions import JunctionGate, held_speeds, next_crossing
+from lmmcodrive.sim.junctions import GateRule, JunctionGate, held_speeds, next_crossing
+from lmmcodrive.sim.lanechange import ChangeRule, next_change, transitions
+from lmmcodrive.sim.lanechange import decide as lane_change_holds
 from lmmcodrive.sim.recovery import connect_from_pose, off_route
 from lmmcodrive.sim.snapshot import DispatchSnapshot, GroupingSnapshot, WorldSnapshot
 
@@ -189,6 +191,8 @@ class World:
         self.deadlocks = DeadlockTracker()
         self.gate = JunctionGate() if config.fleet.junction_gate else None
         self.junction_of: list[np.ndarray | None] = [None] * n
+        self.change_rule = ChangeRule() if config.fleet.lane_change_gate else None
+        self.changes_of: list[list[tuple[int, int]]] = [[] for _ in range(n)]  # lane-change runs per route
         self.holds: dict[int, float] = {}  # this round: vehicle -> metres ahead at which it holds (sim.junctions)
         self._last_rejoin = np.full(n, -np.inf)
         self.backoff = BackoffRule() if config.fleet.backoff else None
@@ -217,6 +221,7 @@ class World:
             return
         self.routes[i], self.speeds[i] = route, speeds
         self.junction_of[i] = self.router.junction_ids(route.xy) if self.gate is not None else None
+        self.changes_of[i] = transitions(route.corridor, self.change_rule.wide) if self.change_rule else []
         self.progress[i] = 0
 
     def _become_free(self, i: int) -> None:
@@ -238,6 +243,7 @@ class World:
         self.x[i] = [p.x + offset * math.sin(p.yaw), p.y - offset * math.cos(p.yaw), p.yaw, 0.0]
         self.parked[i] = True
         self.routes[i] = self.speeds[i] = self.junction_of[i] = None
+        self.changes_of[i] = []
         self.U[i] = 0.0
 
     def _unpark(self, i: int) -> None:
@@ -331,9 +337,12 @@ class World:
         return np.flatnonzero(~self.parked)
 
     def _gate_junctions(self, index: np.ndarray) -> None:
-        """This round's junction holds (``sim.junctions``) of the vehicles at ``index``."""
+        """This round's holds of the vehicles at ``index``: before a junction (``sim.junctions``) and before a
+        lane change (``sim.lanechange``), the nearer where both hold a car."""
+        self.holds = {}
+        if self.change_rule is not None:
+            self._gate_lane_changes(index)
         if self.gate is None:
-            self.holds = {}
             return
         rule = self.gate.rule
         crossings = []
@@ -342,11 +351,29 @@ class World:
                 continue
             route = self.routes[i]
             look = rule.approach + self.x[i, 3] ** 2 / (2 * rule.brake)
-            c = next_crossing(int(i), route.xy, route.s, self.junction_of[i], int(self.progress[i]), look)
+            c = next_crossing(
+                int(i), route.xy, route.s, self.junction_of[i], int(self.progress[i]), look, rule.exit_room
+            )
             if c is not None:
                 crossings.append(c)
-        standing = self.x[(self.x[:, 3] < rule.stand), :2]
-        self.holds = self.gate.decide(self.time, crossings, self.x[:, 3], standing)
+        standing = np.flatnonzero(np.abs(self.x[:, 3]) < rule.stand)
+        held = self.gate.decide(self.time, crossings, self.x[:, 3], self.footprint_centres()[standing], standing)
+        for i, hold in held.items():
+            self.holds[i] = min(hold, self.holds.get(i, np.inf))
+
+    def _gate_lane_changes(self, index: np.ndarray) -> None:
+        """The lane-change holds (``sim.lanechange``) of the vehicles at ``index``."""
+        rule = self.change_rule
+        changes = []
+        for i in index:
+            if int(i) in self.manoeuvres or not self.changes_of[i]:
+                continue
+            c = next_change(int(i), self.routes[i], self.changes_of[i], int(self.progress[i]), self.x[i, 3], rule)
+            if c is not None:
+                changes.append(c)
+        if changes:
+            paths = lambda j, reach: self.path_ahead(j, reach, 1.0)[0] if self.routes[j] is not None else []  # noqa: E731
+            self.holds.update(lane_change_holds(changes, self.x[:, :2], self.x[:, 2], self.x[:, 3], paths, rule))
 
     def _hold_yielding(self) -> None:
         """While a car backs off, the cars it stood in the way of or was stopped by hold where they stand; once it
@@ -360,7 +387,10 @@ class World:
         if i not in self.holds:
             return self.speeds[i]
         route = self.routes[i]
-        return held_speeds(self.speeds[i], route.s, int(self.progress[i]), self.holds[i], self.gate.rule.brake)
+        rule = self.gate.rule if self.gate is not None else GateRule()
+        # the planners follow a falling target speed about a second late: the profile stops that much earlier
+        hold = max(self.holds[i] - abs(float(self.x[i, 3])) * rule.lag, 0.0)
+        return held_speeds(self.speeds[i], route.s, int(self.progress[i]), hold, rule.brake)
 
     def reference_windows(self, index: np.ndarray) -> RefWindow:
         p, v = self.config.planner, self.config.vehicle
