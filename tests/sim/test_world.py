@@ -241,9 +241,9 @@ def test_cars_side_by_side_in_adjacent_lanes_do_not_collide():
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["Town01", "Town02", "Town04"])
 def test_a_short_episode_on_each_carla_town_moves_and_delivers(name):
-    """DF, 10 CAVs, 60 s of demand, 200 s cap, every default: every car covers real distance and requests are
-    delivered. Knots are not asserted: on Town02 this shortened episode has one (six cars at one junction from
-    100 s on), which the whole episodes of ``benchmarks/towns.py`` measure with the rest (docs/performance.md)."""
+    """DF, 10 CAVs, 60 s of demand, 200 s cap, every default: every car covers real distance, no collision, no
+    knot, and at least half the requests are delivered by the cap on Town01 and Town02 (14 and 22 of 24 here); on
+    Town04, whose trips run to kilometres, a car delivers about once in 200 s, and one delivery is asserted."""
     from tests.support import shared_map
 
     config = apply_overrides(
@@ -261,7 +261,8 @@ def test_a_short_episode_on_each_carla_town_moves_and_delivers(name):
         on_round=lambda w: odometers.append(w.odometer.copy()),
     )
     m = result.metrics
-    assert m["served"] >= 1
+    assert m["collisions"] == 0 and m["deadlocks"] == 0, m
+    assert m["served"] >= (1 if name == "Town04" else 0.5 * m["requests"]), (m["served"], m["requests"])
     assert (odometers[-1] > 300.0).all(), odometers[-1]  # every car covered real distance
 
 

@@ -118,7 +118,8 @@ def spawn_points(
 ) -> list[LanePoint]:
     """Start positions of ``n`` vehicles on the kerb lanes, ``separation`` [m] apart. Where that many do not fit,
     the separation shrinks (by a fifth at a time) down to ``floor`` [m] (default ``separation``: no shrinking), and
-    at the floor every driving lane is used; ``ConfigError`` saying how many fit if they still do not."""
+    at the floor every driving lane is used (sampled, then packed, ``_fill``); ``ConfigError`` saying how many fit
+    if they still do not."""
     floor = separation if floor is None else min(floor, separation)
     gap = separation
     while True:
@@ -129,14 +130,38 @@ def spawn_points(
             points = sample_lane_points(network, rng, n, min_separation=floor, kerb_only=False, partial=True)
             if len(points) == n:
                 break
-            raise ConfigError(
-                f"fleet.vehicles: {n} vehicles do not fit on {network.name}: {len(points)} fit {floor:g} m apart "
-                f"(the least spawn separation, a car length and a metre) on its driving lanes; ask for fewer vehicles"
-            )
+            room = _fill(network, floor)
+            if len(room) < n:
+                fit = max(len(room), len(points))
+                raise ConfigError(
+                    f"fleet.vehicles: {n} vehicles do not fit on {network.name}: {fit} fit {floor:g} m apart "
+                    "(the least spawn separation, a car length and a metre) on its driving lanes; ask for fewer"
+                )
+            points = [room[k] for k in sorted(rng.choice(len(room), n, replace=False))]
+            break
         gap = max(floor, 0.8 * gap)
     if gap < separation:
         log.info("%d vehicles on %s start %.3g m apart (fleet.spawn_separation %g)", n, network.name, gap, separation)
     return points
+
+
+def _fill(network: RoadNetwork, separation: float, margin: float = 5.0) -> list[LanePoint]:
+    """Every start position ``separation`` [m] apart that the driving lanes of the strongly connected component
+    hold: points every ``separation`` metres along each lane outside junctions (kerb lanes first), kept where no
+    point already kept is closer (a greedy packing, about what the lanes can take)."""
+    segs = [network.segments[i] for i in sorted(network.component)]
+    segs = [g for g in segs if not g.is_junction and g.length > 2 * margin]
+    segs.sort(key=lambda g: not g.is_rightmost)
+    kept: list[LanePoint] = []
+    xy = np.empty((0, 2))
+    for seg in segs:
+        for s in np.arange(margin, seg.length - margin + 1e-9, separation):
+            p = seg.point_at(float(s))
+            if len(xy) and (np.hypot(xy[:, 0] - p.x, xy[:, 1] - p.y) < separation).any():
+                continue
+            kept.append(p)
+            xy = np.vstack((xy, [p.x, p.y]))
+    return kept
 
 
 class World:
