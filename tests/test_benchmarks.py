@@ -29,6 +29,11 @@ ROOT = Path(__file__).resolve().parents[1]
             {"results"},
         ),
         ("retrieval.py", ["--sizes", "100", "--rounds", "2", "--queries", "2"], {"embedders", "sizes"}),
+        (
+            "dense.py",
+            ["--only", "bigtown", "--episodes", "1", "--methods", "df", "--time-cap", "3", "--duration", "0"],
+            {"rows", "table"},
+        ),
         ("lmm_overhead.py", ["--time-cap", "12"], {"schedule_ms", "group_ms", "episode_manhattan", "episode_lmm"}),
         (
             "planning.py",
