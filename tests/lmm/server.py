@@ -265,3 +265,63 @@ def reading_model(body: dict, n: int) -> str:
     if '"lesson"' in text:
         return json.dumps({"lesson": "keep crossing vehicles in one group earlier"})
     return json.dumps(close_groups(text))
+
+
+# -- how real servers refuse an answer format ---------------------------------------------------------------------
+
+
+def _format_type(body: dict) -> str | None:
+    return (body.get("response_format") or {}).get("type")
+
+
+def llama_cpp_python(responder):
+    """llama-cpp-python 0.3.x's server (``python -m llama_cpp.server``): its request model takes
+    ``response_format.type`` 'text' or 'json_object' only, and its error handler turns the validation error into
+    HTTP 500 with an OpenAI-style ``error`` object."""
+
+    def serve(body: dict, n: int):
+        if _format_type(body) not in (None, "text", "json_object"):
+            message = (
+                "1 validation error for CreateChatCompletionRequest\nresponse_format.type\n  Input should be 'text' "
+                f"or 'json_object' [type=literal_error, input_value='{_format_type(body)}', input_type=str]"
+            )
+            return Reply(
+                status=500,
+                body={"error": {"message": message, "type": "internal_server_error", "param": None, "code": None}},
+            )
+        return responder(body, n)
+
+    return serve
+
+
+def vllm_old(responder):
+    """An older vLLM OpenAI server: 400 with its own error object (``"object": "error"`` at the top, no ``error``
+    key) for a response_format type it does not know."""
+
+    def serve(body: dict, n: int):
+        if _format_type(body) == "json_schema":
+            detail = (
+                "[{'type': 'literal_error', 'loc': ('body', 'response_format', 'type'), 'msg': \"Input should be "
+                "'text' or 'json_object'\", 'input': 'json_schema'}]"
+            )
+            return Reply(
+                status=400,
+                body={"object": "error", "message": detail, "type": "BadRequestError", "param": None, "code": 400},
+            )
+        return responder(body, n)
+
+    return serve
+
+
+def prose(responder, wrap: bool):
+    """A server that ignores response_format and answers in prose: with ``wrap`` the JSON of ``responder`` inside a
+    chatty answer with a fenced block (what small instruction models do), else prose alone."""
+
+    def serve(body: dict, n: int):
+        if not wrap:
+            return "I would send the closest vehicle to each passenger, so that nobody waits for long."
+        inner = responder(body, n)
+        text = inner.content if isinstance(inner, Reply) else inner
+        return f"Sure! Here is my answer.\n\n```json\n{text}\n```\n\nLet me know if you need anything else."
+
+    return serve

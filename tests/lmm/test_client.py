@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import socket
+import threading
 
 import pytest
 
-from lmmcodrive.errors import LMMError
-from lmmcodrive.lmm.client import LMMClient, endpoint_host, redact_url
+from lmmcodrive.errors import ConfigError, LMMError
+from lmmcodrive.lmm.client import LMMClient, check_base_url, endpoint_host, redact_url
 from tests.lmm.conftest import SECRET
-from tests.lmm.server import Reply, error
+from tests.lmm.server import Reply, error, llama_cpp_python, vllm_old
 
 MESSAGES = [{"role": "user", "content": "hello"}]
 SCHEMA = {"type": "object", "properties": {"a": {"type": "integer"}}, "required": ["a"], "additionalProperties": False}
@@ -83,7 +84,7 @@ def test_a_dead_port_fails_as_a_connection_error():
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]  # nothing listens once closed
     client = LMMClient(f"http://127.0.0.1:{port}/v1", "m", retries=1, sleep=lambda s: None)
-    with pytest.raises(LMMError, match="APIConnectionError"):
+    with pytest.raises(LMMError, match=f"connection refused at 127.0.0.1:{port}"):
         client.complete(MESSAGES, SCHEMA)
 
 
@@ -104,3 +105,65 @@ def test_urls_lose_credentials_for_run_files():
     assert redact_url("https://user:pw@example.com:8443/v1?key=abc#x") == "https://example.com:8443/v1"
     assert endpoint_host("http://127.0.0.1:8000/v1") == "127.0.0.1:8000"
     assert endpoint_host(None) == "api.openai.com"
+
+
+def test_llama_cpp_pythons_500_naming_response_format_steps_down_and_is_remembered_per_endpoint(serve):
+    server = serve(llama_cpp_python(lambda body, n: '{"a": 1}'))
+    client = _client(server)
+    answer = client.complete(MESSAGES, SCHEMA)
+    assert answer.text == '{"a": 1}' and answer.response_format == "json_object"
+    assert [b.get("response_format", {}).get("type") for b in server.requests] == ["json_schema", "json_object"]
+    assert (
+        "HTTP 500" in client.refused["json_schema"]
+        and "Input should be 'text' or 'json_object'" in (client.refused["json_schema"])
+    )
+    _client(server).complete(MESSAGES, SCHEMA)  # a new client of the same endpoint and model starts where it worked
+    assert [b.get("response_format", {}).get("type") for b in server.requests][2:] == ["json_object"]
+
+
+def test_vllms_400_error_object_without_an_error_key_steps_down(serve):
+    server = serve(vllm_old(lambda body, n: '{"a": 1}'))
+    client = _client(server)
+    assert client.complete(MESSAGES, SCHEMA).response_format == "json_object"
+    assert "response_format" in client.refused["json_schema"] and "HTTP 400" in client.refused["json_schema"]
+
+
+def test_a_bare_400_that_is_not_about_the_format_fails_with_its_own_reason_and_keeps_the_format(serve):
+    server = serve(lambda body, n: error(400, "This model's maximum context length is 8192 tokens"))
+    client = _client(server)
+    with pytest.raises(LMMError, match="maximum context length"):
+        client.complete(MESSAGES, SCHEMA)
+    assert len(server.requests) == 2  # the next format tried once, then given up
+    assert client.format == "json_schema" and client.refused == {}
+
+
+def test_a_500_that_does_not_name_the_format_is_retried_not_stepped_down(serve):
+    server = serve(lambda body, n: error(500, "CUDA out of memory") if n == 0 else '{"a": 1}')
+    client = _client(server)
+    assert client.complete(MESSAGES, SCHEMA).response_format == "json_schema" and client.refused == {}
+
+
+def test_a_server_that_speaks_no_http_is_told_from_a_refused_connection():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+
+        def banner():
+            conn, _ = s.accept()
+            with conn:
+                conn.recv(1024)
+                conn.sendall(b"SSH-2.0-OpenSSH_9.6\r\n")
+
+        t = threading.Thread(target=banner, daemon=True)
+        t.start()
+        client = LMMClient(f"http://127.0.0.1:{port}/v1", "m", retries=0, sleep=lambda s: None)
+        with pytest.raises(LMMError, match=f"the server at 127.0.0.1:{port} does not speak HTTP"):
+            client.complete(MESSAGES, SCHEMA)
+        t.join(timeout=5)
+
+
+@pytest.mark.parametrize("url", ["not a url", "http://", "ftp://host/v1", "http://[::1", "http://host:0/v1"])
+def test_a_base_url_that_is_not_an_http_url_is_one_line_naming_it(url):
+    with pytest.raises(ConfigError, match="--lmm-base-url"):
+        check_base_url(url, "--lmm-base-url")

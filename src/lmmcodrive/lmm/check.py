@@ -3,16 +3,20 @@
 It draws a 384 px scheduling BEV of the built-in town with three vehicles and asks how many vehicles the image
 shows, and reports: whether the endpoint answered, the model the server names, whether it takes images (asked
 again without the image when the image is refused) and JSON-schema output (the strictest answer format it
-accepted), whether the answer was right, latency and tokens. Nothing is cached and no retries are made.
+accepted, and each format it refused with the server's reason), whether the answer was right, latency and tokens.
+Nothing is cached and no retries are made. The URL is checked before any call; OpenAI's endpoint without a key is
+reported as such, and an endpoint that cannot be reached says how (refused, no HTTP, no such host, TLS).
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 
 from lmmcodrive.config import LMMConfig
 from lmmcodrive.errors import LMMError
-from lmmcodrive.lmm.client import LMMClient, endpoint_host
+from lmmcodrive.lmm.client import OPENAI_URL, LMMClient, check_base_url, endpoint_host
 from lmmcodrive.lmm.images import data_url, png_bytes
 from lmmcodrive.lmm.parse import AnswerError, extract_json
 from lmmcodrive.lmm.prompts import CHECK_SCHEMA, load_template
@@ -55,6 +59,7 @@ def _client(config: LMMConfig) -> LMMClient:
         timeout=config.timeout,
         retries=0,
         response_format=config.response_format,
+        fresh=True,
     )
 
 
@@ -71,28 +76,44 @@ def check_endpoint(config: LMMConfig) -> dict:
             ],
         }
     ]
+    base_url = resolve_base_url(config)
+    check_base_url(base_url, "--lmm-base-url" if config.base_url else "$OPENAI_BASE_URL")
+    out = {"endpoint": endpoint_host(base_url), "model": config.model, "reachable": False}
+    if (base_url is None or base_url.rstrip("/") == OPENAI_URL) and not os.environ.get("OPENAI_API_KEY"):
+        out["error"] = (
+            "no API key: OpenAI's endpoint needs OPENAI_API_KEY; a local server is named with --lmm-base-url URL"
+        )
+        return out
     client = _client(config)
-    out = {"endpoint": endpoint_host(client.base_url), "model": config.model, "reachable": False}
+    refused: dict[str, str] = {}
     try:
         answer = client.complete(with_image, CHECK_SCHEMA, "check")
         out["images"] = "yes"
     except LMMError as exc:
         error = str(exc)
+        refused.update(client.refused)
         client.close()
         client = _client(config)
         try:  # refused the image, or not reachable at all?
             answer = client.complete([{"role": "user", "content": question}], CHECK_SCHEMA, "check")
             out["images"] = f"no ({error})"
         except LMMError as exc2:
+            refused.update(client.refused)
+            if refused:  # it answered: it refused formats, then failed for another reason
+                out["reachable"] = True
+                out["formats_refused"] = _refusals(refused)
             out["error"] = str(exc2)
             return out
         finally:
             client.close()
+    refused.update(client.refused)
     out.update(
         reachable=True,
         server_model=answer.server_model,
         json_output=client.format,
         json_schema="yes" if client.format == "json_schema" else f"no (uses {client.format})",
+        formats_accepted=client.format,
+        formats_refused=_refusals(refused) if refused else "none",
         latency_s=round(answer.latency, 3),
         prompt_tokens=answer.prompt_tokens,
         completion_tokens=answer.completion_tokens,
@@ -106,3 +127,7 @@ def check_endpoint(config: LMMConfig) -> dict:
         out["answer_error"] = str(exc)
     client.close()
     return out
+
+
+def _refusals(refused: dict[str, str]) -> str:
+    return "; ".join(f"{fmt}: {reason}" for fmt, reason in refused.items())

@@ -7,8 +7,12 @@ connection errors, 408/409/429 and 5xx are tried again after ``backoff * 2^k`` s
 server's ``Retry-After`` when it sends one, at most ``backoff_max``; other errors (401, 404, a bad request that is not
 about the answer format) fail at once. A call that fails after its retries raises ``LMMError``.
 
-JSON output: ``response_format: auto`` asks for a JSON schema first; a server that refuses it (HTTP 400/422) is
-asked again with ``json_object``, then with no format at all, and the client remembers the level that worked.
+JSON output: ``response_format: auto`` asks for a JSON schema first; a server that refuses it is asked again with
+``json_object``, then with no format at all. A refusal is an error whose text names the parameter
+(``response_format``, ``json_schema``, ...), whatever its status: llama.cpp's Python server answers a JSON schema
+with HTTP 500 and a validation error, vLLM with 400 and ``{"object": "error"}``, others with 422; a bare 400 or 422
+is tried one level lower too. The level that worked is remembered per endpoint and model for the life of the
+process (every client of a run starts there), and ``refused`` keeps each refused format with the server's reason.
 
 The API key comes from ``$OPENAI_API_KEY`` (or the ``api_key`` argument), never from a config file; local servers
 need none. No message, exception or log line of this module contains it.
@@ -35,6 +39,34 @@ FORMATS = ("json_schema", "json_object", "text")
 OPENAI_URL = "https://api.openai.com/v1"
 #: Key sent to servers that need none (the SDK insists on one).
 NO_KEY = "no-key"
+#: Words in a refusal that say it is about the answer format.
+_FORMAT_WORDS = ("response_format", "json_schema", "json_object", "guided_json", "structured output", "grammar")
+#: The answer format that worked, per (endpoint, model), for this process.
+_NEGOTIATED: dict[tuple[str, str], str] = {}
+
+
+def check_base_url(url: str | None, source: str = "lmm.base_url") -> None:
+    """``ConfigError`` naming ``source`` unless ``url`` is an http(s) URL with a host (None: OpenAI's)."""
+    if url is None:
+        return
+    try:
+        parts = urlsplit(url)
+        port_ok = parts.port is None or parts.port > 0
+    except ValueError as exc:
+        raise ConfigError(f"{source}: not a URL ({exc}): {redact_url_safe(url)!r}") from None
+    if parts.scheme not in ("http", "https") or not parts.hostname or not port_ok:
+        raise ConfigError(
+            f"{source}: need an http:// or https:// URL with a host, like http://127.0.0.1:8000/v1; got "
+            f"{redact_url_safe(url)!r}"
+        )
+
+
+def redact_url_safe(url: str) -> str:
+    """``redact_url`` for any string: one that does not parse as a URL is cut at its first ``@``."""
+    try:
+        return redact_url(url) or url
+    except ValueError:
+        return url.rsplit("@", 1)[-1][:200]
 
 
 def redact_url(url: str | None) -> str | None:
@@ -106,6 +138,7 @@ class LMMClient:
         temperature, max_completion_tokens, timeout, retries, backoff, backoff_max, response_format: as in
             ``config.LMMConfig``.
         sleep, rng: injectable for tests (how back-off waits and jitters).
+        fresh: negotiate the answer format from the strictest, whatever worked before (``lmm check``).
     """
 
     def __init__(
@@ -122,6 +155,7 @@ class LMMClient:
         response_format: str = "auto",
         sleep: Callable[[float], None] = time.sleep,
         rng: random.Random | None = None,
+        fresh: bool = False,
     ) -> None:
         import openai
 
@@ -138,8 +172,10 @@ class LMMClient:
         self.temperature = temperature
         self.max_completion_tokens = max_completion_tokens
         self.retries, self.backoff, self.backoff_max = retries, backoff, backoff_max
-        self.format = "json_schema" if response_format == "auto" else response_format
         self._negotiate = response_format == "auto"
+        start = "json_schema" if fresh else _NEGOTIATED.get((self.base_url, model), "json_schema")
+        self.format = start if self._negotiate else response_format
+        self.refused: dict[str, str] = {}  # answer format -> the server's reason
         self._sleep = sleep
         self._rng = rng or random.Random()
 
@@ -156,10 +192,12 @@ class LMMClient:
 
     def _describe(self, exc: Exception) -> str:
         status = getattr(exc, "status_code", None)
-        message = str(getattr(exc, "message", None) or exc).splitlines()[0] if str(exc) else ""
+        if isinstance(exc, self._openai.APIConnectionError) and not isinstance(exc, self._openai.APITimeoutError):
+            return self.scrub(_connection_problem(exc, endpoint_host(self.base_url)))
+        message = " ".join(_error_text(exc).split())
         kind = type(exc).__name__
         text = f"{kind} (HTTP {status}): {message}" if status else f"{kind}: {message}"
-        return self.scrub(text[:300])
+        return self.scrub(text[:400])
 
     def _format_kwargs(self, schema: dict | None, schema_name: str) -> dict:
         if self.format == "json_schema" and schema is not None:
@@ -180,14 +218,27 @@ class LMMClient:
         status = getattr(exc, "status_code", None)
         return status in (408, 409, 429) or (status is not None and status >= 500)
 
-    def _about_format(self, exc: Exception) -> bool:
+    def _about_format(self, exc: Exception) -> bool | None:
+        """True: a refusal naming the answer format; None: a bare 400/422 (maybe the format); False: other."""
         status = getattr(exc, "status_code", None)
-        return status in (400, 422) and self.format != "text" and self._negotiate
+        if status is None or self.format == "text" or not self._negotiate:
+            return False
+        if any(w in _error_text(exc).lower() for w in _FORMAT_WORDS):
+            return True
+        return None if status in (400, 422) else False
+
+    def _step_down(self, exc: Exception) -> None:
+        lower = FORMATS[FORMATS.index(self.format) + 1]
+        reason = self._describe(exc)
+        log.info("the server refused response_format %s (%s); trying %s", self.format, reason, lower)
+        self.refused[self.format] = reason
+        self.format = lower
 
     def complete(self, messages: list[dict], schema: dict | None = None, schema_name: str = "answer") -> Completion:
         """Send ``messages`` (OpenAI chat format, images as data URLs); the answer or ``LMMError``."""
         attempts = 0
         failures = 0
+        tried_from = None  # the format before a step down on a bare 400/422 (back to it if the lower one fails)
         while True:
             attempts += 1
             t = time.perf_counter()
@@ -200,13 +251,16 @@ class LMMClient:
                     **self._format_kwargs(schema, schema_name),
                 )
             except self._openai.APIError as exc:
-                if self._about_format(exc):
-                    lower = FORMATS[FORMATS.index(self.format) + 1]
-                    log.info(
-                        "the server refused response_format %s (%s); trying %s", self.format, self._describe(exc), lower
-                    )
-                    self.format = lower
+                about = self._about_format(exc)
+                if about or (about is None and tried_from is None):
+                    if about is None:
+                        tried_from = self.format
+                    self._step_down(exc)
                     continue
+                if tried_from is not None and about is not False:  # the bare refusal was not about the format
+                    level = FORMATS.index(tried_from)
+                    self.refused = {k: v for k, v in self.refused.items() if FORMATS.index(k) < level}
+                    self.format = tried_from
                 if not self._retryable(exc) or failures >= self.retries:
                     raise LMMError(
                         f"LMM call to {endpoint_host(self.base_url)} failed after {attempts} "
@@ -227,6 +281,8 @@ class LMMClient:
                 self._sleep(wait)
                 continue
             latency = time.perf_counter() - t
+            if self._negotiate:
+                _NEGOTIATED[(self.base_url, self.model)] = self.format
             usage = getattr(response, "usage", None)
             choices = getattr(response, "choices", None) or []
             text = None
@@ -245,3 +301,33 @@ class LMMClient:
 
     def close(self) -> None:
         self._client.close()
+
+
+def _error_text(exc: Exception) -> str:
+    """An API error's message and body as text (vLLM's ``{"object": "error", "message": ...}`` has no ``error``)."""
+    parts = [str(getattr(exc, "message", None) or exc)]
+    body = getattr(exc, "body", None)
+    if body is not None and str(body) not in parts[0]:
+        parts.append(str(body))
+    return " ".join(parts)
+
+
+def _connection_problem(exc: BaseException, host: str) -> str:
+    """What went wrong under an ``APIConnectionError``, from the exceptions it was raised from."""
+    chain, seen = [], set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        chain.append(e)
+        e = e.__cause__ or e.__context__
+    names = {type(x).__name__ for x in chain}
+    root = str(chain[-1]).splitlines()[0] if str(chain[-1]) else type(chain[-1]).__name__
+    if "ConnectionRefusedError" in names or "refused" in root.lower():
+        return f"connection refused at {host} (nothing listens there)"
+    if "gaierror" in names or "name or service not known" in root.lower() or "nodename" in root.lower():
+        return f"cannot resolve the host of {host} ({root})"
+    if "SSLError" in names or "SSL" in root:
+        return f"TLS failed with {host} ({root}; an http:// server asked over https://?)"
+    if "RemoteProtocolError" in names or "LocalProtocolError" in names:
+        return f"the server at {host} does not speak HTTP ({root})"
+    return f"cannot connect to {host} ({type(chain[-1]).__name__}: {root})"

@@ -14,7 +14,7 @@ from pathlib import Path
 from lmmcodrive.config import LMMConfig, MemoryConfig
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.lmm.cache import MODES, AnswerCache, default_cache_path
-from lmmcodrive.lmm.client import LMMClient, endpoint_host, redact_url
+from lmmcodrive.lmm.client import LMMClient, check_base_url, endpoint_host, redact_url
 from lmmcodrive.lmm.embed import make_embedder
 from lmmcodrive.lmm.experience import Experience
 from lmmcodrive.lmm.memory import MemoryStore, default_memory_path
@@ -44,6 +44,7 @@ def validate_lmm(config: LMMConfig) -> None:
     for ok, message in checks:
         if not ok:
             raise ConfigError(message)
+    check_base_url(config.base_url or None, "lmm.base_url (--lmm-base-url)")
 
 
 def resolve_base_url(config: LMMConfig) -> str | None:
@@ -100,6 +101,7 @@ def open_runtime(
     validate_lmm(config)
     base_url = resolve_base_url(config)
     if config.cache_mode != "replay" and client is None:
+        check_base_url(base_url, "lmm.base_url (--lmm-base-url)" if config.base_url else "$OPENAI_BASE_URL")
         if base_url is None and not os.environ.get("OPENAI_API_KEY"):
             raise ConfigError(
                 "an LMM method or grouping needs an endpoint: --lmm-base-url URL (e.g. a local vLLM or Ollama "
