@@ -122,6 +122,11 @@ def test_compare_prints_table1_and_writes_the_run(tmp_path):
     assert "| FCFS |" in out.stdout and "| DF |" in out.stdout and "collisions" in out.stdout
     for name in ("table1.md", "table1.csv", "table1.tex", "config.yaml", "episodes/df-ep1/requests.csv"):
         assert (tmp_path / name).is_file(), name
+    # stderr is no terminal here (a CI log): a plain line per finished cell and a summary instead of bars
+    done = [line for line in out.stderr.splitlines() if line.startswith("[")]
+    assert len(done) == 2 and all(line.split()[0] in ("[1/2]", "[2/2]") for line in done)
+    assert {line.split()[1] for line in done} == {"fcfs-ep1:", "df-ep1:"} and all(" s" in line for line in done)
+    assert "2 cells done in" in out.stderr
 
 
 def test_run_is_the_comparison_with_a_map_picture(tmp_path):

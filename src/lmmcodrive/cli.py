@@ -11,7 +11,9 @@ Subcommands:
   lmm      ``lmm check``: is an LMM endpoint reachable, does it take images and JSON schemas, how fast
   memory   the LMM's memory of past decisions: list, show, export, import, clear, stats, seed
 
-Errors the user can fix (bad map, bad config) print one line and exit with status 2; no traceback.
+Errors the user can fix (bad map, bad config) print one line and exit with status 2; no traceback. A run, compare
+or experiment that finished but in which some cell that asks the model got none of its decisions from it (every
+one fell back) exits with status 3; Ctrl-C exits with 130.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from lmmcodrive import __version__
 from lmmcodrive.errors import LMMCoDriveError
 
 EXIT_USER_ERROR = 2
+EXIT_MODEL_FAILED = 3  # the run finished, but in some cell that asks the model every decision fell back
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -145,27 +148,41 @@ def _add_lmm(p: argparse.ArgumentParser) -> None:
     g.add_argument("--top-k", type=int, metavar="K", help="few-shot examples per question (default 2)")
 
 
+_EXIT_STATUS = (
+    "exit status: 0 done; 2 an error you can fix (one line on stderr, nothing run); 3 finished, but in some cell "
+    "that asks the model every decision fell back (no answer from the model: its row is the fallback's, the "
+    "episode line names the first error); 130 interrupted"
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lmmcodrive",
         description="Cooperative driving of an autonomous mobility-on-demand fleet with a large multimodal model.",
+        epilog=_EXIT_STATUS,
     )
     parser.add_argument("--version", action="version", version=f"lmmcodrive {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    run = sub.add_parser("run", help="the main job: compare dispatchers (Table I) on the default map")
+    run = sub.add_parser(
+        "run", help="the main job: compare dispatchers (Table I) on the default map", epilog=_EXIT_STATUS
+    )
     _add_common(run)
     _add_experiment(run)
     _add_execution(run)
     run.set_defaults(func=cmd_run)
 
-    cmp_ = sub.add_parser("compare", help="run methods x episodes and print the Table I layout")
+    cmp_ = sub.add_parser("compare", help="run methods x episodes and print the Table I layout", epilog=_EXIT_STATUS)
     _add_common(cmp_)
     _add_experiment(cmp_)
     _add_execution(cmp_)
     cmp_.set_defaults(func=cmd_compare)
 
-    ex = sub.add_parser("experiment", help="run a grid of maps x fleets x methods x groupings x ... from a YAML file")
+    ex = sub.add_parser(
+        "experiment",
+        help="run a grid of maps x fleets x methods x groupings x ... from a YAML file",
+        epilog=_EXIT_STATUS,
+    )
     ex.add_argument(
         "file", nargs="?", metavar="FILE.yaml", help="experiment file: base: and grid: (docs/experiments.md)"
     )
@@ -388,12 +405,22 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
 
         frames = results[0].frames.frames if results[0].frames is not None else None
         save_fig4(run_dir, cells[0].name, frames, cells[0].config)
-    _print_results(experiment, cells, results, run_dir, label, bool(model_cells))
+    failed = _print_results(experiment, cells, results, run_dir, label, bool(model_cells))
     if not getattr(args, "no_report", False):
         from lmmcodrive.report import write_report
 
         report = write_report(run_dir)
         Console(soft_wrap=True).print(f"report: {report}", markup=False, highlight=False)
+    if failed:
+        console.print(
+            f"lmmcodrive: {len(failed)} of {len(model_cells)} cells that ask the model got no answer from it "
+            f"({', '.join(failed[:3])}{', ...' if len(failed) > 3 else ''}): their rows are the fallback's. "
+            f"'lmmcodrive lmm check' tests the endpoint; --resume {run_dir} runs those cells again",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
+        return EXIT_MODEL_FAILED
     return 0
 
 
@@ -415,16 +442,44 @@ def _say_calls(console, model_cells, runtime) -> None:
     )
 
 
+def _cell_line(run_dir, cell, result, k: int, n: int) -> str:
+    """One plain line for a finished cell (logs without a terminal): name, served, collisions, wall time."""
+    import json
+
+    from lmmcodrive.lmm.session import model_failed
+
+    m = result.metrics
+    info = run_dir / "episodes" / cell.name / "cell.json"
+    wall = json.loads(info.read_text(encoding="utf-8")).get("wall_s") if info.is_file() else None
+    line = f"[{k}/{n}] {cell.name}: served {m['served']}/{m['requests']}, collisions {m['collisions']}"
+    line += f", {wall:.1f} s" if isinstance(wall, (int, float)) else ""
+    why = model_failed(m)
+    return line + (f"; failed: {why}" if why else "")
+
+
 def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, console, runtime):
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    import time
+
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     from lmmcodrive.experiment.execute import run_experiment
     from lmmcodrive.experiment.runner import Progress as RunProgress
 
     cells = experiment.cells()
     cap = max(c.config.episode.time_cap for c in cells)
+    plain = not console.is_terminal  # CI logs, | tee: a line per finished cell instead of bars
+    finished = [0]
+    started = time.perf_counter()
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()]
-    with Progress(*columns, console=console, transient=True) as bar:
+    columns.append(TimeRemainingColumn())
+    with Progress(*columns, console=console, transient=True, disable=plain) as bar:
         overall = bar.add_task(f"cells ({executor}, {jobs} job{'s' if jobs > 1 else ''})", total=len(cells))
         running: dict[str, int] = {}
 
@@ -440,8 +495,17 @@ def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, consol
         def cell_done(cell, result):
             bar.advance(overall)
             sim_time(cell.name, None)
+            finished[0] += 1
+            if plain:
+                console.print(_cell_line(run_dir, cell, result, finished[0], len(cells)), markup=False, highlight=False)
 
-        return run_experiment(
+        if plain:
+            console.print(
+                f"{len(cells)} cells ({executor}, {jobs} job{'s' if jobs > 1 else ''}) into {run_dir}",
+                markup=False,
+                highlight=False,
+            )
+        results = run_experiment(
             experiment,
             run_dir,
             executor,
@@ -451,12 +515,20 @@ def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, consol
             runtime,
             ray_address=getattr(args, "ray_address", None),
         )
+    if plain:
+        console.print(
+            f"{len(cells)} cells done in {time.perf_counter() - started:.0f} s", markup=False, highlight=False
+        )
+    return results
 
 
-def _print_results(experiment, cells, results, run_dir, label, asked_model) -> None:
+def _print_results(experiment, cells, results, run_dir, label, asked_model) -> list[str]:
+    """Print Table I and a line per cell; the names of the cells whose every model decision fell back."""
     from pathlib import Path
 
     from rich.console import Console
+
+    from lmmcodrive.lmm.session import model_failed
 
     out = Console(soft_wrap=True)
     config = cells[0].config
@@ -472,8 +544,13 @@ def _print_results(experiment, cells, results, run_dir, label, asked_model) -> N
     else:
         out.print("Task completion time [s] per setting", markup=False, highlight=False)
     print((run_dir / "table1.md").read_text(encoding="utf-8").rstrip(), flush=True)  # a table must not wrap
+    failed = []
     for cell, r in zip(cells, results, strict=True):
         m = r.metrics
+        why = model_failed(m)
+        if why is not None:
+            failed.append(cell.name)
+            out.print(f"{cell.name}: failed: {why}", markup=False, highlight=False)
         out.print(
             f"{cell.name}: served {m['served']}/{m['requests']}, collisions {m['collisions']}, "
             f"deadlocks {m['deadlocks']} (longest {m['deadlock_max_s']:.0f} s), "
@@ -497,6 +574,7 @@ def _print_results(experiment, cells, results, run_dir, label, asked_model) -> N
             markup=False,
             highlight=False,
         )
+    return failed
 
 
 def cmd_render(args: argparse.Namespace) -> int:

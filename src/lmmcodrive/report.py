@@ -23,8 +23,8 @@ from pathlib import Path
 import yaml
 
 from lmmcodrive.errors import ConfigError
+from lmmcodrive.experiment.tables import NAMES, method_label
 
-NAMES = {"fcfs": "FCFS", "df": "DF", "hungarian": "Hungarian", "lmm": "LMMCoDrive"}
 ANIMATION_FRAMES = 300  # at most this many frames in the report's animation (every k-th round)
 ANIMATION_SIZE = 360
 
@@ -158,7 +158,7 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
         '<a href="#lmm">LMM decisions</a></nav>'
     )
     _table1(page, rows)
-    _statistics(page, run_dir)
+    _statistics(page, run_dir, rows)
     requests = {r["cell"]: _read_csv(run_dir / "episodes" / r["cell"] / "requests.csv") for r in rows}
     rounds = {r["cell"]: _read_csv(run_dir / "episodes" / r["cell"] / "rounds.csv") for r in rows}
     lmm_logs = {r["cell"]: _read_jsonl(run_dir / "episodes" / r["cell"] / "lmm.jsonl") for r in rows}
@@ -212,7 +212,7 @@ def _table1(page: _Page, rows: list[dict]) -> None:
         head = ["Method"] + [f"Ep{e} {c}" for e in episodes for c in ("T_atc", "T_stc", "T_mtc")]
         body, attrs = [], []
         for m in methods:
-            line, att = [_e(NAMES.get(m, m))], [""]
+            line, att = [_e(method_label(m, [r for r in members if r["method"] == m]))], [""]
             for e in episodes:
                 r = cell.get((m, e))
                 for c in ("T_atc", "T_stc", "T_mtc"):
@@ -225,7 +225,7 @@ def _table1(page: _Page, rows: list[dict]) -> None:
         body, attrs = [], []
         for r in members:
             body.append(
-                [_e(NAMES.get(r["method"], r["method"])), r["episode"]]
+                [_e(method_label(r["method"], [r])), r["episode"]]
                 + [
                     _fmt(r[k], 0 if k != "wait_mean" and k != "planner_ms_median" else 2)
                     for k in ("served", "requests", "collisions", "deadlocks", "wait_mean", "planner_ms_median")
@@ -243,7 +243,7 @@ def _table1(page: _Page, rows: list[dict]) -> None:
         page.raw("</details>")
 
 
-def _statistics(page: _Page, run_dir: Path) -> None:
+def _statistics(page: _Page, run_dir: Path, rows: list[dict]) -> None:
     page.h(2, "Means over episodes with 95 % confidence intervals", "stats")
     summary = _read_csv(run_dir / "summary.csv")
     if summary:
@@ -251,7 +251,8 @@ def _statistics(page: _Page, run_dir: Path) -> None:
         head = ["setting", "method", "episodes", *metrics]
         body = []
         for r in summary:
-            line = [_e(_setting_label(r)), _e(NAMES.get(r["method"], r["method"])), r["episodes"]]
+            cells = [c for c in rows if _setting_key(c) == _setting_key(r) and c["method"] == r["method"]]
+            line = [_e(_setting_label(r)), _e(method_label(r["method"], cells)), r["episodes"]]
             for m in metrics:
                 lo, hi = _num(r[f"{m}_ci_low"]), _num(r[f"{m}_ci_high"])
                 ci = "" if math.isnan(lo) else f" [{lo:.2f}, {hi:.2f}]"

@@ -4,6 +4,7 @@ and the key absent from everything the run writes."""
 
 from __future__ import annotations
 
+import csv
 import json
 import socket
 
@@ -11,7 +12,7 @@ import pytest
 
 from lmmcodrive.cli import main
 from tests.lmm.conftest import SECRET
-from tests.lmm.server import error, reading_model
+from tests.lmm.server import error, llama_cpp_python, prose, reading_model, vllm_old
 
 pytestmark = pytest.mark.slow
 
@@ -96,7 +97,7 @@ def test_answers_no_model_should_give_fall_back_to_df_and_the_episode_completes(
     answers = ["I would send the closest car.", '{"assignments": [{"request": "R1", "vehicle": "V99"}]}']
     server = serve(lambda body, n: answers[n % 2])
     rc, out = _run(tmp_path, "bad", "--methods", "lmm", "--lmm-base-url", server.url)
-    assert rc == 0
+    assert rc == 3  # the model decided nothing: a failed cell
     m = json.loads((out / "episodes" / "lmm-ep1" / "metrics.json").read_text())
     assert m["lmm_fallbacks"] >= 1 and m["lmm_fallback_invalid"] == m["lmm_fallbacks"]  # repair answer is invalid
     assert m["served"] > 0  # DF decided instead
@@ -116,7 +117,7 @@ def test_a_dead_endpoint_opens_the_breaker_and_the_run_finishes(tmp_path, caplog
     rc, out = _run(
         tmp_path, "dead", "--methods", "lmm", "--grouping", "lmm", "--lmm-base-url", url, "--config", str(cfg)
     )
-    assert rc == 0
+    assert rc == 3
     m = json.loads((out / "episodes" / "lmm-ep1" / "metrics.json").read_text())
     assert m["lmm_fallback_call_failed"] >= 2 and m["lmm_fallback_circuit_open"] >= 1 and m["lmm_calls"] == 0
     assert sum("not calling the model" in r.getMessage() for r in caplog.records) == 1
@@ -128,7 +129,7 @@ def test_a_server_error_answer_never_stops_the_simulation(serve, tmp_path, caplo
     cfg = tmp_path / "fast.yaml"
     cfg.write_text("lmm:\n  retries: 1\n  backoff: 0.01\n")
     rc, out = _run(tmp_path, "err", "--methods", "lmm", "--lmm-base-url", server.url, "--config", str(cfg))
-    assert rc == 0 and (out / "table1.md").is_file()
+    assert rc == 3 and (out / "table1.md").is_file()
     assert any("overloaded" in r.getMessage() for r in caplog.records)  # the retry was logged ...
     assert SECRET not in caplog.text and SECRET not in "".join(capsys.readouterr())  # ... without the key
     _no_secret_anywhere(out, tmp_path / "cache.sqlite")
@@ -188,4 +189,118 @@ def test_lmm_check_on_a_dead_port_exits_1(capsys):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     assert main(["lmm", "check", "--lmm-base-url", f"http://127.0.0.1:{port}/v1"]) == 1
-    assert "APIConnectionError" in capsys.readouterr().out
+    assert f"connection refused at 127.0.0.1:{port}" in capsys.readouterr().out
+
+
+def _dead_url():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"http://127.0.0.1:{s.getsockname()[1]}/v1"  # nothing listens once closed
+
+
+def _table_rows(path):
+    return {line.split(" | ")[0].strip("| "): line for line in path.read_text().splitlines()[2:]}
+
+
+def test_a_run_whose_model_never_answered_is_a_failed_cell_not_an_lmm_row(serve, tmp_path, capsys):
+    url = _dead_url()
+    cfg = tmp_path / "fast.yaml"
+    cfg.write_text("lmm:\n  retries: 0\n")
+    rc, out = _run(tmp_path, "dead", "--methods", "lmm,df", "--lmm-base-url", url, "--config", str(cfg))
+    printed = capsys.readouterr()
+    assert rc == 3  # finished, but said so: a script notices
+    port = url.split(":")[2].split("/")[0]
+    assert f"lmm-ep1: failed: no answer from the model: call_failed: LMM call to 127.0.0.1:{port} failed" in (
+        printed.out
+    )
+    assert f"connection refused at 127.0.0.1:{port}" in printed.out
+    assert "df-ep1: served" in printed.out  # the other cells ran
+    assert "1 of 1 cells that ask the model got no answer from it (lmm-ep1)" in printed.err
+    rows = _table_rows(out / "table1.md")
+    assert set(rows) == {"LMMCoDrive (model 0 %)", "DF"}
+    assert "LMMCoDrive (model 0 \\%)" in (out / "table1.tex").read_text()
+    assert "LMMCoDrive (model 0 %)" in (out / "report.html").read_text()
+    with (out / "cells.csv").open() as f:
+        cells = {r["cell"]: r for r in csv.DictReader(f)}
+    assert int(cells["lmm-ep1"]["lmm_schedule_asked"]) > 0 and cells["lmm-ep1"]["lmm_schedule_by_model"] == "0"
+    assert cells["df-ep1"]["lmm_schedule_asked"] == "0"
+
+    # the server is up now: resuming runs the failed cell again (and keeps the finished DF cell)
+    server = serve(llama_cpp_python(reading_model))
+    df_metrics = (out / "episodes" / "df-ep1" / "metrics.json").read_text()
+    config = (out / "config.yaml").read_text().replace(url, server.url)
+    (out / "config.yaml").write_text(config)
+    assert main(["compare", "--resume", str(out)]) == 0
+    assert (out / "episodes" / "df-ep1" / "metrics.json").read_text() == df_metrics
+    assert set(_table_rows(out / "table1.md")) == {"LMMCoDrive (model 100 %)", "DF"}
+
+
+def test_a_model_that_answers_some_questions_is_reported_with_its_share(serve, tmp_path, capsys):
+    cfg = tmp_path / "fast.yaml"
+    cfg.write_text("lmm:\n  retries: 0\n  max_failures: 100\n")
+    server = serve(lambda body, n: reading_model(body, n) if n % 2 == 0 else error(404, "model not loaded"))
+    rc, out = _run(
+        tmp_path,
+        "half",
+        "--methods",
+        "lmm",
+        "--lmm-base-url",
+        server.url,
+        "--config",
+        str(cfg),
+        "--duration",
+        "60",
+        "--vehicles",
+        "8",
+    )
+    assert rc == 0  # a partial share is reported, not an error
+    m = json.loads((out / "episodes" / "lmm-ep1" / "metrics.json").read_text())
+    made, asked = m["lmm_schedule_by_model"], m["lmm_schedule_asked"]
+    assert 0 < made < asked
+    label = next(iter(_table_rows(out / "table1.md")))
+    assert label == f"LMMCoDrive (model {min(99, max(1, round(100 * made / asked)))} %)"
+
+
+@pytest.mark.parametrize("server_kind", ["llama.cpp", "vllm"])
+def test_servers_that_refuse_json_schema_answer_every_decision_in_json_object(serve, tmp_path, capsys, server_kind):
+    wrap = llama_cpp_python if server_kind == "llama.cpp" else vllm_old
+    server = serve(wrap(reading_model))
+    rc, out = _run(tmp_path, "llama", "--methods", "lmm", "--grouping", "lmm", "--lmm-base-url", server.url)
+    assert rc == 0
+    m = json.loads((out / "episodes" / "lmm-ep1" / "metrics.json").read_text())
+    assert m["lmm_schedule_by_model"] == m["lmm_schedule_asked"] > 0
+    assert m["lmm_group_by_model"] == m["lmm_group_asked"] > 0
+    formats = [(b.get("response_format") or {}).get("type") for b in server.requests]
+    assert formats[0] == "json_schema" and set(formats[1:]) == {"json_object"}  # refused once, then remembered
+    assert set(_table_rows(out / "table1.md")) == {"LMMCoDrive (model 100 %, LMM grouping 100 %)"}
+
+    capsys.readouterr()
+    assert main(["lmm", "check", "--lmm-base-url", server.url]) == 0
+    rows = dict(line.split(None, 1) for line in capsys.readouterr().out.splitlines())
+    assert rows["reachable"] == "True" and rows["formats_accepted"] == "json_object"
+    assert (
+        rows["formats_refused"].startswith("json_schema: ")
+        and "Input should be 'text' or 'json_object'" in (rows["formats_refused"])
+    )
+
+
+def test_a_server_that_ignores_the_format_and_answers_prose(serve, tmp_path, capsys):
+    server = serve(prose(reading_model, wrap=True))
+    rc, out = _run(tmp_path, "chatty", "--methods", "lmm", "--lmm-base-url", server.url)
+    assert rc == 0  # JSON in a chatty answer is still the model's decision
+    m = json.loads((out / "episodes" / "lmm-ep1" / "metrics.json").read_text())
+    assert m["lmm_schedule_by_model"] == m["lmm_schedule_asked"] > 0
+
+    server = serve(prose(reading_model, wrap=False))
+    rc, out = _run(tmp_path, "prose", "--methods", "lmm", "--lmm-base-url", server.url)
+    assert rc == 3
+    assert "lmm-ep1: failed: no answer from the model: no_json: the answer contains no complete JSON object" in (
+        capsys.readouterr().out
+    )
+
+
+def test_an_lmm_grouping_row_carries_the_models_share_of_groupings(serve, tmp_path):
+    server = serve(reading_model)
+    rc, out = _run(tmp_path, "grp", "--methods", "df", "--grouping", "lmm", "--lmm-base-url", server.url)
+    assert rc == 0
+    assert set(_table_rows(out / "table1.md")) == {"DF (LMM grouping 100 %)"}

@@ -399,14 +399,19 @@ def run_cells(
     scenario: Scenario | None = None,
     ray_address: str | None = None,
 ) -> list[EpisodeResult]:
-    """Run every cell not yet finished in ``run_dir`` (all, unless ``resume``); the results in cell order."""
+    """Run every cell not yet finished in ``run_dir`` (all, unless ``resume``; resuming, a cell in which the
+    model made none of the decisions is run again too); the results in cell order."""
     if executor not in EXECUTORS:
         raise ConfigError(f"--executor: unknown executor {executor!r}; known: {', '.join(EXECUTORS)}")
     progress = progress or Progress()
     results: dict[str, EpisodeResult] = {}
     todo = []
+    from lmmcodrive.lmm.session import model_failed
+
     for cell in cells:
         done = load_cell(run_dir, cell.name) if resume else None
+        if done is not None and model_failed(done.metrics):
+            done = None  # the model answered none of its questions: run it again (the server may be up now)
         if done is None:
             todo.append(cell)
         else:

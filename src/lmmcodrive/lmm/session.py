@@ -131,6 +131,9 @@ class _Stats:
     latencies: list = field(default_factory=list)
     fallbacks: Counter = field(default_factory=Counter)
     counts: Counter = field(default_factory=Counter)
+    asked: Counter = field(default_factory=Counter)  # questions per kind (schedule, group)
+    by_model: Counter = field(default_factory=Counter)  # those the model decided
+    first_error: str = ""
 
 
 def empty_metrics() -> dict:
@@ -145,7 +148,31 @@ def empty_metrics() -> dict:
     }
     out.update({f"lmm_fallback_{r}": 0 for r in REASONS})
     out.update({"lmm_unknown_ids": 0, "lmm_dropped": 0, "lmm_skipped_busy": 0})
+    out.update({f"lmm_{k}_{w}": 0 for k in DECIDED for w in ("asked", "by_model")})
+    out["lmm_first_error"] = ""
     return out
+
+
+#: The kinds of question that decide something (a reflection decides nothing the run uses).
+DECIDED = ("schedule", "group")
+
+
+def model_share(metrics: dict, kind: str | None = None) -> tuple[int, int]:
+    """(decided by the model, asked) over ``kind`` (None: both kinds) in an episode's metrics."""
+    kinds = DECIDED if kind is None else (kind,)
+    return (
+        sum(int(metrics.get(f"lmm_{k}_by_model", 0)) for k in kinds),
+        sum(int(metrics.get(f"lmm_{k}_asked", 0)) for k in kinds),
+    )
+
+
+def model_failed(metrics: dict) -> str | None:
+    """Why an episode that asked the model got none of its decisions from it (None: it got some, or asked
+    none): its results are the fallback's, not the model's."""
+    made, asked = model_share(metrics)
+    if asked == 0 or made > 0:
+        return None
+    return f"no answer from the model: {metrics.get('lmm_first_error') or 'every decision fell back'}"
 
 
 class LMMSession:
@@ -213,6 +240,8 @@ class LMMSession:
         """The decision for ``prompt`` at simulated ``time`` [s], or the fallback reason; ``describe`` turns a
         decision into what the log line shows (JSON-able)."""
         self._shown = {}
+        if prompt.kind in DECIDED:
+            self.stats.asked[prompt.kind] += 1
         if time < self._open_until:
             return self._fall_back(prompt, time, "circuit_open", 0.0, 0)
         if self.experience is not None and prompt.kind in ("schedule", "group"):
@@ -235,8 +264,9 @@ class LMMSession:
                     raise
                 calls += 1
                 self._failed(time)
-                self._write(kind, time, template, None, None, [str(exc)], "call_failed", None, False)
-                return self._fall_back(prompt, time, "call_failed", latency, calls, logged=True)
+                message = self.client.scrub(str(exc)) if self.client is not None else str(exc)
+                self._write(kind, time, template, None, None, [message], "call_failed", None, False)
+                return self._fall_back(prompt, time, "call_failed", latency, calls, logged=True, error=message)
             calls += 1
             latency += answer.latency
             self._failures = 0
@@ -248,7 +278,7 @@ class LMMSession:
                 reason = err.reason if final else None
                 self._write(kind, time, template, key, answer, [str(err)], reason, None, replayed)
                 if final:
-                    return self._fall_back(prompt, time, err.reason, latency, calls, logged=True)
+                    return self._fall_back(prompt, time, err.reason, latency, calls, logged=True, error=str(err))
                 repair = load_template("repair")
                 text = repair.render(error=str(err))
                 turn = [{"role": "assistant", "content": answer.text or ""}, {"role": "user", "content": text}]
@@ -261,6 +291,8 @@ class LMMSession:
                 )
             shown = _jsonable(describe(decision))
             self._write(kind, time, template, key, answer, [], None, shown, replayed)
+            if prompt.kind in DECIDED:
+                self.stats.by_model[prompt.kind] += 1
             self.decisions.append(
                 {
                     "kind": prompt.kind,
@@ -343,8 +375,10 @@ class LMMSession:
         s.tokens += answer.tokens
         s.latencies.append(answer.latency)
 
-    def _fall_back(self, prompt, time, reason, latency, calls, logged: bool = False) -> Outcome:
+    def _fall_back(self, prompt, time, reason, latency, calls, logged: bool = False, error: str = "") -> Outcome:
         self.stats.fallbacks[reason] += 1
+        if not self.stats.first_error:
+            self.stats.first_error = f"{reason}: {error}" if error else reason
         if not logged:
             self._write(prompt.kind, time, prompt.template, None, None, [], reason, None, False)
         return Outcome(None, reason, latency, calls)
@@ -400,6 +434,9 @@ class LMMSession:
             out[f"lmm_fallback_{r}"] = n
         for what in ("unknown_ids", "dropped", "skipped_busy"):
             out[f"lmm_{what}"] = s.counts[what]
+        for k in DECIDED:
+            out[f"lmm_{k}_asked"], out[f"lmm_{k}_by_model"] = s.asked[k], s.by_model[k]
+        out["lmm_first_error"] = s.first_error
         return out
 
     def close(self) -> None:
