@@ -67,7 +67,7 @@ def test_table_values_are_the_metrics():
         ("schedule", {"methods": ["lmm-typo"]}, "schedule.methods: unknown method 'lmm-typo'"),
         ("planner", {"q": [1.0, 2.0, 0.0, 0.1]}, "position weights must be equal"),
         ("planner", {"q": [1.0, 1.0, 0.1]}, "four state weights"),
-        ("planner", {"r": [10.0, -0.1]}, "non-negative"),
+        ("planner", {"r": [10.0, -0.1]}, r"planner.r: must be at least 0, got -0.1"),
     ],
 )
 def test_unrunnable_configs_are_rejected(section, values, message):

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from lmmcodrive.config import ExperimentConfig
+from lmmcodrive.config import ExperimentConfig, check_ranges
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.episode import EpisodeResult, Scenario
 from lmmcodrive.experiment.execute import run_experiment
@@ -29,9 +29,10 @@ from lmmcodrive.sim.demand import point_distances, request_points
 
 
 def validate(config: ExperimentConfig) -> None:
-    """Reject settings that cannot run, naming the dotted path."""
+    """Reject settings that cannot run, naming the dotted path: each outside its range (``config.RANGES``), then
+    the relations between settings."""
+    check_ranges(config)
     checks = [
-        (config.fleet.vehicles >= 1, "fleet.vehicles: need at least one vehicle"),
         (
             config.fleet.spawn_separation >= config.vehicle.length + 1.0,
             f"fleet.spawn_separation: at least a car length and a metre ({config.vehicle.length + 1.0:g} m)",
@@ -42,27 +43,13 @@ def validate(config: ExperimentConfig) -> None:
             config.planner.window_size > config.planner.window_back + config.planner.horizon,
             "planner.window_size: must exceed window_back + horizon",
         ),
-        (config.schedule.period > 0, "schedule.period: must be positive"),
-        (config.demand.duration >= 0, "demand.duration: must be 0 or more seconds (--duration)"),
-        (config.episode.time_cap > 0, "episode.time_cap: must be positive (--time-cap)"),
-        (config.routing.lane_change_length > 0, "routing.lane_change_length: must be positive"),
-        (
-            config.routing.lane_change_cost >= 3.5,
-            "routing.lane_change_cost: at least a lane width (3.5 m), so that the A* heuristic stays consistent",
-        ),
-        (0 < config.routing.curvature_ratio <= 1, "routing.curvature_ratio: must be in (0, 1]"),
         (len(config.episode.episodes) > 0, "episode.episodes: name at least one episode"),
         (len(config.schedule.methods) > 0, "schedule.methods: name at least one method"),
         (config.planner.parallel in ("batch", "process"), "planner.parallel: must be 'batch' or 'process'"),
         (config.planner.coupling in ("typed", "joint"), "planner.coupling: must be 'typed' or 'joint'"),
-        (config.planner.retry_work >= 1, "planner.retry_work: at least one vehicle-iteration"),
         (
             len(config.planner.q) == 4 and len(config.planner.r) == 2,
             "planner.q: four state weights (p_x, p_y, theta, v); planner.r: two input weights (delta, a)",
-        ),
-        (
-            min((*config.planner.q, *config.planner.r), default=0.0) >= 0,
-            "planner.q, planner.r: weights must be non-negative",
         ),
         (
             len(config.planner.q) < 2 or config.planner.q[0] == config.planner.q[1],
@@ -72,6 +59,10 @@ def validate(config: ExperimentConfig) -> None:
     for ok, message in checks:
         if not ok:
             raise ConfigError(message)
+    for key, values in (("schedule.methods", config.schedule.methods), ("episode.episodes", config.episode.episodes)):
+        twice = sorted({v for v in values if values.count(v) > 1}, key=values.index)
+        if twice:
+            raise ConfigError(f"{key}: {', '.join(map(str, twice))} twice")
     from lmmcodrive.plan.grouping import GROUPINGS
     from lmmcodrive.plan.planner import PLANNERS
 

@@ -102,7 +102,7 @@ def run_episode(
     per round (``experiment.frames``); ``lmm`` is the episode's session with the model, for a dispatcher or
     grouping that asks one (its ``lmm_*`` metrics join the episode's)."""
     rng = np.random.default_rng(episode)
-    requests = generate_requests(scenario.points, scenario.distances, rng, config.demand)
+    requests = generate_requests(scenario.points, scenario.distances, rng, config.demand, config.episode.time_cap)
     world = World(scenario.network, scenario.router, config, requests, rng, scenario.points)
     period = config.schedule.period
     cooperative = config.planner.name != "independent"

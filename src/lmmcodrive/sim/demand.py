@@ -35,10 +35,16 @@ def point_distances(router: Router, points: list[LanePoint]) -> np.ndarray:
 
 
 def generate_requests(
-    points: list[LanePoint], distances: np.ndarray, rng: np.random.Generator, config: DemandConfig
+    points: list[LanePoint],
+    distances: np.ndarray,
+    rng: np.random.Generator,
+    config: DemandConfig,
+    until: float | None = None,
 ) -> list[Request]:
     """All requests of an episode: ``initial_requests`` at t = 0, then 0..``wave_max`` every ``wave_interval``
-    seconds up to ``duration``. Origin and destination are distinct request points at least ``min_trip`` apart."""
+    seconds up to ``duration`` or ``until`` (the episode's time cap), whichever comes first: demand past the cap is
+    never generated, and the requests before it are the same either way. Origin and destination are distinct
+    request points at least ``min_trip`` apart."""
     ok = np.isfinite(distances) & (distances >= config.min_trip)
     np.fill_diagonal(ok, False)
     origins = np.flatnonzero(ok.any(axis=1))
@@ -46,7 +52,8 @@ def generate_requests(
         raise MapError(f"no two request points are at least {config.min_trip:g} m apart by road")
     times = [0.0] * config.initial_requests
     wave = 1
-    while wave * config.wave_interval <= config.duration + 1e-9:
+    last = config.duration if until is None else min(config.duration, until)
+    while wave * config.wave_interval <= last + 1e-9:
         times += [wave * config.wave_interval] * int(rng.integers(0, config.wave_max + 1))
         wave += 1
     requests = []
