@@ -155,3 +155,67 @@ def test_the_matrix_follows_this_connections_inserts_and_evictions(tmp_path):
     assert cached_ids.tolist() == fresh_ids.tolist() == ids[1:]
     assert np.allclose(cached, fresh)
     assert store.top_k(np.eye(8)[4], "schedule", "e1", 1)[0][0] == ids[3]
+
+
+def test_import_is_idempotent_and_a_memory_into_itself_adds_nothing(tmp_path):
+    store = MemoryStore(tmp_path / "m.sqlite")
+    a = store.add(_rec(1))
+    store.add(_rec(2))
+    store.add_lesson(MemoryRecord(kind="schedule", origin="lesson", response="slow down", links=[a]))
+    store.export(tmp_path / "out.sqlite")
+    other = MemoryStore(tmp_path / "other.sqlite")
+    assert other.import_from(tmp_path / "out.sqlite") == 3
+    assert other.import_from(tmp_path / "out.sqlite") == 0  # the same export twice: nothing new
+    assert len(other) == 3
+    assert store.import_from(tmp_path / "m.sqlite") == 0 and len(store) == 3  # a memory into itself
+    store.set_outcome(a, {"waits": {"1": 4.0}})  # an outcome filled in later does not make a record new
+    store.export(tmp_path / "later.sqlite")
+    assert other.import_from(tmp_path / "later.sqlite") == 0
+
+
+def test_export_as_json_lines_round_trips_and_other_extensions_are_refused(tmp_path):
+    store = MemoryStore(tmp_path / "m.sqlite")
+    a = store.add(MemoryRecord(kind="group", origin="lmm", prompt="p", image=b"\x89PNG..", decision=[[0, 1]],
+                               embedding=np.arange(4, dtype=np.float32), embedder="e"))  # fmt: skip
+    store.add_lesson(MemoryRecord(kind="group", origin="lesson", response="keep apart", links=[a]))
+    assert store.export(tmp_path / "m.jsonl") == 2
+    lines = (tmp_path / "m.jsonl").read_text().splitlines()
+    assert len(lines) == 2 and all(line.startswith("{") for line in lines)
+    other = MemoryStore(tmp_path / "other.sqlite")
+    assert other.import_from(tmp_path / "m.jsonl") == 2 and other.import_from(tmp_path / "m.jsonl") == 0
+    back = other.records(newest_first=False)
+    assert back[0].image == b"\x89PNG.." and back[0].decision == [[0, 1]] and back[0].lesson == "keep apart"
+    assert back[0].embedding.tolist() == [0.0, 1.0, 2.0, 3.0] and back[1].links == [back[0].id]
+    with pytest.raises(ConfigError, match=r"write a memory file \(.sqlite, .sqlite3, .db\) or JSON lines"):
+        store.export(tmp_path / "m.txt")
+    assert not (tmp_path / "m.txt").exists()
+    (tmp_path / "bad.jsonl").write_text('{"kind": "group", "origin": "lmm"}\n{"kind": "nope"}\n')
+    with pytest.raises(ConfigError, match="line 2 is not a memory record"):
+        other.import_from(tmp_path / "bad.jsonl")
+    assert len(other) == 2  # nothing of a bad file is imported
+
+
+def test_memory_list_fits_80_columns_and_has_json(tmp_path):
+    store = MemoryStore(tmp_path / "m.sqlite")
+    for k in range(3):
+        rec = _rec(k, kind=("schedule", "group")[k % 2])
+        rec.episode, rec.outcome = f"seed-ep10{k}", {"collisions": 0, "min_distance": 7.25}
+        rec.lesson = "a long lesson about slowing down before the junction " * 3
+        store.add(rec)
+    store.close()
+    env = {**os.environ, "COLUMNS": "80", "TERM": "xterm"}
+    out = subprocess.run([sys.executable, "-m", "lmmcodrive", "memory", "list", "--memory", str(tmp_path / "m.sqlite")],
+                         capture_output=True, text=True, env=env, timeout=60)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert max(len(line) for line in lines[1:]) <= 80  # the first line names the file, whole
+    rows = [line for line in lines if line.lstrip()[:1].isdigit()]
+    assert len(rows) == 3 and " schedule " in rows[0] and " group " in rows[1]  # kinds whole, a line per record
+    assert "0 collisions, closest" in rows[0] and rows[0].endswith("\u2026")  # the long lesson is cut to fit
+    js = subprocess.run([sys.executable, "-m", "lmmcodrive", "memory", "list", "--json", "--memory",
+                         str(tmp_path / "m.sqlite")], capture_output=True, text=True, env=env, timeout=60)  # fmt: skip
+    import json
+
+    records = [json.loads(line) for line in js.stdout.splitlines()]
+    assert [r["kind"] for r in records] == ["schedule", "group", "schedule"]
+    assert records[0]["outcome"]["collisions"] == 0

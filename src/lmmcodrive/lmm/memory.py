@@ -332,38 +332,155 @@ class MemoryStore:
     # -- moving memories ---------------------------------------------------------------------------------------
 
     def export(self, path: str | Path) -> int:
-        """Write every record to one SQLite file at ``path``; the number written."""
-        out = sqlite3.connect(str(path))
-        try:
-            self._db.backup(out)
-        finally:
-            out.close()
+        """Write every record to ``path``: a memory file (``.sqlite``, ``.sqlite3``, ``.db``) or JSON lines
+        (``.jsonl``: one record per line, image and embedding included); the number written. The file appears
+        whole or not at all; ``ConfigError`` for another extension."""
+        from lmmcodrive.files import atomic_path
+
+        path = Path(path)
+        kind = export_kind(path)
+        with atomic_path(path, "memory export") as tmp:
+            if kind == "jsonl":
+                with tmp.open("w", encoding="utf-8") as f:
+                    for rec in self.records(newest_first=False):
+                        f.write(json.dumps(record_to_json(rec)) + "\n")
+            else:
+                out = sqlite3.connect(str(tmp))
+                try:
+                    self._db.backup(out)
+                finally:
+                    out.close()
         return len(self)
 
     def import_from(self, path: str | Path) -> int:
-        """Add the records of another memory file (new ids; links between imported records are kept)."""
-        other = MemoryStore(path, capacity=10**9, readonly=True)
-        try:
-            return self.add_records(other.records(newest_first=False))
-        finally:
-            other.close()
+        """Add the records of an exported file (a memory file or JSON lines, told apart by content) that this
+        memory does not hold yet; the number added. Records are keyed by their content, so importing the same
+        file twice, or a memory into itself, adds nothing the second time."""
+        return self.add_records(read_export(path))
 
     def add_records(self, records) -> int:
-        """Add records read from another store, oldest first (new ids; links among them are kept, links to
-        records not among them dropped); the number added."""
+        """Add records read from another store, oldest first, except those this store holds already (same
+        ``content_key``): new ids; links among them are kept (to a record held already: to that one), links to
+        records not among them dropped. The number added."""
+        held = {content_key(r): r.id for r in self.records(newest_first=False)}
         mapping: dict[int, int] = {}
         n = 0
         with self._tx() as db:
             for rec in records:
-                old = rec.id
+                old, key = rec.id, content_key(rec)
+                if key in held:
+                    mapping[old] = held[key]
+                    continue
                 rec = dataclasses.replace(rec, id=None, links=[mapping[i] for i in rec.links if i in mapping])
-                mapping[old] = self._insert(db, rec)[0]
+                mapping[old] = held[key] = self._insert(db, rec)[0]
                 n += 1
         self._matrices.clear()
         return n
 
     def close(self) -> None:
         self._db.close()
+
+
+EXPORT_SUFFIXES = {".sqlite": "sqlite", ".sqlite3": "sqlite", ".db": "sqlite", ".jsonl": "jsonl"}
+
+
+def export_kind(path: Path) -> str:
+    """``sqlite`` or ``jsonl`` by the file's extension; ``ConfigError`` for one ``export`` does not write."""
+    kind = EXPORT_SUFFIXES.get(path.suffix.lower())
+    if kind is None:
+        raise ConfigError(
+            f"memory export {path}: write a memory file (.sqlite, .sqlite3, .db) or JSON lines (.jsonl), "
+            f"not {path.suffix or 'a file without extension'}"
+        )
+    return kind
+
+
+def content_key(record: MemoryRecord) -> str:
+    """What makes a record the same record wherever it was copied: everything but its id and the fields filled
+    in later (outcome, lesson text, links, pinning)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for part in (record.kind, record.origin, repr(float(record.created)), record.run, record.episode,
+                 repr(float(record.time)), record.prompt, record.response, json.dumps(record.decision),
+                 record.embedder or ""):  # fmt: skip
+        h.update(str(part).encode("utf-8") + b"\x00")
+    h.update(record.image or b"")
+    return h.hexdigest()
+
+
+def record_to_json(record: MemoryRecord) -> dict:
+    """A record as one JSON object (image base64, embedding a list of floats)."""
+    import base64
+
+    data = dataclasses.asdict(record)
+    data["image"] = base64.b64encode(record.image).decode("ascii") if record.image is not None else None
+    data["embedding"] = None if record.embedding is None else [float(v) for v in record.embedding]
+    return data
+
+
+def record_from_json(data: Any) -> MemoryRecord:
+    """The inverse of ``record_to_json``; ``ValueError`` for what is not such an object."""
+    import base64
+
+    if not isinstance(data, dict):
+        raise ValueError("not a JSON object")
+    names = {f.name for f in dataclasses.fields(MemoryRecord)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"unknown field(s) {', '.join(sorted(unknown))}")
+    data = dict(data)
+    if data.get("image") is not None:
+        data["image"] = base64.b64decode(data["image"], validate=True)
+    if data.get("embedding") is not None:
+        data["embedding"] = np.asarray(data["embedding"], dtype=np.float32)
+    record = MemoryRecord(**data)
+    if record.kind not in KINDS or record.origin not in ORIGINS:
+        raise ValueError(f"kind must be one of {', '.join(KINDS)} and origin one of {', '.join(ORIGINS)}")
+    return record
+
+
+def read_export(path: str | Path) -> list[MemoryRecord]:
+    """The records of a file ``MemoryStore.export`` wrote (a memory file or JSON lines, told apart by content),
+    oldest first; ``ConfigError`` naming the file for anything else."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"memory import {path}: {'a directory' if path.is_dir() else 'no such file'}")
+    with path.open("rb") as f:
+        is_sqlite = f.read(16) == b"SQLite format 3\x00"
+    if not is_sqlite:
+        return _read_jsonl(path)
+    try:
+        other = MemoryStore(path, capacity=10**9, readonly=True)
+    except ConfigError as exc:
+        raise ConfigError(f"memory import {path}: {str(exc).split(': ', 1)[-1]}") from None
+    try:
+        return other.records(newest_first=False)
+    except sqlite3.Error as exc:
+        raise ConfigError(f"memory import {path}: not a readable memory ({exc})") from None
+    finally:
+        other.close()
+
+
+def _read_jsonl(path: Path) -> list[MemoryRecord]:
+    from lmmcodrive.files import read_text
+
+    records = []
+    try:
+        text = read_text(path, "memory export")
+    except ConfigError as exc:
+        raise ConfigError(f"memory import {exc}; import takes what 'lmmcodrive memory export' writes") from None
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(record_from_json(json.loads(line)))
+        except (ValueError, TypeError) as exc:  # json.JSONDecodeError and binascii.Error are ValueErrors
+            raise ConfigError(
+                f"memory import {path}: line {n} is not a memory record ({exc}); import takes what "
+                "'lmmcodrive memory export' writes (.sqlite or .jsonl)"
+            ) from None
+    return records
 
 
 class _Transaction:
