@@ -20,11 +20,12 @@ import math
 from collections import defaultdict
 from pathlib import Path
 
-import yaml
-
 from lmmcodrive.errors import ConfigError
+from lmmcodrive.experiment.rundir import read_run_config
 from lmmcodrive.experiment.tables import NAMES, method_label
+from lmmcodrive.files import read_json, read_yaml, write_text
 
+INLINE_BYTES = 40_000_000  # pictures are inlined into report.html up to this total; beyond it, linked
 ANIMATION_FRAMES = 300  # at most this many frames in the report's animation (every k-th round)
 ANIMATION_SIZE = 360
 
@@ -32,8 +33,11 @@ ANIMATION_SIZE = 360
 def _read_csv(path: Path) -> list[dict]:
     if not path.is_file() or path.stat().st_size == 0:
         return []
-    with path.open(newline="", encoding="utf-8") as f:
-        return list(csv.DictReader(f))
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            return list(csv.DictReader(f))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ConfigError(f"{path}: damaged table, cannot be read ({exc})") from None
 
 
 def _num(v) -> float:
@@ -59,6 +63,23 @@ class _Page:
         self.run_dir = run_dir
         self.parts: list[str] = []
         self.plots = run_dir / "plots"
+        self.inlined = 0
+        self.linked: list[str] = []
+
+    def image(self, path: Path, alt: str, attrs: str = "") -> str:
+        """An ``<img>`` of the file ``path`` (in the run directory): inlined as a data URI while the page's pictures
+        stay under ``INLINE_BYTES``, else linked by its path in the run directory (and counted in ``linked``)."""
+        mime = {".png": "image/png", ".gif": "image/gif", ".jpg": "image/jpeg", ".jpeg": "image/jpeg"}.get(
+            path.suffix.lower(), "application/octet-stream"
+        )
+        size = path.stat().st_size
+        if self.inlined + size <= INLINE_BYTES:
+            self.inlined += size
+            src = f"data:{mime};base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+        else:
+            src = _e(path.relative_to(self.run_dir).as_posix())
+            self.linked.append(src)
+        return f'<img {attrs} src="{src}" alt="{_e(alt)}">'.replace("<img  ", "<img ")
 
     def h(self, level: int, text: str, anchor: str | None = None) -> None:
         a = f' id="{_e(anchor)}"' if anchor else ""
@@ -81,6 +102,7 @@ class _Page:
         plt.close(fig)
         data = buf.getvalue()
         (self.plots / f"{name}.png").write_bytes(data)
+        self.inlined += len(data)
         uri = "data:image/png;base64," + base64.b64encode(data).decode("ascii")
         self.parts.append(
             f'<figure class="plot" data-plot="{_e(name)}"><img alt="{_e(caption)}" src="{uri}">'
@@ -134,6 +156,11 @@ def _setting_label(row: dict) -> str:
 def write_report(run_dir: str | Path, animation: bool = True) -> Path:
     """Write ``report.html`` (and ``plots/*.png``, ``animation.gif``) into a finished run directory."""
     run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ConfigError(f"{run_dir}: {'a file, not a run directory' if run_dir.exists() else 'no such directory'}")
+    if not (run_dir / "config.yaml").is_file():
+        raise ConfigError(f"{run_dir}: not a run directory (no config.yaml)")
+    read_run_config(run_dir)  # a damaged config.yaml is named here, before any work
     rows = _read_csv(run_dir / "cells.csv")
     if not rows:
         raise ConfigError(f"{run_dir}: no cells.csv (not a finished run; finish it with --resume {run_dir})")
@@ -141,10 +168,12 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
 
     matplotlib.use("Agg")
     page = _Page(run_dir)
-    meta = json.loads((run_dir / "run.json").read_text(encoding="utf-8")) if (run_dir / "run.json").is_file() else {}
+    meta = read_json(run_dir / "run.json", "run file") if (run_dir / "run.json").is_file() else {}
     experiment = {}
     if (run_dir / "experiment.yaml").is_file():
-        experiment = yaml.safe_load((run_dir / "experiment.yaml").read_text(encoding="utf-8")) or {}
+        experiment = read_yaml(run_dir / "experiment.yaml", "experiment file") or {}
+    if not isinstance(meta, dict) or not isinstance(experiment, dict):
+        raise ConfigError(f"{run_dir}: damaged run.json or experiment.yaml (each holds a mapping)")
     title = f"lmmcodrive report: {experiment.get('name') or run_dir.name}"
     page.h(1, title)
     page.p(
@@ -167,21 +196,26 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
     _timing(page, rows, rounds)
     _bev(page, run_dir, rows, animation)
     _decisions(page, run_dir, rows, lmm_logs)
+    if page.linked:  # past the inline budget: say that the page needs its folder
+        page.parts.insert(
+            2,
+            f'<p class="meta">This page shows {len(page.linked)} pictures from its run directory (past '
+            f"{INLINE_BYTES // 1_000_000} MB of inlined pictures): keep report.html in {_e(run_dir.name)} to see "
+            "them.</p>",
+        )
     body = "\n".join(page.parts)
     text = (
         f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{_e(title)}</title>'
         f'<link rel="icon" href="data:,"><style>{_CSS}</style></head><body>\n{body}\n</body></html>\n'
     )
-    out = run_dir / "report.html"
-    out.write_text(text, encoding="utf-8")
-    return out
+    return write_text(run_dir / "report.html", text)
 
 
 def _read_jsonl(path: Path) -> list[dict]:
     if not path.is_file():
         return []
     out = []
-    for line in path.read_text(encoding="utf-8").splitlines():
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
         line = line.strip()
         if line:
             try:
@@ -299,11 +333,14 @@ def _distributions(page: _Page, rows: list[dict], requests: dict[str, list[dict]
             tcs.append(
                 [_num(q["dropoff_time"]) - _num(q["time"]) for q in reqs if not math.isnan(_num(q["dropoff_time"]))]
             )
-        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+        panels = [(d, name) for d, name in ((waits, "wait [s]"), (tcs, "task completion time [s]")) if any(d)]
+        if not panels:  # no empty axes: say it
+            page.p(f"{_e(_setting_label(members[0]))}: no request was picked up, nothing to draw.")
+            continue
+        fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
         labels = [NAMES.get(m, m) for m in methods]
-        for ax, data, name in ((axes[0], waits, "wait [s]"), (axes[1], tcs, "task completion time [s]")):
-            if any(len(d) for d in data):
-                ax.boxplot([d if d else [math.nan] for d in data], tick_labels=labels, showfliers=True)
+        for ax, (data, name) in zip(axes[0], panels, strict=True):
+            ax.boxplot([d if d else [math.nan] for d in data], tick_labels=labels, showfliers=True)
             ax.set_ylabel(name)
             ax.grid(axis="y", alpha=0.3)
         fig.suptitle(_setting_label(members[0]), fontsize=10)
@@ -344,29 +381,35 @@ def _ablation(page: _Page, rows: list[dict], rounds: dict, lmm_logs: dict) -> No
             close = sum(_num(x.get("close_pairs", 0)) for c in cells for x in rounds[c["cell"]])
             grouped = sum(_num(x.get("close_pairs_grouped", 0)) for c in cells for x in rounds[c["cell"]])
             recall.append(grouped / close if close else math.nan)
-        has_latency = any(latency)
-        fig, axes = plt.subplots(1, 3 + has_latency, figsize=(4 * (3 + has_latency), 3.8))
-        axes[0].boxplot([t if t else [math.nan] for t in times], tick_labels=names, showfliers=False)
-        axes[0].set_ylabel("planner time per MPC round [ms]")
-        axes[0].set_title("computation time")
-        k = 1
-        if has_latency:
-            axes[1].boxplot([v if v else [math.nan] for v in latency], tick_labels=names, showfliers=False)
-            axes[1].set_ylabel("model latency per grouping call [ms]")
-            axes[1].set_title("LMM latency (apart)")
-            k = 2
-        axes[k].bar(names, collisions, color="#c44")
-        axes[k].set_ylabel("collisions (all episodes)")
-        axes[k].set_title("collisions")
-        axes[k + 1].bar(names, [0 if math.isnan(x) else x for x in recall], color="#48a")
-        axes[k + 1].set_ylim(0, 1.05)
-        axes[k + 1].set_ylabel("recall of close pairs in one group")
-        axes[k + 1].set_title("grouping quality")
-        for ax in axes:
+        # a panel is drawn only where it has something to show (no empty axes for no collisions, no latency)
+        panels = ["time"] + ["latency"] * any(latency) + ["collisions"] * (sum(collisions) > 0)
+        panels += ["recall"] * any(not math.isnan(x) for x in recall)
+        fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.8), squeeze=False)
+        for ax, panel in zip(axes[0], panels, strict=True):
+            if panel == "time":
+                ax.boxplot([t if t else [math.nan] for t in times], tick_labels=names, showfliers=False)
+                ax.set_ylabel("planner time per MPC round [ms]")
+                ax.set_title("computation time")
+            elif panel == "latency":
+                ax.boxplot([v if v else [math.nan] for v in latency], tick_labels=names, showfliers=False)
+                ax.set_ylabel("model latency per grouping call [ms]")
+                ax.set_title("LMM latency (apart)")
+            elif panel == "collisions":
+                ax.bar(names, collisions, color="#c44")
+                ax.set_ylabel("collisions (all episodes)")
+                ax.set_title("collisions")
+            else:
+                ax.bar(names, [0 if math.isnan(x) else x for x in recall], color="#48a")
+                ax.set_ylim(0, 1.05)
+                ax.set_ylabel("recall of close pairs in one group")
+                ax.set_title("grouping quality")
             ax.grid(axis="y", alpha=0.3)
         label = f"{map_}, {vehicles} CAVs, planner {planner}"
         fig.suptitle(label, fontsize=10)
-        page.figure(fig, f"ablation-{shown + 1}", f"Grouping ablation: {label}")
+        unshown = [w for w, ok in (("no collisions", sum(collisions) == 0), ("no close pairs", "recall" not in panels))
+                   if ok]  # fmt: skip
+        note = f" ({' and '.join(unshown)} under any grouping: not drawn)" if unshown else ""
+        page.figure(fig, f"ablation-{shown + 1}", f"Grouping ablation: {label}{note}")
         body = []
         for g, t, c, rc in zip(names, times, collisions, recall, strict=True):
             med = sorted(t)[len(t) // 2] if t else math.nan
@@ -405,7 +448,7 @@ def _bev(page: _Page, run_dir: Path, rows: list[dict], animation: bool) -> None:
             "The paper's Fig. 4 pair: the scheduling BEV of the first episode at the start and after "
             f"{_e(pair[-1].removeprefix('bev_round').removesuffix('.png'))} MPC rounds (as the LMM sees it)."
         )
-        page.raw('<div class="pair">' + "".join(f'<img src="{_e(n)}" alt="{_e(n)}">' for n in pair) + "</div>")
+        page.raw('<div class="pair">' + "".join(page.image(run_dir / n, n) for n in pair) + "</div>")
         texts = [run_dir / n.replace(".png", ".txt") for n in pair]
         for t in texts:
             if t.is_file():
@@ -420,7 +463,7 @@ def _bev(page: _Page, run_dir: Path, rows: list[dict], animation: bool) -> None:
             f"Animation of {_e(recorded[0]['cell'] if recorded else 'the first episode')} (one frame per "
             f"MPC round, every {_e(_stride_note(run_dir))})."
         )
-        page.raw('<img class="animation" src="animation.gif" alt="animation of an episode">')
+        page.raw(page.image(gif, "animation of an episode", 'class="animation"'))
     if not pair and not gif.is_file():
         page.p("No recorded episodes (render.record: false).")
 
@@ -428,19 +471,18 @@ def _bev(page: _Page, run_dir: Path, rows: list[dict], animation: bool) -> None:
 def _stride_note(run_dir: Path) -> str:
     note = run_dir / "plots" / "animation.json"
     if note.is_file():
-        k = json.loads(note.read_text(encoding="utf-8")).get("stride", 1)
+        k = (read_json(note, "frames note") or {}).get("stride", 1)
         return "round" if k == 1 else f"{k}th round"
     return "round"
 
 
 def _load_cell_config(run_dir: Path, cell: str):
-    from lmmcodrive.config import ExperimentConfig, apply_overrides
     from lmmcodrive.experiment.grid import _apply
 
-    config = apply_overrides(ExperimentConfig(), yaml.safe_load((run_dir / "config.yaml").read_text(encoding="utf-8")))
+    config = read_run_config(run_dir)
     info_path = run_dir / "episodes" / cell / "cell.json"
     if info_path.is_file():
-        values = json.loads(info_path.read_text(encoding="utf-8")).get("values", {})
+        values = (read_json(info_path, "cell file") or {}).get("values", {})
         config = _apply(config, values)
     return config
 
@@ -499,7 +541,7 @@ def _decisions(page: _Page, run_dir: Path, rows: list[dict], logs: dict[str, lis
         )
         for x in lines:
             imgs = "".join(
-                f'<img loading="lazy" src="episodes/{_e(r["cell"])}/{_e(name)}" alt="image shown to the model">'
+                page.image(run_dir / "episodes" / r["cell"] / name, "image shown to the model", 'loading="lazy"')
                 for name in x.get("images") or []
                 if (run_dir / "episodes" / r["cell"] / name).is_file()
             )

@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -90,9 +91,12 @@ def test_the_report_loads_offline_and_shows_what_the_run_measured(lmm_run):
     assert "lmmcodrive experiment" in text  # the command as given
     assert "http://" not in text.replace(">http://", "") and "https://" not in text  # nothing fetched
     rows = {r["cell"]: r for r in csv.DictReader((lmm_run / "cells.csv").open(newline=""))}
+    alone = lmm_run.parent / "alone"  # the page alone, away from its run directory: it must still show everything
+    alone.mkdir(exist_ok=True)
+    shutil.copy(report, alone / "report.html")
     browser = _browser()
     try:
-        browser.get(report.as_uri())
+        browser.get((alone / "report.html").as_uri())
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
         browser.save_screenshot(str(ARTIFACTS / "report.png"))
         errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
@@ -108,8 +112,8 @@ def test_the_report_loads_offline_and_shows_what_the_run_measured(lmm_run):
                 assert shown == "n/a", (cell, metric, shown)
             else:
                 assert float(shown) == pytest.approx(value, abs=0.006), (cell, metric, shown)
-        # plots inline; the Fig. 4 pair, the animation and (in closed <details>, loaded lazily) the model's images
-        # are files: open everything and load it all now
+        # every picture is inline (plots, the Fig. 4 pair, the animation, and in closed <details>, loaded lazily,
+        # the model's images): open everything and load it all now
         browser.execute_script(
             "document.querySelectorAll('details').forEach(d => d.open = true);"
             "document.querySelectorAll('img[loading=lazy]').forEach(i => i.loading = 'eager')"
@@ -127,9 +131,13 @@ def test_the_report_loads_offline_and_shows_what_the_run_measured(lmm_run):
             )
         assert all(ok and w > 0 for _, ok, w in images), [i for i in images if not (i[1] and i[2] > 0)]
         srcs = [s for s, _, _ in images]
-        assert sum(s.startswith("data:image/png") for s in srcs) >= 4  # distributions, ablation, timing
-        assert "animation.gif" in srcs and "bev_initial.png" in srcs
-        assert any(s.startswith("episodes/") and "/images/" in s for s in srcs)  # what the model saw
+        assert all(s.startswith("data:image/") for s in srcs)
+        shown_to_model = browser.execute_script("return document.querySelectorAll('.decision img').length")
+        assert shown_to_model > 0
+        assert sum(s.startswith("data:image/png") for s in srcs) >= 6 + shown_to_model  # plots, Fig. 4 pair
+        assert sum(s.startswith("data:image/gif") for s in srcs) == 1  # the animation
+        if sum(float(r["collisions"]) for r in rows.values()) == 0:  # no empty collisions panel
+            assert re.search(r"\(no collisions( and no close pairs)? under any grouping: not drawn\)", text)
         decisions = browser.execute_script("return document.querySelectorAll('.decision').length")
         logged = sum(
             len((lmm_run / "episodes" / c / "lmm.jsonl").read_text().splitlines())
@@ -146,5 +154,10 @@ def test_the_report_loads_offline_and_shows_what_the_run_measured(lmm_run):
 
 
 def test_report_of_an_unfinished_run_is_a_clear_error(tmp_path, capsys):
+    assert main(["report", str(tmp_path / "nowhere")]) == 2
+    assert "nowhere: no such directory" in capsys.readouterr().err  # no --resume suggested for a missing directory
     assert main(["report", str(tmp_path)]) == 2
-    assert "no cells.csv" in capsys.readouterr().err
+    assert "not a run directory (no config.yaml)" in capsys.readouterr().err
+    (tmp_path / "config.yaml").write_text("{}\n", encoding="utf-8")
+    assert main(["report", str(tmp_path)]) == 2
+    assert f"no cells.csv (not a finished run; finish it with --resume {tmp_path})" in capsys.readouterr().err
