@@ -13,7 +13,7 @@ Subcommands:
 
 Errors the user can fix (bad map, bad config) print one line and exit with status 2; no traceback. A run, compare
 or experiment that finished but in which some cell that asks the model got none of its decisions from it (every
-one fell back) exits with status 3; Ctrl-C exits with 130.
+one fell back) exits with status 3; Ctrl-C and SIGTERM exit with 130, keeping the finished episodes.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -29,6 +30,9 @@ from lmmcodrive.errors import LMMCoDriveError
 
 EXIT_USER_ERROR = 2
 EXIT_MODEL_FAILED = 3  # the run finished, but in some cell that asks the model every decision fell back
+EXIT_INTERRUPTED = 130  # Ctrl-C (SIGINT) or SIGTERM
+
+_RUNNING: dict = {}  # the run directory being written, for the message when a run is interrupted
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -59,6 +63,22 @@ def _csv(kind):
     return parse
 
 
+def _int_in(lo: int, hi: int | None = None):
+    """An argparse type: an integer in ``lo..hi`` (no upper bound when ``hi`` is None)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < lo or (hi is not None and value > hi):
+            within = f"at least {lo}" if hi is None else f"in {lo}..{hi}"
+            raise argparse.ArgumentTypeError(f"must be {within}, got {value}")
+        return value
+
+    return parse
+
+
 def _episode_list(text: str) -> tuple[int, ...]:
     """Episode numbers: ``1,2,5``, ``101-110``, or both (``1-4,9``)."""
     out: list[int] = []
@@ -75,13 +95,20 @@ def _episode_list(text: str) -> tuple[int, ...]:
                 out.append(int(part))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected e.g. 1,2,3 or 1-20 or 1-4,9, got {text!r}") from None
+    if any(e < 0 for e in out):
+        raise argparse.ArgumentTypeError(f"episode numbers are seeds, 0 or more; got {text!r}")
+    if not out:
+        raise argparse.ArgumentTypeError("name at least one episode")
     return tuple(out)
 
 
 def _add_execution(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("execution")
     g.add_argument(
-        "--jobs", type=int, metavar="N", help="cells at once: a local process pool (default: one per core; 1: here)"
+        "--jobs",
+        type=_int_in(1),
+        metavar="N",
+        help="cells at once: a local process pool (default: one per core; 1: here)",
     )
     g.add_argument(
         "--executor",
@@ -123,8 +150,10 @@ def _grouping_names() -> list[str]:
     return list(GROUPINGS)
 
 
-def _add_lmm(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("LMM (used only by --methods ...,lmm or --grouping lmm...)")
+def _add_lmm(
+    p: argparse.ArgumentParser, title: str = "LMM (used only by --methods ...,lmm or --grouping lmm...)"
+) -> None:
+    g = p.add_argument_group(title)
     g.add_argument(
         "--lmm-base-url",
         metavar="URL",
@@ -151,7 +180,7 @@ def _add_lmm(p: argparse.ArgumentParser) -> None:
 _EXIT_STATUS = (
     "exit status: 0 done; 2 an error you can fix (one line on stderr, nothing run); 3 finished, but in some cell "
     "that asks the model every decision fell back (no answer from the model: its row is the fallback's, the "
-    "episode line names the first error); 130 interrupted"
+    "episode line names the first error); 130 interrupted (Ctrl-C or SIGTERM; finished episodes are kept)"
 )
 
 
@@ -165,14 +194,26 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     run = sub.add_parser(
-        "run", help="the main job: compare dispatchers (Table I) on the default map", epilog=_EXIT_STATUS
+        "run",
+        help="the main job: compare dispatchers (Table I) on the default map",
+        description="The main job: FCFS, DF and the optimal assignment (and with --methods ...,lmm the model) "
+        "dispatch the same fleet on the same episodes; prints Table I (task completion times), writes the run "
+        "directory with its tables, a map picture, the paper's Fig. 4 BEV pair and report.html.",
+        epilog=_EXIT_STATUS,
     )
     _add_common(run)
     _add_experiment(run)
     _add_execution(run)
     run.set_defaults(func=cmd_run)
 
-    cmp_ = sub.add_parser("compare", help="run methods x episodes and print the Table I layout", epilog=_EXIT_STATUS)
+    cmp_ = sub.add_parser(
+        "compare",
+        help="run methods x episodes and print the Table I layout",
+        description="Every method of --methods on every episode of --episodes, on any map, fleet, planner and "
+        "grouping: prints Table I and a line per episode, writes the run directory (cells.csv, summary.csv, "
+        "paired.csv, table1.md/.csv/.tex, report.html). --resume finishes an interrupted one.",
+        epilog=_EXIT_STATUS,
+    )
     _add_common(cmp_)
     _add_experiment(cmp_)
     _add_execution(cmp_)
@@ -181,6 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
     ex = sub.add_parser(
         "experiment",
         help="run a grid of maps x fleets x methods x groupings x ... from a YAML file",
+        description="The cells of an experiment file (base: overrides, grid: axes; docs/experiments.md) on a "
+        "process pool or Ray; --dry-run lists them with the model calls they may make, --resume finishes an "
+        "interrupted grid.",
         epilog=_EXIT_STATUS,
     )
     ex.add_argument(
@@ -193,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--dry-run", action="store_true", help="list the cells (and the model calls of LMM cells); run none"
     )
     _add_execution(ex)
-    _add_lmm(ex)
+    _add_lmm(ex, "LMM (over the file's base:; used only by cells whose method is lmm or grouping lmm...)")
     ex.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
     ex.set_defaults(func=cmd_experiment)
 
@@ -207,8 +251,10 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("run_dir", metavar="RUN_DIR", help="a directory written by run or compare")
     rd.add_argument("--episode", metavar="NAME", help="episode folder, e.g. df-ep1 (default: the first)")
     rd.add_argument("--format", choices=["gif", "mp4"], default="gif", help="animation format (default gif)")
-    rd.add_argument("--size", type=int, metavar="PX", help="frame side in pixels (default 640)")
-    rd.add_argument("--fps", type=int, help="frames per second; one frame is one MPC round (default 10)")
+    rd.add_argument("--size", type=_int_in(16, 4096), metavar="PX", help="frame side in pixels, 16..4096 (default 640)")
+    rd.add_argument(
+        "--fps", type=_int_in(1, 100), help="frames per second, 1..100; one frame is one MPC round (default 10)"
+    )
     rd.add_argument("--view", choices=["map", "window"], default="map", help="whole map or a window (default map)")
     rd.add_argument("--out", metavar="FILE", help="output file (default RUN_DIR/episodes/NAME/bev.<format>)")
     rd.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
@@ -249,21 +295,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     q = memory_parser("list", "one line per record, newest first")
     q.add_argument("--kind", choices=["schedule", "group"], help="only records of this kind")
-    q.add_argument("--limit", type=int, default=20, metavar="N", help="at most N records (default 20)")
+    q.add_argument("--limit", type=_int_in(1), default=20, metavar="N", help="at most N records (default 20)")
+    q.add_argument("--json", action="store_true", help="one JSON object per record (no image or embedding)")
     q = memory_parser("show", "print a record's text and write its BEV image")
-    q.add_argument("id", type=int, metavar="ID")
+    q.add_argument("id", type=int, metavar="ID", help="the record's id (the first column of 'memory list')")
     q.add_argument("--out", metavar="DIR", default=".", help="where record-<ID>.png goes (default .)")
     q = memory_parser("export", "write the whole memory to one file")
-    q.add_argument("file", metavar="FILE")
-    q = memory_parser("import", "add the records of an exported file")
-    q.add_argument("file", metavar="FILE")
+    q.add_argument("file", metavar="FILE", help="a memory file (.sqlite, .sqlite3, .db) or JSON lines (.jsonl)")
+    q = memory_parser("import", "add the records of an exported file that the memory does not hold yet")
+    q.add_argument("file", metavar="FILE", help="what 'memory export' wrote (.sqlite or .jsonl)")
     q = memory_parser("clear", "delete every record")
     q.add_argument("--yes", action="store_true", help="really delete")
     memory_parser("stats", "records by kind, origin and embedder; capacity; size")
     q = memory_parser("seed", "fill the memory with baseline decisions (Hungarian, Manhattan) on generated episodes")
     q.add_argument("--map", metavar="NAME|PATH", help="map (default gridtown)")
     q.add_argument("--episodes", type=_episode_list, metavar="101-110", help="episodes (default 101-110)")
-    q.add_argument("--every", type=int, default=10, metavar="K", help="a grouping record every K rounds (default 10)")
+    q.add_argument(
+        "--every", type=_int_in(1), default=10, metavar="K", help="a grouping record every K rounds (default 10)"
+    )
     return parser
 
 
@@ -291,13 +340,20 @@ _FLAGS = {  # argparse dest -> (config section, field)
 
 def _config(args: argparse.Namespace):
     from lmmcodrive.config import apply_overrides, load_config
+    from lmmcodrive.errors import ConfigError
 
     overrides: dict = {}
     for dest, (section, key) in _FLAGS.items():
         value = getattr(args, dest, None)
         if value is not None:
             overrides.setdefault(section, {})[key] = list(value) if isinstance(value, tuple) else value
-    config = load_config(args.config, overrides)
+    config = load_config(args.config)
+    try:
+        config = apply_overrides(config, overrides)
+    except ConfigError as exc:  # a flag's value: name the flag
+        dotted = str(exc).split(":", 1)[0].split("[", 1)[0]
+        flag = next((f"--{d.replace('_', '-')}" for d, sk in _FLAGS.items() if ".".join(sk) == dotted), None)
+        raise ConfigError(f"{exc} ({flag})" if flag else str(exc)) from None
     # precedence of the endpoint: --lmm-base-url, then $OPENAI_BASE_URL, then the YAML, then OpenAI's
     env_url = os.environ.get("OPENAI_BASE_URL")
     if getattr(args, "lmm_base_url", None) is None and env_url:
@@ -321,21 +377,18 @@ def _resumed_config(args: argparse.Namespace):
     """The config of the run being resumed (its config.yaml); other options must not change it."""
     from pathlib import Path
 
-    import yaml
-
-    from lmmcodrive.config import ExperimentConfig, apply_overrides
     from lmmcodrive.errors import ConfigError
+    from lmmcodrive.experiment.rundir import read_run_config
 
     run_dir = Path(args.resume)
-    if not (run_dir / "config.yaml").is_file():
-        raise ConfigError(f"--resume {run_dir}: not a run directory (no config.yaml)")
+    config = read_run_config(run_dir, "--resume")
     changing = [f"--{d.replace('_', '-')}" for d in _FLAGS if getattr(args, d, None) is not None] + (
         ["--config"] if args.config else []
     ) + (["--out"] if args.out else [])  # fmt: skip
     if changing:
         raise ConfigError(f"--resume uses the run's own config.yaml; drop {', '.join(changing)}")
     args.out = str(run_dir)
-    return apply_overrides(ExperimentConfig(), yaml.safe_load((run_dir / "config.yaml").read_text(encoding="utf-8")))
+    return config
 
 
 def _executor(args: argparse.Namespace, cells: int) -> tuple[str, int]:
@@ -359,20 +412,27 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
 
     from lmmcodrive.experiment.compare import needs_model
     from lmmcodrive.experiment.grid import save_experiment
-    from lmmcodrive.experiment.rundir import create_run_dir, write_run_metadata
+    from lmmcodrive.experiment.rundir import create_run_dir, discard_run_dir, write_run_metadata
+    from lmmcodrive.experiment.runner import preflight
     from lmmcodrive.lmm.runtime import open_runtime
 
+    console = Console(stderr=True)
+    if experiment.size() > 100:  # building and checking a large grid takes a while: say what is coming
+        console.print(f"{experiment.size()} cells: preparing", markup=False, highlight=False)
     cells = experiment.cells()
     executor, jobs = _executor(args, len(cells))
-    console = Console(stderr=True)
     model_cells = [c for c in cells if needs_model(c.config, c.method)]
+    scenarios = preflight(cells)  # a bad map or a fleet that does not fit stops here, before any directory
     runtime = None
     if model_cells:  # fail here, in one line, if the model cannot be asked; describe it
         runtime = open_runtime(model_cells[0].config.lmm, memory=model_cells[0].config.memory)
+    resume = bool(getattr(args, "resume", None))
+    run_dir, created = None, False
     try:
-        resume = bool(getattr(args, "resume", None))
         maps = sorted({Path(c.config.map.name).stem for c in cells})
+        created = args.out is None or not Path(args.out).exists()
         run_dir = create_run_dir(args.runs_dir, f"{label}-{'-'.join(maps[:3])}", args.out, resume=resume)
+        _RUNNING["dir"] = run_dir
         if runtime is not None and runtime.experience is not None:
             runtime.experience.run = run_dir.name
         extra = {"lmm": runtime.describe()} if runtime is not None else {}
@@ -396,7 +456,11 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
         if executor != "serial" and runtime is not None:
             runtime.close()  # the workers open their own
             runtime = None
-        results = _run_with_progress(args, experiment, run_dir, executor, jobs, resume, console, runtime)
+        results = _run_with_progress(args, experiment, run_dir, executor, jobs, resume, console, runtime, scenarios)
+    except BaseException:
+        if run_dir is not None and not resume and discard_run_dir(run_dir, created):
+            _RUNNING.pop("dir", None)  # nothing finished: no run to resume, and nothing left behind
+        raise
     finally:
         if runtime is not None:
             runtime.close()
@@ -457,7 +521,7 @@ def _cell_line(run_dir, cell, result, k: int, n: int) -> str:
     return line + (f"; failed: {why}" if why else "")
 
 
-def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, console, runtime):
+def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, console, runtime, scenarios):
     import time
 
     from rich.progress import (
@@ -513,6 +577,7 @@ def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, consol
             resume,
             RunProgress(cell_done, sim_time),
             runtime,
+            scenario=next(iter(scenarios.values())) if len(scenarios) == 1 else None,  # built by the preflight
             ray_address=getattr(args, "ray_address", None),
         )
     if plain:
@@ -580,20 +645,23 @@ def _print_results(experiment, cells, results, run_dir, label, asked_model) -> l
 def cmd_render(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    import yaml
     from rich.progress import Progress
 
-    from lmmcodrive.config import ExperimentConfig, apply_overrides
     from lmmcodrive.errors import ConfigError
     from lmmcodrive.experiment.frames import load_frames
+    from lmmcodrive.experiment.rundir import read_run_config
     from lmmcodrive.maps import load_map
     from lmmcodrive.render.animate import write_animation
     from lmmcodrive.render.bev import BEVConfig
 
     run_dir = Path(args.run_dir)
-    if not (run_dir / "config.yaml").is_file():
-        raise ConfigError(f"{run_dir}: not a run directory (no config.yaml)")
-    config = apply_overrides(ExperimentConfig(), yaml.safe_load((run_dir / "config.yaml").read_text()))
+    config = read_run_config(run_dir)
+    out = Path(args.out) if args.out else None
+    if out is not None and out.suffix.lower() != f".{args.format}":
+        if out.suffix.lower() in (".gif", ".mp4") and not any(a.startswith("--format") for a in args.argv):
+            args.format = out.suffix.lower()[1:]
+        else:
+            raise ConfigError(f"--out {out}: a .{args.format} file for --format {args.format}")
     recorded = sorted(p.parent.name for p in (run_dir / "episodes").glob("*/frames.npz"))
     if not recorded:
         raise ConfigError(f"{run_dir}: no recorded episodes (run with render.record: true)")
@@ -603,7 +671,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     network = load_map(config.map.name, step=config.map.step)
     frames = load_frames(run_dir / "episodes" / name / "frames.npz", network)
     size = args.size or config.render.animation_size
-    out = Path(args.out) if args.out else run_dir / "episodes" / name / f"bev.{args.format}"
+    out = out or run_dir / "episodes" / name / f"bev.{args.format}"
     bev = BEVConfig(width=size, height=size, view=args.view, font_size=max(10, size // 64))
     with Progress(transient=True) as progress:
         task = progress.add_task(f"rendering {name}", total=len(frames))
@@ -629,10 +697,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_experiment(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    import yaml
-
     from lmmcodrive.errors import ConfigError
     from lmmcodrive.experiment.grid import experiment_from_dict, load_experiment
+    from lmmcodrive.files import read_yaml
 
     flags = {d: getattr(args, d) for d in _LMM_FLAGS if getattr(args, d, None) is not None}
     if args.resume:
@@ -641,9 +708,14 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             dropped += [f"--{d.replace('_', '-')}" for d in flags]
             raise ConfigError(f"--resume uses the run's own experiment.yaml; drop {', '.join(dropped)}")
         source = Path(args.resume) / "experiment.yaml"
+        if not Path(args.resume).is_dir():
+            raise ConfigError(f"--resume {args.resume}: no such directory")
         if not source.is_file():
             raise ConfigError(f"--resume {args.resume}: not an experiment run directory (no experiment.yaml)")
-        experiment = experiment_from_dict(yaml.safe_load(source.read_text(encoding="utf-8")))
+        try:
+            experiment = experiment_from_dict(read_yaml(source, "experiment file"))
+        except ConfigError as exc:
+            raise ConfigError(f"--resume {args.resume}: {exc}") from None
         args.out = args.resume
     elif args.file:
         experiment = load_experiment(args.file, _overrides(flags))
@@ -670,6 +742,7 @@ def _dry_run(experiment, args) -> int:
     from lmmcodrive.experiment.compare import needs_model
     from lmmcodrive.experiment.runner import expected_cell_calls
 
+    print(f"{experiment.size()} cells", flush=True)  # before any work: a grid can be large
     cells = experiment.cells()
     executor, jobs = _executor(args, len(cells))
     total = 0
@@ -701,6 +774,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_map(args: argparse.Namespace) -> int:
+    import shutil
+    import time
     from pathlib import Path
 
     from rich.console import Console
@@ -709,13 +784,25 @@ def cmd_map(args: argparse.Namespace) -> int:
     from lmmcodrive.errors import ConfigError
     from lmmcodrive.experiment.preview import run_preview
     from lmmcodrive.experiment.rundir import create_run_dir, write_run_metadata
+    from lmmcodrive.maps import load_map
 
     config = _config(args)
     if config.preview.trips < 1:
         raise ConfigError("--trips must be at least 1")
+    t0 = time.perf_counter()
+    network = load_map(config.map.name, step=config.map.step)  # a bad map stops here, before any directory
+    load_s = time.perf_counter() - t0
+    created = args.out is None or not Path(args.out).exists()
     run_dir = create_run_dir(args.runs_dir, f"map-{Path(config.map.name).stem}", args.out)
-    write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *args.argv]))
-    summary = run_preview(config, run_dir)
+    try:
+        write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *args.argv]))
+        summary = {**run_preview(config, run_dir, network), "load_s": round(load_s, 3)}
+    except BaseException:
+        for name in ("config.yaml", "run.json", "map.png", "summary.json"):
+            (run_dir / name).unlink(missing_ok=True)
+        if created:
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
     table = Table(title=f"lmmcodrive map: {summary['map']}", show_header=False)
     table.add_column("key", no_wrap=True)  # keys stay whole: scripts and users grep for them
     table.add_column("value", overflow="fold")
@@ -743,7 +830,6 @@ def cmd_memory(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from rich.console import Console
-    from rich.table import Table
 
     from lmmcodrive.errors import ConfigError
     from lmmcodrive.lmm.memory import MemoryStore, default_memory_path
@@ -753,33 +839,47 @@ def cmd_memory(args: argparse.Namespace) -> int:
     action = args.memory_command
     if action in ("list", "show", "export", "stats") and not path.is_file():
         raise ConfigError(f"--memory {path}: no memory there (lmmcodrive memory seed makes one)")
+    if action == "import":
+        from lmmcodrive.lmm.memory import read_export
+
+        incoming = read_export(args.file)  # a bad file stops here, before the memory is created
+    if action == "export":
+        from lmmcodrive.lmm.memory import export_kind
+
+        export_kind(Path(args.file))
     store = MemoryStore(path, config.memory.capacity, readonly=action in ("list", "show", "export", "stats"))
     console = Console(soft_wrap=True)
     try:
         if action == "list":
-            table = Table(title=f"{path} ({len(store)} records)")
-            for col in ("id", "kind", "origin", "pinned", "episode", "time", "embedder", "outcome", "lesson"):
-                table.add_column(col)
-            for r in store.records(args.kind, args.limit):
-                outcome = "" if r.outcome is None else json.dumps(r.outcome)[:40]
-                table.add_row(str(r.id), r.kind, r.origin, "yes" if r.pinned else "", r.episode, f"{r.time:.1f}",
-                              r.embedder or "", outcome, (r.lesson or "")[:40])  # fmt: skip
-            console.print(table)
+            records = store.records(args.kind, args.limit)
+            if args.json:
+                for r in records:
+                    print(json.dumps(r.summary()))
+                return 0
+            print(f"{path} ({len(store)} records{f', {len(records)} shown' if len(records) < len(store) else ''})")
+            head = ("id", "kind", "origin", "pin", "episode", "t [s]", "embedder", "outcome / lesson")
+            rows = [(str(r.id), r.kind, r.origin, "yes" if r.pinned else "", r.episode, f"{r.time:.0f}",
+                     r.embedder or "", _outcome_text(r)) for r in records]  # fmt: skip
+            for line in _fit_table(head, rows, right=(0, 5)):
+                print(line)
         elif action == "show":
+            from lmmcodrive.files import atomic_path
+
             r = store.get(args.id)
             if r is None:
                 raise ConfigError(f"{path}: no record {args.id}")
+            out = Path(args.out) / f"record-{r.id}.png"
             print(json.dumps(r.summary(), indent=2))
             print(f"\n[prompt]\n{r.prompt}\n\n[response]\n{r.response}\n\n[decision]\n{json.dumps(r.decision)}")
             if r.image is not None:
-                out = Path(args.out) / f"record-{r.id}.png"
-                out.parent.mkdir(parents=True, exist_ok=True)
-                out.write_bytes(r.image)
+                with atomic_path(out, "--out") as tmp:
+                    tmp.write_bytes(r.image)
                 print(f"\nwrote {out}")
         elif action == "export":
             print(f"wrote {store.export(args.file)} records to {args.file}")
         elif action == "import":
-            print(f"imported {store.import_from(args.file)} records into {path} (now {len(store)})")
+            added = store.add_records(incoming)
+            print(f"imported {added} new records into {path} (now {len(store)}; records it held already are skipped)")
         elif action == "clear":
             if not args.yes:
                 raise ConfigError(f"memory clear deletes all {len(store)} records of {path}: add --yes")
@@ -791,6 +891,40 @@ def cmd_memory(args: argparse.Namespace) -> int:
     finally:
         store.close()
     return 0
+
+
+def _fit_table(head, rows, right=(), width: int | None = None) -> list[str]:
+    """Plain text columns, one line per row, that fit the terminal (``$COLUMNS``, else 80): every column but
+    the last as wide as its widest entry, the last cut to what is left (with an ellipsis)."""
+    import shutil
+
+    width = width or shutil.get_terminal_size((80, 24)).columns
+    widths = [max(len(str(r[j])) for r in [head, *rows]) for j in range(len(head) - 1)]
+    room = max(10, width - sum(widths) - 2 * len(widths))
+    out = []
+    for row in [head, *rows]:
+        pairs = enumerate(zip(row[:-1], widths, strict=True))
+        cells = [str(v).rjust(w) if j in right else str(v).ljust(w) for j, (v, w) in pairs]
+        last = str(row[-1])
+        cells.append(last if len(last) <= room else last[: room - 1] + "\u2026")
+        out.append("  ".join(cells).rstrip())
+    return out
+
+
+def _outcome_text(record) -> str:
+    """A record's outcome in a few words (the mean pick-up wait of a schedule, a grouping's collisions and closest
+    distance), then its lesson."""
+    parts = []
+    out = record.outcome or {}
+    if "waits" in out:
+        waits = [w for w in out["waits"].values() if w is not None]
+        parts.append(f"{len(waits)}/{len(out['waits'])} picked up" + (f", wait {sum(waits) / len(waits):.0f} s"
+                                                                       if waits else ""))  # fmt: skip
+    if "collisions" in out:
+        parts.append(f"{out['collisions']} collisions, closest {out.get('min_distance', float('nan')):.1f} m")
+    if record.lesson:
+        parts.append("lesson: " + " ".join(record.lesson.split()))
+    return "; ".join(parts)
 
 
 def _seed(args, config, store) -> int:
@@ -819,11 +953,21 @@ def _seed(args, config, store) -> int:
 
 
 def cmd_maps(args: argparse.Namespace) -> int:
-    from lmmcodrive.maps import MAPS_ENV, available_maps
+    from lmmcodrive.errors import MapError
+    from lmmcodrive.maps import MAPS_ENV, available_maps, load_map
 
-    for name, where in available_maps().items():
-        print(f"{name}\t{where}")
-    if len(available_maps()) == 1:
+    directory = os.environ.get(MAPS_ENV)
+    if directory and not os.path.isdir(directory):
+        print(f"lmmcodrive: {MAPS_ENV}={directory}: no such directory", file=sys.stderr)
+    found = available_maps()
+    for name, where in found.items():  # each is loaded: a file that does not load is listed as such
+        try:
+            summary = load_map(name if where.startswith("built-in") else where).summary()
+            state = f"{summary['component_lane_km']:g} lane-km driven, {summary['junctions']} junctions"
+        except MapError as exc:
+            state = f"does not load: {str(exc).removeprefix(where + ': ')}"
+        print(f"{name}\t{where}\t{state}")
+    if len(found) == 1:
         print(f"(set {MAPS_ENV} to a directory of .xodr files to name more maps)")
     return 0
 
@@ -836,14 +980,39 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.INFO if args.__dict__.get("verbose") else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    previous = _on_sigterm()
     try:
         return args.func(args)
     except LMMCoDriveError as exc:
         print(f"lmmcodrive: error: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR
-    except KeyboardInterrupt:
-        print("lmmcodrive: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        what = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
+        run_dir = _RUNNING.get("dir")
+        kept = f"; finished episodes are kept: --resume {run_dir} runs the rest" if run_dir is not None else ""
+        print(f"lmmcodrive: {what}{kept}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        _RUNNING.clear()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as Ctrl-C is: running cells stop, finished ones are kept, one line says where."""
+
+
+def _on_sigterm():
+    """Turn SIGTERM into ``Terminated`` in the main thread (the previous handler, to restore; None elsewhere)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise Terminated()
+
+    return signal.signal(signal.SIGTERM, handler)
 
 
 if __name__ == "__main__":

@@ -162,7 +162,8 @@ def test_a_killed_grid_resumes_to_the_same_tables(serial_run, tmp_path):
     assert {n: (killed / "episodes" / n / "metrics.json").stat().st_mtime_ns for n in finished} == kept
 
 
-def test_ctrl_c_stops_the_pool_and_leaves_no_cell_taken_as_finished(tmp_path):
+@pytest.mark.parametrize(("sig", "word"), [(signal.SIGINT, "interrupted"), (signal.SIGTERM, "terminated (SIGTERM)")])
+def test_ctrl_c_stops_the_pool_and_leaves_no_cell_taken_as_finished(tmp_path, sig, word):
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(GRID))
     out = tmp_path / "run"
@@ -180,9 +181,13 @@ def test_ctrl_c_stops_the_pool_and_leaves_no_cell_taken_as_finished(tmp_path):
     while not [p for p in out.glob("episodes/.*.partial")]:
         assert proc.poll() is None and time.time() < deadline
         time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130 and "interrupted" in err
+    assert proc.returncode == 130 and word in err and "Traceback" not in err
+    if not list(out.glob("episodes/*/metrics.json")):  # stopped before a cell finished: no run, nothing left
+        assert not out.exists() and "--resume" not in err
+        return
+    assert f"--resume {out}" in err
     snapshot = sorted(p.name for p in (out / "episodes").iterdir())
     time.sleep(2.0)
     assert sorted(p.name for p in (out / "episodes").iterdir()) == snapshot  # the workers stopped

@@ -54,7 +54,7 @@ def test_a_comparison_keeps_the_episode_names_of_compare():
     [
         ({"grid": {"colours": ["red"]}}, "grid.colours: unknown axis"),
         ({"grid": {"planner.nope": [1]}}, "planner.nope: unknown key"),
-        ({"grid": {"vehicles": [0]}}, "fleet.vehicles: need at least one vehicle"),
+        ({"grid": {"vehicles": [0]}}, "fleet.vehicles: must be at least 1, got 0"),
         ({"grid": {"methods": ["df", "magic"]}}, "unknown method 'magic'"),
         ({"grid": {"episodes": "4-1"}}, "grid.episodes"),
         ({"grid": {"vehicles": []}}, "grid.vehicles: empty axis"),
@@ -102,8 +102,9 @@ def test_dry_run_lists_cells_and_model_calls(tmp_path, capsys):
     assert main(["experiment", str(path), "--dry-run", "--lmm-model", "vl-7b", "--lmm-base-url", "http://h:8/v1"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert "LMM vl-7b at h:8, cache default (record)" in out  # flags go over the file's base:
-    assert out[0].startswith("df-ep1\t") and "LMM" not in out[0]
-    assert out[2].startswith("lmm-ep1\t") and "<= 10 scheduling + 0 grouping calls" in out[2]
+    assert out[0] == "4 cells"  # the count first, before any cell is built
+    assert out[1].startswith("df-ep1\t") and "LMM" not in out[1]
+    assert out[3].startswith("lmm-ep1\t") and "<= 10 scheduling + 0 grouping calls" in out[3]
     assert out[-1].startswith("4 cells,") and "model calls at most 20" in out[-1]
     assert not (tmp_path / "runs").exists()
 

@@ -85,4 +85,4 @@ def test_resume_refuses_options_that_would_change_the_run(tmp_path):
     bad = _cli("compare", "--resume", str(out), "--vehicles", "5")
     assert bad.returncode == 2 and "drop --vehicles" in bad.stderr
     missing = _cli("compare", "--resume", str(tmp_path / "nothing"))
-    assert missing.returncode == 2 and "not a run directory" in missing.stderr
+    assert missing.returncode == 2 and "nothing: no such directory" in missing.stderr

@@ -84,13 +84,16 @@ def setting_keys(rows: Sequence[dict]) -> list[str]:
     return [k for k in rows[0] if k in SETTING or "." in k] if rows else list(SETTING)
 
 
-def write_rows_csv(path: Path, rows: Sequence[dict]) -> None:
+def write_rows_csv(path: Path, rows: Sequence[dict], header: Sequence[str] = ()) -> None:
+    """``rows`` as CSV, written whole (``files.write_text``); with no rows, the ``header`` alone."""
+    from lmmcodrive.files import write_text
+
     out = io.StringIO()
-    if rows:
-        writer = csv.DictWriter(out, fieldnames=list(rows[0]))
+    writer = csv.DictWriter(out, fieldnames=list(rows[0]) if rows else list(header))
+    if rows or header:
         writer.writeheader()
-        writer.writerows(rows)
-    path.write_text(out.getvalue(), encoding="utf-8")
+    writer.writerows(rows)
+    write_text(path, out.getvalue())
 
 
 def write_parquet(path: Path, rows: Sequence[dict]) -> None:
@@ -102,13 +105,16 @@ def write_parquet(path: Path, rows: Sequence[dict]) -> None:
 
 
 def write_tables(run_dir: Path, experiment: Experiment, cells: Sequence[Cell], results: Sequence[EpisodeResult]):
-    """cells.csv/.parquet, summary.csv, paired.csv and Table I (one section per setting)."""
+    """cells.csv/.parquet, summary.csv, paired.csv and Table I (one section per setting), each written whole."""
+    from lmmcodrive.files import write_text
+
     rows = cell_rows(experiment, cells, results)
     write_rows_csv(run_dir / "cells.csv", rows)
     write_parquet(run_dir / "cells.parquet", rows)
     write_rows_csv(run_dir / "summary.csv", summary_rows(rows, setting_keys(rows)))
-    write_rows_csv(run_dir / "paired.csv", paired_rows(rows, setting_keys(rows)))
     keys = setting_keys(rows)
+    paired_header = [*keys, "metric", "a", "b", "diff", "ci_low", "ci_high", "n", "p"]  # a one-method run: no pairs
+    write_rows_csv(run_dir / "paired.csv", paired_rows(rows, keys), paired_header)
     groups = settings(rows)
     md, tex = [], []
     for setting in groups:
@@ -119,10 +125,10 @@ def write_tables(run_dir: Path, experiment: Experiment, cells: Sequence[Cell], r
             tex.append(f"% {title}")
         md.append(table1_markdown(members) + "\n")
         tex.append(table1_latex(members))
-    (run_dir / "table1.md").write_text("\n".join(md), encoding="utf-8")
-    (run_dir / "table1.tex").write_text("\n".join(tex), encoding="utf-8")
+    write_text(run_dir / "table1.md", "\n".join(md))
+    write_text(run_dir / "table1.tex", "\n".join(tex))
     if len(groups) == 1:
-        (run_dir / "table1.csv").write_text(table1_csv(results), encoding="utf-8")
+        write_text(run_dir / "table1.csv", table1_csv(results))
     else:  # the long table, setting columns first
         write_rows_csv(run_dir / "table1.csv", rows)
     return rows

@@ -47,9 +47,20 @@ class FrameLog:
 
 
 def load_frames(path: Path, network: RoadNetwork) -> list[WorldSnapshot]:
-    """The snapshots saved by ``FrameLog.save``, on ``network``."""
-    with np.load(path) as z:
-        data = {k: z[k] for k in z.files}
+    """The snapshots saved by ``FrameLog.save``, on ``network``; ``ConfigError`` naming the file when it is
+    damaged (truncated, or not such an archive)."""
+    import zipfile
+
+    from lmmcodrive.errors import ConfigError
+
+    try:
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+        missing = [k for k in (*_FIELDS, "vehicle_ids", "request_ids", "footprint") if k not in data]
+        if missing:
+            raise ValueError(f"no {', '.join(missing)}")
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile, AttributeError) as exc:
+        raise ConfigError(f"{path}: damaged frames file, cannot be read ({exc})") from None
     length, width, offset = (float(v) for v in data["footprint"])
     frames = []
     for k in range(len(data["time"])):

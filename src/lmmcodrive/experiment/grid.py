@@ -23,7 +23,9 @@ forms too). A cell's directory, ``episodes/<name>``, is named by the axes that v
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,9 +81,17 @@ class Experiment:
     axes: dict[str, list[dict[str, Any]]]
     source: dict
 
+    def size(self) -> int:
+        """The number of cells, without building them."""
+        return math.prod(len(v) for v in self.axes.values())
+
     def cells(self) -> list[Cell]:
         """Every combination of the axes' values, in the grid's order (the last axis varies fastest), with the
-        method and episode axes innermost so that a map's cells run together."""
+        method and episode axes innermost so that a map's cells run together (built once, then kept)."""
+        return self._cells
+
+    @functools.cached_property
+    def _cells(self) -> list[Cell]:
         inner = {"schedule.methods": 1, "episode.episodes": 2}
         order = sorted(self.axes, key=lambda a: inner.get(a, 0))
         varying = {a for a in order if len(self.axes[a]) > 1}
@@ -209,13 +219,10 @@ def experiment_from_dict(data: Any, name: str = "experiment") -> Experiment:
 def load_experiment(path: str | Path, overrides: dict | None = None) -> Experiment:
     """Read an experiment file (see the module docstring); ``overrides`` (nested, e.g. from command-line flags)
     go over its ``base:``."""
+    from lmmcodrive.files import read_yaml
+
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such experiment file")
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    data = read_yaml(path, "experiment file")
     if overrides:
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: expected a mapping with base: and grid:")

@@ -34,10 +34,11 @@ def random_trips(router: Router, rng: np.random.Generator, n: int, min_trip: flo
     return routes
 
 
-def run_preview(config: ExperimentConfig, run_dir: Path) -> dict[str, Any]:
-    """Write ``map.png`` and ``summary.json`` into ``run_dir``; return the summary."""
+def run_preview(config: ExperimentConfig, run_dir: Path, network=None) -> dict[str, Any]:
+    """Write ``map.png`` and ``summary.json`` into ``run_dir``; return the summary. ``network``: the map loaded
+    already (else it is loaded here)."""
     t0 = time.perf_counter()
-    network = load_map(config.map.name, step=config.map.step)
+    network = network or load_map(config.map.name, step=config.map.step)
     if not config.routing.lane_changes:
         network = network.without_lane_changes()
     load_s = time.perf_counter() - t0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import re
+import shutil
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -34,15 +35,54 @@ def git_revision(path: Path | None = None) -> str | None:
     return rev or None
 
 
+# what a run directory holds before its first episode finishes (and nothing else)
+SKELETON = ("config.yaml", "run.json", "experiment.yaml", "episodes", "map.png")
+
+
+def finished_episodes(path: str | Path) -> int:
+    """How many finished episodes (cells) the run directory ``path`` holds."""
+    return sum(1 for _ in Path(path).glob("episodes/*/metrics.json"))
+
+
+def is_skeleton(path: Path) -> bool:
+    """True where ``path`` holds nothing but what a run writes before its first episode finishes: not a run."""
+    return all(p.name in SKELETON for p in path.iterdir()) and finished_episodes(path) == 0
+
+
+def discard_run_dir(path: Path, created: bool) -> bool:
+    """Remove what a command that stopped before its first finished episode wrote into ``path`` (the directory
+    too, where the command ``created`` it); True if it did. A directory with a finished episode is kept."""
+    if not path.is_dir() or finished_episodes(path) or not is_skeleton(path):
+        return False
+    if created:
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        for name in SKELETON:
+            target = path / name
+            if target.is_dir():
+                shutil.rmtree(target, ignore_errors=True)
+            elif target.exists():
+                target.unlink()
+    return True
+
+
 def create_run_dir(base: str | Path, label: str, out: str | Path | None = None, resume: bool = False) -> Path:
     """Make ``out`` if given, else ``base/<UTC time>-<label>`` (a suffix keeps names unique). An ``out`` that holds
-    files already is refused unless ``resume`` (finishing that run)."""
+    a run already (a finished episode) is refused unless ``resume`` (finishing that run), as is one that holds
+    files that are not a run; one that holds only what a run writes before its first episode (a run that failed
+    at its start) is reused."""
     if out is not None:
         path = Path(out)
+        if path.exists() and not path.is_dir():
+            raise ConfigError(f"--out {path}: a file, not a directory")
         if path.is_dir() and any(path.iterdir()) and not resume:
-            raise ConfigError(
-                f"--out {path}: already holds a run; finish it with --resume {path}, or choose another directory"
-            )
+            if finished_episodes(path):
+                raise ConfigError(
+                    f"--out {path}: already holds a run; finish it with --resume {path}, or choose another directory"
+                )
+            if not is_skeleton(path):
+                raise ConfigError(f"--out {path}: holds files that are not a run; choose an empty or new directory")
+            discard_run_dir(path, created=False)  # what a failed start left: not a run
         try:
             path.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -60,6 +100,26 @@ def create_run_dir(base: str | Path, label: str, out: str | Path | None = None, 
     except OSError as exc:
         raise ConfigError(f"{path}: cannot create the run directory ({exc.strerror or exc})") from exc
     return path
+
+
+def read_run_config(run_dir: str | Path, flag: str | None = None):
+    """The resolved config a run saved (``config.yaml``), read back; ``ConfigError`` naming the file when it is
+    missing or damaged."""
+    from lmmcodrive.config import ExperimentConfig, apply_overrides
+    from lmmcodrive.files import read_yaml
+
+    run_dir = Path(run_dir)
+    where = f"{flag} {run_dir}" if flag else str(run_dir)
+    if not run_dir.is_dir():
+        raise ConfigError(f"{where}: {'a file, not a run directory' if run_dir.exists() else 'no such directory'}")
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        raise ConfigError(f"{where}: not a run directory (no config.yaml)")
+    data = read_yaml(path, "run config")
+    try:
+        return apply_overrides(ExperimentConfig(), data or {})
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: damaged, or written by another version ({exc})") from None
 
 
 def _redact_word(word: str) -> str:

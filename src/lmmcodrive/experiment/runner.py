@@ -23,6 +23,7 @@ import contextlib
 import csv
 import dataclasses
 import json
+import logging
 import os
 import platform
 import shutil
@@ -37,6 +38,7 @@ from lmmcodrive.errors import ConfigError, ExperimentError
 from lmmcodrive.experiment.episode import EpisodeResult, Scenario, run_episode
 from lmmcodrive.experiment.grid import Cell
 
+log = logging.getLogger(__name__)
 EXECUTORS = ("serial", "pool", "ray")
 PROGRESS_EVERY = 10  # rounds between simulated-time reports from pool workers
 
@@ -50,17 +52,25 @@ def partial_cell_dir(run_dir: Path, name: str) -> Path:
 
 
 def _read_rows(path: Path) -> list[dict]:
-    with path.open(newline="", encoding="utf-8") as f:
-        return list(csv.DictReader(f)) if path.stat().st_size else []
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            return list(csv.DictReader(f)) if path.stat().st_size else []
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ConfigError(f"{path}: damaged table, cannot be read ({exc})") from None
 
 
 def load_cell(run_dir: Path, name: str) -> EpisodeResult | None:
-    """A finished cell read back (metrics, requests, rounds; no frames), or None if it is not finished."""
+    """A finished cell read back (metrics, requests, rounds; no frames), or None if it is not finished;
+    ``ConfigError`` naming the file when one of them is damaged."""
+    from lmmcodrive.files import read_json
+
     out = cell_dir(run_dir, name)
     if not (out / "metrics.json").is_file():
         return None
-    metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
-    info = json.loads((out / "cell.json").read_text(encoding="utf-8")) if (out / "cell.json").is_file() else {}
+    metrics = read_json(out / "metrics.json", "metrics file")
+    info = read_json(out / "cell.json", "cell file") if (out / "cell.json").is_file() else {}
+    if not isinstance(metrics, dict) or not isinstance(info, dict):
+        raise ConfigError(f"{out}: damaged cell files (metrics.json and cell.json hold JSON objects)")
     method = info.get("method") or name.rsplit("-ep", 1)[0].rsplit("-", 1)[-1]
     episode = int(info.get("episode") or name.rsplit("-ep", 1)[1])
     return EpisodeResult(method, episode, metrics, _read_rows(out / "requests.csv"), _read_rows(out / "rounds.csv"))
@@ -112,10 +122,14 @@ class _Resources:
         self.budget_share = budget_share
         self._warm: set[str] = set()
 
+    @staticmethod
+    def key(config: ExperimentConfig) -> str:
+        return json.dumps([to_dict(config.map), to_dict(config.routing), to_dict(config.demand)], sort_keys=True)
+
     def scenario(self, config: ExperimentConfig) -> Scenario:
         from lmmcodrive.experiment.compare import build_scenario
 
-        key = json.dumps([to_dict(config.map), to_dict(config.routing), to_dict(config.demand)], sort_keys=True)
+        key = self.key(config)
         if self._given_scenario is not None and not self._scenarios:
             self._scenarios[key] = self._given_scenario
         if key not in self._scenarios:
@@ -137,7 +151,7 @@ class _Resources:
         self._warm.add(config.planner.name)
         scenario = self.scenario(config)
         rng = np.random.default_rng(0)
-        requests = generate_requests(scenario.points, scenario.distances, rng, config.demand)
+        requests = generate_requests(scenario.points, scenario.distances, rng, config.demand, config.episode.time_cap)
         world = World(scenario.network, scenario.router, config, requests, rng, scenario.points)
         problem = world.planning_problem()
         if config.planner.name != "independent" and len(problem.x0) > 1:
@@ -388,6 +402,31 @@ class Progress:
     sim_time: Callable[[str, float | None], None] | None = None
 
 
+def preflight(cells: Sequence[Cell]) -> dict[str, Scenario]:
+    """What would stop the cells at their start, found before any run directory exists: each distinct map is
+    loaded with its request points (a bad map, no two points a trip apart), and the largest fleet asked of it is
+    placed (too many vehicles). The scenarios built, by their key, for reuse."""
+    import numpy as np
+
+    from lmmcodrive.sim.demand import generate_requests
+    from lmmcodrive.sim.world import min_spawn_separation, spawn_points
+
+    resources = _Resources()
+    largest: dict[str, Cell] = {}
+    for cell in cells:
+        key = resources.key(cell.config)
+        resources.scenario(cell.config)
+        if key not in largest or cell.config.fleet.vehicles > largest[key].config.fleet.vehicles:
+            largest[key] = cell
+    for cell in largest.values():
+        config, scenario = cell.config, resources.scenario(cell.config)
+        rng = np.random.default_rng(cell.episode)
+        generate_requests(scenario.points, scenario.distances, rng, config.demand, config.episode.time_cap)
+        spawn_points(scenario.network, rng, config.fleet.vehicles, config.fleet.spawn_separation,
+                     min_spawn_separation(config.vehicle))  # fmt: skip
+    return dict(resources._scenarios)
+
+
 def run_cells(
     cells: Sequence[Cell],
     run_dir: Path,
@@ -409,7 +448,11 @@ def run_cells(
     from lmmcodrive.lmm.session import model_failed
 
     for cell in cells:
-        done = load_cell(run_dir, cell.name) if resume else None
+        try:
+            done = load_cell(run_dir, cell.name) if resume else None
+        except ConfigError as exc:
+            log.warning("%s; running the cell again", exc)
+            done = None
         if done is not None and model_failed(done.metrics):
             done = None  # the model answered none of its questions: run it again (the server may be up now)
         if done is None:

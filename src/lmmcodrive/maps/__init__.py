@@ -56,6 +56,15 @@ def resolve_map(spec: str | os.PathLike | None) -> Path | str:
     if path.suffix.lower() == ".xodr" or os.sep in text or path.is_file():
         return path
     directory = _maps_dir()
+    named = (
+        directory is not None
+        and directory.is_dir()
+        and any(c.stem.lower() == text.lower() for c in directory.glob("*.xodr"))
+    )
+    if path.is_dir() and not named:
+        return path  # read_xodr says it is a directory
+    if directory is not None and not directory.is_dir():
+        raise MapError(f"{text}: not a map file, and {MAPS_ENV}={directory} is no such directory")
     if directory is None:
         raise MapError(
             f"{text}: not a map file and not the built-in '{BUILTIN_TOWN}'; "

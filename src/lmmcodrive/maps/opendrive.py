@@ -36,12 +36,16 @@ _NEVER_CROSS = {"Solid", "SolidSolid", "Curb", "Grass"}
 def read_xodr(path: str | Path) -> str:
     """Read an ``.xodr`` file as text; ``MapError`` naming the file if it is missing or unreadable."""
     path = Path(path)
+    if path.is_dir():
+        raise MapError(f"{path}: a directory, not a map file (name an .xodr file, or set LMMCODRIVE_MAPS to it)")
     if not path.is_file():
         raise MapError(f"{path}: no such map file")
     try:
         return path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MapError(f"{path}: cannot read map file ({exc})") from exc
+    except UnicodeDecodeError:
+        raise MapError(f"{path}: not a text file (an OpenDRIVE map is XML text)") from None
+    except OSError as exc:
+        raise MapError(f"{path}: cannot read map file ({exc.strerror or exc})") from None
 
 
 def validate_xodr(text: str, source: str) -> None:
@@ -198,7 +202,13 @@ def network_from_xodr(
         starts.setdefault(_key(a), a)
         starts.setdefault(_key(b), b)
     if not starts:
-        raise MapError(f"{source}: the map has no driving lanes")
+        driving = sum(1 for lane in ET.fromstring(text).iter("lane") if lane.get("type") == "driving")
+        if driving:
+            raise MapError(
+                f"{source}: its {driving} driving lane{'s' if driving > 1 else ''} continue into no other lane "
+                "(the lane graph is empty: roads need links, or junctions, between them to be driven)"
+            )
+        raise MapError(f'{source}: the map has no driving lanes (no <lane type="driving">)')
     keys = {k: i for i, k in enumerate(starts)}
     succ: dict[int, list[int]] = {i: [] for i in keys.values()}
     for a, b in topology:

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import imageio.v2 as imageio
 
+from lmmcodrive.errors import ConfigError
+from lmmcodrive.files import atomic_path
 from lmmcodrive.render.bev import BEVConfig, BEVRenderer
 from lmmcodrive.sim.snapshot import WorldSnapshot
 
@@ -19,15 +21,18 @@ def write_animation(
     on_frame: Callable[[int], None] | None = None,
 ) -> Path:
     """Render ``frames`` and write them to ``path`` (``.gif`` or ``.mp4``); returns the path. ``config`` defaults
-    to 640 x 640 frames of the whole map."""
+    to 640 x 640 frames of the whole map. The file is written under a temporary name and renamed when complete,
+    so a failed render never replaces a good animation."""
     config = config or BEVConfig(width=640, height=640)
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in (".gif", ".mp4"):
-        raise ValueError(f"animation format must be .gif or .mp4, not {suffix or 'none'}")
+        raise ConfigError(f"{path}: an animation is a .gif or .mp4 file, not {suffix or 'one without extension'}")
+    if not 1 <= fps <= 100:
+        raise ConfigError(f"fps: must be in 1..100, got {fps}")
     renderer = BEVRenderer()
     kwargs = {"duration": 1000.0 / fps, "loop": 0} if suffix == ".gif" else {"fps": fps, "macro_block_size": 1}
-    with imageio.get_writer(path, **kwargs) as writer:
+    with atomic_path(path) as tmp, imageio.get_writer(tmp, **kwargs) as writer:
         for k, frame in enumerate(frames):
             writer.append_data(renderer.render(frame, config)[0])
             if on_frame is not None:
