@@ -416,7 +416,7 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
     from lmmcodrive.experiment.runner import preflight
     from lmmcodrive.lmm.runtime import open_runtime
 
-    console = Console(stderr=True)
+    console = Console(stderr=True, soft_wrap=True)  # a line per message: logs and scripts read them whole
     if experiment.size() > 100:  # building and checking a large grid takes a while: say what is coming
         console.print(f"{experiment.size()} cells: preparing", markup=False, highlight=False)
     cells = experiment.cells()
@@ -822,7 +822,7 @@ def cmd_lmm_check(args: argparse.Namespace) -> int:
     width = max(len(k) for k in result)
     for key, value in result.items():
         print(f"{key:<{width}}  {value}")
-    return 0 if result["reachable"] else 1
+    return 0 if result["reachable"] and "error" not in result else 1  # 1: the question got no answer
 
 
 def cmd_memory(args: argparse.Namespace) -> int:
@@ -985,6 +985,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.func(args)
     except LMMCoDriveError as exc:
         print(f"lmmcodrive: error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except OSError as exc:  # the file system said no (a full disk, a permission) where no check above caught it
+        if args.__dict__.get("verbose"):
+            raise
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"lmmcodrive: error: {exc.strerror or exc}{where} (-v shows where)", file=sys.stderr)
         return EXIT_USER_ERROR
     except KeyboardInterrupt as exc:
         what = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"

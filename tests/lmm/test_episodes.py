@@ -304,3 +304,19 @@ def test_an_lmm_grouping_row_carries_the_models_share_of_groupings(serve, tmp_pa
     rc, out = _run(tmp_path, "grp", "--methods", "df", "--grouping", "lmm", "--lmm-base-url", server.url)
     assert rc == 0
     assert set(_table_rows(out / "table1.md")) == {"DF (LMM grouping 100 %)"}
+
+
+def test_lmm_check_tells_an_image_the_server_dropped_from_one_it_saw(serve, capsys):
+    from tests.lmm.server import Reply, completion
+
+    def responder(body, n):  # a text-only model behind a chat template that skips image parts
+        out = completion(body, '{"vehicles": 2}')
+        text = [m["content"] if isinstance(m["content"], str) else "" for m in body["messages"]]
+        out["usage"]["prompt_tokens"] = 5 + sum(len(t) for t in text) // 4
+        return Reply(body=out)
+
+    server = serve(responder)
+    assert main(["lmm", "check", "--lmm-base-url", server.url]) == 0
+    rows = dict(line.split(None, 1) for line in capsys.readouterr().out.splitlines())
+    assert rows["images"].startswith("accepted, not seen (the prompt counted 5 tokens with the image and ")
+    assert rows["answer_correct"] == "None" and len(server.requests) == 2

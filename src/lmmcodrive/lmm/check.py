@@ -2,7 +2,8 @@
 
 It draws a 384 px scheduling BEV of the built-in town with three vehicles and asks how many vehicles the image
 shows, and reports: whether the endpoint answered, the model the server names, whether it takes images (asked
-again without the image when the image is refused) and JSON-schema output (the strictest answer format it
+again without the image when the image is refused; when it is accepted, asked again without it to compare the
+prompt tokens, since a server may accept an image and drop it) and JSON-schema output (the strictest answer format it
 accepted, and each format it refused with the server's reason), whether the answer was right, latency and tokens.
 Nothing is cached and no retries are made. The URL is checked before any call; OpenAI's endpoint without a key is
 reported as such, and an endpoint that cannot be reached says how (refused, no HTTP, no such host, TLS).
@@ -25,6 +26,9 @@ from lmmcodrive.render.bev import BEVConfig, render_bev
 from lmmcodrive.sim.snapshot import WorldSnapshot
 
 VEHICLES = 3
+# every vision encoder spends more prompt tokens than this on a 384 px image (OpenAI's low detail 85, LLaVA's 576,
+# Qwen2-VL's about 200): a prompt with the image that counts fewer more than the same prompt without it was not seen
+IMAGE_TOKENS_MIN = 32
 
 
 def check_scene() -> WorldSnapshot:
@@ -106,6 +110,20 @@ def check_endpoint(config: LMMConfig) -> dict:
             return out
         finally:
             client.close()
+    if out["images"] == "yes" and answer.prompt_tokens is not None:
+        # a server that accepts the image may still drop it (a text-only model behind a chat template that skips
+        # image parts): ask once more without it and compare what the prompts counted
+        try:
+            plain = client.complete([{"role": "user", "content": question}], CHECK_SCHEMA, "check")
+        except LMMError as exc:
+            out["images_probe"] = f"the question without the image failed: {exc}"
+        else:
+            if plain.prompt_tokens is not None and answer.prompt_tokens < plain.prompt_tokens + IMAGE_TOKENS_MIN:
+                out["images"] = (
+                    f"accepted, not seen (the prompt counted {answer.prompt_tokens} tokens with the image and "
+                    f"{plain.prompt_tokens} without: the server drops it; a vision model, with llama.cpp its "
+                    "--mmproj projector, sees it)"
+                )
     refused.update(client.refused)
     out.update(
         reachable=True,
