@@ -41,6 +41,8 @@ def place(tmp_path, monkeypatch, good_run):
     (tmp_path / "maxiter.yaml").write_text("planner:\n  max_iter: -6\n")
     (tmp_path / "horizon.yaml").write_text("planner:\n  horizon: 0\n")
     (tmp_path / "inf.yaml").write_text("demand:\n  duration: .inf\n")
+    (tmp_path / "nan.yaml").write_text("planner:\n  q: [1, 1, .nan, 0.1]\n")
+    (tmp_path / "list.yaml").write_text("- a\n- b\n")
     return tmp_path
 
 
@@ -80,11 +82,16 @@ CASES = {
     "max_iter -6": (["compare", "--config", "maxiter.yaml"], "planner.max_iter: must be at least 1, got -6"),
     "horizon 0": (["compare", "--config", "horizon.yaml"], "planner.horizon: must be at least 1, got 0"),
     "vehicles 0": (["compare", "--vehicles", "0"], "fleet.vehicles: must be at least 1, got 0 (--vehicles)"),
-    # files that are not text
+    "nan in a list": (["compare", "--config", "nan.yaml"], "nan.yaml: planner.q[2]: must be a finite number, got nan"),
+    "trips": (["map", "--trips", "100000000"], "preview.trips: must be in [1, 1000], got 100000000 (--trips)"),
+    # files that are not text, or not what they should be
     "png config": (["compare", "--config", "pic.png"], "pic.png: not a text file (a config file is UTF-8 text)"),
     "png experiment": (["experiment", "pic.png"], "pic.png: not a text file (an experiment file is UTF-8 text)"),
     "png map": (["map", "--map", "pic.png"], "pic.png: not a text file (an OpenDRIVE map is XML text)"),
     "png lmm config": (["lmm", "check", "--config", "pic.png"], "pic.png: not a text file"),
+    "config dir": (["compare", "--config", "run"], "run: a directory, not a config file"),
+    "config list": (["compare", "--config", "list.yaml"], "list.yaml: <root>: expected a mapping"),
+    "seed bad map": (["memory", "seed", "--map", "pic.png", "--memory", "new.sqlite"], "pic.png: not a text file"),
     "png import": (["memory", "import", "pic.png", "--memory", "m.sqlite"], "memory import pic.png: not a text"),
     # damaged files of a run
     "report bad config": (["report", "badconfig"], "badconfig/config.yaml: not valid YAML"),
@@ -107,6 +114,7 @@ CASES = {
     "report missing": (["report", "nowhere"], "nowhere: no such directory"),
     "report file": (["report", "pic.png"], "pic.png: a file, not a run directory"),
     "resume missing": (["compare", "--resume", "nowhere"], "--resume nowhere: no such directory"),
+    "map empty": (["compare", "--map", ""], "--map: empty; name a map file"),
     "map directory": (["compare", "--map", "run"], "run: a directory, not a map file"),
     "methods twice": (["compare", "--methods", "df,df"], "schedule.methods: df twice"),
     "episodes twice": (["compare", "--episodes", "1,1"], "episode.episodes: 1 twice"),

@@ -19,6 +19,7 @@ one fell back) exits with status 3; Ctrl-C and SIGTERM exit with 130, keeping th
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import signal
@@ -431,6 +432,7 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
     try:
         maps = sorted({Path(c.config.map.name).stem for c in cells})
         created = args.out is None or not Path(args.out).exists()
+        base_made = args.out is None and not Path(args.runs_dir).exists()
         run_dir = create_run_dir(args.runs_dir, f"{label}-{'-'.join(maps[:3])}", args.out, resume=resume)
         _RUNNING["dir"] = run_dir
         if runtime is not None and runtime.experience is not None:
@@ -460,6 +462,9 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
     except BaseException:
         if run_dir is not None and not resume and discard_run_dir(run_dir, created):
             _RUNNING.pop("dir", None)  # nothing finished: no run to resume, and nothing left behind
+            if base_made:
+                with contextlib.suppress(OSError):
+                    Path(args.runs_dir).rmdir()  # the runs directory this command made, if it is empty
         raise
     finally:
         if runtime is not None:
@@ -793,6 +798,7 @@ def cmd_map(args: argparse.Namespace) -> int:
     network = load_map(config.map.name, step=config.map.step)  # a bad map stops here, before any directory
     load_s = time.perf_counter() - t0
     created = args.out is None or not Path(args.out).exists()
+    base_made = args.out is None and not Path(args.runs_dir).exists()
     run_dir = create_run_dir(args.runs_dir, f"map-{Path(config.map.name).stem}", args.out)
     try:
         write_run_metadata(run_dir, config, " ".join(["lmmcodrive", *args.argv]))
@@ -802,6 +808,9 @@ def cmd_map(args: argparse.Namespace) -> int:
             (run_dir / name).unlink(missing_ok=True)
         if created:
             shutil.rmtree(run_dir, ignore_errors=True)
+        if base_made:
+            with contextlib.suppress(OSError):
+                Path(args.runs_dir).rmdir()
         raise
     table = Table(title=f"lmmcodrive map: {summary['map']}", show_header=False)
     table.add_column("key", no_wrap=True)  # keys stay whole: scripts and users grep for them
@@ -831,6 +840,7 @@ def cmd_memory(args: argparse.Namespace) -> int:
 
     from rich.console import Console
 
+    from lmmcodrive.config import apply_overrides
     from lmmcodrive.errors import ConfigError
     from lmmcodrive.lmm.memory import MemoryStore, default_memory_path
 
@@ -839,6 +849,13 @@ def cmd_memory(args: argparse.Namespace) -> int:
     action = args.memory_command
     if action in ("list", "show", "export", "stats") and not path.is_file():
         raise ConfigError(f"--memory {path}: no memory there (lmmcodrive memory seed makes one)")
+    if action == "seed":  # the map and its request points first: a bad one must not leave a new memory behind
+        from lmmcodrive.experiment.compare import build_scenario
+
+        if args.map:
+            config = apply_overrides(config, {"map": {"name": args.map}})
+            args.map = None
+        build_scenario(config)
     if action == "import":
         from lmmcodrive.lmm.memory import read_export
 

@@ -439,7 +439,7 @@ RANGES: dict[str, Range] = {
     "routing.lane_change_cost": _at_least(3.5),
     "routing.curvature_ratio": _within(0.0, 1.0, lo_open=True),
     "routing.edge_clearance": _at_least(0.0),
-    "preview.trips": _at_least(1),
+    "preview.trips": _within(1, 1000),
     "preview.seed": _at_least(0),
     "preview.min_trip": _at_least(0.0),
     "vehicle.dt": _within(0.0, 1.0, lo_open=True),

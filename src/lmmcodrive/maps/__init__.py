@@ -52,6 +52,8 @@ def resolve_map(spec: str | os.PathLike | None) -> Path | str:
     if spec is None or str(spec) == BUILTIN_TOWN:
         return BUILTIN_TOWN
     text = str(spec)
+    if not text.strip():
+        raise MapError("--map: empty; name a map file, a map in $LMMCODRIVE_MAPS, or the built-in 'gridtown'")
     path = Path(text)
     if path.suffix.lower() == ".xodr" or os.sep in text or path.is_file():
         return path
