@@ -628,6 +628,8 @@ def _print_results(experiment, cells, results, run_dir, label, asked_model) -> l
             + (f", back-offs {m['backoffs']}" if m.get("backoffs") else "")
             + (f", plans retried {m['retries']}" if m.get("retries") else "")
             + (f", routes rejoined {m['rejoins']}" if m.get("rejoins") else "")
+            + (f", unroutable {m['unroutable']}" if m.get("unroutable") else "")
+            + (f", requests given up {m['unreachable']}" if m.get("unreachable") else "")
             + (
                 f", LMM calls {m['lmm_calls']} ({m['lmm_replayed']} replayed), fallbacks {m['lmm_fallbacks']}"
                 if m["lmm_calls"] or m["lmm_fallbacks"]

@@ -125,14 +125,23 @@ class Router:
         self.search = search
         self.lane_change_length = lane_change_length
         self.lane_change_cost = lane_change_cost
-        self.graph: nx.DiGraph = network.graph.subgraph(network.component).copy()
-        for _, _, data in self.graph.edges(data=True):
+        graph = network.graph.subgraph(network.component).copy()
+        for _, _, data in graph.edges(data=True):
             if data.get("kind") == "change":
                 data["weight"] = lane_change_cost
-        self._start_xy = {i: network.segments[i].xy[0] for i in network.component}
+        # a lane change needs room on its target lane; the part of the component that routes can cross under
+        # that rule (all of it unless lane_change_length exceeds the map's shortest changeable lanes)
+        transit = [(u, v) for u, v, d in graph.edges(data=True)
+                   if d["kind"] != "change" or network.segments[v].length >= lane_change_length]  # fmt: skip
+        parts = list(nx.strongly_connected_components(graph.edge_subgraph(transit))) if transit else []
+        largest = max(parts, key=len) if parts else set()
+        self.component: frozenset[int] = frozenset(largest) if len(largest) < len(graph) else network.component
+        self.graph: nx.DiGraph = graph if len(largest) == len(graph) else graph.subgraph(largest).copy()
+        self._start_xy = {i: network.segments[i].xy[0] for i in self.component}
         self._h_tables: dict[int, dict[int, float]] = {}
+        self._intervals: dict[tuple[float, bool], dict[int, tuple[float, float]]] = {}
         seg_ids, s_vals, pts = [], [], []
-        for i in sorted(network.component):
+        for i in sorted(self.component):
             seg = network.segments[i]
             s = np.linspace(0.0, seg.length, max(2, int(np.ceil(seg.length / _PROJECTION_STEP)) + 1))
             pts.append(np.column_stack((np.interp(s, seg.s, seg.xy[:, 0]), np.interp(s, seg.s, seg.xy[:, 1]))))
@@ -178,17 +187,18 @@ class Router:
             self._h_tables[goal] = table
         return lambda u, _goal: table[u]
 
-    def _weight(self, start: LanePoint, goal: LanePoint | None):
+    def _weight(self, start: LanePoint | None, goal: LanePoint | None):
         """Edge weights of a search from ``start`` (to ``goal``): a lane change out of the start segment needs
-        room ahead of the start, and one into the goal segment must arrive before the goal; others are hidden."""
+        room ahead of the start, and one into the goal segment must arrive before the goal; others are hidden.
+        ``start`` None: a search that enters every segment at its beginning (a detour's tail)."""
         room = self.lane_change_length
         segs = self.network.segments
-        here = segs[start.segment].lane_id[:2]  # lanes of the start's road section share its progress
+        here = segs[start.segment].lane_id[:2] if start is not None else None  # lanes of the start's road section
 
         def weight(u: int, v: int, data: dict) -> float | None:
             if data["kind"] != "change":
                 return data["weight"]
-            ahead = start.s if segs[u].lane_id[:2] == here else 0.0
+            ahead = start.s if here is not None and segs[u].lane_id[:2] == here else 0.0
             if ahead + room > segs[v].length:
                 return None
             if goal is not None and v == goal.segment and goal.s < ahead + room:
@@ -210,24 +220,31 @@ class Router:
         if a == b and goal.s >= start.s:
             return [a], goal.s - start.s
         weight = self._weight(start, goal)
-        try:
-            if a != b:
+        if a != b:
+            try:
                 path = self._shortest(a, b, weight)
                 return path, self._path_length(path, weight) - start.s + goal.s
-            # Same segment, goal behind the start: go around through one of the successors.
-            best: tuple[float, list[int]] | None = None
-            for c in self.graph.successors(a):
-                if self.graph[a][c]["kind"] != "follow":
-                    continue
-                try:
-                    tail = self._shortest(c, a, weight)
-                except nx.NetworkXNoPath:
-                    continue
-                cost = self.graph[a][c]["weight"] + self._path_length(tail, weight)
-                if best is None or cost < best[0]:
-                    best = (cost, [a, *tail])
-        except nx.NetworkXNoPath:
-            best = None
+            except nx.NetworkXNoPath:
+                pass  # e.g. the goal lane is entered by a change that the start is too far along to make
+        # Go around: leave the start segment at its end, then on from there (the goal behind the start on its
+        # own segment, or a lane change the start has passed). Past the end of the start's section a later pass
+        # through it enters at its beginning, so the tail is searched as from there. A segment that continues
+        # into none is left by a lane change it still has room for; that tail keeps the start's progress (a
+        # change keeps it: changing back never goes backwards).
+        tail_weight = self._weight(None, goal)
+        follows = [c for c in self.graph.successors(a) if self.graph[a][c]["kind"] == "follow"]
+        firsts = [(c, tail_weight) for c in follows] or [
+            (c, weight) for c in self.graph.successors(a) if c != b and weight(a, c, self.graph[a][c]) is not None
+        ]
+        best: tuple[float, list[int]] | None = None
+        for c, w in firsts:
+            try:
+                tail = [c] if c == b else self._shortest(c, b, w)
+            except nx.NetworkXNoPath:
+                continue
+            cost = weight(a, c, self.graph[a][c]) + self._path_length(tail, w)
+            if best is None or cost < best[0]:
+                best = (cost, [a, *tail])
         if best is None:
             raise RouteError(f"no route from lane segment {a} to lane segment {b}")
         return best[1], best[0] - start.s + goal.s
@@ -238,7 +255,8 @@ class Router:
     def distances_from(self, start: LanePoint, goals: list[LanePoint]) -> np.ndarray:
         """Route lengths ``(G,)`` [m] from ``start`` to each goal (one Dijkstra run; ``inf`` if unreachable).
 
-        A goal that the one search reaches only by a lane change arriving behind it is routed on its own."""
+        A goal that the one search reaches only by a lane change arriving behind it, or not at all (a change the
+        start is too far along to make), is routed on its own (``segment_path`` goes around)."""
         if start.segment not in self.graph:
             return np.full(len(goals), np.inf)
         reach, paths = nx.single_source_dijkstra(self.graph, start.segment, weight=self._weight(start, None))
@@ -251,7 +269,7 @@ class Router:
                 and self.graph[path[-2]][path[-1]]["kind"] == "change"
                 and g.s < (start.s if path[-2] == start.segment else 0.0) + self.lane_change_length
             )  # the one search hides no change edge for a goal: check its last step
-            if g.segment == start.segment or late_change:
+            if g.segment == start.segment or late_change or (path is None and g.segment in self.graph):
                 try:
                     out[k] = self.segment_path(start, g)[1]
                 except RouteError:
@@ -259,6 +277,35 @@ class Router:
             else:
                 out[k] = reach.get(g.segment, np.inf) - start.s + g.s
         return out
+
+    def routable_intervals(self, margin: float = 5.0, arrive: bool = True) -> dict[int, tuple[float, float]]:
+        """Where on each segment a point can be routed to and from under this router's rules: ``{segment: (lo,
+        hi)}`` [m along it], at least ``margin`` from either end. A lane entered by no follow link is reached only
+        by a lane change, which arrives ``lane_change_length`` along it at the earliest (``arrive``: points must
+        be reachable, as request points; false: only left, as start positions); a lane that continues into none
+        must be left by a change with room on its target. Segments with no such room are left out."""
+        key = (margin, arrive)
+        if key in self._intervals:
+            return dict(self._intervals[key])
+        room = self.lane_change_length
+        segs = self.network.segments
+        out: dict[int, tuple[float, float]] = {}
+        for i in sorted(self.component):
+            lo, hi = margin, segs[i].length - margin
+            kinds = [(self.graph[u][i]["kind"], u) for u in self.graph.predecessors(i)]
+            if arrive and not any(k == "follow" for k, _ in kinds):
+                lo = max(lo, room + 1.0)
+            nexts = [(self.graph[i][v]["kind"], v) for v in self.graph.successors(i)]
+            if not any(k == "follow" for k, _ in nexts):
+                hi = min(hi, max((segs[v].length - room for k, v in nexts if k == "change"), default=-np.inf))
+            if hi > lo:
+                out[i] = (lo, hi)
+        self._intervals[key] = out
+        return dict(out)
+
+    def routable_length(self) -> float:
+        """Lane length [m] on which points can be routed to and from (``routable_intervals`` without margins)."""
+        return float(sum(hi - lo for lo, hi in self.routable_intervals(margin=0.0).values()))
 
     def distance(self, start: LanePoint, goal: LanePoint) -> float:
         """Route length [m] between two lane points (no polyline is built)."""

@@ -84,7 +84,7 @@ def build_scenario(config: ExperimentConfig) -> Scenario:
     if not config.routing.lane_changes:
         network = network.without_lane_changes()
     router = make_router(network, config.routing)
-    points = request_points(network, config.demand)
+    points = request_points(network, config.demand, router.routable_intervals())
     return Scenario(network, router, points, point_distances(router, points))
 
 

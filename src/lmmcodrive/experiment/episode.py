@@ -201,6 +201,8 @@ def run_episode(
         world.time,
     )
     metrics["rejoins"] = world.rejoins
+    metrics["unroutable"] = world.unroutable
+    metrics["unreachable"] = len(world.unreachable)
     metrics["failed_solves"] = sum(r["failed_solves"] for r in rounds)  # groups whose solver failed (fallback plan)
     metrics["retries"] = sum(r["retries"] for r in rounds)  # groups solved again: footprints touched (retry_offset)
     metrics.update(world.deadlocks.summary(world.time))

@@ -19,7 +19,8 @@ from lmmcodrive.routing import Route, Router
 
 def random_trips(router: Router, rng: np.random.Generator, n: int, min_trip: float) -> list[Route]:
     """``n`` routes between random kerb-side points at least ``min_trip`` [m] apart (straight line)."""
-    points = sample_lane_points(router.network, rng, 2 * n + 20, min_separation=5.0)
+    points = sample_lane_points(router.network, rng, 2 * n + 20, min_separation=5.0,
+                                intervals=router.routable_intervals())  # fmt: skip
     routes: list[Route] = []
     unused = list(points)
     while unused and len(routes) < n:
@@ -53,6 +54,7 @@ def run_preview(config: ExperimentConfig, run_dir: Path, network=None) -> dict[s
     save_network_png(run_dir / "map.png", network, routes, title=f"{network.name}: {len(routes)} routed trips")
     summary = {
         **network.summary(),
+        "routable_lane_km": round(router.routable_length() / 1000.0, 3),
         "routes_planned": len(routes),
         "route_km": round(sum(r.length for r in routes) / 1000.0, 3),
         "load_s": round(load_s, 3),

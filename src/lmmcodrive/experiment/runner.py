@@ -422,8 +422,9 @@ def preflight(cells: Sequence[Cell]) -> dict[str, Scenario]:
         config, scenario = cell.config, resources.scenario(cell.config)
         rng = np.random.default_rng(cell.episode)
         generate_requests(scenario.points, scenario.distances, rng, config.demand, config.episode.time_cap)
+        starts = scenario.router.routable_intervals(arrive=False)
         spawn_points(scenario.network, rng, config.fleet.vehicles, config.fleet.spawn_separation,
-                     min_spawn_separation(config.vehicle))  # fmt: skip
+                     min_spawn_separation(config.vehicle), starts)  # fmt: skip
     return dict(resources._scenarios)
 
 

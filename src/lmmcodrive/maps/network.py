@@ -178,6 +178,23 @@ class RoadNetwork:
         }
 
 
+def _spans(network: RoadNetwork, margin: float, intervals) -> dict[int, tuple[float, float]]:
+    """``{segment: (start, width)}`` of where points may lie, in segment order."""
+    if intervals is None:
+        return {
+            i: (margin, network.segments[i].length - 2 * margin)
+            for i in sorted(network.component)
+            if network.segments[i].length > 2 * margin
+        }
+    out = {}
+    for i in sorted(intervals):
+        lo, hi = max(intervals[i][0], margin), min(intervals[i][1], network.segments[i].length - margin)
+        if hi > lo:
+            default = lo == margin and hi == network.segments[i].length - margin
+            out[i] = (lo, network.segments[i].length - 2 * margin if default else hi - lo)
+    return out
+
+
 def sample_lane_points(
     network: RoadNetwork,
     rng: np.random.Generator,
@@ -188,32 +205,34 @@ def sample_lane_points(
     margin: float = 5.0,
     max_tries: int = 20_000,
     partial: bool = False,
+    intervals: dict[int, tuple[float, float]] | None = None,
 ) -> list[LanePoint]:
     """Draw ``n`` centreline points inside the strongly connected component, uniformly by length.
 
     Points avoid junctions, keep ``margin`` [m] from segment ends and ``min_separation`` [m] from each other; with
-    ``kerb_only`` they lie on kerb-side lanes (roadside pick-up points). Raises ``MapError`` if the map cannot
-    hold that many points, unless ``partial``: then the points placed are returned.
+    ``kerb_only`` they lie on kerb-side lanes (roadside pick-up points). ``intervals``: where on each segment
+    points may lie (``{segment: (lo, hi)}`` [m], e.g. ``Router.routable_intervals``; segments not named get
+    none); default: the component, ``margin`` from the ends. Raises ``MapError`` if the map cannot hold that many
+    points, unless ``partial``: then the points placed are returned.
     """
     from lmmcodrive.errors import MapError
 
+    spans = _spans(network, margin, intervals)
     pool = [
-        network.segments[i]
-        for i in sorted(network.component)
-        if not network.segments[i].is_junction
-        and network.segments[i].length > 2 * margin
-        and (network.segments[i].is_rightmost or not kerb_only)
+        (network.segments[i], lo, width)
+        for i, (lo, width) in spans.items()
+        if not network.segments[i].is_junction and (network.segments[i].is_rightmost or not kerb_only)
     ]
     if not pool:
         raise MapError(f"{network.source}: no lane outside junctions is long enough to place points on")
-    usable = np.array([seg.length - 2 * margin for seg in pool])
+    usable = np.array([width for _, _, width in pool])
     points: list[LanePoint] = []
     xy = np.empty((n, 2))
     for _ in range(max_tries):
         if len(points) == n:
             return points
-        seg = pool[rng.choice(len(pool), p=usable / usable.sum())]
-        p = seg.point_at(margin + rng.uniform(0.0, seg.length - 2 * margin))
+        seg, lo, width = pool[rng.choice(len(pool), p=usable / usable.sum())]
+        p = seg.point_at(lo + rng.uniform(0.0, width))
         k = len(points)
         if (np.hypot(p.x - xy[:k, 0], p.y - xy[:k, 1]) >= min_separation).all():
             xy[k] = p.x, p.y

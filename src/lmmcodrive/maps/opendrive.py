@@ -110,7 +110,21 @@ def _trace(start, step: float) -> list:
     2 m twice, backwards once). Only the waypoints of the start's own (road, section, lane) are kept.
     """
     key = _key(start)
-    return [start, *(wp for wp in start.next_until_lane_end(step) if _key(wp) == key)]
+    try:
+        return [start, *(wp for wp in start.next_until_lane_end(step) if _key(wp) == key)]
+    except RuntimeError:  # carla's "distance > 0.0" where the lane narrows to nothing in a later section
+        pass
+    out, wp = [start], start
+    for _ in range(100_000):  # step by step within the segment (a guard, not a limit any map reaches)
+        try:
+            ahead = [w for w in wp.next(step) if _key(w) == key]
+        except RuntimeError:
+            break
+        if not ahead or ahead[0].s == wp.s:
+            break
+        wp = ahead[0]
+        out.append(wp)
+    return out
 
 
 def _neighbour(wp, side: str, keys: dict[LaneId, int]) -> tuple[int, bool]:

@@ -34,6 +34,9 @@ class TownSpec:
         corner_radius: radius of the rounded corners [m].
         lane_width: width of every lane [m].
         wide_row: index of the row whose roads have two lanes per direction (-1: none).
+        kerb_turns: the outer lanes of the wide roads turn right into, and are entered by right turns from, the
+            one-lane roads (false: junctions connect only their inner lanes, so an outer lane is entered and left
+            only by lane changes, as turn lanes and lanes that open after a junction are on real maps).
     """
 
     columns: int = 4
@@ -43,6 +46,7 @@ class TownSpec:
     corner_radius: float = 15.0
     lane_width: float = 3.5
     wide_row: int = 1
+    kerb_turns: bool = True
 
 
 def _mark(kind: str):
@@ -121,7 +125,7 @@ def _junction(index: int, site, lst: list, spec: TownSpec):
     for road_a, arm_a, contact_a in lst:
         for road_b, arm_b, contact_b in lst:
             na, nb = _lanes_per_direction(road_a), _lanes_per_direction(road_b)
-            if road_a is road_b or na == nb:
+            if road_a is road_b or na == nb or not spec.kerb_turns:
                 continue
             travel, leave = (-_ARM[arm_a][0], -_ARM[arm_a][1]), _ARM[arm_b]
             if travel[0] * leave[1] - travel[1] * leave[0] < 0:  # clockwise = right turn

@@ -23,10 +23,15 @@ class Request:
     trip_distance: float
 
 
-def request_points(network: RoadNetwork, config: DemandConfig) -> list[LanePoint]:
-    """The map's roadside request points (kerb lanes, outside junctions), fixed by ``points_seed``."""
+def request_points(
+    network: RoadNetwork, config: DemandConfig, intervals: dict[int, tuple[float, float]] | None = None
+) -> list[LanePoint]:
+    """The map's roadside request points (kerb lanes, outside junctions), fixed by ``points_seed``; ``intervals``:
+    where points may lie (``Router.routable_intervals``: where a route can reach and leave them)."""
     rng = np.random.default_rng(config.points_seed)
-    return sample_lane_points(network, rng, config.request_points, min_separation=config.point_separation)
+    return sample_lane_points(
+        network, rng, config.request_points, min_separation=config.point_separation, intervals=intervals
+    )
 
 
 def point_distances(router: Router, points: list[LanePoint]) -> np.ndarray:

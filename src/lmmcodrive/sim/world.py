@@ -24,7 +24,7 @@ from enum import IntEnum
 import numpy as np
 
 from lmmcodrive.config import ExperimentConfig
-from lmmcodrive.errors import ConfigError
+from lmmcodrive.errors import ConfigError, RouteError
 from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.maps.network import LanePoint, RoadNetwork, sample_lane_points
 from lmmcodrive.pathfit import drivable_route
@@ -42,6 +42,8 @@ from lmmcodrive.sim.snapshot import DispatchSnapshot, GroupingSnapshot, WorldSna
 
 _REJOIN_ROUNDS = 10  # a vehicle is routed again from where it stands at most once in this many MPC rounds
 log = logging.getLogger(__name__)
+
+_ROUTE_TRIES = 3  # a request to which this many cars in turn could not be routed is given up
 
 
 def min_spawn_separation(vehicle) -> float:
@@ -114,23 +116,31 @@ def flip_states(x: np.ndarray) -> np.ndarray:
 
 
 def spawn_points(
-    network: RoadNetwork, rng: np.random.Generator, n: int, separation: float, floor: float | None = None
+    network: RoadNetwork,
+    rng: np.random.Generator,
+    n: int,
+    separation: float,
+    floor: float | None = None,
+    intervals: dict[int, tuple[float, float]] | None = None,
 ) -> list[LanePoint]:
     """Start positions of ``n`` vehicles on the kerb lanes, ``separation`` [m] apart. Where that many do not fit,
     the separation shrinks (by a fifth at a time) down to ``floor`` [m] (default ``separation``: no shrinking), and
     at the floor every driving lane is used (sampled, then packed, ``_fill``); ``ConfigError`` saying how many fit
-    if they still do not."""
+    if they still do not. ``intervals``: where on each segment a car may start (``Router.routable_intervals``
+    with ``arrive=False``: where a route can leave from)."""
     floor = separation if floor is None else min(floor, separation)
     gap = separation
     while True:
-        points = sample_lane_points(network, rng, n, min_separation=gap, partial=True)
+        points = sample_lane_points(network, rng, n, min_separation=gap, partial=True, intervals=intervals)
         if len(points) == n:
             break
         if gap <= floor + 1e-9:
-            points = sample_lane_points(network, rng, n, min_separation=floor, kerb_only=False, partial=True)
+            points = sample_lane_points(
+                network, rng, n, min_separation=floor, kerb_only=False, partial=True, intervals=intervals
+            )
             if len(points) == n:
                 break
-            room = _fill(network, floor)
+            room = _fill(network, floor, intervals=intervals)
             if len(room) < n:
                 fit = max(len(room), len(points))
                 raise ConfigError(
@@ -145,17 +155,22 @@ def spawn_points(
     return points
 
 
-def _fill(network: RoadNetwork, separation: float, margin: float = 5.0) -> list[LanePoint]:
+def _fill(network: RoadNetwork, separation: float, margin: float = 5.0, intervals=None) -> list[LanePoint]:
     """Every start position ``separation`` [m] apart that the driving lanes of the strongly connected component
     hold: points every ``separation`` metres along each lane outside junctions (kerb lanes first), kept where no
     point already kept is closer (a greedy packing, about what the lanes can take)."""
-    segs = [network.segments[i] for i in sorted(network.component)]
-    segs = [g for g in segs if not g.is_junction and g.length > 2 * margin]
+    spans = {i: (margin, network.segments[i].length - margin) for i in network.component}
+    if intervals is not None:
+        length = {i: network.segments[i].length for i in intervals}
+        spans = {i: (max(lo, margin), min(hi, length[i] - margin)) for i, (lo, hi) in intervals.items()}
+    segs = [network.segments[i] for i in sorted(spans)]
+    segs = [g for g in segs if not g.is_junction and spans[g.index][1] > spans[g.index][0]]
     segs.sort(key=lambda g: not g.is_rightmost)
     kept: list[LanePoint] = []
     xy = np.empty((0, 2))
     for seg in segs:
-        for s in np.arange(margin, seg.length - margin + 1e-9, separation):
+        lo, hi = spans[seg.index]
+        for s in np.arange(lo, hi + 1e-9, separation):
             p = seg.point_at(float(s))
             if len(xy) and (np.hypot(xy[:, 0] - p.x, xy[:, 1] - p.y) < separation).any():
                 continue
@@ -196,7 +211,8 @@ class World:
         self.pending: list[int] = []
         self.time = 0.0
         n = config.fleet.vehicles
-        spawn = spawn_points(network, rng, n, config.fleet.spawn_separation, min_spawn_separation(config.vehicle))
+        spawn = spawn_points(network, rng, n, config.fleet.spawn_separation, min_spawn_separation(config.vehicle),
+                             router.routable_intervals(arrive=False))  # fmt: skip
         self.x = np.array([[p.x, p.y, p.yaw, 0.0] for p in spawn])
         self.status = np.full(n, Status.FREE, dtype=int)
         self.task = np.full(n, -1)
@@ -224,6 +240,9 @@ class World:
         self.manoeuvres: dict[int, Manoeuvre] = {}  # car -> its back-off (sim.backoff)
         self.reversing = np.zeros(n, dtype=bool)  # planned in the flipped state (RefWindow.orient = -1)
         self.backoffs = 0  # back-offs started
+        self.unroutable = 0  # routes asked for that the router could not find (the run goes on: see _route_or_none)
+        self.unreachable: list[int] = []  # requests given up: no car could be routed to them, or them to their goal
+        self._route_failures: dict[int, int] = {}  # request -> failed tries to route a car to it
         for i in range(n):
             self._become_free(i)
 
@@ -238,6 +257,31 @@ class World:
         p = self.config.planner
         self._assign_route(i, route, speed_profile(route, v_max, p.a_lat, p.a_dec))
         return route.length
+
+    def _route_or_none(self, i: int, goal: LanePoint, v_max: float) -> float | None:
+        """``_set_route``, or None (counted in ``unroutable``) where the router finds no route: one unroutable
+        trip never stops a run."""
+        try:
+            return self._set_route(i, goal, v_max)
+        except RouteError as exc:
+            self.unroutable += 1
+            log.info("t = %.1f s, vehicle %d: %s", self.time, i, exc)
+            return None
+
+    def _route_ahead(self, i: int, v_max: float) -> None:
+        """A route along the car's own lane (to its end, or into the lane that follows), which always exists: for
+        a car whose own goal cannot be routed. It parks if even that fails."""
+        here = self._lane_point(i)
+        seg = self.network.segments[here.segment]
+        nexts = [v for v in self.router.graph.successors(here.segment)
+                 if self.router.graph[here.segment][v]["kind"] == "follow"]  # fmt: skip
+        if seg.length - here.s > 10.0 or not nexts:
+            goal = seg.point_at(max(here.s, seg.length - 2.0))
+        else:
+            nxt = self.network.segments[nexts[0]]
+            goal = nxt.point_at(min(20.0, 0.5 * nxt.length))
+        if self._route_or_none(i, goal, v_max) is None:
+            self._park(i)
 
     def _assign_route(self, i: int, route: Route, speeds: np.ndarray) -> None:
         if self.reversing[i]:  # a new task while it backs off: the route it takes once it has (sim.backoff)
@@ -257,7 +301,8 @@ class World:
         here = self._lane_point(i)
         far = [p for p in self.cruise_points if math.hypot(p.x - here.x, p.y - here.y) > 50.0]
         goal = far[int(self.rng.integers(len(far)))] if far else self.cruise_points[0]
-        self._set_route(i, goal, self.config.planner.v_cruise)
+        if self._route_or_none(i, goal, self.config.planner.v_cruise) is None:
+            self._route_ahead(i, self.config.planner.v_cruise)
 
     def _park(self, i: int) -> None:
         """Move vehicle ``i`` off its lane to the kerb and stop it (the manoeuvre itself is not simulated)."""
@@ -305,13 +350,25 @@ class World:
     def apply_assignment(self, assignment: dict[int, int]) -> None:
         """Send vehicle ``v`` to pick up request ``r`` for each ``r: v`` (already validated)."""
         for r, v in assignment.items():
-            if self.parked[v]:
+            was_parked = bool(self.parked[v])
+            if was_parked:
                 self._unpark(v)
             self.status[v], self.task[v] = Status.ASSIGNED, r
+            distance = self._route_or_none(v, self._by_id[r].origin, self.config.planner.v_ref)
+            if distance is None:  # no route to the pick-up: the car stays free, the request waits for another
+                self.status[v], self.task[v] = Status.FREE, -1
+                if was_parked:
+                    self._park(v)
+                self._route_failures[r] = self._route_failures.get(r, 0) + 1
+                if self._route_failures[r] >= _ROUTE_TRIES:
+                    self.pending.remove(r)
+                    self.unreachable.append(r)
+                    log.warning("t = %.1f s: request %d given up: no car could be routed to it", self.time, r)
+                continue
             self.pending.remove(r)
             rec = self.records[r]
             rec.vehicle, rec.assign_time = v, self.time
-            rec.pickup_distance = self._set_route(v, self._by_id[r].origin, self.config.planner.v_ref)
+            rec.pickup_distance = distance
 
     def snapshot(
         self,
@@ -561,7 +618,11 @@ class World:
         """Replan the route of a vehicle whose task changed during the last round."""
         self._replan.discard(i)
         if self.status[i] == Status.OCCUPIED:
-            self._set_route(i, self._by_id[int(self.task[i])].destination, self.config.planner.v_ref)
+            r = int(self.task[i])
+            if self._route_or_none(i, self._by_id[r].destination, self.config.planner.v_ref) is None:
+                self.unreachable.append(r)  # its destination cannot be routed to: given up, the car takes another
+                log.warning("t = %.1f s: request %d given up: its destination cannot be routed to", self.time, r)
+                self._become_free(i)
         else:
             self._become_free(i)
 
@@ -598,7 +659,8 @@ class World:
             p = self.config.planner
             self._assign_route(i, joined, speed_profile(joined, v_max, p.a_lat, p.a_dec))
         elif far:
-            self._set_route(i, route.goal, v_max)
+            if self._route_or_none(i, route.goal, v_max) is None:
+                return
         else:
             return
         self._last_rejoin[i] = self.time
@@ -741,8 +803,8 @@ class World:
         if joined is not None:
             p = self.config.planner
             self._assign_route(i, joined, speed_profile(joined, v_max, p.a_lat, p.a_dec))
-        else:
-            self._set_route(i, route.goal, v_max)
+        elif self._route_or_none(i, route.goal, v_max) is None:
+            self._route_ahead(i, v_max)
         m.reversing, m.since = False, self.time
         m.conflicts_xy = self.x[list(m.conflicts), :2].copy()
 
@@ -752,7 +814,10 @@ class World:
         return not self._unreleased
 
     def done(self) -> bool:
-        """Every request delivered, or the time cap reached."""
+        """Every request delivered (or given up: `unreachable`), or the time cap reached."""
         if self.time >= self.config.episode.time_cap - 1e-9:
             return True
-        return self.all_released() and all(not math.isnan(r.dropoff_time) for r in self.records.values())
+        gone = set(self.unreachable)
+        return self.all_released() and all(
+            not math.isnan(r.dropoff_time) or r.id in gone for r in self.records.values()
+        )
