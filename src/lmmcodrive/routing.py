@@ -140,13 +140,15 @@ class Router:
         self._start_xy = {i: network.segments[i].xy[0] for i in self.component}
         self._h_tables: dict[int, dict[int, float]] = {}
         self._intervals: dict[tuple[float, bool], dict[int, tuple[float, float]]] = {}
-        seg_ids, s_vals, pts = [], [], []
+        seg_ids, s_vals, pts, yaws = [], [], [], []
         for i in sorted(self.component):
             seg = network.segments[i]
             s = np.linspace(0.0, seg.length, max(2, int(np.ceil(seg.length / _PROJECTION_STEP)) + 1))
             pts.append(np.column_stack((np.interp(s, seg.s, seg.xy[:, 0]), np.interp(s, seg.s, seg.xy[:, 1]))))
+            yaws.append(np.interp(s, seg.s, seg.yaw))  # what LaneSegment.point_at gives, for the heading score
             s_vals.append(s)
             seg_ids.append(np.full(len(s), i))
+        self._proj_yaw = np.concatenate(yaws)
         self._proj_seg = np.concatenate(seg_ids)
         self._proj_junction = np.array([network.segments[k].junction_id for k in self._proj_seg], dtype=int)
         self._proj_s = np.concatenate(s_vals)
@@ -164,9 +166,8 @@ class Router:
             _, idx = self._proj_tree.query(xy)
             return self._lane_point(int(idx))
         dist, idx = self._proj_tree.query(xy, k=k)
-        points = [self._lane_point(int(i)) for i in idx]
-        score = [d + 5.0 * abs(float(wrap_to_pi(p.yaw - yaw))) for d, p in zip(dist, points, strict=True)]
-        return points[int(np.argmin(score))]
+        score = dist + 5.0 * np.abs(wrap_to_pi(self._proj_yaw[idx] - yaw))
+        return self._lane_point(int(idx[int(np.argmin(score))]))
 
     def junction_ids(self, xy: np.ndarray) -> np.ndarray:
         """Junction id ``(M,)`` of the nearest lane to each of ``xy: (M, 2)``; -1 where that lane is no junction."""

@@ -228,6 +228,8 @@ def _ordered_groups(n: int, joint: np.ndarray, behind: np.ndarray, ordered: np.n
         k = int(labels.max()) + 1
         ga, gb = labels[edges[:, 1]], labels[edges[:, 0]]  # the leader's group before the follower's
         keep = use & (ga != gb)
+        if int(keep.sum()) < 2:  # a cycle of groups needs two edges at least (most rounds have none)
+            return np.zeros(len(edges), dtype=bool)
         graph = coo_matrix((np.ones(int(keep.sum())), (ga[keep], gb[keep])), shape=(k, k))
         _, scc = connected_components(graph, directed=True, connection="strong")
         return keep & (scc[ga] == scc[gb])  # edges inside a cycle
