@@ -529,6 +529,30 @@ def check_range(path: str, value: Any) -> None:
             raise ConfigError(f"{path}: must be {valid}, got {item!r}")
 
 
+def parse_episodes(text: str) -> tuple[int, ...]:
+    """Episode numbers from ``1,2,5``, ``101-110`` or both (``1-4,9``); ``ConfigError`` for anything else, for
+    negative numbers (episode numbers are seeds) and for none."""
+    out: list[int] = []
+    try:
+        for part in (p.strip() for p in text.split(",")):
+            if not part:
+                continue
+            if "-" in part[1:]:
+                lo, hi = (int(x) for x in part.split("-", 1))
+                if hi < lo:
+                    raise ValueError
+                out.extend(range(lo, hi + 1))
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise ConfigError(f"expected e.g. 1,2,3 or 1-20 or 1-4,9, got {text!r}") from None
+    if any(e < 0 for e in out):
+        raise ConfigError(f"episode numbers are seeds, 0 or more; got {text!r}")
+    if not out:
+        raise ConfigError("name at least one episode")
+    return tuple(out)
+
+
 def check_ranges(config: ExperimentConfig) -> None:
     """``check_range`` of every setting of ``config`` (one built in code, not read through ``apply_overrides``)."""
     for section in dataclasses.fields(config):

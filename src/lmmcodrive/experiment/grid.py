@@ -154,11 +154,11 @@ def _episodes(value: Any) -> list[int]:
     if isinstance(value, int):
         return [value]
     if isinstance(value, str):
-        from lmmcodrive.cli import _episode_list  # the command line's parser, same messages
+        from lmmcodrive.config import parse_episodes  # the command line's parser, same messages
 
         try:
-            return list(_episode_list(value))
-        except Exception as exc:  # argparse.ArgumentTypeError
+            return list(parse_episodes(value))
+        except ConfigError as exc:
             raise ConfigError(f"grid.episodes: {exc}") from None
     if isinstance(value, list) and all(isinstance(v, int) for v in value):
         return list(value)

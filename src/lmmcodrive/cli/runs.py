@@ -1,0 +1,350 @@
+"""``run``, ``compare``, ``experiment`` and ``report``: cells into a run directory, their progress and tables."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+
+from lmmcodrive.cli.common import (
+    _LMM_FLAGS,
+    _RUNNING,
+    EXIT_MODEL_FAILED,
+    _config,
+    _executor,
+    _overrides,
+    _resumed_config,
+)
+
+
+def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool) -> int:
+    from lmmcodrive.experiment.compare import validate
+    from lmmcodrive.experiment.grid import comparison
+
+    if getattr(args, "resume", None):
+        config = _resumed_config(args)
+    else:
+        config = _config(args)
+    validate(config)
+    return _run_grid(args, comparison(config, label), label, with_map_picture)
+
+
+def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture: bool) -> int:
+    """Run an experiment's cells into a run directory with a progress bar; print Table I and a summary."""
+    from pathlib import Path
+
+    from rich.console import Console
+
+    from lmmcodrive.experiment.compare import needs_model
+    from lmmcodrive.experiment.grid import save_experiment
+    from lmmcodrive.experiment.rundir import create_run_dir, discard_run_dir, write_run_metadata
+    from lmmcodrive.experiment.runner import preflight
+    from lmmcodrive.lmm.runtime import open_runtime
+
+    console = Console(stderr=True, soft_wrap=True)  # a line per message: logs and scripts read them whole
+    if experiment.size() > 100:  # building and checking a large grid takes a while: say what is coming
+        console.print(f"{experiment.size()} cells: preparing", markup=False, highlight=False)
+    cells = experiment.cells()
+    executor, jobs = _executor(args, len(cells))
+    model_cells = [c for c in cells if needs_model(c.config, c.method)]
+    scenarios = preflight(cells)  # a bad map or a fleet that does not fit stops here, before any directory
+    runtime = None
+    if model_cells:  # fail here, in one line, if the model cannot be asked; describe it
+        runtime = open_runtime(model_cells[0].config.lmm, memory=model_cells[0].config.memory)
+    resume = bool(getattr(args, "resume", None))
+    run_dir, created = None, False
+    try:
+        maps = sorted({Path(c.config.map.name).stem for c in cells})
+        created = args.out is None or not Path(args.out).exists()
+        base_made = args.out is None and not Path(args.runs_dir).exists()
+        run_dir = create_run_dir(args.runs_dir, f"{label}-{'-'.join(maps[:3])}", args.out, resume=resume)
+        _RUNNING["dir"] = run_dir
+        if runtime is not None and runtime.experience is not None:
+            runtime.experience.run = run_dir.name
+        extra = {"lmm": runtime.describe()} if runtime is not None else {}
+        extra["executor"] = {"name": executor, "jobs": jobs, "ray_address": getattr(args, "ray_address", None)}
+        if not resume:
+            write_run_metadata(run_dir, experiment.base, " ".join(["lmmcodrive", *args.argv]), extra)
+            save_experiment(experiment, run_dir / "experiment.yaml")
+        if runtime is not None:
+            _say_calls(console, model_cells, runtime)
+        if with_map_picture:
+            from lmmcodrive.experiment.compare import build_scenario
+            from lmmcodrive.render.mapplot import save_network_png
+
+            scenario = build_scenario(cells[0].config)
+            save_network_png(
+                run_dir / "map.png",
+                scenario.network,
+                title=f"{scenario.network.name}: request points",
+                points=scenario.points,
+            )
+        if executor != "serial" and runtime is not None:
+            runtime.close()  # the workers open their own
+            runtime = None
+        results = _run_with_progress(args, experiment, run_dir, executor, jobs, resume, console, runtime, scenarios)
+    except BaseException:
+        if run_dir is not None and not resume and discard_run_dir(run_dir, created):
+            _RUNNING.pop("dir", None)  # nothing finished: no run to resume, and nothing left behind
+            if base_made:
+                with contextlib.suppress(OSError):
+                    Path(args.runs_dir).rmdir()  # the runs directory this command made, if it is empty
+        raise
+    finally:
+        if runtime is not None:
+            runtime.close()
+    if with_map_picture and results:
+        from lmmcodrive.report import save_fig4
+
+        frames = results[0].frames.frames if results[0].frames is not None else None
+        save_fig4(run_dir, cells[0].name, frames, cells[0].config)
+    failed = _print_results(experiment, cells, results, run_dir, label, bool(model_cells))
+    if not getattr(args, "no_report", False):
+        from lmmcodrive.report import write_report
+
+        report = write_report(run_dir)
+        Console(soft_wrap=True).print(f"report: {report}", markup=False, highlight=False)
+    if failed:
+        console.print(
+            f"lmmcodrive: {len(failed)} of {len(model_cells)} cells that ask the model got no answer from it "
+            f"({', '.join(failed[:3])}{', ...' if len(failed) > 3 else ''}): their rows are the fallback's. "
+            f"'lmmcodrive lmm check' tests the endpoint; --resume {run_dir} runs those cells again",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
+        return EXIT_MODEL_FAILED
+    return 0
+
+
+def _say_calls(console, model_cells, runtime) -> None:
+    from lmmcodrive.experiment.runner import expected_cell_calls
+
+    calls = [expected_cell_calls(c) for c in model_cells]
+    where = runtime.describe()
+    config = model_cells[0].config
+    console.print(
+        f"LMM {where['model']} at {where['endpoint_host'] or '(replay: no network)'}: {len(model_cells)} "
+        f"{'cell asks' if len(model_cells) == 1 else 'cells ask'} it, at most {max(c['schedule'] for c in calls)} "
+        f"scheduling and {max(c['group'] for c in calls)} grouping calls per cell, {sum(c['total'] for c in calls)} "
+        "in all before repairs (cache hits are free; spend guard "
+        f"lmm.max_calls {config.lmm.max_calls}); cache {where['cache'] or 'off'} ({config.lmm.cache_mode})",
+        markup=False,
+        highlight=False,
+        soft_wrap=True,
+    )
+
+
+def _cell_line(run_dir, cell, result, k: int, n: int) -> str:
+    """One plain line for a finished cell (logs without a terminal): name, served, collisions, wall time."""
+    import json
+
+    from lmmcodrive.lmm.session import model_failed
+
+    m = result.metrics
+    info = run_dir / "episodes" / cell.name / "cell.json"
+    wall = json.loads(info.read_text(encoding="utf-8")).get("wall_s") if info.is_file() else None
+    line = f"[{k}/{n}] {cell.name}: served {m['served']}/{m['requests']}, collisions {m['collisions']}"
+    line += f", {wall:.1f} s" if isinstance(wall, (int, float)) else ""
+    why = model_failed(m)
+    return line + (f"; failed: {why}" if why else "")
+
+
+def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, console, runtime, scenarios):
+    import time
+
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from lmmcodrive.experiment.execute import run_experiment
+    from lmmcodrive.experiment.runner import Progress as RunProgress
+
+    cells = experiment.cells()
+    cap = max(c.config.episode.time_cap for c in cells)
+    plain = not console.is_terminal  # CI logs, | tee: a line per finished cell instead of bars
+    finished = [0]
+    started = time.perf_counter()
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()]
+    columns.append(TimeRemainingColumn())
+    with Progress(*columns, console=console, transient=True, disable=plain) as bar:
+        overall = bar.add_task(f"cells ({executor}, {jobs} job{'s' if jobs > 1 else ''})", total=len(cells))
+        running: dict[str, int] = {}
+
+        def sim_time(name, t):
+            if t is None:
+                if name in running:
+                    bar.remove_task(running.pop(name))
+                return
+            if name not in running:
+                running[name] = bar.add_task(f"{name} simulated s", total=cap)
+            bar.update(running[name], completed=t)
+
+        def cell_done(cell, result):
+            bar.advance(overall)
+            sim_time(cell.name, None)
+            finished[0] += 1
+            if plain:
+                console.print(_cell_line(run_dir, cell, result, finished[0], len(cells)), markup=False, highlight=False)
+
+        if plain:
+            console.print(
+                f"{len(cells)} cells ({executor}, {jobs} job{'s' if jobs > 1 else ''}) into {run_dir}",
+                markup=False,
+                highlight=False,
+            )
+        results = run_experiment(
+            experiment,
+            run_dir,
+            executor,
+            jobs,
+            resume,
+            RunProgress(cell_done, sim_time),
+            runtime,
+            scenario=next(iter(scenarios.values())) if len(scenarios) == 1 else None,  # built by the preflight
+            ray_address=getattr(args, "ray_address", None),
+        )
+    if plain:
+        console.print(
+            f"{len(cells)} cells done in {time.perf_counter() - started:.0f} s", markup=False, highlight=False
+        )
+    return results
+
+
+def _print_results(experiment, cells, results, run_dir, label, asked_model) -> list[str]:
+    """Print Table I and a line per cell; the names of the cells whose every model decision fell back."""
+    from pathlib import Path
+
+    from rich.console import Console
+
+    from lmmcodrive.lmm.session import model_failed
+
+    out = Console(soft_wrap=True)
+    config = cells[0].config
+    if len({(c.config.map.name, c.config.fleet.vehicles, c.config.planner.name, c.config.planner.grouping)
+            for c in cells}) == 1:  # fmt: skip
+        grouping = f", grouping: {config.planner.grouping}" if config.planner.name != "independent" else ""
+        out.print(
+            f"Task completion time [s] on {Path(config.map.name).stem}, {config.fleet.vehicles} CAVs "
+            f"(planner: {config.planner.name}{grouping})",
+            markup=False,
+            highlight=False,
+        )
+    else:
+        out.print("Task completion time [s] per setting", markup=False, highlight=False)
+    print((run_dir / "table1.md").read_text(encoding="utf-8").rstrip(), flush=True)  # a table must not wrap
+    failed = []
+    for cell, r in zip(cells, results, strict=True):
+        m = r.metrics
+        why = model_failed(m)
+        if why is not None:
+            failed.append(cell.name)
+            out.print(f"{cell.name}: failed: {why}", markup=False, highlight=False)
+        out.print(
+            f"{cell.name}: served {m['served']}/{m['requests']}, collisions {m['collisions']}, "
+            f"deadlocks {m['deadlocks']} (longest {m['deadlock_max_s']:.0f} s), "
+            f"planner {m['planner_ms_median']:.1f} ms/round (median)"
+            + (f", back-offs {m['backoffs']}" if m.get("backoffs") else "")
+            + (f", plans retried {m['retries']}" if m.get("retries") else "")
+            + (f", routes rejoined {m['rejoins']}" if m.get("rejoins") else "")
+            + (f", unroutable {m['unroutable']}" if m.get("unroutable") else "")
+            + (f", requests given up {m['unreachable']}" if m.get("unreachable") else "")
+            + (
+                f", LMM calls {m['lmm_calls']} ({m['lmm_replayed']} replayed), fallbacks {m['lmm_fallbacks']}"
+                if m["lmm_calls"] or m["lmm_fallbacks"]
+                else ""
+            ),
+            markup=False,
+            highlight=False,
+        )
+    out.print(f"wrote {run_dir}", markup=False, highlight=False)
+    if not asked_model and label == "run":
+        out.print(
+            "add the paper's LMM rows with --methods fcfs,df,hungarian,lmm and an endpoint (--lmm-base-url URL or "
+            "OPENAI_API_KEY); 'lmmcodrive lmm check' tests it first",
+            markup=False,
+            highlight=False,
+        )
+    return failed
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    return _run_comparison(args, "run", with_map_picture=True)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    return _run_comparison(args, "compare", with_map_picture=False)
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from lmmcodrive.errors import ConfigError
+    from lmmcodrive.experiment.grid import experiment_from_dict, load_experiment
+    from lmmcodrive.files import read_yaml
+
+    flags = {d: getattr(args, d) for d in _LMM_FLAGS if getattr(args, d, None) is not None}
+    if args.resume:
+        if args.file or args.out or flags:
+            dropped = ["FILE"] * bool(args.file) + ["--out"] * bool(args.out)
+            dropped += [f"--{d.replace('_', '-')}" for d in flags]
+            raise ConfigError(f"--resume uses the run's own experiment.yaml; drop {', '.join(dropped)}")
+        source = Path(args.resume) / "experiment.yaml"
+        if not Path(args.resume).is_dir():
+            raise ConfigError(f"--resume {args.resume}: no such directory")
+        if not source.is_file():
+            raise ConfigError(f"--resume {args.resume}: not an experiment run directory (no experiment.yaml)")
+        try:
+            experiment = experiment_from_dict(read_yaml(source, "experiment file"))
+        except ConfigError as exc:
+            raise ConfigError(f"--resume {args.resume}: {exc}") from None
+        args.out = args.resume
+    elif args.file:
+        experiment = load_experiment(args.file, _overrides(flags))
+    else:
+        raise ConfigError("experiment: name an experiment file (FILE.yaml) or --resume RUN_DIR")
+    if args.dry_run:
+        return _dry_run(experiment, args)
+    return _run_grid(args, experiment, experiment.name, with_map_picture=False)
+
+
+#: the LMM and memory options an experiment takes from the command line (over its base: section)
+
+
+def _dry_run(experiment, args) -> int:
+    from lmmcodrive.experiment.compare import needs_model
+    from lmmcodrive.experiment.runner import expected_cell_calls
+
+    print(f"{experiment.size()} cells", flush=True)  # before any work: a grid can be large
+    cells = experiment.cells()
+    executor, jobs = _executor(args, len(cells))
+    total = 0
+    for cell in cells:
+        line = f"{cell.name}\t" + " ".join(f"{k}={v}" for k, v in cell.values.items())
+        if needs_model(cell.config, cell.method):
+            calls = expected_cell_calls(cell)
+            total += calls["total"]
+            line += f"\tLMM: <= {calls['schedule']} scheduling + {calls['group']} grouping calls"
+        print(line)
+    asking = [c for c in cells if needs_model(c.config, c.method)]
+    if asking:
+        from lmmcodrive.lmm.client import endpoint_host
+        from lmmcodrive.lmm.runtime import resolve_base_url
+
+        lmm = asking[0].config.lmm
+        where = endpoint_host(resolve_base_url(lmm)) or "OpenAI"
+        print(f"LMM {lmm.model} at {where}, cache {lmm.cache or 'default'} ({lmm.cache_mode})")
+    print(f"{len(cells)} cells, {executor} with {jobs} job{'s' if jobs > 1 else ''}; "
+          f"model calls at most {total} before repairs (cache hits are free)")  # fmt: skip
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from lmmcodrive.report import write_report
+
+    print(f"wrote {write_report(args.run_dir, animation=not args.no_animation)}")
+    return 0
