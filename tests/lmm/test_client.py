@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import threading
 
@@ -149,18 +150,24 @@ def test_a_server_that_speaks_no_http_is_told_from_a_refused_connection():
         s.listen()
         port = s.getsockname()[1]
 
-        def banner():
-            conn, _ = s.accept()
-            with conn:
-                conn.recv(1024)
-                conn.sendall(b"SSH-2.0-OpenSSH_9.6\r\n")
+        def banner():  # every connection, as a real SSH server answers (the client may connect more than once)
+            while True:
+                try:
+                    conn, _ = s.accept()
+                except OSError:  # the socket closed at the end of the test
+                    return
+                with conn:  # as sshd does: the banner first, then it reads what comes (no reset mid-request)
+                    conn.sendall(b"SSH-2.0-OpenSSH_9.6\r\n")
+                    conn.settimeout(3)  # until the request has been read whole (then a clean close)
+                    with contextlib.suppress(OSError):
+                        while conn.recv(65536):
+                            pass
 
         t = threading.Thread(target=banner, daemon=True)
         t.start()
         client = LMMClient(f"http://127.0.0.1:{port}/v1", "m", retries=0, sleep=lambda s: None)
         with pytest.raises(LMMError, match=f"the server at 127.0.0.1:{port} does not speak HTTP"):
             client.complete(MESSAGES, SCHEMA)
-        t.join(timeout=5)
 
 
 @pytest.mark.parametrize("url", ["not a url", "http://", "ftp://host/v1", "http://[::1", "http://host:0/v1"])

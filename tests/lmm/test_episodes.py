@@ -294,7 +294,7 @@ def test_a_server_that_ignores_the_format_and_answers_prose(serve, tmp_path, cap
     server = serve(prose(reading_model, wrap=False))
     rc, out = _run(tmp_path, "prose", "--methods", "lmm", "--lmm-base-url", server.url)
     assert rc == 3
-    assert "lmm-ep1: failed: no answer from the model: no_json: the answer contains no complete JSON object" in (
+    assert "lmm-ep1: failed: no usable answer from the model: no_json: the answer contains no complete JSON object" in (
         capsys.readouterr().out
     )
 

@@ -172,7 +172,9 @@ def model_failed(metrics: dict) -> str | None:
     made, asked = model_share(metrics)
     if asked == 0 or made > 0:
         return None
-    return f"no answer from the model: {metrics.get('lmm_first_error') or 'every decision fell back'}"
+    first = metrics.get("lmm_first_error") or "every decision fell back"
+    answered = first.split(":", 1)[0] in ("no_content", "no_json", "invalid", "empty")  # it answered, unusably
+    return f"no {'usable answer' if answered else 'answer'} from the model: {first}"
 
 
 class LMMSession:
