@@ -69,9 +69,10 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
             _say_calls(console, model_cells, runtime)
         if with_map_picture:
             from lmmcodrive.experiment.compare import build_scenario
+            from lmmcodrive.experiment.runner import scenario_key
             from lmmcodrive.render.mapplot import save_network_png
 
-            scenario = build_scenario(cells[0].config)
+            scenario = scenarios.get(scenario_key(cells[0].config)) or build_scenario(cells[0].config)
             save_network_png(
                 run_dir / "map.png",
                 scenario.network,

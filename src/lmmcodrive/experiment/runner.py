@@ -111,6 +111,11 @@ def finish_cell(run_dir: Path, name: str) -> None:
 # -- one cell, in whatever process runs it -----------------------------------------------------------------------
 
 
+def scenario_key(config: ExperimentConfig) -> str:
+    """What a scenario depends on (map, routing, demand): cells with the same key share one."""
+    return json.dumps([to_dict(config.map), to_dict(config.routing), to_dict(config.demand)], sort_keys=True)
+
+
 class _Resources:
     """Scenarios (one per map, routing and demand) and LMM runtimes (one per lmm and memory config) of a process."""
 
@@ -124,7 +129,7 @@ class _Resources:
 
     @staticmethod
     def key(config: ExperimentConfig) -> str:
-        return json.dumps([to_dict(config.map), to_dict(config.routing), to_dict(config.demand)], sort_keys=True)
+        return scenario_key(config)
 
     def scenario(self, config: ExperimentConfig) -> Scenario:
         from lmmcodrive.experiment.compare import build_scenario
