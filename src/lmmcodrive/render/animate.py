@@ -31,8 +31,25 @@ def write_animation(
     if not 1 <= fps <= 100:
         raise ConfigError(f"fps: must be in 1..100, got {fps}")
     renderer = BEVRenderer()
-    kwargs = {"duration": 1000.0 / fps, "loop": 0} if suffix == ".gif" else {"fps": fps, "macro_block_size": 1}
-    with atomic_path(path) as tmp, imageio.get_writer(tmp, **kwargs) as writer:
+    if suffix == ".gif":
+        # Pillow writes the GIF from frames quantised by its fast octree: imageio's writer let Pillow's median cut
+        # take 13 ms of a 360 px frame's 28 (for no difference one sees in a BEV's flat colours), and it held every
+        # frame as RGB until the end (a third of that as palette images here)
+        from PIL import Image
+
+        paletted = []
+        for k, frame in enumerate(frames):
+            rgb = Image.fromarray(renderer.render(frame, config)[0])
+            paletted.append(rgb.quantize(256, method=Image.Quantize.FASTOCTREE))
+            if on_frame is not None:
+                on_frame(k)
+        if not paletted:
+            raise ConfigError(f"{path}: no frames to animate")
+        with atomic_path(path) as tmp:
+            paletted[0].save(tmp, format="GIF", save_all=True, append_images=paletted[1:],
+                             duration=round(1000.0 / fps), loop=0)  # fmt: skip
+        return path
+    with atomic_path(path) as tmp, imageio.get_writer(tmp, fps=fps, macro_block_size=1) as writer:
         for k, frame in enumerate(frames):
             writer.append_data(renderer.render(frame, config)[0])
             if on_frame is not None:
