@@ -320,18 +320,18 @@ def _dry_run(experiment, args) -> int:
     from lmmcodrive.experiment.compare import needs_model
     from lmmcodrive.experiment.runner import expected_cell_calls
 
-    print(f"{experiment.size()} cells", flush=True)  # before any work: a grid can be large
-    cells = experiment.cells()
-    executor, jobs = _executor(args, len(cells))
-    total = 0
-    for cell in cells:
+    size = experiment.size()
+    print(f"{size} cells", flush=True)  # before any work: a grid can be large
+    executor, jobs = _executor(args, size)
+    total, asking = 0, []
+    for cell in experiment.iter_cells():  # printed as they are built
         line = f"{cell.name}\t" + " ".join(f"{k}={v}" for k, v in cell.values.items())
         if needs_model(cell.config, cell.method):
             calls = expected_cell_calls(cell)
             total += calls["total"]
             line += f"\tLMM: <= {calls['schedule']} scheduling + {calls['group']} grouping calls"
+            asking = asking or [cell]
         print(line)
-    asking = [c for c in cells if needs_model(c.config, c.method)]
     if asking:
         from lmmcodrive.lmm.client import endpoint_host
         from lmmcodrive.lmm.runtime import resolve_base_url
@@ -339,7 +339,7 @@ def _dry_run(experiment, args) -> int:
         lmm = asking[0].config.lmm
         where = endpoint_host(resolve_base_url(lmm)) or "OpenAI"
         print(f"LMM {lmm.model} at {where}, cache {lmm.cache or 'default'} ({lmm.cache_mode})")
-    print(f"{len(cells)} cells, {executor} with {jobs} job{'s' if jobs > 1 else ''}; "
+    print(f"{size} cells, {executor} with {jobs} job{'s' if jobs > 1 else ''}; "
           f"model calls at most {total} before repairs (cache hits are free)")  # fmt: skip
     return 0
 

@@ -92,10 +92,14 @@ class Experiment:
 
     @functools.cached_property
     def _cells(self) -> list[Cell]:
+        return list(self.iter_cells())
+
+    def iter_cells(self):
+        """The cells of ``cells()`` one at a time, as they are built (a dry run of a large grid prints as it goes);
+        ``ConfigError`` where two would share a directory, when the second is reached."""
         inner = {"schedule.methods": 1, "episode.episodes": 2}
         order = sorted(self.axes, key=lambda a: inner.get(a, 0))
         varying = {a for a in order if len(self.axes[a]) > 1}
-        cells: list[Cell] = []
         seen: dict[str, dict] = {}
         for combo in itertools.product(*(self.axes[a] for a in order)):
             values: dict[str, Any] = {}
@@ -106,8 +110,7 @@ class Experiment:
             if name in seen:
                 raise ConfigError(f"grid: two cells would share the directory {name!r} ({seen[name]} and {values})")
             seen[name] = values
-            cells.append(Cell(name, values, config))
-        return cells
+            yield Cell(name, values, config)
 
 
 def _apply(base: ExperimentConfig, values: dict[str, Any]) -> ExperimentConfig:
