@@ -141,7 +141,7 @@ def test_bad_input_is_one_line_exit_2_and_leaves_nothing(place, capsys, case):
     _bad(place, capsys, argv, needle)
 
 
-def test_lmm_maps_env_that_is_no_directory_is_said(place, capsys, monkeypatch):
+def test_a_maps_env_that_is_no_directory_is_said(place, capsys, monkeypatch):
     monkeypatch.setenv("LMMCODRIVE_MAPS", str(place / "nowhere"))
     _bad(place, capsys, ["map", "--map", "Town01"], "LMMCODRIVE_MAPS=")
     assert main(["maps"]) == 0

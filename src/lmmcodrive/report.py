@@ -79,7 +79,7 @@ class _Page:
         else:
             src = _e(path.relative_to(self.run_dir).as_posix())
             self.linked.append(src)
-        return f'<img {attrs} src="{src}" alt="{_e(alt)}">'.replace("<img  ", "<img ")
+        return f'<img {attrs + " " if attrs else ""}src="{src}" alt="{_e(alt)}">'
 
     def h(self, level: int, text: str, anchor: str | None = None) -> None:
         a = f' id="{_e(anchor)}"' if anchor else ""

@@ -42,7 +42,9 @@ from lmmcodrive.lmm.prompts import Template, load_template
 log = logging.getLogger(__name__)
 
 #: Fallback reasons, as counted in the metrics (``lmm_fallback_<reason>``).
-REASONS = ("call_failed", "circuit_open", "budget", "no_content", "no_json", "invalid", "empty")
+CALL_REASONS = ("call_failed", "circuit_open", "budget")  # the model was not asked, or did not answer
+ANSWER_REASONS = ("no_content", "no_json", "invalid", "empty")  # it answered, and nothing it said could be used
+REASONS = CALL_REASONS + ANSWER_REASONS
 
 
 @dataclass
@@ -173,7 +175,7 @@ def model_failed(metrics: dict) -> str | None:
     if asked == 0 or made > 0:
         return None
     first = metrics.get("lmm_first_error") or "every decision fell back"
-    answered = first.split(":", 1)[0] in ("no_content", "no_json", "invalid", "empty")  # it answered, unusably
+    answered = first.split(":", 1)[0] in ANSWER_REASONS
     return f"no {'usable answer' if answered else 'answer'} from the model: {first}"
 
 

@@ -13,10 +13,9 @@ from __future__ import annotations
 
 import functools
 import math
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
-from lmmcodrive.maps.town import _simplify_spirals
+from lmmcodrive.maps.town import finish_xodr
 
 
 @dataclass(frozen=True)
@@ -86,9 +85,4 @@ def generate_star_town(spec: StarTownSpec = StarTownSpec()) -> str:
         odr.add_junction_creator(creator)
     for road in roads:
         odr.add_road(road)
-    odr.adjust_roads_and_lanes()
-    root = odr.get_element()
-    root.find("header").set("date", "2024-01-01T00:00:00")
-    _simplify_spirals(root)
-    ET.indent(root)
-    return ET.tostring(root, encoding="unicode", xml_declaration=True)
+    return finish_xodr(odr)

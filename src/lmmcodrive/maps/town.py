@@ -167,6 +167,12 @@ def generate_town(spec: TownSpec = TownSpec()) -> str:
         odr.add_road(road)
     for index, (site, lst) in enumerate(sorted(arms.items())):
         odr.add_junction_creator(_junction(index, site, lst, spec))
+    return finish_xodr(odr)
+
+
+def finish_xodr(odr) -> str:
+    """The OpenDRIVE text of a ``scenariogeneration`` town whose roads and junctions are all added: roads placed,
+    a fixed date (same spec, same bytes), spirals carla cannot evaluate rewritten (``_simplify_spirals``)."""
     odr.adjust_roads_and_lanes()
     root = odr.get_element()
     root.find("header").set("date", "2024-01-01T00:00:00")
