@@ -1,0 +1,127 @@
+"""The collision rows (``plan.collision``), compiled: a car's two circles against another's ellipse, their
+gradients, and the collision penalty of pairs of trajectories."""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from lmmcodrive.plan.kernels.common import JIT
+
+
+@nb.njit(**JIT)
+def clear_distance(d, inv, center_offset, level):
+    """Rear-axle distance beyond which both orders of a pair have ``l >= level``: ``l >= |c_a - m_b| / a - 1``
+    (``a`` the semi-major axis) and ``|c_a - m_b| >= |p_a - p_b| - max|d| - |center_offset|``. Negative when
+    ``level <= -1`` (``l >= -1`` always)."""
+    return (1.0 + level) / min(inv[0], inv[1]) + max(abs(d[0]), abs(d[1])) + abs(center_offset)
+
+
+@nb.njit(**JIT)
+def ellipse_into(xa, xb, d, inv, center_offset, oa, ob, gradients, value, dla, dlb):
+    """``l`` of a's two circles against b's ellipse for single states ``xa, xb: (4,)`` into ``value: (2,)`` and,
+    if ``gradients``, the gradients into ``dla, dlb: (2, 4)`` (only position and heading entries are written).
+    ``oa, ob`` (+1 or -1) orient each car's footprint along its state's heading: -1 for a car whose state is
+    flipped while it reverses (``RefWindow.orient``), so its circles and ellipse centre lie behind the state."""
+    ca, sa = np.cos(xa[2]), np.sin(xa[2])
+    cb, sb = np.cos(xb[2]), np.sin(xb[2])
+    center_offset = center_offset * ob
+    mx = xb[0] + center_offset * cb
+    my = xb[1] + center_offset * sb
+    for c in range(2):
+        dc = d[c] * oa
+        dx = xa[0] + dc * ca - mx
+        dy = xa[1] + dc * sa - my
+        lx = cb * dx + sb * dy
+        ly = -sb * dx + cb * dy
+        ex, ey = lx * inv[0], ly * inv[1]
+        norm = max(np.sqrt(ex * ex + ey * ey), 1e-9)
+        value[c] = norm - 1.0
+        if gradients:
+            gx, gy = ex / norm * inv[0], ey / norm * inv[1]
+            gdx = gx * cb - gy * sb
+            gdy = gx * sb + gy * cb
+            dla[c, 0], dla[c, 1] = gdx, gdy
+            dla[c, 2] = dc * (-gdx * sa + gdy * ca)
+            dlb[c, 0], dlb[c, 1] = -gdx, -gdy
+            dm = center_offset * (gdx * sb - gdy * cb)
+            dr = gx * (-sb * dx + cb * dy) + gy * (-cb * dx - sb * dy)
+            dlb[c, 2] = dm + dr
+
+
+@nb.njit(**JIT)
+def ellipse_rows(xa, xb, d, inv, center_offset, oa, ob, gradients):
+    """``l`` of vehicle a's circles (offsets ``d: (2,)``) against b's ellipse (inverse semi-axes ``inv: (2,)``,
+    centred ``center_offset`` ahead of b) for states ``xa, xb: (M, 4)`` with footprint orientations ``oa, ob:
+    (M,)`` (``ellipse_into``): ``l: (M, 2)`` and, if ``gradients``, the gradients ``dla, dlb: (M, 2, 4)`` (else
+    empty arrays). See ``plan.collision``."""
+    M = xa.shape[0]
+    value = np.empty((M, 2))
+    G = M if gradients else 0
+    dla = np.zeros((G, 2, 4))
+    dlb = np.zeros((G, 2, 4))
+    scratch_a = np.zeros((2, 4))
+    scratch_b = np.zeros((2, 4))
+    for m in range(M):
+        if gradients:
+            ellipse_into(xa[m], xb[m], d, inv, center_offset, oa[m], ob[m], True, value[m], dla[m], dlb[m])
+        else:
+            ellipse_into(xa[m], xb[m], d, inv, center_offset, oa[m], ob[m], False, value[m], scratch_a, scratch_b)
+    return value, dla, dlb
+
+
+@nb.njit(**JIT)
+def _penalty_of(Xa, Ea, Xb, Eb, oa, ob, d, inv, co, offset, reach2, v1, v2, scratch_a, scratch_b):
+    """``sum min(l - offset, 0)^2`` of one pair over steps 1..T and the tail states (``pair_penalty``)."""
+    T, nJ = Xa.shape[0] - 1, Ea.shape[0]
+    s = 0.0
+    for rr in range(T + nJ):
+        if rr < T:
+            xa, xb = Xa[rr + 1], Xb[rr + 1]
+        else:
+            xa, xb = Ea[rr - T], Eb[rr - T]
+        dx, dy = xa[0] - xb[0], xa[1] - xb[1]
+        if dx * dx + dy * dy > reach2:
+            continue
+        ellipse_into(xa, xb, d, inv, co, oa, ob, False, v1, scratch_a, scratch_b)
+        ellipse_into(xb, xa, d, inv, co, ob, oa, False, v2, scratch_a, scratch_b)
+        for c in range(2):
+            s += min(v1[c] - offset, 0.0) ** 2 + min(v2[c] - offset, 0.0) ** 2
+    return s
+
+
+@nb.njit(**JIT)
+def pair_penalty(X, E, pairs, orient, ellipse, offset, OX, OE, opairs, oorient, obstacle_offset):
+    """``sum min(l - offset, 0)^2`` per candidate and pair ``(nA, P)`` over steps 1..T and the tail states, for
+    ``X: (nA, N, T+1, 4)``, ``E: (nA, N, J, 4)``; ``orient, ellipse`` as in ``linearize``; and per candidate and
+    obstacle pair ``(nA, O)`` against the fixed trajectories ``OX, OE`` (``linearize``), counting ``l`` below
+    ``obstacle_offset`` there."""
+    nA = X.shape[0]
+    P, n_obs = pairs.shape[0], opairs.shape[0]
+    d = np.array([ellipse[0], ellipse[1]])
+    inv = np.array([ellipse[2], ellipse[3]])
+    co = ellipse[4]
+    out = np.zeros((nA, P))
+    out_o = np.zeros((nA, n_obs))
+    v1, v2 = np.empty(2), np.empty(2)
+    scratch_a, scratch_b = np.zeros((2, 4)), np.zeros((2, 4))
+    # States farther apart than ``reach`` have l >= offset in both orders and add nothing (exact; most pairs of a
+    # large group).
+    reach = clear_distance(d, inv, co, offset)
+    reach2 = reach * reach if reach > 0.0 else 0.0
+    reach_o = clear_distance(d, inv, co, obstacle_offset)
+    reach2_o = reach_o * reach_o if reach_o > 0.0 else 0.0
+    for al in range(nA):
+        for p in range(P):
+            a, b = pairs[p, 0], pairs[p, 1]
+            out[al, p] = _penalty_of(
+                X[al, a], E[al, a], X[al, b], E[al, b], orient[a], orient[b], d, inv, co, offset, reach2, v1, v2,
+                scratch_a, scratch_b,
+            )  # fmt: skip
+        for o in range(n_obs):
+            a, m = opairs[o, 0], opairs[o, 1]
+            out_o[al, o] = _penalty_of(
+                X[al, a], E[al, a], OX[m], OE[m], orient[a], oorient[m], d, inv, co, obstacle_offset, reach2_o, v1, v2,
+                scratch_a, scratch_b,
+            )  # fmt: skip
+    return out, out_o

@@ -1,0 +1,195 @@
+"""The LQR recursions, compiled: the matrix recursion (gains and the factors the vector pass reuses), the vector
+recursion (feed-forward terms), the linear forward pass, and the full Riccati backward pass of iLQR."""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from lmmcodrive.plan.kernels.common import JIT
+
+
+@nb.njit(**JIT)
+def _q_terms(V, At, Bt, lxx_t, luu_t, VA, VB, Qxx, Qux):
+    """One step of the matrix recursion: ``Q_xx = l_xx + A' V A`` and ``Q_ux = B' V A`` into ``Qxx``, ``Qux`` (with
+    ``VA``, ``VB`` as scratch); returns the entries of ``Q_uu = l_uu + B' V B``."""
+    for i in range(4):
+        for j in range(4):
+            s = 0.0
+            for m in range(4):
+                s += V[i, m] * At[m, j]
+            VA[i, j] = s
+        for j in range(2):
+            s = 0.0
+            for m in range(4):
+                s += V[i, m] * Bt[m, j]
+            VB[i, j] = s
+    for i in range(4):
+        for j in range(4):
+            s = lxx_t[i, j]
+            for m in range(4):
+                s += At[m, i] * VA[m, j]
+            Qxx[i, j] = s
+    for i in range(2):
+        for j in range(4):
+            s = 0.0
+            for m in range(4):
+                s += Bt[m, i] * VA[m, j]
+            Qux[i, j] = s
+    q00, q01, q10, q11 = luu_t[0, 0], luu_t[0, 1], luu_t[1, 0], luu_t[1, 1]
+    for m in range(4):
+        q00 += Bt[m, 0] * VB[m, 0]
+        q01 += Bt[m, 0] * VB[m, 1]
+        q10 += Bt[m, 1] * VB[m, 0]
+        q11 += Bt[m, 1] * VB[m, 1]
+    return q00, q01, q10, q11
+
+
+@nb.njit(**JIT)
+def riccati_factor(A, B, lxx, luu, mu):
+    """Matrix recursion for ``A: (N, T, 4, 4)``, ``B: (N, T, 4, 2)``, ``lxx: (N, T+1, 4, 4)``, ``luu: (N, T, 2, 2)``,
+    ``mu: (N,)`` added to ``Q_uu`` before inverting. Returns ``K: (N, T, 2, 4)``, ``Q_uu^-1: (N, T, 2, 2)``,
+    ``Q_xu: (N, T, 4, 2)``."""
+    N, T = luu.shape[0], luu.shape[1]
+    K = np.empty((N, T, 2, 4))
+    inv_quu = np.empty((N, T, 2, 2))
+    qxu = np.empty((N, T, 4, 2))
+    V = np.empty((4, 4))
+    VA = np.empty((4, 4))
+    VB = np.empty((4, 2))
+    Qxx = np.empty((4, 4))
+    Qux = np.empty((2, 4))
+    for n in range(N):
+        V[:, :] = lxx[n, T]
+        for t in range(T - 1, -1, -1):
+            At, Bt = A[n, t], B[n, t]
+            q00, q01, q10, q11 = _q_terms(V, At, Bt, lxx[n, t], luu[n, t], VA, VB, Qxx, Qux)
+            q00 += mu[n]
+            q11 += mu[n]
+            det = q00 * q11 - q01 * q10
+            i00, i01, i10, i11 = q11 / det, -q01 / det, -q10 / det, q00 / det
+            inv_quu[n, t, 0, 0], inv_quu[n, t, 0, 1] = i00, i01
+            inv_quu[n, t, 1, 0], inv_quu[n, t, 1, 1] = i10, i11
+            for j in range(4):
+                K[n, t, 0, j] = -(i00 * Qux[0, j] + i01 * Qux[1, j])
+                K[n, t, 1, j] = -(i10 * Qux[0, j] + i11 * Qux[1, j])
+                qxu[n, t, j, 0] = Qux[0, j]
+                qxu[n, t, j, 1] = Qux[1, j]
+            for i in range(4):
+                for j in range(4):
+                    V[i, j] = Qxx[i, j] + Qux[0, i] * K[n, t, 0, j] + Qux[1, i] * K[n, t, 1, j]
+            for i in range(4):
+                for j in range(i + 1, 4):
+                    s = 0.5 * (V[i, j] + V[j, i])
+                    V[i, j] = s
+                    V[j, i] = s
+    return K, inv_quu, qxu
+
+
+@nb.njit(**JIT)
+def riccati_solve(A, B, inv_quu, qxu, lx, lu):
+    """Vector recursion: feed-forward terms ``k: (N, T, 2)`` for gradients ``lx: (N, T+1, 4)``, ``lu: (N, T, 2)``."""
+    N, T = lu.shape[0], lu.shape[1]
+    k = np.empty((N, T, 2))
+    Vx = np.empty(4)
+    Vn = np.empty(4)
+    for n in range(N):
+        Vx[:] = lx[n, T]
+        for t in range(T - 1, -1, -1):
+            At, Bt = A[n, t], B[n, t]
+            g0 = lu[n, t, 0]
+            g1 = lu[n, t, 1]
+            for m in range(4):
+                g0 += Bt[m, 0] * Vx[m]
+                g1 += Bt[m, 1] * Vx[m]
+            k0 = -(inv_quu[n, t, 0, 0] * g0 + inv_quu[n, t, 0, 1] * g1)
+            k1 = -(inv_quu[n, t, 1, 0] * g0 + inv_quu[n, t, 1, 1] * g1)
+            k[n, t, 0], k[n, t, 1] = k0, k1
+            for i in range(4):
+                s = lx[n, t, i] + qxu[n, t, i, 0] * k0 + qxu[n, t, i, 1] * k1
+                for m in range(4):
+                    s += At[m, i] * Vx[m]
+                Vn[i] = s
+            Vx[:] = Vn
+    return k
+
+
+@nb.njit(**JIT)
+def lqr_forward(A, B, K, k):
+    """The linear closed loop from ``dx_0 = 0``: ``du_t = K_t dx_t + k_t``, ``dx_{t+1} = A_t dx_t + B_t du_t``.
+    Returns ``dX: (N, T+1, 4)``, ``dU: (N, T, 2)``."""
+    N, T = k.shape[0], k.shape[1]
+    dX = np.zeros((N, T + 1, 4))
+    dU = np.empty((N, T, 2))
+    for n in range(N):
+        for t in range(T):
+            for i in range(2):
+                s = k[n, t, i]
+                for m in range(4):
+                    s += K[n, t, i, m] * dX[n, t, m]
+                dU[n, t, i] = s
+            for i in range(4):
+                s = B[n, t, i, 0] * dU[n, t, 0] + B[n, t, i, 1] * dU[n, t, 1]
+                for m in range(4):
+                    s += A[n, t, i, m] * dX[n, t, m]
+                dX[n, t + 1, i] = s
+    return dX, dU
+
+
+@nb.njit(**JIT)
+def backward_pass(A, B, lx, lxx, lu, luu, mu):
+    """The full Riccati recursion of iLQR (``ilqr.backward_pass``): ``K: (N, T, 2, 4)``, ``k: (N, T, 2)``;
+    ``mu: (N,)`` regularises ``Q_uu`` for the gains, the value function uses the unregularised ``Q_uu``."""
+    N, T = lu.shape[0], lu.shape[1]
+    K = np.empty((N, T, 2, 4))
+    k = np.empty((N, T, 2))
+    Vx = np.empty(4)
+    Vxx = np.empty((4, 4))
+    VA = np.empty((4, 4))
+    VB = np.empty((4, 2))
+    Qx = np.empty(4)
+    Qxx = np.empty((4, 4))
+    Qux = np.empty((2, 4))
+    nV = np.empty((4, 4))
+    for n in range(N):
+        Vx[:] = lx[n, T]
+        Vxx[:, :] = lxx[n, T]
+        for t in range(T - 1, -1, -1):
+            At, Bt = A[n, t], B[n, t]
+            for i in range(4):
+                s = lx[n, t, i]
+                for m in range(4):
+                    s += At[m, i] * Vx[m]
+                Qx[i] = s
+            qu0, qu1 = lu[n, t, 0], lu[n, t, 1]
+            for m in range(4):
+                qu0 += Bt[m, 0] * Vx[m]
+                qu1 += Bt[m, 1] * Vx[m]
+            q00, q01, q10, q11 = _q_terms(Vxx, At, Bt, lxx[n, t], luu[n, t], VA, VB, Qxx, Qux)
+            r00, r11 = q00 + mu[n], q11 + mu[n]
+            det = r00 * r11 - q01 * q10
+            i00, i01, i10, i11 = r11 / det, -q01 / det, -q10 / det, r00 / det
+            for j in range(4):
+                K[n, t, 0, j] = -(i00 * Qux[0, j] + i01 * Qux[1, j])
+                K[n, t, 1, j] = -(i10 * Qux[0, j] + i11 * Qux[1, j])
+            k0 = -(i00 * qu0 + i01 * qu1)
+            k1 = -(i10 * qu0 + i11 * qu1)
+            k[n, t, 0], k[n, t, 1] = k0, k1
+            # V_x = Q_x + K' (Q_uu k + Q_u) + Q_ux' k
+            w0 = q00 * k0 + q01 * k1 + qu0
+            w1 = q10 * k0 + q11 * k1 + qu1
+            for i in range(4):
+                Vx[i] = Qx[i] + K[n, t, 0, i] * w0 + K[n, t, 1, i] * w1 + Qux[0, i] * k0 + Qux[1, i] * k1
+            # V_xx = Q_xx + K' Q_uu K + K' Q_ux + Q_ux' K, symmetrised
+            for i in range(4):
+                for j in range(4):
+                    a0 = q00 * K[n, t, 0, j] + q01 * K[n, t, 1, j]
+                    a1 = q10 * K[n, t, 0, j] + q11 * K[n, t, 1, j]
+                    s = Qxx[i, j] + K[n, t, 0, i] * a0 + K[n, t, 1, i] * a1
+                    s += K[n, t, 0, i] * Qux[0, j] + K[n, t, 1, i] * Qux[1, j]
+                    s += Qux[0, i] * K[n, t, 0, j] + Qux[1, i] * K[n, t, 1, j]
+                    nV[i, j] = s
+            for i in range(4):
+                for j in range(4):
+                    Vxx[i, j] = 0.5 * (nV[i, j] + nV[j, i])
+    return K, k

@@ -1,0 +1,126 @@
+"""Geometry on the reference windows (``plan.reference``), compiled: the nearest point of a polyline, where a car
+will be along its route, and the braking tails past the horizon."""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from lmmcodrive.plan.kernels.common import JIT
+
+
+@nb.njit(**JIT)
+def steer_positions(s_route, speeds, s0, v0, horizon, dt, accel_max):
+    """Arc lengths ``(horizon,)`` [m] along a route (``s_route``, target speeds ``speeds`` at its points) at which a
+    car starting at ``s0`` with speed ``v0`` is at each step, accelerating at ``accel_max`` at most towards the
+    speed profile (at least 0.5 m/s): the loop of ``plan.reference.steer_along``, with numpy's interpolation
+    rule, so the positions are the same to the bit."""
+    s = np.empty(horizon)
+    here, v = s0, v0
+    for t in range(horizon):
+        s[t] = here
+        limit = np.interp(here, s_route, speeds)
+        v = min(max(v, 0.0) + accel_max * dt, max(limit, 0.5))
+        here += v * dt
+    return s
+
+
+@nb.njit(**JIT)
+def nearest_piece(px, py, xy):
+    """The piece ``lo`` of polyline ``xy: (W, 2)`` nearest to ``(px, py)`` among the two meeting at the nearest
+    vertex, the fraction ``t`` along it and the foot ``(fx, fy)``; the earlier piece wins ties."""
+    W = xy.shape[0]
+    best, bi = np.inf, 0
+    for w in range(W):
+        d = (px - xy[w, 0]) ** 2 + (py - xy[w, 1]) ** 2
+        if d < best:
+            best, bi = d, w
+    bd, blo, bt, bx_, by_ = np.inf, 0, 0.0, 0.0, 0.0
+    for lo in (max(bi - 1, 0), bi):
+        hi = min(lo + 1, W - 1)
+        ax, ay = xy[lo, 0], xy[lo, 1]
+        bx, by = xy[hi, 0] - ax, xy[hi, 1] - ay
+        t = ((px - ax) * bx + (py - ay) * by) / max(bx * bx + by * by, 1e-12)
+        t = min(max(t, 0.0), 1.0)
+        fx, fy = ax + t * bx, ay + t * by
+        d = (px - fx) ** 2 + (py - fy) ** 2
+        if d < bd:
+            bd, blo, bt, bx_, by_ = d, lo, t, fx, fy
+    return blo, bt, bx_, by_
+
+
+@nb.njit(**JIT)
+def nearest_on_polylines(points, owner, xy, yaw, v):
+    """For points ``(M, 2)`` on windows ``owner: (M,)`` of polylines ``xy: (N, W, 2)`` (with ``yaw, v: (N, W)``):
+    the foot of the perpendicular on the two pieces meeting at the nearest vertex, and the piece's yaw and the
+    interpolated speed there. Returns ``foot: (M, 2)``, ``yaw: (M,)``, ``v: (M,)``."""
+    M = points.shape[0]
+    W = xy.shape[1]
+    foot = np.empty((M, 2))
+    fyaw = np.empty(M)
+    fv = np.empty(M)
+    for m in range(M):
+        n = owner[m]
+        lo, t, fx, fy = nearest_piece(points[m, 0], points[m, 1], xy[n])
+        hi = min(lo + 1, W - 1)
+        foot[m, 0], foot[m, 1] = fx, fy
+        fyaw[m] = yaw[n, lo]
+        fv[m] = v[n, lo] + t * (v[n, hi] - v[n, lo])
+    return foot, fyaw, fv
+
+
+@nb.njit(**JIT)
+def tail_states(xT, owner, xy, yaw, taus, decel):
+    """Braking tails: for terminal states ``xT: (M, 4)`` on windows ``owner: (M,)`` of polylines ``xy: (N, W, 2)``
+    (piece yaws ``yaw: (N, W)``), the states ``E: (M, J, 4)`` reached ``taus: (J,)`` seconds later by braking at
+    ``decel`` along the window, keeping the lateral offset and the heading error, and their Jacobians
+    ``dE/dxT: (M, J, 4, 4)`` (curvature neglected: position moves along the path with distance, across it with
+    the offset). Past the window's end the tail goes straight on."""
+    M, nJ = xT.shape[0], taus.shape[0]
+    W = xy.shape[1]
+    E = np.empty((M, nJ, 4))
+    Jac = np.zeros((M, nJ, 4, 4))
+    for m in range(M):
+        n = owner[m]
+        px, py, th, v = xT[m, 0], xT[m, 1], xT[m, 2], max(xT[m, 3], 0.0)
+        lo, t, fx, fy = nearest_piece(px, py, xy[n])
+        psi0 = yaw[n, lo]
+        c0, s0 = np.cos(psi0), np.sin(psi0)
+        lat = -s0 * (px - fx) + c0 * (py - fy)
+        for j in range(nJ):
+            tau = taus[j]
+            if v > decel * tau:
+                dist, ddist, vj, dvj = v * tau - 0.5 * decel * tau * tau, tau, v - decel * tau, 1.0
+            else:
+                dist, ddist, vj, dvj = v * v / (2.0 * decel), v / decel, 0.0, 0.0
+            piece, frac, rem = lo, t, dist
+            while True:
+                hi = min(piece + 1, W - 1)
+                seg = np.sqrt((xy[n, hi, 0] - xy[n, piece, 0]) ** 2 + (xy[n, hi, 1] - xy[n, piece, 1]) ** 2)
+                avail = (1.0 - frac) * seg
+                if rem <= avail or hi == W - 1:
+                    break
+                rem -= avail
+                piece, frac = piece + 1, 0.0
+            hi = min(piece + 1, W - 1)
+            vx, vy = xy[n, hi, 0] - xy[n, piece, 0], xy[n, hi, 1] - xy[n, piece, 1]
+            seg = np.sqrt(vx * vx + vy * vy)
+            psi = yaw[n, piece]
+            cj, sj = np.cos(psi), np.sin(psi)
+            ux, uy = (vx / seg, vy / seg) if seg > 1e-9 else (cj, sj)
+            bx = xy[n, piece, 0] + frac * vx + rem * ux
+            by = xy[n, piece, 1] + frac * vy + rem * uy
+            E[m, j, 0] = bx - lat * sj
+            E[m, j, 1] = by + lat * cj
+            E[m, j, 2] = th + (psi - psi0)
+            E[m, j, 3] = vj
+            # d position / d p = t_j t_0' + n_j n_0';  d position / d v = dist'(v) t_j;  heading and speed
+            Jac[m, j, 0, 0] = cj * c0 + sj * s0
+            Jac[m, j, 0, 1] = cj * s0 - sj * c0
+            Jac[m, j, 1, 0] = sj * c0 - cj * s0
+            Jac[m, j, 1, 1] = sj * s0 + cj * c0
+            Jac[m, j, 0, 3] = ddist * cj
+            Jac[m, j, 1, 3] = ddist * sj
+            Jac[m, j, 2, 2] = 1.0
+            Jac[m, j, 3, 3] = dvj
+    return E, Jac
