@@ -7,7 +7,7 @@ import pytest
 
 from lmmcodrive.plan import admm, ilqr
 from lmmcodrive.plan.collision import EllipseModel, ellipse_rows, pair_values
-from lmmcodrive.plan.dynamics import VehicleParams, clip_inputs, jacobians, rollout, step
+from lmmcodrive.plan.dynamics import VehicleParams, clip_inputs, jacobians, rollout, rollout_applied, step
 from lmmcodrive.plan.reference import RefWindow, nearest_on_window, room_at
 
 P = VehicleParams()
@@ -224,6 +224,52 @@ def _pair_rows_numpy(xa, xb, s):
     return Ga, Gb, (s.model.eps - lval) * on
 
 
+def rollout_applied_numpy(x0: np.ndarray, U: np.ndarray, p: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """``plan.dynamics.rollout_applied`` before it was compiled: ``clip_inputs`` and ``step``, step by step."""
+    applied = np.clip(U, p.u_lower, p.u_upper)
+    X = np.empty((*U.shape[:-2], U.shape[-2] + 1, 4))
+    X[..., 0, :] = x0
+    for t in range(U.shape[-2]):
+        applied[..., t, 1] = np.maximum(applied[..., t, 1], -np.maximum(X[..., t, 3], 0.0) / p.dt)
+        X[..., t + 1, :] = step(X[..., t, :], applied[..., t, :], p)
+    return X, applied
+
+
+def ilqr_solve_numpy(x0, U0, ref, p, w=ilqr.TrackingWeights(), s=ilqr.ILQRSettings()):
+    """``plan.ilqr.solve`` before it was compiled whole: the module's numpy pieces, looped."""
+    X, U = rollout_applied_numpy(x0, U0, p)
+    J, refs = ilqr.evaluate(X, U, ref, w)
+    u_ref = ilqr.input_reference(ref, U.shape[1])
+    mu = np.full(len(x0), s.mu0)
+    history = [J.sum()]
+    K, k = np.zeros((*U.shape, 4)), np.zeros(U.shape)
+    iterations = 0
+    while iterations < s.max_iter:
+        iterations += 1
+        A, B = jacobians(X[:, :-1], U, p)
+        lx, lxx, lu, luu = ilqr.quadratise(X, U, refs, w, u_ref)
+        K, k = backward_pass_numpy(A, B, lx, lxx, lu, luu, mu)
+        Xn, Un = feedback_rollout_numpy(X, U, K, k, np.asarray(s.alphas), p)
+        Jn, refs_n = ilqr.evaluate(Xn, Un, ref, w)
+        best = np.argmin(Jn, axis=0)
+        pick = (best, np.arange(len(x0)))
+        Jbest = Jn[pick]
+        better = Jbest < J
+        X = np.where(better[:, None, None], Xn[pick], X)
+        U = np.where(better[:, None, None], Un[pick], U)
+        refs = tuple(
+            np.where(better.reshape(-1, *[1] * (old.ndim - 1)), new[pick], old)
+            for new, old in zip(refs_n, refs, strict=True)
+        )
+        rel = (J - Jbest) / np.maximum(J, 1e-9)
+        J = np.where(better, Jbest, J)
+        mu = np.where(better, np.maximum(mu / 10.0, 1e-6), mu * 10.0)
+        history.append(J.sum())
+        if np.all(np.where(better, rel < s.tol, mu >= 1e4)):
+            break
+    return X, U, K, k, J, iterations, np.asarray(history)
+
+
 # --- comparisons ---
 
 
@@ -268,6 +314,34 @@ def test_feedback_rollout(lq):
     Xr, Ur = feedback_rollout_numpy(X, U, K, 3.0 * k, alphas, P)
     assert np.allclose(Xn, Xr, atol=1e-10) and np.allclose(Un, Ur, atol=1e-12)
     assert (np.abs(Un[..., 0]) >= P.steer_max - 1e-12).any() and (Xn[..., 3] >= -1e-12).all()
+
+
+def test_rollout_applied(lq):
+    X, U, *_ = lq
+    U = 3.0 * U  # beyond the bounds, and braking below zero speed: every clip acts
+    got = rollout_applied(X[:, 0], U, P)
+    want = rollout_applied_numpy(X[:, 0], U, P)
+    assert np.allclose(got[0], want[0], atol=1e-10) and np.array_equal(got[1].shape, want[1].shape)
+    assert np.allclose(got[1], want[1], atol=1e-12) and (got[1][..., 1] > P.accel_min - 1e-12).all()
+    assert (np.abs(got[1][..., 0]) == P.steer_max).any()
+    batched = rollout_applied(X[:, 0], np.stack([U, 0.5 * U]), P)  # leading axes: candidates
+    assert batched[0].shape == (2, *X.shape) and np.allclose(batched[0][0], got[0])
+
+
+@pytest.mark.parametrize("name", ["crossing", "four_way", "following", "head_on"])
+def test_ilqr_solve(name):
+    from tests.plan.scenarios import SCENARIOS
+
+    x0 = SCENARIOS[name][0]
+    _, U, ref = _perturbed(name, 8)  # an asymmetric corridor and a steering reference
+    for settings in (ilqr.ILQRSettings(), ilqr.ILQRSettings(max_iter=2), ilqr.ILQRSettings(max_iter=0)):
+        got = ilqr.solve(x0, 0.3 * U, ref, P, s=settings)
+        X, Uw, K, k, J, iterations, history = ilqr_solve_numpy(x0, 0.3 * U, ref, P, s=settings)
+        assert got.iterations == iterations and got.cost_history.shape == history.shape
+        assert np.allclose(got.X, X, atol=1e-8) and np.allclose(got.U, Uw, atol=1e-8)
+        assert np.allclose(got.K, K, atol=1e-6) and np.allclose(got.k, k, atol=1e-8)
+        assert np.allclose(got.cost, J, rtol=1e-10) and np.allclose(got.cost_history, history, rtol=1e-10)
+    assert iterations == 0 and np.allclose(got.X, rollout_applied_numpy(x0, 0.3 * U, P)[0])
 
 
 def test_ellipse_rows():

@@ -433,6 +433,43 @@ def _group_sums(values: np.ndarray, labels: np.ndarray, n_groups: int) -> np.nda
     return out
 
 
+def _kernel_parameters(p: VehicleParams, w: ilqr.TrackingWeights, s: ADMMSettings) -> tuple[tuple, tuple, tuple]:
+    """The constant arguments of ``kernels.outer_iteration``: ``model``, ``weights`` and ``settings``."""
+    limits = np.array([p.steer_max, p.accel_min, p.accel_max, *s.input_activation], dtype=float)
+    model = (float(p.dt), float(p.wheelbase), limits)
+    weights = (np.asarray(w.q, dtype=float), np.asarray(w.r, dtype=float))
+    settings = (
+        np.array([s.road_activation, s.speed_activation], dtype=float),
+        _ellipse_params(s),
+        float(s.sigma),
+        float(s.rho),
+        float(s.mu),
+        int(s.admm_iters),
+        bool(s.slack_start),
+        np.asarray(s.alphas, dtype=float),
+        np.asarray(s.tail_taus, dtype=float),
+        float(s.tail_decel),
+        float(s.penalty_offset),
+        float(max(s.penalty_offset, s.obstacle_offset)),
+    )
+    return model, weights, settings
+
+
+def _window(ref: RefWindow, T: int) -> tuple[np.ndarray, ...]:
+    """The reference windows as ``kernels.outer_iteration`` takes them: ``(xy, yaw, v, room, steer, orient,
+    knot)``."""
+    c = np.ascontiguousarray
+    return (
+        c(ref.xy, dtype=float),
+        c(ref.yaw, dtype=float),
+        c(ref.v, dtype=float),
+        c(ref.room, dtype=float),
+        ref.steer_reference(T),
+        c(ref.orient, dtype=float),
+        c(ref.knot, dtype=np.int64),
+    )
+
+
 def solve(
     x0: np.ndarray,
     U0: np.ndarray,
@@ -469,19 +506,32 @@ def solve(
     outer = np.zeros(n_groups, dtype=int)
     cons_hist, dual_hist = [], []
     inner = 0
-    alphas = np.asarray(s.alphas)
     # The working set: the vehicles of groups still iterating (a group that stops is retired from it, so the
     # others' iterations cost what they would alone). ``work`` maps working rows to the caller's vehicles.
     X_out, U_out, full_ref, work = X.copy(), U.copy(), ref, np.arange(len(x0))
+    model, weights, settings = _kernel_parameters(p, w, s)
+    window, obstacle_arrays = _window(ref, U.shape[1]), obstacles.arrays()
     while active.any():
-        lin = linearize(X, U, ref, pairs, p, w, s, refs, tails, obstacles)
-        st.reset_multipliers(lin, s.slack_start)
-        _, _, K, k, cons, dual = admm_iterations(lin, st, pairs, s, s.admm_iters, obstacles.pairs)
+        c = np.ascontiguousarray
+        groups_k = (c(labels, np.int64), c(group_pairs, np.int64), c(labels[group_pairs[:, 0]], np.int64), n_groups)
+        Xn, Un, cons, dual, scored = kernels.outer_iteration(
+            X,
+            U,
+            refs,
+            tails,
+            window,
+            c(pairs, np.int64),
+            obstacle_arrays,
+            st.arrays(),
+            model,
+            weights,
+            settings,
+            groups_k,
+        )
         inner += s.admm_iters
         cons_hist.extend(cons)
         dual_hist.extend(dual)
-        Xn, Un = ilqr.feedback_rollout(X, U, K, k, alphas, p)
-        sc = score(Xn, Un, ref, labels, group_pairs, n_groups, w, s, obstacles)
+        sc = Scores(scored[0], scored[1], scored[2], scored[3:6], scored[6:8])
         Jn_g, pen = sc.group_cost, sc.group_penalty  # (nA, G)
         order = np.lexsort((Jn_g, np.round(pen, 12)), axis=0)[0]  # smallest penalty, then smallest cost
         pick = order[labels]
@@ -509,6 +559,7 @@ def solve(
             X, U, labels, work = X[keep], U[keep], labels[keep], work[keep]
             refs, tails = tuple(a[keep] for a in refs), tuple(a[keep] for a in tails)
             ref = ref.take(np.flatnonzero(keep))
+            window, obstacle_arrays = _window(ref, U.shape[1]), obstacles.arrays()
     done = np.ones(n_in, dtype=bool)
     np.logical_and.at(done, group_of, converged)
     outer_in = np.zeros(n_in, dtype=int)

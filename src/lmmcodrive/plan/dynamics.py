@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lmmcodrive.plan.kernels import model as model_kernels
+
 
 @dataclass(frozen=True)
 class VehicleParams:
@@ -99,29 +101,16 @@ def clip_inputs(u: np.ndarray, x: np.ndarray, p: VehicleParams) -> np.ndarray:
 
 def rollout_applied(x0: np.ndarray, U: np.ndarray, p: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
     """States ``X: (..., T+1, 4)`` from ``x0: (..., 4)`` under inputs ``U: (..., T, 2)`` clipped by
-    ``clip_inputs``, and the inputs actually applied.
-
-    The same arithmetic as ``clip_inputs`` and ``step`` step by step (the results are bit-identical), with the
-    box clip and the steering's sine and cosine taken for all steps at once: only the speed floor ``a >= -v/dt``
-    depends on the state."""
-    applied = np.clip(U, p.u_lower, p.u_upper)
-    X = np.empty((*U.shape[:-2], U.shape[-2] + 1, 4))
-    X[..., 0, :] = x0
-    L, dt = p.wheelbase, p.dt
-    sin_d, cos_d = np.sin(applied[..., 0]), np.cos(applied[..., 0])
-    for t in range(U.shape[-2]):
-        x, nxt = X[..., t, :], X[..., t + 1, :]
-        v, theta = x[..., 3], x[..., 2]
-        a = np.maximum(applied[..., t, 1], -np.maximum(v, 0.0) / dt)
-        applied[..., t, 1] = a
-        sd = sin_d[..., t]
-        q = np.sqrt(np.maximum(L**2 - (dt * v * sd) ** 2, 1e-9))
-        b = L + dt * v * cos_d[..., t] - q
-        nxt[..., 0] = x[..., 0] + b * np.cos(theta)
-        nxt[..., 1] = x[..., 1] + b * np.sin(theta)
-        nxt[..., 2] = theta + np.arcsin(np.clip(dt * v * sd / L, -1.0, 1.0))
-        nxt[..., 3] = v + dt * a
-    return X, applied
+    ``clip_inputs``, and the inputs actually applied: ``clip_inputs`` and ``step`` step by step, compiled
+    (``plan.kernels.model.rollout_applied``; the numpy loop is the reference in ``tests/plan/test_kernels.py``)."""
+    U = np.asarray(U, dtype=float)
+    lead, T = U.shape[:-2], U.shape[-2]
+    x0 = np.broadcast_to(np.asarray(x0, dtype=float), (*lead, 4)).reshape(-1, 4)
+    X, applied = model_kernels.rollout_applied(
+        np.ascontiguousarray(x0), np.ascontiguousarray(U.reshape(-1, T, 2)), p.dt, p.wheelbase, p.steer_max,
+        p.accel_min, p.accel_max,
+    )  # fmt: skip
+    return X.reshape(*lead, T + 1, 4), applied.reshape(*lead, T, 2)
 
 
 def rollout(x0: np.ndarray, U: np.ndarray, p: VehicleParams) -> np.ndarray:

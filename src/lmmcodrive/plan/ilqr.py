@@ -25,7 +25,8 @@ import numpy as np
 
 from lmmcodrive.geometry import wrap_to_pi
 from lmmcodrive.plan import kernels
-from lmmcodrive.plan.dynamics import VehicleParams, jacobians, rollout_applied
+from lmmcodrive.plan.dynamics import VehicleParams
+from lmmcodrive.plan.kernels import ilqr as ilqr_kernels
 from lmmcodrive.plan.reference import RefWindow, nearest_on_window
 
 
@@ -165,38 +166,25 @@ def solve(
     w: TrackingWeights = TrackingWeights(),
     s: ILQRSettings = ILQRSettings(),
 ) -> ILQRResult:
-    """iLQR for ``N`` independent vehicles from states ``x0: (N, 4)`` and initial inputs ``U0: (N, T, 2)``."""
-    X, U = rollout_applied(x0, U0, p)
-    J, refs = evaluate(X, U, ref, w)
-    u_ref = input_reference(ref, U.shape[1])
-    mu = np.full(len(x0), s.mu0)
-    alphas = np.asarray(s.alphas)
-    history = [J.sum()]
-    K = np.zeros((*U.shape, 4))
-    k = np.zeros(U.shape)
-    iterations = 0
-    while iterations < s.max_iter:
-        iterations += 1
-        A, B = jacobians(X[:, :-1], U, p)
-        lx, lxx, lu, luu = quadratise(X, U, refs, w, u_ref)
-        K, k = backward_pass(A, B, lx, lxx, lu, luu, mu)
-        Xn, Un = feedback_rollout(X, U, K, k, alphas, p)
-        Jn, refs_n = evaluate(Xn, Un, ref, w)  # (nA, N)
-        best = np.argmin(Jn, axis=0)
-        pick = (best, np.arange(len(x0)))
-        Jbest = Jn[pick]
-        better = Jbest < J
-        X = np.where(better[:, None, None], Xn[pick], X)
-        U = np.where(better[:, None, None], Un[pick], U)
-        refs = tuple(
-            np.where(better.reshape(-1, *[1] * (old.ndim - 1)), new[pick], old)
-            for new, old in zip(refs_n, refs, strict=True)
-        )
-        rel = (J - Jbest) / np.maximum(J, 1e-9)
-        J = np.where(better, Jbest, J)
-        mu = np.where(better, np.maximum(mu / 10.0, 1e-6), mu * 10.0)
-        history.append(J.sum())
-        converged = np.where(better, rel < s.tol, mu >= 1e4)  # a failed step is final only once mu is large
-        if np.all(converged):
-            break
-    return ILQRResult(X, U, K, k, J, iterations, np.asarray(history))
+    """iLQR for ``N`` independent vehicles from states ``x0: (N, 4)`` and initial inputs ``U0: (N, T, 2)``: the loop
+    of the module docstring, compiled whole (``plan.kernels.ilqr.ilqr_solve``; this module's numpy pieces, looped
+    the same way, are its reference in ``tests/plan/test_kernels.py``)."""
+    c = np.ascontiguousarray
+    X, U, K, k, J, iterations, history = ilqr_kernels.ilqr_solve(
+        c(x0, dtype=float),
+        c(U0, dtype=float),
+        c(ref.xy, dtype=float),
+        c(ref.yaw, dtype=float),
+        c(ref.v, dtype=float),
+        ref.steer_reference(np.shape(U0)[1]),
+        np.asarray(w.q, dtype=float),
+        np.asarray(w.r, dtype=float),
+        p.dt,
+        p.wheelbase,
+        np.array([p.steer_max, p.accel_min, p.accel_max]),
+        int(s.max_iter),
+        float(s.tol),
+        np.asarray(s.alphas, dtype=float),
+        float(s.mu0),
+    )
+    return ILQRResult(X, U, K, k, J, int(iterations), history)

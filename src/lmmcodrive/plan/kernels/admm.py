@@ -9,7 +9,7 @@ import numpy as np
 from lmmcodrive.plan.kernels.common import JIT, wrap
 from lmmcodrive.plan.kernels.ellipse import clear_distance, ellipse_into, pair_penalty
 from lmmcodrive.plan.kernels.lqr import lqr_forward, riccati_factor, riccati_solve
-from lmmcodrive.plan.kernels.model import jacobian_into
+from lmmcodrive.plan.kernels.model import feedback_rollout, jacobian_into
 from lmmcodrive.plan.kernels.windows import nearest_on_polylines, nearest_piece, tail_states
 
 #: State rows per vehicle and step: road left, road right, speed (``linearize``).
@@ -437,3 +437,64 @@ def score_candidates(
         for o in range(opairs.shape[0]):
             pen_g[al, labels[opairs[o, 0]]] += pen_o[al, o]
     return cost, cost_g, pen_g, foot, fyaw, fv, E, JE
+
+
+@nb.njit(**JIT)
+def reset_multipliers(lin, dual, slack):
+    """Start an outer iteration (``admm.DualState.reset_multipliers``), in place: ``p = 0``; ``s = 0``, or with
+    ``slack`` each row's slack ``min(k, 0)`` where its copy ``z`` is zero (halved between the two holders of a pair
+    row) and ``y = z``."""
+    ku, kr, kp, ko = lin[6], lin[9], lin[12], lin[14]
+    yu, zu, su, yr, zr, sr, yp, zp, pp, sp, yo, zo, so = dual
+    pp[:] = 0.0
+    if not slack:
+        su[:] = 0.0
+        sr[:] = 0.0
+        sp[:] = 0.0
+        so[:] = 0.0
+        return
+    su[:] = np.minimum(ku, 0.0) * (zu == 0.0)
+    sr[:] = np.minimum(kr, 0.0) * (zr == 0.0)
+    so[:] = np.minimum(ko, 0.0) * (zo == 0.0)
+    for p in range(kp.shape[0]):
+        for side in range(2):
+            sp[p, side] = 0.5 * np.minimum(kp[p], 0.0) * (zp[p, side] == 0.0)
+    yu[:] = zu
+    yr[:] = zr
+    yp[:] = zp
+    yo[:] = zo
+
+
+@nb.njit(**JIT)
+def outer_iteration(X, U, refs, tails, window, pairs, obstacles, dual, model, weights, settings, groups):
+    """One ADMM outer iteration of every vehicle (``plan.admm.solve``), in one call: linearise around ``(X, U)``
+    (``linearize``), reset the multipliers (``reset_multipliers``), run the dual iterations (``admm_inner``; ``dual``
+    is updated in place), roll the feedback out for every step size (``model.feedback_rollout``) and score the
+    candidates (``score_candidates``).
+
+    ``refs = (foot, yaw, v_ref)`` and ``tails = (E, dE/dx_T)`` of ``X``; ``window = (xy, yaw, v, room, steer,
+    orient, knot)`` the reference windows; ``obstacles = (OX, OE, orient, pairs)``; ``model = (dt, L, limits)``
+    with ``limits`` as in ``linearize``; ``weights = (q, r)``; ``settings = (road, ellipse, sigma, rho, mu, iters,
+    slack, alphas, taus, decel, offset, obstacle_offset)``; ``groups = (labels, group_pairs, pair_labels,
+    n_groups)``. Returns the candidates ``Xn, Un``, the residuals of each dual iteration ``cons, dres`` and
+    ``score_candidates``'s arrays."""
+    foot, fyaw, fv = refs
+    E, JE = tails
+    wxy, wyaw, wv, room, steer, orient, knot = window
+    OX, OE, oorient, opairs = obstacles
+    dt, L, limits = model
+    q, r = weights
+    road, ellipse, sigma, rho, mu, iters, slack, alphas, taus, decel, offset, obstacle_offset = settings
+    labels, group_pairs, pair_labels, n_groups = groups
+    lin = linearize(
+        X, U, foot, fyaw, fv, wxy, room, steer, orient, knot, pairs, E, JE, OX, OE, oorient, opairs, dt, L, limits,
+        q, r, road, ellipse,
+    )  # fmt: skip
+    reset_multipliers(lin, dual, slack)
+    _, _, K, k, cons, dres = admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters)
+    Xn, Un = feedback_rollout(X, U, K, k, alphas, dt, L, limits[0], limits[1], limits[2])
+    scored = score_candidates(
+        Xn, Un, wxy, wyaw, wv, steer, q, r, taus, decel, labels, group_pairs, pair_labels, n_groups, orient, ellipse,
+        offset, OX, OE, opairs, oorient, obstacle_offset,
+    )  # fmt: skip
+    return Xn, Un, cons, dres, scored

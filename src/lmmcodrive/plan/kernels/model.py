@@ -78,3 +78,21 @@ def jacobian_into(x, delta, dt, L, A, B):
     B[1, 0] = db_dd * st
     B[2, 0] = dt * v * cd / q
     B[3, 1] = dt
+
+
+@nb.njit(**JIT)
+def rollout_applied(x0, U, dt, L, steer_max, accel_min, accel_max):
+    """States ``X: (N, T+1, 4)`` from ``x0: (N, 4)`` under inputs ``U: (N, T, 2)`` clipped to their bounds and
+    to ``a >= -v / dt`` (``plan.dynamics.rollout_applied``), and the inputs applied ``(N, T, 2)``."""
+    N, T = U.shape[0], U.shape[1]
+    X = np.empty((N, T + 1, 4))
+    applied = np.empty((N, T, 2))
+    for n in range(N):
+        X[n, 0] = x0[n]
+        for t in range(T):
+            u0 = min(max(U[n, t, 0], -steer_max), steer_max)
+            u1 = min(max(U[n, t, 1], accel_min), accel_max)
+            u1 = max(u1, -max(X[n, t, 3], 0.0) / dt)
+            applied[n, t, 0], applied[n, t, 1] = u0, u1
+            step_into(X[n, t], u0, u1, dt, L, X[n, t + 1])
+    return X, applied
