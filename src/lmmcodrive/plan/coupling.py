@@ -42,6 +42,7 @@ does.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -177,12 +178,15 @@ def classify(x0: np.ndarray, ref: RefWindow, candidates: np.ndarray, rule: Coupl
     on_path = np.zeros((n, n), dtype=bool)
     gap = np.full((n, n), np.inf)
     heading = x0[:, 2]
-    for j, hits in enumerate(tree.query_ball_point(x0[:, :2], rule.follow_lateral)):
-        hits = np.asarray(hits, dtype=int)
-        hits = hits[(owner[hits] != j) & (ahead[hits] > 0.0)]
-        hits = hits[np.abs(wrap_to_pi(heading[j] - yaw[hits])) < rule.follow_heading]
-        on_path[owner[hits], j] = True
-        np.minimum.at(gap[:, j], owner[hits], ahead[hits])
+    found = tree.query_ball_point(x0[:, :2], rule.follow_lateral)  # per car j, the path points near its axle
+    hits = np.fromiter(itertools.chain.from_iterable(found), dtype=int)
+    j = np.repeat(np.arange(n), [len(f) for f in found])
+    keep = (owner[hits] != j) & (ahead[hits] > 0.0)
+    hits, j = hits[keep], j[keep]
+    keep = np.abs(wrap_to_pi(heading[j] - yaw[hits])) < rule.follow_heading
+    hits, j = hits[keep], j[keep]
+    on_path[owner[hits], j] = True
+    np.minimum.at(gap, (owner[hits], j), ahead[hits])
     # a follower must be able to stop behind wherever its leader could stop
     v = np.maximum(x0[:, 3], 0.0)
     room = rule.stand_off + (v[:, None] ** 2 - v[None, :] ** 2) / (2.0 * rule.brake) - rule.gap_slack

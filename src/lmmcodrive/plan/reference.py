@@ -104,10 +104,39 @@ def window_arrays(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The points ``(size, 2)``, headings, target speeds ``(size,)`` and lateral room ``(size, 2)`` of a window of
     ``size`` route points starting ``back`` points behind index ``progress`` (``make_window``)."""
-    idx = np.clip(np.arange(progress - back, progress - back + size), 0, len(route.xy) - 1)
-    v = speeds[idx].copy()
-    v[np.arange(progress - back, progress - back + size) >= len(route.xy)] = 0.0
-    return route.xy[idx], route.yaw[idx], v, lateral_room(route.corridor[idx], car_width)
+    out = np.empty((size, 2)), np.empty(size), np.empty(size), np.empty((size, 2))
+    window_into(route, speeds, progress, back, car_width, *out)
+    return out
+
+
+def window_into(
+    route: Route,
+    speeds: np.ndarray,
+    progress: int,
+    back: int,
+    car_width: float,
+    xy: np.ndarray,
+    yaw: np.ndarray,
+    v: np.ndarray,
+    room: np.ndarray,
+) -> None:
+    """``window_arrays`` into the given arrays (their length is the window's size), compiled
+    (``kernels.windows.window_into``): the route's points clamped to its ends, target speed 0 beyond its end,
+    ``lateral_room``."""
+    kernels.window_into(
+        route.xy,
+        route.yaw,
+        route.corridor,
+        speeds,
+        int(progress),
+        int(back),
+        0.5 * car_width,
+        MIN_ROOM,
+        xy,
+        yaw,
+        v,
+        room,
+    )
 
 
 def make_window(
@@ -141,17 +170,20 @@ def steer_along(
     driving from route point ``progress`` at ``v0`` [m/s] towards the speed profile ``speeds`` (accelerating at
     ``accel_max`` at most): ``atan(wheelbase * kappa)``, within the steering bound. The planners' input cost is
     then ``r (u - u_ref)^2`` with this ``u_ref``, so steering that the path needs costs nothing."""
-    s = kernels.steer_positions(
+    out = np.empty(int(horizon))
+    kernels.steer_into(
         np.ascontiguousarray(route.s, dtype=float),
         np.ascontiguousarray(speeds, dtype=float),
-        float(route.s[progress]),
+        np.ascontiguousarray(route.curvature, dtype=float),
+        int(progress),
         float(v0),
-        int(horizon),
         float(dt),
+        float(wheelbase),
+        float(steer_max),
         float(accel_max),
+        out,
     )
-    kappa = np.interp(s, route.s, route.curvature)
-    return np.clip(np.arctan(wheelbase * kappa), -steer_max, steer_max)
+    return out
 
 
 def nearest_on_window(points: np.ndarray, ref: RefWindow) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -29,7 +29,7 @@ from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.maps.network import LanePoint, RoadNetwork, sample_lane_points
 from lmmcodrive.pathfit import drivable_route
 from lmmcodrive.plan.planner import PlanningProblem, PlanResult, shift_inputs
-from lmmcodrive.plan.reference import MIN_ROOM, RefWindow, speed_profile, steer_along, window_arrays
+from lmmcodrive.plan.reference import MIN_ROOM, RefWindow, speed_profile, steer_along, window_into
 from lmmcodrive.routing import Route, Router, _make_route
 from lmmcodrive.sim.backoff import BackoffRule, Footprints, blocked_by, choose
 from lmmcodrive.sim.deadlock import DeadlockTracker
@@ -485,8 +485,8 @@ class World:
             progress = int(self.progress[i])
             self._window_start[i] = progress - p.window_back
             speeds = self._target_speeds(int(i))
-            xy[row], yaw[row], speed[row], room[row] = window_arrays(
-                self.routes[i], speeds, progress, p.window_back, size, v.width
+            window_into(
+                self.routes[i], speeds, progress, p.window_back, v.width, xy[row], yaw[row], speed[row], room[row]
             )
             if p.steer_reference:
                 steer[row] = steer_along(
@@ -550,16 +550,16 @@ class World:
         X = plan.X
         if self.reversing.any():  # back to the cars' own frame
             X = np.where(self.reversing[idx, None, None], flip_states(X), X)
+        states = np.repeat(self.x[None], steps + 1, axis=0)  # (steps + 1, N, 4): now, then each step
+        states[1:, idx] = np.swapaxes(X[:, 1 : steps + 1], 0, 1)
+        moved = np.linalg.norm(np.diff(states[..., :2], axis=0), axis=-1)  # (steps, N)
+        times = [self.time + k * dt for k in range(1, steps + 1)]
         for k in range(1, steps + 1):
-            new = self.x.copy()
-            new[idx] = X[:, k]
-            moved = np.linalg.norm(new[:, :2] - self.x[:, :2], axis=1)
-            self.odometer += moved
-            self.empty_odometer += np.where(self.status == _OCCUPIED, 0.0, moved)
-            self.x = new
-            t = self.time + k * dt
-            changed |= self._events(t, watch, targets)
-            self._check_collisions(t)
+            self.odometer += moved[k - 1]
+            self.empty_odometer += np.where(self.status == _OCCUPIED, 0.0, moved[k - 1])
+            self.x = states[k].copy()
+            changed |= self._events(times[k - 1], watch, targets)
+        self._check_collisions(times, states[1:])
         self.U[idx] = shift_inputs(plan.U, steps)
         self.time = round(self.time + steps * dt, 9)
         self._update_progress(idx)
@@ -686,22 +686,29 @@ class World:
         off = self.config.vehicle.center_offset
         return self.x[:, :2] + off * np.column_stack((np.cos(self.x[:, 2]), np.sin(self.x[:, 2])))
 
-    def _check_collisions(self, t: float) -> None:
+    def _check_collisions(self, times: list[float], states: np.ndarray) -> None:
+        """Collisions at the steps ``times`` with states ``(S, N, 4)``: a pair whose boxes overlap at a step and did
+        not at the step before is one collision event."""
         if len(self._pairs[0]) == 0:
             return
-        c = self.footprint_centres()
+        off, v = self.config.vehicle.center_offset, self.config.vehicle
+        c = states[..., :2] + off * np.stack((np.cos(states[..., 2]), np.sin(states[..., 2])), axis=-1)
         a, b = self._pairs
-        v = self.config.vehicle
-        distance = np.linalg.norm(c[a] - c[b], axis=1)
+        distance = np.linalg.norm(c[:, a] - c[:, b], axis=-1)  # (S, P)
         # Boxes whose centres are farther apart than their diagonal cannot touch: only the others are tested.
-        near = np.flatnonzero(distance <= math.hypot(v.length, v.width) + 1e-6)
-        overlap = np.zeros(len(a), dtype=bool)
+        step, near = np.nonzero(distance <= math.hypot(v.length, v.width) + 1e-6)
+        overlap = np.zeros(distance.shape, dtype=bool)
         if len(near):
             an, bn = a[near], b[near]
-            overlap[near] = boxes_overlap(c[an], self.x[an, 2], c[bn], self.x[bn, 2], v.length, v.width)
-        for k in np.flatnonzero(overlap & ~self._overlap):
-            self.collisions.events.append((t, int(a[k]), int(b[k])))
-        self._overlap = overlap
+            overlap[step, near] = boxes_overlap(
+                c[step, an], states[step, an, 2], c[step, bn], states[step, bn, 2], v.length, v.width
+            )
+        before = self._overlap
+        for k, t in enumerate(times):
+            for p in np.flatnonzero(overlap[k] & ~before):
+                self.collisions.events.append((t, int(a[p]), int(b[p])))
+            before = overlap[k]
+        self._overlap = before.copy()
         self.collisions.overlap_steps += int(overlap.sum())
         self.collisions.min_distance = min(self.collisions.min_distance, float(distance.min()))
 

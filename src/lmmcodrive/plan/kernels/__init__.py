@@ -14,7 +14,13 @@ from lmmcodrive.plan.kernels.admm import NR, admm_inner, linearize, outer_iterat
 from lmmcodrive.plan.kernels.ellipse import ellipse_rows, pair_penalty
 from lmmcodrive.plan.kernels.lqr import backward_pass, lqr_forward, riccati_factor, riccati_solve
 from lmmcodrive.plan.kernels.model import feedback_rollout
-from lmmcodrive.plan.kernels.windows import nearest_on_polylines, steer_positions, tail_states
+from lmmcodrive.plan.kernels.windows import (
+    nearest_on_polylines,
+    steer_into,
+    steer_positions,
+    tail_states,
+    window_into,
+)
 
 __all__ = [
     "NR",
@@ -30,6 +36,8 @@ __all__ = [
     "riccati_factor",
     "riccati_solve",
     "score_candidates",
+    "steer_into",
     "steer_positions",
     "tail_states",
+    "window_into",
 ]

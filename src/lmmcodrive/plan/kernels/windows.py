@@ -124,3 +124,30 @@ def tail_states(xT, owner, xy, yaw, taus, decel):
             Jac[m, j, 2, 2] = 1.0
             Jac[m, j, 3, 3] = dvj
     return E, Jac
+
+
+@nb.njit(**JIT)
+def window_into(xy, yaw, corridor, speeds, progress, back, half_width, min_room, out_xy, out_yaw, out_v, out_room):
+    """One car's reference window (``plan.reference.window_arrays``) into ``out_xy: (W, 2)``, ``out_yaw, out_v:
+    (W,)``, ``out_room: (W, 2)``: the route points ``progress - back`` on (``xy, yaw, corridor`` of a route of
+    ``M`` points, clamped to its ends; beyond the end the target speed is 0), and the lateral room a car
+    ``2 half_width`` wide has in the corridor (at least ``min_room`` either side)."""
+    M = xy.shape[0]
+    for w in range(out_yaw.shape[0]):
+        k = progress - back + w
+        i = min(max(k, 0), M - 1)
+        out_xy[w, 0], out_xy[w, 1] = xy[i, 0], xy[i, 1]
+        out_yaw[w] = yaw[i]
+        out_v[w] = speeds[i] if k < M else 0.0
+        out_room[w, 0] = min(corridor[i, 0] + half_width, -min_room)
+        out_room[w, 1] = max(corridor[i, 1] - half_width, min_room)
+
+
+@nb.njit(**JIT)
+def steer_into(s_route, speeds, curvature, progress, v0, dt, wheelbase, steer_max, accel_max, out):
+    """The steering reference ``out: (T,)`` [rad] of ``plan.reference.steer_along``: ``atan(wheelbase * kappa)``
+    within the bound, at the positions ``steer_positions`` gives."""
+    s = steer_positions(s_route, speeds, s_route[progress], v0, out.shape[0], dt, accel_max)
+    kappa = np.interp(s, s_route, curvature)
+    for t in range(out.shape[0]):
+        out[t] = min(max(np.arctan(wheelbase * kappa[t]), -steer_max), steer_max)
