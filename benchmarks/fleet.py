@@ -1,9 +1,10 @@
 """Fleet benchmark: one episode with 10 CAVs (requests for 200 s, run until delivered or the cap), DF dispatch, on
 the built-in town and Town10HD, with the independent iLQR planner and with ADMM + Manhattan grouping.
 
-Reports simulated seconds per wall second (the ratio to real time) and planner time per MPC round (median, p90),
-and what share of the wall time the planner takes. A 3 s episode of each planner runs first, untimed, so that the
-compiled kernels are loaded before anything is measured. Goal (issue: fleet): at least 20x faster than real time.
+Reports simulated seconds per wall second (the ratio to real time), the wall time of a whole MPC round (plan, the
+world's steps and bookkeeping, dispatch: median, p90), the planner's time per round (median, p90), and what share
+of the wall time the planner takes. A 3 s episode of each planner runs first, untimed, so that the
+compiled kernels are loaded before anything is measured. Goals (issue: fast): a round in at most 5 ms median, at least 200x faster than real time.
 
     python benchmarks/fleet.py [--episode 1] [--time-cap 600] [--out results.json]
 """
@@ -31,6 +32,7 @@ def bench(map_name: str, episode: int, planner: str, time_cap: float | None = No
     result = run_episode(scenario, config, make_dispatcher("df"), make_planner(config.planner, config.vehicle), episode)
     wall = time.perf_counter() - t
     planner_ms = [r["planner_s"] * 1000 for r in result.rounds]
+    round_ms = [r["round_s"] * 1000 for r in result.rounds]
     m = result.metrics
     return {
         "map": scenario.network.name,
@@ -39,6 +41,8 @@ def bench(map_name: str, episode: int, planner: str, time_cap: float | None = No
         "sim_s": m["sim_time_s"],
         "wall_s": wall,
         "realtime_factor": m["sim_time_s"] / wall,
+        "round_ms_median": percentile(round_ms, 50),
+        "round_ms_p90": percentile(round_ms, 90),
         "planner_ms_median": percentile(planner_ms, 50),
         "planner_ms_p90": percentile(planner_ms, 90),
         "planner_share": sum(planner_ms) / 1000 / wall,
@@ -67,6 +71,8 @@ def main() -> None:
             "sim s",
             "wall s",
             "x real time",
+            "round ms median",
+            "round p90",
             "planner ms/round median",
             "p90",
             "planner share",
@@ -80,6 +86,8 @@ def main() -> None:
                 r["sim_s"],
                 r["wall_s"],
                 r["realtime_factor"],
+                r["round_ms_median"],
+                r["round_ms_p90"],
                 r["planner_ms_median"],
                 r["planner_ms_p90"],
                 r["planner_share"],

@@ -8,13 +8,14 @@ import itertools
 import networkx as nx
 import numpy as np
 import pytest
+from scipy.signal import savgol_filter
 
 from lmmcodrive.config import ExperimentConfig
 from lmmcodrive.errors import RouteError
 from lmmcodrive.geometry import heading_change_per_metre
 from lmmcodrive.maps import LanePoint, load_map, sample_lane_points
 from lmmcodrive.pathfit import drivable_route, make_router
-from lmmcodrive.routing import ReferencePath, Router, smooth_route
+from lmmcodrive.routing import ReferencePath, Router, savgol_smooth, smooth_route
 from tests.support import shared_map
 
 #: Sharpest heading change a route may have [rad/m]: the vehicle's full-lock curvature, tan(0.6) / 2.4 m.
@@ -223,3 +224,12 @@ def test_lane_changes_can_be_turned_off(town10hd):
     assert all(k == "follow" for _, _, k in network.graph.edges(data="kind"))
     router = Router(network)
     assert all(router.graph[u][v]["kind"] == "follow" for u, v in router.graph.edges)
+
+
+@pytest.mark.parametrize(("n", "window", "order"), [(5, 5, 3), (9, 7, 3), (40, 7, 3), (200, 9, 2), (31, 31, 3)])
+def test_savgol_smooth_is_scipys_interp_mode(n, window, order):
+    y = np.cumsum(np.random.default_rng(n).normal(size=(n, 2)), axis=0) * 10.0
+    want = savgol_filter(y, window, order, axis=0, mode="interp")
+    got = savgol_smooth(y, window, order)
+    assert got.shape == want.shape and np.allclose(got, want, rtol=0, atol=1e-10)
+    assert not np.allclose(got, y)  # it smooths

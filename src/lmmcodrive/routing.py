@@ -16,12 +16,12 @@ KD-tree.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 
 import networkx as nx
 import numpy as np
-from scipy.signal import savgol_filter
 from scipy.spatial import cKDTree
 
 from lmmcodrive.errors import RouteError
@@ -82,6 +82,35 @@ def _make_route(xy: np.ndarray, segments, start: LanePoint, goal: LanePoint, cor
     return Route(xy, yaw, polyline_curvature(yaw, s), s, tuple(segments), start, goal, np.asarray(corridor, float))
 
 
+@functools.lru_cache(maxsize=64)
+def _savgol_matrix(window: int, polyorder: int) -> np.ndarray:
+    """``S: (window, window)``: the values at a window's points of the least-squares polynomial of degree
+    ``polyorder`` through the window's samples (``S @ y``); its middle row is the Savitzky-Golay smoothing
+    kernel, its first and last rows the fits that ``scipy.signal.savgol_filter``'s ``mode="interp"`` uses at the
+    ends."""
+    t = np.arange(window, dtype=float) - window // 2
+    V = t[:, None] ** np.arange(polyorder + 1)
+    S = V @ np.linalg.pinv(V)
+    S.setflags(write=False)
+    return S
+
+
+def savgol_smooth(y: np.ndarray, window: int, polyorder: int) -> np.ndarray:
+    """Savitzky-Golay smoothing of ``y: (M, D)`` along its first axis over an odd ``window <= M`` of samples, as
+    ``scipy.signal.savgol_filter(y, window, polyorder, axis=0, mode="interp")`` (a test checks it against scipy):
+    the middle row of ``_savgol_matrix`` slides over the inside, the first and last windows' polynomial fits give
+    the ends. Routes are smoothed one after another at every task change; the kernel is built once per window
+    instead of once per route, and scipy.signal's import (0.75 s) is not paid by every run."""
+    y = np.asarray(y, dtype=float)
+    S, half = _savgol_matrix(window, polyorder), window // 2
+    out = np.empty_like(y)
+    windows = np.lib.stride_tricks.sliding_window_view(y, window, axis=0)  # (M - window + 1, D, window)
+    out[half : len(y) - half] = windows @ S[half]
+    out[:half] = S[:half] @ y[:window]
+    out[len(y) - half :] = S[half + 1 :] @ y[len(y) - window :]
+    return out
+
+
 def smooth_route(route: Route, window: float = 7.0, polyorder: int = 3) -> Route:
     """Savitzky-Golay smoothing of a route's positions over ``window`` metres (end points kept)."""
     n = len(route.xy)
@@ -92,7 +121,7 @@ def smooth_route(route: Route, window: float = 7.0, polyorder: int = 3) -> Route
     w = min(w, n if n % 2 else n - 1)
     if w <= polyorder:
         return route
-    xy = savgol_filter(route.xy, w, polyorder, axis=0, mode="interp")
+    xy = savgol_smooth(route.xy, w, polyorder)
     xy[0], xy[-1] = route.xy[0], route.xy[-1]
     shift = np.sum((xy - route.xy) * route.normals(), axis=1)  # the lane edges stay where they are
     return _make_route(xy, route.segments, route.start, route.goal, route.corridor - shift[:, None])

@@ -129,6 +129,7 @@ def run_episode(
         world.release_requests()
         frames.add(world)
     while not world.done():
+        t_round = time.perf_counter()
         world.release_requests()
         dispatch_s = 0.0
         due = getattr(dispatcher, "due", None)
@@ -191,6 +192,7 @@ def run_episode(
             frames.add(world)
         if on_round is not None:
             on_round(world)
+        rounds[-1]["round_s"] = time.perf_counter() - t_round  # the whole round: plan, steps, bookkeeping
     metrics = summarize(
         list(world.records.values()),
         world.odometer,

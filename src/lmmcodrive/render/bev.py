@@ -120,8 +120,25 @@ class BEVLayout:
 
 
 @functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=16)
 def _font(size: int) -> ImageFont.FreeTypeFont:
     return ImageFont.load_default(size=size)
+
+
+@functools.lru_cache(maxsize=4096)
+def _text_box(font: ImageFont.FreeTypeFont, text: str) -> tuple[int, int, int, int]:
+    """``ImageDraw.textbbox((0, 0), text, font)``, laid out once per label text."""
+    return ImageDraw.Draw(Image.new("RGB", (1, 1))).textbbox((0, 0), text, font=font)
+
+
+#: Where ``_Painter._label`` tries a label, in order: (du, dv) directions at growing radii [px].
+_LABEL_TRIES = np.array(
+    [
+        (du, dv, radius)
+        for radius in (10, 18, 28, 40, 56, 80)
+        for du, dv in ((1, -1), (1, 1), (-1, -1), (-1, 1), (0, -1.4), (0, 1.4), (1.4, 0), (-1.4, 0))
+    ]
+)
 
 
 # -- static layer ---------------------------------------------------------------------------------------------
@@ -376,20 +393,24 @@ class _Painter:
         u, v = float(anchor[0]), float(anchor[1])
         if not (0 <= u < W and 0 <= v < H):
             return
-        left, top, right, bottom = self.draw.textbbox((0, 0), text, font=self.font)
+        left, top, right, bottom = _text_box(self.font, text)
         w, h = right - left + 4, bottom - top + 2
+        du, dv, radius = _LABEL_TRIES.T
+        u0 = u + du * radius - np.where(du < 0, w, np.where(du > 0, 0, w / 2))
+        v0 = v + dv * radius - np.where(dv < 0, h, np.where(dv > 0, 0, h / 2))
+        x0 = np.trunc(np.minimum(np.maximum(u0, 0), W - w)).astype(int)
+        y0 = np.trunc(np.minimum(np.maximum(v0, 0), H - h)).astype(int)
         placed = None
-        for radius in (10, 18, 28, 40, 56, 80):
-            for du, dv in ((1, -1), (1, 1), (-1, -1), (-1, 1), (0, -1.4), (0, 1.4), (1.4, 0), (-1.4, 0)):
-                u0 = u + du * radius - (w if du < 0 else 0 if du > 0 else w / 2)
-                v0 = v + dv * radius - (h if dv < 0 else 0 if dv > 0 else h / 2)
-                box = (int(min(max(u0, 0), W - w)), int(min(max(v0, 0), H - h)))
-                box = (*box, box[0] + w, box[1] + h)
-                if not any(_intersects(box, other) for other in self.boxes):
-                    placed = box
-                    break
-            if placed:
-                break
+        if self.boxes:  # the first try whose box overlaps no earlier one
+            B = np.asarray(self.boxes)
+            across = (x0[:, None] < B[:, 2]) & (B[:, 0] < x0[:, None] + w)
+            hit = (across & (y0[:, None] < B[:, 3]) & (B[:, 1] < y0[:, None] + h)).any(axis=1)
+            free = np.flatnonzero(~hit)
+            k = int(free[0]) if len(free) else None
+        else:
+            k = 0
+        if k is not None:
+            placed = (int(x0[k]), int(y0[k]), int(x0[k]) + w, int(y0[k]) + h)
         if placed is None:  # crowded: accept an overlap rather than drop the id
             u0 = int(min(max(u + 10, 0), W - w))
             v0 = int(min(max(v - 10 - h, 0), H - h))
@@ -418,10 +439,6 @@ class _Painter:
             self.draw.rectangle((x0 + 8, y + 2, x0 + 22, y + line - 6), fill=COLOURS[colour], outline=(0, 0, 0))
             self.draw.text((x0 + 28, y), text, fill=(0, 0, 0), font=font)
         return (x0, y0, x0 + width, y1)
-
-
-def _intersects(a, b) -> bool:
-    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
 _DEFAULT = BEVRenderer()
