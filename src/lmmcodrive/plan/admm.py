@@ -496,14 +496,13 @@ def solve(
     group_of[labels] = groups
     i, j = np.triu_indices(len(x0), k=1)
     group_pairs = np.column_stack((i, j))[labels[i] == labels[j]].astype(int)
-    size = np.bincount(labels, minlength=n_groups)
     st = DualState.zeros(len(x0), len(pairs), U.shape[1], U.shape[1] + len(s.tail_taus), len(obstacles.pairs))
     sc = score(X[None], U[None], ref, labels, group_pairs, n_groups, w, s, obstacles)
-    Jg, penalty_g = sc.group_cost[0], sc.group_penalty[0]
+    Jg, penalty_g = sc.group_cost[0].copy(), sc.group_penalty[0].copy()  # per group, updated in place
     refs, tails = sc.pick(np.zeros(len(x0), dtype=int))
     active = np.ones(n_groups, dtype=bool)
     converged = np.zeros(n_groups, dtype=bool)
-    outer = np.zeros(n_groups, dtype=int)
+    outer = np.zeros(n_groups, dtype=np.int64)
     cons_hist, dual_hist = [], []
     inner = 0
     # The working set: the vehicles of groups still iterating (a group that stops is retired from it, so the
@@ -511,42 +510,18 @@ def solve(
     X_out, U_out, full_ref, work = X.copy(), U.copy(), ref, np.arange(len(x0))
     model, weights, settings = _kernel_parameters(p, w, s)
     window, obstacle_arrays = _window(ref, U.shape[1]), obstacles.arrays()
+    rule = (int(s.min_outer), int(s.max_outer), float(s.tol), float(s.penalty_per_vehicle))
+    state = (Jg, penalty_g, active, converged, outer)
+    c = np.ascontiguousarray
     while active.any():
-        c = np.ascontiguousarray
         groups_k = (c(labels, np.int64), c(group_pairs, np.int64), c(labels[group_pairs[:, 0]], np.int64), n_groups)
-        Xn, Un, cons, dual, scored = kernels.outer_iteration(
-            X,
-            U,
-            refs,
-            tails,
-            window,
-            c(pairs, np.int64),
-            obstacle_arrays,
-            st.arrays(),
-            model,
-            weights,
-            settings,
-            groups_k,
-        )
-        inner += s.admm_iters
+        X, U, refs, tails, cons, dual, runs = kernels.outer_loop(
+            X, U, refs, tails, window, c(pairs, np.int64), obstacle_arrays, st.arrays(), model, weights, settings,
+            groups_k, state, rule,
+        )  # fmt: skip
+        inner += runs * s.admm_iters
         cons_hist.extend(cons)
         dual_hist.extend(dual)
-        sc = Scores(scored[0], scored[1], scored[2], scored[3:6], scored[6:8])
-        Jn_g, pen = sc.group_cost, sc.group_penalty  # (nA, G)
-        order = np.lexsort((Jn_g, np.round(pen, 12)), axis=0)[0]  # smallest penalty, then smallest cost
-        pick = order[labels]
-        X = Xn[pick, np.arange(len(X))]
-        U = Un[pick, np.arange(len(U))]
-        refs, tails = sc.pick(pick)
-        J_new = Jn_g[order, np.arange(n_groups)]
-        pen_new = pen[order, np.arange(n_groups)]
-        rel = np.abs(Jg - J_new) / np.maximum(np.abs(Jg), 1e-9)
-        outer += active
-        ok = active & (outer >= s.min_outer) & (rel < s.tol) & (pen_new < s.penalty_per_vehicle * size)
-        converged |= ok
-        Jg = np.where(active, J_new, Jg)
-        penalty_g = np.where(active, pen_new, penalty_g)
-        active &= ~(ok | (outer >= s.max_outer))
         keep = active[labels]
         if not keep.all():  # retire the groups that stopped
             X_out[work[~keep]], U_out[work[~keep]] = X[~keep], U[~keep]

@@ -10,7 +10,7 @@ versions kept in ``tests/plan/test_kernels.py`` (and, for the dual iterations, `
 first use and cached on disk (``JIT``).
 """
 
-from lmmcodrive.plan.kernels.admm import NR, admm_inner, linearize, outer_iteration, score_candidates
+from lmmcodrive.plan.kernels.admm import NR, admm_inner, linearize, outer_iteration, outer_loop, score_candidates
 from lmmcodrive.plan.kernels.ellipse import ellipse_rows, pair_penalty
 from lmmcodrive.plan.kernels.lqr import backward_pass, lqr_forward, riccati_factor, riccati_solve
 from lmmcodrive.plan.kernels.model import feedback_rollout
@@ -32,6 +32,7 @@ __all__ = [
     "lqr_forward",
     "nearest_on_polylines",
     "outer_iteration",
+    "outer_loop",
     "pair_penalty",
     "riccati_factor",
     "riccati_solve",

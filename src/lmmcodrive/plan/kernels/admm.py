@@ -498,3 +498,85 @@ def outer_iteration(X, U, refs, tails, window, pairs, obstacles, dual, model, we
         offset, OX, OE, opairs, oorient, obstacle_offset,
     )  # fmt: skip
     return Xn, Un, cons, dres, scored
+
+
+@nb.njit(**JIT)
+def _before(pa, ca, pb, cb):
+    """Whether candidate a (penalty ``pa`` rounded, cost ``ca``) ranks before b: smaller penalty, then smaller
+    cost; NaN ranks last (``numpy.lexsort``'s order)."""
+    if pa != pb:
+        return pa < pb or (pb != pb and pa == pa)
+    return ca < cb or (cb != cb and ca == ca)
+
+
+@nb.njit(**JIT)
+def outer_loop(X, U, refs, tails, window, pairs, obstacles, dual, model, weights, settings, groups, state, rule):
+    """Outer iterations (``outer_iteration``) with the line search's choice and the stopping rule of
+    ``plan.admm.solve``, until every group has stopped or one of the working set's groups stops (the caller then
+    retires it). ``state = (J, penalty, active, converged, outer)`` per group is updated in place; ``rule =
+    (min_outer, max_outer, tol, penalty_per_vehicle)``; ``size`` per group is ``groups``' label count. Each group
+    takes the step size of smallest collision penalty (rounded to 1e-12), then smallest cost. Returns ``X, U,
+    refs, tails`` of the chosen candidates, the residuals of every dual iteration, and the outer iterations run."""
+    Jg, penalty_g, active, converged, outer = state
+    min_outer, max_outer, tol, per_vehicle = rule
+    labels, n_groups = groups[0], groups[3]
+    N = X.shape[0]
+    size = np.zeros(n_groups)
+    for n in range(N):
+        size[labels[n]] += 1.0
+    cons_all = np.zeros(0)
+    dres_all = np.zeros(0)
+    runs = 0
+    while True:
+        Xn, Un, cons, dres, scored = outer_iteration(
+            X, U, refs, tails, window, pairs, obstacles, dual, model, weights, settings, groups
+        )
+        runs += 1
+        cons_all = np.concatenate((cons_all, cons))
+        dres_all = np.concatenate((dres_all, dres))
+        cost_g, pen_g, foot, fyaw, fv, E, JE = (
+            scored[1],
+            scored[2],
+            scored[3],
+            scored[4],
+            scored[5],
+            scored[6],
+            scored[7],
+        )
+        nA = pen_g.shape[0]
+        rounded = np.empty_like(pen_g)
+        np.round(pen_g, 12, rounded)
+        order = np.zeros(n_groups, dtype=np.int64)
+        for g in range(n_groups):
+            for a in range(1, nA):
+                b = order[g]
+                if _before(rounded[a, g], cost_g[a, g], rounded[b, g], cost_g[b, g]):
+                    order[g] = a
+        X = np.empty_like(X)
+        U = np.empty_like(U)
+        foot_n, fyaw_n, fv_n = np.empty_like(refs[0]), np.empty_like(refs[1]), np.empty_like(refs[2])
+        E_n, JE_n = np.empty_like(tails[0]), np.empty_like(tails[1])
+        for n in range(N):
+            a = order[labels[n]]
+            X[n], U[n] = Xn[a, n], Un[a, n]
+            foot_n[n], fyaw_n[n], fv_n[n] = foot[a, n], fyaw[a, n], fv[a, n]
+            E_n[n], JE_n[n] = E[a, n], JE[a, n]
+        refs = (foot_n, fyaw_n, fv_n)
+        tails = (E_n, JE_n)
+        for g in range(n_groups):
+            J_new, pen_new = cost_g[order[g], g], pen_g[order[g], g]
+            rel = abs(Jg[g] - J_new) / max(abs(Jg[g]), 1e-9)
+            if active[g]:
+                outer[g] += 1
+                ok = outer[g] >= min_outer and rel < tol and pen_new < per_vehicle * size[g]
+                converged[g] = converged[g] or ok
+                Jg[g], penalty_g[g] = J_new, pen_new
+                if ok or outer[g] >= max_outer:
+                    active[g] = False
+        stopped = False
+        for n in range(N):
+            if not active[labels[n]]:
+                stopped = True
+                break
+        if stopped:
+            return X, U, refs, tails, cons_all, dres_all, runs
