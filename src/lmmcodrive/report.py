@@ -22,6 +22,7 @@ from pathlib import Path
 
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.rundir import read_run_config
+from lmmcodrive.experiment.runner import FollowUp
 from lmmcodrive.experiment.tables import NAMES, method_label
 from lmmcodrive.files import read_json, read_yaml, write_text
 
@@ -509,6 +510,20 @@ def save_fig4(run_dir: Path, cell: str, frames=None, config=None) -> None:
             (run_dir / (f"{name}.png" if j == 0 else f"{name}-{j + 1}.png")).write_bytes(png)
         text = f"[system]\n{prompt.system}\n\n[user, with the image, template {prompt.template.label}]\n{prompt.user}"
         (run_dir / f"{name}.txt").write_text(text + "\n", encoding="utf-8")
+
+
+def animation_follow_up(run_dir: Path, cells) -> FollowUp | None:
+    """The report's animation as pool work (``experiment.runner.FollowUp``): it shows the first cell, which a
+    process pool can animate while its last cells run, instead of the report after them."""
+    if not cells or not cells[0].config.render.record or (Path(run_dir) / "animation.gif").is_file():
+        return None
+    return FollowUp(cells[0].name, write_animation_of, (str(run_dir), cells[0].name), "the report's animation")
+
+
+def write_animation_of(run_dir: str, cell: str) -> None:
+    """Write ``animation.gif`` of ``cell`` into a run directory (``render.animate`` writes it whole or not at
+    all)."""
+    _animate(Path(run_dir), cell, Path(run_dir) / "animation.gif")
 
 
 def _animate(run_dir: Path, cell: str, out: Path) -> None:

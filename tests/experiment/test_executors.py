@@ -17,6 +17,9 @@ import yaml
 
 from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import experiment_from_dict
+from lmmcodrive.experiment.rundir import write_run_metadata
+from lmmcodrive.experiment.runner import FollowUp
+from lmmcodrive.report import animation_follow_up, write_report
 
 pytestmark = pytest.mark.slow
 
@@ -215,3 +218,27 @@ def test_a_worker_that_dies_stops_the_run_with_a_clear_error(tmp_path):
         run_experiment(experiment_from_dict(GRID), tmp_path, executor="pool", jobs=2)
     killer.join(5)
     assert not (tmp_path / "cells.csv").exists()
+
+
+def _fail(run_dir: str) -> None:  # a follow-up that fails (module level: the pool pickles it)
+    raise OSError(f"{run_dir}: disk full")
+
+
+def test_the_pool_animates_the_first_cell_behind_the_others(tmp_path, caplog):
+    grid = {**GRID, "base": {**GRID["base"], "render": {"record": True}}, "grid": {"methods": ["df", "fcfs"]}}
+    experiment = experiment_from_dict(grid)
+    write_run_metadata(tmp_path, experiment.base, "lmmcodrive experiment tiny.yaml", {})
+    follow = animation_follow_up(tmp_path, experiment.cells())
+    assert follow is not None and follow.cell == experiment.cells()[0].name
+    run_experiment(experiment, tmp_path, executor="pool", jobs=2, follow_up=follow)
+    gif = tmp_path / "animation.gif"
+    assert gif.is_file() and gif.read_bytes()[:6] == b"GIF89a"  # written in the pool, before any report
+    made = gif.stat().st_mtime_ns
+    assert 'class="animation"' in write_report(tmp_path).read_text()
+    assert gif.stat().st_mtime_ns == made  # the report shows it and does not render it again
+    assert animation_follow_up(tmp_path, experiment.cells()) is None  # nothing left to do
+    failing = FollowUp(experiment.cells()[0].name, _fail, (str(tmp_path),), "a picture")
+    with caplog.at_level("WARNING"):
+        run_experiment(experiment, tmp_path / "again", executor="pool", jobs=2, follow_up=failing)
+    assert (tmp_path / "again" / "table1.md").is_file()
+    assert any("a picture after" in r.getMessage() and "disk full" in r.getMessage() for r in caplog.records)

@@ -164,6 +164,7 @@ def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, consol
 
     from lmmcodrive.experiment.execute import run_experiment
     from lmmcodrive.experiment.runner import Progress as RunProgress
+    from lmmcodrive.report import animation_follow_up
 
     cells = experiment.cells()
     cap = max(c.config.episode.time_cap for c in cells)
@@ -208,6 +209,7 @@ def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, consol
             runtime,
             scenario=next(iter(scenarios.values())) if len(scenarios) == 1 else None,  # built by the preflight
             ray_address=getattr(args, "ray_address", None),
+            follow_up=None if getattr(args, "no_report", False) else animation_follow_up(run_dir, cells),
         )
     if plain:
         console.print(

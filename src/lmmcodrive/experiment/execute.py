@@ -16,7 +16,7 @@ from pathlib import Path
 
 from lmmcodrive.experiment.episode import EpisodeResult, Scenario
 from lmmcodrive.experiment.grid import Cell, Experiment
-from lmmcodrive.experiment.runner import Progress, run_cells
+from lmmcodrive.experiment.runner import FollowUp, Progress, run_cells
 from lmmcodrive.experiment.stats import paired_rows, summary_rows
 from lmmcodrive.experiment.tables import table1_csv, table1_latex, table1_markdown
 
@@ -42,10 +42,12 @@ def run_experiment(
     runtime=None,
     scenario: Scenario | None = None,
     ray_address: str | None = None,
+    follow_up: FollowUp | None = None,
 ) -> list[EpisodeResult]:
-    """Run the experiment's cells (those not finished, when resuming) and write the run's tables."""
+    """Run the experiment's cells (those not finished, when resuming; ``follow_up`` as ``run_cells`` runs it) and
+    write the run's tables."""
     cells = experiment.cells()
-    results = run_cells(cells, run_dir, executor, jobs, resume, progress, runtime, scenario, ray_address)
+    results = run_cells(cells, run_dir, executor, jobs, resume, progress, runtime, scenario, ray_address, follow_up)
     write_tables(run_dir, experiment, cells, results)
     return results
 

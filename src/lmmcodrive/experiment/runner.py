@@ -433,6 +433,17 @@ def preflight(cells: Sequence[Cell]) -> dict[str, Scenario]:
     return dict(resources._scenarios)
 
 
+@dataclasses.dataclass(frozen=True)
+class FollowUp:
+    """Work that can run in the pool once cell ``cell`` has finished: ``fn(*args)`` (picklable), named ``label``
+    in messages."""
+
+    cell: str
+    fn: Callable
+    args: tuple
+    label: str
+
+
 def run_cells(
     cells: Sequence[Cell],
     run_dir: Path,
@@ -443,9 +454,12 @@ def run_cells(
     runtime=None,
     scenario: Scenario | None = None,
     ray_address: str | None = None,
+    follow_up: FollowUp | None = None,
 ) -> list[EpisodeResult]:
     """Run every cell not yet finished in ``run_dir`` (all, unless ``resume``; resuming, a cell in which the
-    model made none of the decisions is run again too); the results in cell order."""
+    model made none of the decisions is run again too); the results in cell order. With a process pool,
+    ``follow_up`` runs in the pool once its cell has finished here (behind the cells still queued, so on a worker
+    that the last cells leave idle)."""
     if executor not in EXECUTORS:
         raise ConfigError(f"--executor: unknown executor {executor!r}; known: {', '.join(EXECUTORS)}")
     progress = progress or Progress()
@@ -471,7 +485,7 @@ def run_cells(
     if todo and executor == "serial":
         _run_serial(todo, run_dir, results, progress, runtime, scenario)
     elif todo and executor == "pool":
-        _run_pool(todo, run_dir, results, progress, max(1, jobs))
+        _run_pool(todo, run_dir, results, progress, max(1, jobs), follow_up)
     elif todo:
         _run_ray(todo, run_dir, results, progress, ray_address)
     return [results[c.name] for c in cells]
@@ -495,7 +509,7 @@ def _run_serial(todo, run_dir, results, progress, runtime, scenario) -> None:
         resources.close()
 
 
-def _run_pool(todo, run_dir, results, progress, jobs) -> None:
+def _run_pool(todo, run_dir, results, progress, jobs, follow_up: FollowUp | None = None) -> None:
     import concurrent.futures as cf
     import multiprocessing as mp
 
@@ -520,6 +534,7 @@ def _run_pool(todo, run_dir, results, progress, jobs) -> None:
     )
     try:
         futures = [pool.submit(_pool_cell, _batch_planner(c), str(run_dir), run_dir.name) for c in todo]
+        extra = None
         for fut in cf.as_completed(futures):
             try:
                 name = fut.result()
@@ -531,6 +546,13 @@ def _run_pool(todo, run_dir, results, progress, jobs) -> None:
             results[name] = load_cell(run_dir, name)
             if progress.cell_done:
                 progress.cell_done(by_name[name], results[name])
+            if follow_up is not None and name == follow_up.cell:
+                extra = pool.submit(follow_up.fn, *follow_up.args)
+        if extra is not None:
+            try:
+                extra.result()
+            except Exception as exc:  # its product is made again where it is needed (the report)
+                log.warning("%s after %s failed (%s); done later instead", follow_up.label, follow_up.cell, exc)
     except BaseException:
         workers = list((getattr(pool, "_processes", None) or {}).values())
         pool.shutdown(wait=False, cancel_futures=True)
