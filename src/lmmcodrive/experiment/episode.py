@@ -8,6 +8,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from lmmcodrive.config import ExperimentConfig
 from lmmcodrive.experiment.frames import FrameLog
@@ -47,6 +48,27 @@ class EpisodeResult:
     frames: FrameLog | None = None
 
 
+def _candidate_pairs(paths: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs ``(a, b)`` (a < b, in ``triu_indices`` order) of paths ``(N, S, 2)`` that may come closer than
+    ``reach``: all pairs for a small fleet; for a large one those whose bounding circles (the mean point, the
+    farthest point from it) leave less than ``reach`` between them, found with a KD-tree. No pair left out can
+    come within ``reach``: the exact distances of the others decide."""
+    n = len(paths)
+    if n <= 24:
+        return np.triu_indices(n, 1)
+    centre = paths.mean(axis=1)
+    radius = np.linalg.norm(paths - centre[:, None], axis=-1).max(axis=1)
+    pairs = cKDTree(centre).query_pairs(reach + 2.0 * float(radius.max()) + 1e-6, output_type="ndarray")
+    if not len(pairs):
+        return np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+    bound = (
+        np.linalg.norm(centre[pairs[:, 0]] - centre[pairs[:, 1]], axis=1) - radius[pairs[:, 0]] - radius[pairs[:, 1]]
+    )
+    pairs = pairs[bound < reach + 1e-6]
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    return pairs[:, 0], pairs[:, 1]
+
+
 def close_pairs(
     X: np.ndarray,
     groups,
@@ -64,8 +86,8 @@ def close_pairs(
     if n < 2:
         return 0, 0
     states = X[:, 1 : steps + 1]
-    a, b = np.triu_indices(n, 1)
     reach = 2.0 * (EllipseModel().semi_axes[0] + EllipseModel().center_offset) + 1.0
+    a, b = _candidate_pairs(states[..., :2], reach)
     gap = np.linalg.norm(states[a, :, None, :2] - states[b, None, :, :2], axis=-1).min(axis=(1, 2))
     near = gap < reach  # farther apart than this, l is far above any margin
     if not near.any():
