@@ -24,8 +24,8 @@ from concurrent.futures import ProcessPoolExecutor
 
 from _common import median, percentile, print_table, shared_map, write_json
 from lmmcodrive.config import load_config
-from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.experiment.episode import run_episode
+from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.maps.town import TownSpec, generate_town
 from lmmcodrive.plan.planner import make_planner
 from lmmcodrive.schedule import make_dispatcher

@@ -3,8 +3,9 @@ the built-in town and Town10HD, with the independent iLQR planner and with ADMM 
 
 Reports simulated seconds per wall second (the ratio to real time), the wall time of a whole MPC round (plan, the
 world's steps and bookkeeping, dispatch: median, p90), the planner's time per round (median, p90), and what share
-of the wall time the planner takes. A 3 s episode of each planner runs first, untimed, so that the
-compiled kernels are loaded before anything is measured. Goals (issue: fast): a round in at most 5 ms median, at least 200x faster than real time.
+of the wall time the planner takes. A 3 s episode of each planner runs first, untimed, so that the compiled
+kernels are loaded before anything is measured. Goals (issue: fast): a round in at most 5 ms median, at least 200x
+faster than real time.
 
     python benchmarks/fleet.py [--episode 1] [--time-cap 600] [--out results.json]
 """
@@ -16,8 +17,8 @@ import time
 
 from _common import builtin_and, percentile, print_table, write_json
 from lmmcodrive.config import ExperimentConfig, apply_overrides
-from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.experiment.episode import run_episode
+from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.plan.planner import make_planner
 from lmmcodrive.schedule import make_dispatcher
 

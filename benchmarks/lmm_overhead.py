@@ -26,8 +26,8 @@ sys.path.insert(0, str(REPO))  # the scripted server of the tests
 from tests.lmm.server import ScriptedServer, reading_model
 
 from lmmcodrive.config import apply_overrides, load_config
-from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.experiment.episode import run_episode
+from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.lmm.cache import AnswerCache, cache_key
 from lmmcodrive.lmm.client import LMMClient
 from lmmcodrive.lmm.grouping import decode_groups

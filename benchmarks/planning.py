@@ -33,7 +33,7 @@ import numpy as np
 
 from _common import median, percentile, print_table, shared_map, write_json
 from lmmcodrive.config import ExperimentConfig, apply_overrides
-from lmmcodrive.experiment.compare import build_scenario
+from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.maps.network import LanePoint
 from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.collision import pair_values

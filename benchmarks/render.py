@@ -15,7 +15,7 @@ import numpy as np
 
 from _common import builtin_and, median, percentile, print_table, write_json
 from lmmcodrive.config import ExperimentConfig, apply_overrides
-from lmmcodrive.experiment.compare import build_scenario
+from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.plan.planner import IndependentPlanner
 from lmmcodrive.render.bev import BEVConfig, BEVRenderer
 from lmmcodrive.render.text import decision_message

@@ -23,8 +23,8 @@ import numpy as np
 
 from _common import median, percentile, print_table, write_json
 from lmmcodrive.config import load_config
-from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.experiment.episode import run_episode
+from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.lmm.embed import LayoutEmbedder, make_embedder
 from lmmcodrive.lmm.images import choose_frame, png_bytes
 from lmmcodrive.lmm.memory import MemoryRecord, MemoryStore

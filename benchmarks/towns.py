@@ -28,8 +28,8 @@ from concurrent.futures import ProcessPoolExecutor
 
 from _common import builtin_and, print_table, write_json
 from lmmcodrive.config import load_config
-from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.experiment.episode import run_episode
+from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.maps.startown import StarTownSpec, generate_star_town
 from lmmcodrive.maps.town import TownSpec, generate_town
 from lmmcodrive.plan.planner import make_planner

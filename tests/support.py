@@ -79,7 +79,7 @@ def released_world(config, seed: int):
     assigned yet)."""
     import numpy as np
 
-    from lmmcodrive.experiment.compare import build_scenario
+    from lmmcodrive.experiment.setup import build_scenario
     from lmmcodrive.sim.demand import generate_requests
     from lmmcodrive.sim.world import World
 

@@ -426,7 +426,7 @@ def _within(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) 
 _ANY = Range()
 
 # The valid values of every numeric setting (a list's entries each); relations between settings (execute <=
-# horizon, the spawn separation against the car's length) are checked by ``experiment.compare.validate``.
+# horizon, the spawn separation against the car's length) are checked by ``experiment.setup.validate``.
 RANGES: dict[str, Range] = {
     "map.step": _within(0.0, 10.0, lo_open=True),
     "routing.spacing": _within(0.0, 10.0, lo_open=True),

@@ -7,8 +7,9 @@ import json
 import pytest
 
 from lmmcodrive.errors import ConfigError
-from lmmcodrive.experiment.compare import build_scenario, compare, validate
+from lmmcodrive.experiment.compare import compare
 from lmmcodrive.experiment.episode import run_episode
+from lmmcodrive.experiment.setup import build_scenario, validate
 from lmmcodrive.experiment.tables import table1_latex, table1_markdown
 from lmmcodrive.plan.planner import IndependentPlanner
 from lmmcodrive.schedule import make_dispatcher

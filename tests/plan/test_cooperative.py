@@ -13,7 +13,8 @@ from lmmcodrive.errors import ConfigError
 from lmmcodrive.plan.collision import pair_values
 from lmmcodrive.plan.cooperative import ADMMPlanner, closest_pair, closest_pair_value, footprints_touch
 from lmmcodrive.plan.dynamics import rollout, rollout_applied
-from lmmcodrive.plan.planner import PlanningProblem, make_planner, vehicle_params
+from lmmcodrive.plan.planner import make_planner
+from lmmcodrive.plan.problem import PlanningProblem, vehicle_params
 from lmmcodrive.plan.reference import RefWindow
 from tests.plan.scenarios import SCENARIOS, boxes_touch
 
@@ -130,8 +131,8 @@ def test_a_full_town10hd_episode_with_admm_and_manhattan_grouping_has_no_collisi
     gate, typed coupling). Asserted: no collision, every request delivered, and cars were coupled, both jointly
     (groups of two or more) and one-way (followers), in episodes 1 and 2, about 15 s each. Episodes 3 and 4 and the
     other towns are measured by ``benchmarks/towns.py`` instead (docs/performance.md, "Towns")."""
-    from lmmcodrive.experiment.compare import build_scenario
     from lmmcodrive.experiment.episode import run_episode
+    from lmmcodrive.experiment.setup import build_scenario
     from lmmcodrive.schedule import make_dispatcher
     from tests.support import shared_map
 

@@ -13,7 +13,7 @@ from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.cooperative import ADMMPlanner
 from lmmcodrive.plan.coupling import CouplingRule, _ordered_groups, candidate_pairs, classify, couple, worst_case
 from lmmcodrive.plan.dynamics import VehicleParams
-from lmmcodrive.plan.planner import PlanningProblem
+from lmmcodrive.plan.problem import PlanningProblem
 from tests.plan.scenarios import boxes_touch, scenario
 
 P = VehicleParams()

@@ -7,7 +7,7 @@ import pytest
 
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.plan.grouping import AllTogether, ConditionalManhattan, Singletons, make_grouping, partition_from_lists
-from lmmcodrive.sim.snapshot import GroupingSnapshot
+from lmmcodrive.snapshot import GroupingSnapshot
 
 
 def _states(x) -> GroupingSnapshot:

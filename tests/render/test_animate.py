@@ -5,9 +5,9 @@ from __future__ import annotations
 import imageio.v2 as imageio
 import numpy as np
 
-from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.experiment.episode import run_episode
 from lmmcodrive.experiment.frames import load_frames
+from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.plan.planner import IndependentPlanner
 from lmmcodrive.render.animate import write_animation
 from lmmcodrive.render.bev import BEVConfig

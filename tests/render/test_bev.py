@@ -9,7 +9,7 @@ import pytest
 
 from lmmcodrive.render.bev import COLOURS, BEVConfig, BEVRenderer, render_static
 from lmmcodrive.render.text import decision_message
-from lmmcodrive.sim.snapshot import WorldSnapshot
+from lmmcodrive.snapshot import WorldSnapshot
 
 
 def snapshot(network, x, status, requests=(), planned=None, groups=None):

@@ -16,7 +16,7 @@ from lmmcodrive.schedule import (
     make_dispatcher,
     validate_assignment,
 )
-from lmmcodrive.sim.snapshot import DispatchSnapshot
+from lmmcodrive.snapshot import DispatchSnapshot
 
 
 def snap(distance, times=None, vehicle_ids=None, request_ids=None) -> DispatchSnapshot:

@@ -93,7 +93,7 @@ def _knot_world(backoff: bool):
     """Four cars in a pinwheel knot in a junction of the built-in town: each on its straight path across, stopped
     with its nose 2.5 m short of the path of the next car, which stands across it; the ADMM brings them to rest
     with every pair at the margin, a knot no car can leave forwards."""
-    from lmmcodrive.experiment.compare import build_scenario
+    from lmmcodrive.experiment.setup import build_scenario
     from lmmcodrive.sim.world import World
     from tests.support import four_way_approaches, small_config
 

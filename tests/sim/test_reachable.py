@@ -8,7 +8,7 @@ import pytest
 
 from lmmcodrive.cli import main
 from lmmcodrive.config import apply_overrides
-from lmmcodrive.experiment.compare import build_scenario
+from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.maps.town import TownSpec, generate_town
 from lmmcodrive.sim.demand import Request
 from lmmcodrive.sim.world import World, spawn_points

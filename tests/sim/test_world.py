@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from lmmcodrive.config import ExperimentConfig, apply_overrides
-from lmmcodrive.experiment.compare import build_scenario
 from lmmcodrive.experiment.episode import run_episode
-from lmmcodrive.plan.planner import IndependentPlanner, PlanResult, make_planner
+from lmmcodrive.experiment.setup import build_scenario
+from lmmcodrive.plan.planner import IndependentPlanner, make_planner
+from lmmcodrive.plan.problem import PlanResult
 from lmmcodrive.schedule import DistanceFirst
 from lmmcodrive.sim.demand import generate_requests
 from lmmcodrive.sim.world import Status, World

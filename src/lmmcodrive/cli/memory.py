@@ -23,7 +23,7 @@ def cmd_memory(args: argparse.Namespace) -> int:
     if action in ("list", "show", "export", "stats") and not path.is_file():
         raise ConfigError(f"--memory {path}: no memory there (lmmcodrive memory seed makes one)")
     if action == "seed":  # the map and its request points first: a bad one must not leave a new memory behind
-        from lmmcodrive.experiment.compare import build_scenario
+        from lmmcodrive.experiment.setup import build_scenario
 
         if args.map:
             config = apply_overrides(config, {"map": {"name": args.map}})
@@ -133,7 +133,7 @@ def _seed(args, config, store) -> int:
                              config.memory.swin_model)  # fmt: skip
     episodes = args.episodes or tuple(range(101, 111))
     experience = Experience(config.memory, store, embedder, None, False, run="seed")
-    from lmmcodrive.lmm.seed import seed_memory
+    from lmmcodrive.experiment.seed import seed_memory
 
     with Progress(transient=True) as progress:
         task = progress.add_task("seeding episodes", total=len(episodes))

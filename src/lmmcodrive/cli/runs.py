@@ -17,8 +17,8 @@ from lmmcodrive.cli.common import (
 
 
 def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool) -> int:
-    from lmmcodrive.experiment.compare import validate
     from lmmcodrive.experiment.grid import comparison
+    from lmmcodrive.experiment.setup import validate
 
     if getattr(args, "resume", None):
         config = _resumed_config(args)
@@ -34,10 +34,10 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
 
     from rich.console import Console
 
-    from lmmcodrive.experiment.compare import needs_model
     from lmmcodrive.experiment.grid import save_experiment
     from lmmcodrive.experiment.rundir import create_run_dir, discard_run_dir, write_run_metadata
     from lmmcodrive.experiment.runner import preflight
+    from lmmcodrive.experiment.setup import needs_model
     from lmmcodrive.lmm.runtime import open_runtime
 
     console = Console(stderr=True, soft_wrap=True)  # a line per message: logs and scripts read them whole
@@ -68,8 +68,8 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
         if runtime is not None:
             _say_calls(console, model_cells, runtime)
         if with_map_picture:
-            from lmmcodrive.experiment.compare import build_scenario
             from lmmcodrive.experiment.runner import scenario_key
+            from lmmcodrive.experiment.setup import build_scenario
             from lmmcodrive.render.mapplot import save_network_png
 
             scenario = scenarios.get(scenario_key(cells[0].config)) or build_scenario(cells[0].config)
@@ -319,8 +319,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def _dry_run(experiment, args) -> int:
-    from lmmcodrive.experiment.compare import needs_model
     from lmmcodrive.experiment.runner import expected_cell_calls
+    from lmmcodrive.experiment.setup import needs_model
 
     size = experiment.size()
     print(f"{size} cells", flush=True)  # before any work: a grid can be large

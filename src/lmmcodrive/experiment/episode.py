@@ -18,7 +18,7 @@ from lmmcodrive.maps.network import LanePoint, RoadNetwork
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.coupling import CouplingRule, couple
 from lmmcodrive.plan.grouping import make_grouping
-from lmmcodrive.plan.planner import Planner
+from lmmcodrive.plan.problem import Planner
 from lmmcodrive.routing import Router
 from lmmcodrive.schedule import Dispatcher, validate_assignment
 from lmmcodrive.sim.demand import generate_requests

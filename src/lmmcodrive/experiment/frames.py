@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from lmmcodrive.maps.network import RoadNetwork
-from lmmcodrive.sim.snapshot import WorldSnapshot
 from lmmcodrive.sim.world import World
+from lmmcodrive.snapshot import WorldSnapshot
 
 _FIELDS = ("time", "x", "status", "target_xy", "destination_xy", "lanes")
 

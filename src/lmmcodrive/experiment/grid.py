@@ -35,6 +35,7 @@ import yaml
 
 from lmmcodrive.config import ExperimentConfig, apply_overrides, to_dict
 from lmmcodrive.errors import ConfigError
+from lmmcodrive.experiment.setup import validate
 
 #: axis name in a file -> dotted config key
 AXES = {
@@ -209,8 +210,6 @@ def experiment_from_dict(data: Any, name: str = "experiment") -> Experiment:
         if not any(key in v for values in axes.values() for v in values):
             axes[key] = [{key: x} for x in default]
     experiment = Experiment(str(data.get("name") or name), base, axes, data)
-    from lmmcodrive.experiment.compare import validate
-
     for cell in experiment.cells():  # every cell's config must run: fail before the first episode
         try:
             validate(cell.config)

@@ -37,6 +37,7 @@ from lmmcodrive.config import ExperimentConfig, to_dict
 from lmmcodrive.errors import ConfigError, ExperimentError
 from lmmcodrive.experiment.episode import EpisodeResult, Scenario, run_episode
 from lmmcodrive.experiment.grid import Cell
+from lmmcodrive.experiment.setup import build_scenario, expected_calls, needs_model
 
 log = logging.getLogger(__name__)
 EXECUTORS = ("serial", "pool", "ray")
@@ -132,8 +133,6 @@ class _Resources:
         return scenario_key(config)
 
     def scenario(self, config: ExperimentConfig) -> Scenario:
-        from lmmcodrive.experiment.compare import build_scenario
-
         key = self.key(config)
         if self._given_scenario is not None and not self._scenarios:
             self._scenarios[key] = self._given_scenario
@@ -200,7 +199,6 @@ def run_cell(
     on_round: Callable[[object], None] | None = None,
 ) -> EpisodeResult:
     """Run one cell, writing its files into ``work`` (its ``lmm.jsonl`` as it goes)."""
-    from lmmcodrive.experiment.compare import needs_model
     from lmmcodrive.plan.planner import make_planner
     from lmmcodrive.schedule import make_dispatcher
 
@@ -575,8 +573,6 @@ def _run_ray(todo, run_dir, results, progress, address) -> None:
         import ray
     except ImportError:
         raise ConfigError('--executor ray needs Ray: pip install "lmmcodrive[ray]"') from None
-    from lmmcodrive.experiment.compare import needs_model
-
     started = False
     if not ray.is_initialized():
         kwargs = {"address": address} if address else {"num_cpus": os.cpu_count() or 1}
@@ -678,7 +674,5 @@ def _write_returned(run_dir: Path, cell: Cell, out: dict) -> None:
 
 def expected_cell_calls(cell: Cell) -> dict:
     """Upper bounds on a cell's model calls, before repairs (0 for a cell that asks no model)."""
-    from lmmcodrive.experiment.compare import expected_calls
-
     calls = expected_calls(cell.config)
     return {"schedule": calls["schedule_per_episode"], "group": calls["group_per_episode"], "total": calls["total"]}

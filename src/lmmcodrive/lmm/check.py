@@ -23,7 +23,7 @@ from lmmcodrive.lmm.parse import AnswerError, extract_json
 from lmmcodrive.lmm.prompts import CHECK_SCHEMA, load_template
 from lmmcodrive.lmm.runtime import resolve_base_url
 from lmmcodrive.render.bev import BEVConfig, render_bev
-from lmmcodrive.sim.snapshot import WorldSnapshot
+from lmmcodrive.snapshot import WorldSnapshot
 
 VEHICLES = 3
 # every vision encoder spends more prompt tokens than this on a 384 px image (OpenAI's low detail 85, LLaVA's 576,

@@ -20,7 +20,7 @@ import numpy as np
 
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.lmm.images import Frame
-from lmmcodrive.sim.snapshot import WorldSnapshot
+from lmmcodrive.snapshot import WorldSnapshot
 
 GRID = 12
 

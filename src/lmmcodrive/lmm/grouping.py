@@ -28,7 +28,7 @@ from lmmcodrive.lmm.session import LMMSession, Prompt
 from lmmcodrive.plan.grouping import ConditionalManhattan, GroupingResult, from_adjacency, partition_from_lists
 from lmmcodrive.render.bev import BEVRenderer
 from lmmcodrive.render.text import grouping_message, system_message
-from lmmcodrive.sim.snapshot import GroupingSnapshot, WorldSnapshot
+from lmmcodrive.snapshot import GroupingSnapshot, WorldSnapshot
 
 
 def group_prompt(scene: WorldSnapshot, config: ExperimentConfig, renderer: BEVRenderer) -> Prompt:

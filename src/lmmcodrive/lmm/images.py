@@ -27,7 +27,7 @@ import numpy as np
 from PIL import Image
 
 from lmmcodrive.render.bev import BEVConfig, BEVRenderer
-from lmmcodrive.sim.snapshot import WorldSnapshot
+from lmmcodrive.snapshot import WorldSnapshot
 
 
 @dataclass(frozen=True)

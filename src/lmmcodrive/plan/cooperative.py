@@ -29,7 +29,7 @@ from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.coupling import worst_case
 from lmmcodrive.plan.dynamics import rollout_applied
-from lmmcodrive.plan.planner import PlanningProblem, PlanResult, vehicle_params
+from lmmcodrive.plan.problem import PlanningProblem, PlanResult, vehicle_params
 
 
 def admm_settings(config: PlannerConfig, vehicle: VehicleConfig | None = None) -> admm.ADMMSettings:

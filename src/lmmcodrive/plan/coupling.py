@@ -53,7 +53,7 @@ from lmmcodrive.geometry import wrap_to_pi
 from lmmcodrive.plan import kernels
 from lmmcodrive.plan.collision import EllipseModel, stand_off
 from lmmcodrive.plan.grouping import components
-from lmmcodrive.plan.planner import PlanningProblem
+from lmmcodrive.plan.problem import PlanningProblem
 from lmmcodrive.plan.reference import RefWindow
 
 

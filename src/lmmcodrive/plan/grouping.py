@@ -30,7 +30,7 @@ import numpy as np
 from lmmcodrive.config import PlannerConfig
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.geometry import wrap_to_pi
-from lmmcodrive.sim.snapshot import GroupingSnapshot
+from lmmcodrive.snapshot import GroupingSnapshot
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ import imageio.v2 as imageio
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.files import atomic_path
 from lmmcodrive.render.bev import BEVConfig, BEVRenderer
-from lmmcodrive.sim.snapshot import WorldSnapshot
+from lmmcodrive.snapshot import WorldSnapshot
 
 
 def write_animation(

@@ -27,7 +27,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from lmmcodrive.geometry import arc_length, box_corners
 from lmmcodrive.maps.network import RoadNetwork
-from lmmcodrive.sim.snapshot import WorldSnapshot
+from lmmcodrive.snapshot import WorldSnapshot
 
 #: Colours (RGB) of the image; the same words are used in the supplementary text.
 COLOURS = {

@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from lmmcodrive.maps.network import RoadNetwork
-from lmmcodrive.sim.snapshot import STATUS_NAMES, WorldSnapshot
+from lmmcodrive.snapshot import STATUS_NAMES, WorldSnapshot
 
 _MARKINGS = (
     "Lane markings: a solid line must not be crossed; a broken line may be crossed to change lanes; a double "

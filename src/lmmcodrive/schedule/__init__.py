@@ -8,7 +8,7 @@ from lmmcodrive.errors import ConfigError
 from lmmcodrive.schedule.base import AssignmentError, Dispatcher, validate_assignment
 from lmmcodrive.schedule.baselines import FCFS, DistanceFirst, Hungarian
 from lmmcodrive.schedule.lmm import LMMDispatcher
-from lmmcodrive.sim.snapshot import DispatchSnapshot
+from lmmcodrive.snapshot import DispatchSnapshot
 
 __all__ = [
     "DISPATCHERS",

@@ -1,4 +1,4 @@
-"""The dispatcher protocol: a ``DispatchSnapshot`` (``sim.snapshot``) in, a partial assignment out.
+"""The dispatcher protocol: a ``DispatchSnapshot`` (``lmmcodrive.snapshot``) in, a partial assignment out.
 
 A dispatcher returns ``{request_id: vehicle_id}``; ``validate_assignment`` rejects unknown ids, busy vehicles and a
 vehicle used twice, so an LMM dispatcher can reuse it on parsed model output.
@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Protocol
 
 from lmmcodrive.errors import LMMCoDriveError
-from lmmcodrive.sim.snapshot import DispatchSnapshot
+from lmmcodrive.snapshot import DispatchSnapshot
 
 
 class AssignmentError(LMMCoDriveError):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from lmmcodrive.sim.snapshot import DispatchSnapshot
+from lmmcodrive.snapshot import DispatchSnapshot
 
 
 class FCFS:

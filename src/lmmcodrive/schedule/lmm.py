@@ -30,7 +30,7 @@ from lmmcodrive.render.bev import BEVRenderer
 from lmmcodrive.render.text import decision_message, system_message
 from lmmcodrive.schedule.base import AssignmentError, validate_assignment
 from lmmcodrive.schedule.baselines import DistanceFirst
-from lmmcodrive.sim.snapshot import DispatchSnapshot, WorldSnapshot
+from lmmcodrive.snapshot import DispatchSnapshot, WorldSnapshot
 
 #: The large-fleet forms of the decision text tried in turn when the full one exceeds ``lmm.prompt_budget``: the
 #: driving distances from the 3 nearest free vehicles per request, then from the nearest only.

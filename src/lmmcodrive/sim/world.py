@@ -28,7 +28,7 @@ from lmmcodrive.errors import ConfigError, RouteError
 from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.maps.network import LanePoint, RoadNetwork, sample_lane_points
 from lmmcodrive.pathfit import drivable_route
-from lmmcodrive.plan.planner import PlanningProblem, PlanResult, shift_inputs
+from lmmcodrive.plan.problem import PlanningProblem, PlanResult, shift_inputs
 from lmmcodrive.plan.reference import MIN_ROOM, RefWindow, speed_profile, steer_along, window_into
 from lmmcodrive.routing import Route, Router, _make_route
 from lmmcodrive.sim.backoff import BackoffRule, Footprints, blocked_by, choose
@@ -38,7 +38,7 @@ from lmmcodrive.sim.junctions import GateRule, JunctionGate, held_speeds, next_c
 from lmmcodrive.sim.lanechange import ChangeRule, next_change, transitions
 from lmmcodrive.sim.lanechange import decide as lane_change_holds
 from lmmcodrive.sim.recovery import connect_from_pose, off_route
-from lmmcodrive.sim.snapshot import DispatchSnapshot, GroupingSnapshot, WorldSnapshot
+from lmmcodrive.snapshot import DispatchSnapshot, GroupingSnapshot, WorldSnapshot
 
 _REJOIN_ROUNDS = 10  # a vehicle is routed again from where it stands at most once in this many MPC rounds
 log = logging.getLogger(__name__)

@@ -81,8 +81,8 @@ def seed_memory(
     on_episode: Callable[[int, int], None] | None = None,
 ) -> int:
     """Run ``episodes`` and store their baseline decisions; the number of records written."""
-    from lmmcodrive.experiment.compare import build_scenario
     from lmmcodrive.experiment.episode import run_episode
+    from lmmcodrive.experiment.setup import build_scenario
     from lmmcodrive.plan.planner import make_planner
 
     scenario = build_scenario(config)

@@ -1,0 +1,67 @@
+"""What a planner is handed and what it returns, every MPC round.
+
+The world hands a planner a ``PlanningProblem`` every MPC round: the vehicles' actual states, a warm-start input
+sequence (the previous plan shifted by the executed steps), their reference windows, and optionally a partition
+into groups (for cooperative planners; graph evolution decides it). The planner returns full-horizon trajectories
+(``PlanResult``); the world executes the first T_e steps of each. The planners themselves and their registry are in
+``plan.planner``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from lmmcodrive.config import VehicleConfig
+from lmmcodrive.plan.dynamics import VehicleParams
+from lmmcodrive.plan.reference import RefWindow
+
+
+@dataclass(frozen=True)
+class PlanningProblem:
+    """One MPC round: ``x0: (N, 4)``, ``U0: (N, T, 2)``, ``ref`` windows of the N vehicles, ``groups`` (index
+    arrays into 0..N-1, empty when the planner should decide or plan each vehicle alone), and ``follow: (F, 2)``,
+    one-way couplings (follower row, leader row; ``plan.coupling``) for a planner that takes them, and the level
+    of each group (``levels: (G,)``; a group is solved after the groups of its leaders; None: all at once)."""
+
+    x0: np.ndarray
+    U0: np.ndarray
+    ref: RefWindow
+    groups: tuple[np.ndarray, ...] = ()
+    follow: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=int))
+    levels: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """Planned trajectories ``X: (N, T+1, 4)``, ``U: (N, T, 2)``; solver iterations; wall time [s]; sizes of the
+    groups solved; solver-specific details."""
+
+    X: np.ndarray
+    U: np.ndarray
+    iterations: int
+    solve_time: float
+    group_sizes: tuple[int, ...]
+    info: dict = field(default_factory=dict)
+
+
+class Planner(Protocol):
+    """Anything with a ``name`` and ``plan(problem) -> PlanResult``."""
+
+    name: str
+
+    def plan(self, problem: PlanningProblem) -> PlanResult: ...
+
+
+def vehicle_params(config: VehicleConfig) -> VehicleParams:
+    """The model parameters of a vehicle config."""
+    return VehicleParams(config.dt, config.wheelbase, config.steer_max, config.accel_min, config.accel_max)
+
+
+def shift_inputs(U: np.ndarray, executed: int) -> np.ndarray:
+    """Warm start for the next round: drop the ``executed`` first inputs of ``U: (N, T, 2)``, repeat the last."""
+    if executed >= U.shape[1]:
+        return np.repeat(U[:, -1:], U.shape[1], axis=1)
+    return np.concatenate([U[:, executed:], np.repeat(U[:, -1:], executed, axis=1)], axis=1)
