@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from lmmcodrive.sim.metrics import summarize
-from lmmcodrive.sim.world import CollisionLog, RequestRecord
+from lmmcodrive.sim.records import CollisionLog, RequestRecord
 
 
 def rec(i, t, pickup, drop):

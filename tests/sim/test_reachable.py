@@ -11,7 +11,8 @@ from lmmcodrive.config import apply_overrides
 from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.maps.town import TownSpec, generate_town
 from lmmcodrive.sim.demand import Request
-from lmmcodrive.sim.world import World, spawn_points
+from lmmcodrive.sim.spawn import spawn_points
+from lmmcodrive.sim.world import World
 from tests.support import small_config
 
 

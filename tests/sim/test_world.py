@@ -14,7 +14,8 @@ from lmmcodrive.plan.planner import IndependentPlanner, make_planner
 from lmmcodrive.plan.problem import PlanResult
 from lmmcodrive.schedule import DistanceFirst
 from lmmcodrive.sim.demand import generate_requests
-from lmmcodrive.sim.world import Status, World
+from lmmcodrive.sim.records import Status
+from lmmcodrive.sim.world import World
 from tests.support import small_config
 
 
@@ -306,7 +307,7 @@ def test_a_fleet_that_does_not_fit_20_m_apart_starts_closer(town):
     how many fit."""
     from lmmcodrive.errors import ConfigError
     from lmmcodrive.maps.network import sample_lane_points
-    from lmmcodrive.sim.world import spawn_points
+    from lmmcodrive.sim.spawn import spawn_points
 
     asked = sample_lane_points(town, np.random.default_rng(3), 10, min_separation=20.0, partial=True)
     same = spawn_points(town, np.random.default_rng(3), 10, 20.0, 5.8)

@@ -412,7 +412,7 @@ def preflight(cells: Sequence[Cell]) -> dict[str, Scenario]:
     import numpy as np
 
     from lmmcodrive.sim.demand import generate_requests
-    from lmmcodrive.sim.world import min_spawn_separation, spawn_points
+    from lmmcodrive.sim.spawn import min_spawn_separation, spawn_points
 
     resources = _Resources()
     largest: dict[str, Cell] = {}

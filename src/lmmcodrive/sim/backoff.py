@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lmmcodrive.geometry import boxes_overlap
+from lmmcodrive.routing import Route
 
 
 @dataclass(frozen=True)
@@ -166,3 +167,21 @@ def choose(
                     if best is None or key > best[0]:
                         best = (key, k, distance(k))
     return None if best is None else (best[1], best[2])
+
+
+@dataclass
+class Manoeuvre:
+    """A car's back-off (``sim.backoff``): while ``reversing`` it drives its back path, then it yields; the knot it
+    resolves; the cars it stood in the way of or was stopped by (they hold while it reverses, and it yields until
+    they have moved on) and where they were when it began to yield; the route it left, its speeds and its progress
+    there; when it started and when this phase did [s]."""
+
+    knot: int
+    conflicts: tuple[int, ...]
+    route: Route
+    speeds: np.ndarray
+    progress: int
+    start: float
+    since: float
+    reversing: bool = True
+    conflicts_xy: np.ndarray | None = None

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from lmmcodrive.sim.world import CollisionLog, RequestRecord
+from lmmcodrive.sim.records import CollisionLog, RequestRecord
 
 
 def _stat(values: np.ndarray, fn) -> float:

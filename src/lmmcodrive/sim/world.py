@@ -18,26 +18,26 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from dataclasses import dataclass, field
-from enum import IntEnum
 
 import numpy as np
 
 from lmmcodrive.config import ExperimentConfig
-from lmmcodrive.errors import ConfigError, RouteError
+from lmmcodrive.errors import RouteError
 from lmmcodrive.geometry import boxes_overlap
-from lmmcodrive.maps.network import LanePoint, RoadNetwork, sample_lane_points
+from lmmcodrive.maps.network import LanePoint, RoadNetwork
 from lmmcodrive.pathfit import drivable_route
 from lmmcodrive.plan.problem import PlanningProblem, PlanResult, shift_inputs
 from lmmcodrive.plan.reference import MIN_ROOM, RefWindow, speed_profile, steer_along, window_into
 from lmmcodrive.routing import Route, Router, _make_route
-from lmmcodrive.sim.backoff import BackoffRule, Footprints, blocked_by, choose
+from lmmcodrive.sim.backoff import BackoffRule, Footprints, Manoeuvre, blocked_by, choose
 from lmmcodrive.sim.deadlock import DeadlockTracker
 from lmmcodrive.sim.demand import Request
 from lmmcodrive.sim.junctions import GateRule, JunctionGate, held_speeds, next_crossing
 from lmmcodrive.sim.lanechange import ChangeRule, next_change, transitions
 from lmmcodrive.sim.lanechange import decide as lane_change_holds
+from lmmcodrive.sim.records import CollisionLog, RequestRecord, Status, flip_states
 from lmmcodrive.sim.recovery import connect_from_pose, off_route
+from lmmcodrive.sim.spawn import min_spawn_separation, spawn_points
 from lmmcodrive.snapshot import DispatchSnapshot, GroupingSnapshot, WorldSnapshot
 
 _REJOIN_ROUNDS = 10  # a vehicle is routed again from where it stands at most once in this many MPC rounds
@@ -45,138 +45,8 @@ log = logging.getLogger(__name__)
 
 _ROUTE_TRIES = 3  # a request to which this many cars in turn could not be routed is given up
 
-
-def min_spawn_separation(vehicle) -> float:
-    """The least distance between start positions [m]: a car length and a metre."""
-    return vehicle.length + 1.0
-
-
-class Status(IntEnum):
-    FREE = 0
-    ASSIGNED = 1
-    OCCUPIED = 2
-
-
 # Plain ints for the per-step loops (an IntEnum member lookup costs a metaclass __getattr__ each time).
 _FREE, _ASSIGNED, _OCCUPIED = int(Status.FREE), int(Status.ASSIGNED), int(Status.OCCUPIED)
-
-
-@dataclass
-class RequestRecord:
-    """What happened to one request; times [s], distances [m]; NaN until it happens."""
-
-    id: int
-    time: float
-    origin_x: float
-    origin_y: float
-    destination_x: float
-    destination_y: float
-    trip_distance: float
-    vehicle: int = -1
-    assign_time: float = math.nan
-    pickup_time: float = math.nan
-    dropoff_time: float = math.nan
-    pickup_distance: float = math.nan
-
-
-@dataclass
-class Manoeuvre:
-    """A car's back-off (``sim.backoff``): while ``reversing`` it drives its back path, then it yields; the knot it
-    resolves; the cars it stood in the way of or was stopped by (they hold while it reverses, and it yields until
-    they have moved on) and where they were when it began to yield; the route it left, its speeds and its progress
-    there; when it started and when this phase did [s]."""
-
-    knot: int
-    conflicts: tuple[int, ...]
-    route: Route
-    speeds: np.ndarray
-    progress: int
-    start: float
-    since: float
-    reversing: bool = True
-    conflicts_xy: np.ndarray | None = None
-
-
-@dataclass
-class CollisionLog:
-    """Collision accounting: events (a pair starts to overlap), pair-steps overlapping, minimum centre distance."""
-
-    events: list[tuple[float, int, int]] = field(default_factory=list)
-    overlap_steps: int = 0
-    min_distance: float = math.inf
-
-
-def flip_states(x: np.ndarray) -> np.ndarray:
-    """States ``(..., 4)`` with heading + pi and speed -v (wrapped into [-pi, pi)): a reversing car's state as the
-    planner sees it, and back (the map is its own inverse)."""
-    out = np.array(x, dtype=float)
-    out[..., 2] = (out[..., 2] + 2.0 * np.pi) % (2.0 * np.pi) - np.pi
-    out[..., 3] = -out[..., 3]
-    return out
-
-
-def spawn_points(
-    network: RoadNetwork,
-    rng: np.random.Generator,
-    n: int,
-    separation: float,
-    floor: float | None = None,
-    intervals: dict[int, tuple[float, float]] | None = None,
-) -> list[LanePoint]:
-    """Start positions of ``n`` vehicles on the kerb lanes, ``separation`` [m] apart. Where that many do not fit,
-    the separation shrinks (by a fifth at a time) down to ``floor`` [m] (default ``separation``: no shrinking), and
-    at the floor every driving lane is used (sampled, then packed, ``_fill``); ``ConfigError`` saying how many fit
-    if they still do not. ``intervals``: where on each segment a car may start (``Router.routable_intervals``
-    with ``arrive=False``: where a route can leave from)."""
-    floor = separation if floor is None else min(floor, separation)
-    gap = separation
-    while True:
-        points = sample_lane_points(network, rng, n, min_separation=gap, partial=True, intervals=intervals)
-        if len(points) == n:
-            break
-        if gap <= floor + 1e-9:
-            points = sample_lane_points(
-                network, rng, n, min_separation=floor, kerb_only=False, partial=True, intervals=intervals
-            )
-            if len(points) == n:
-                break
-            room = _fill(network, floor, intervals=intervals)
-            if len(room) < n:
-                fit = max(len(room), len(points))
-                raise ConfigError(
-                    f"fleet.vehicles: {n} vehicles do not fit on {network.name}: {fit} fit {floor:g} m apart "
-                    "(the least spawn separation, a car length and a metre) on its driving lanes; ask for fewer"
-                )
-            points = [room[k] for k in sorted(rng.choice(len(room), n, replace=False))]
-            break
-        gap = max(floor, 0.8 * gap)
-    if gap < separation:
-        log.info("%d vehicles on %s start %.3g m apart (fleet.spawn_separation %g)", n, network.name, gap, separation)
-    return points
-
-
-def _fill(network: RoadNetwork, separation: float, margin: float = 5.0, intervals=None) -> list[LanePoint]:
-    """Every start position ``separation`` [m] apart that the driving lanes of the strongly connected component
-    hold: points every ``separation`` metres along each lane outside junctions (kerb lanes first), kept where no
-    point already kept is closer (a greedy packing, about what the lanes can take)."""
-    spans = {i: (margin, network.segments[i].length - margin) for i in network.component}
-    if intervals is not None:
-        length = {i: network.segments[i].length for i in intervals}
-        spans = {i: (max(lo, margin), min(hi, length[i] - margin)) for i, (lo, hi) in intervals.items()}
-    segs = [network.segments[i] for i in sorted(spans)]
-    segs = [g for g in segs if not g.is_junction and spans[g.index][1] > spans[g.index][0]]
-    segs.sort(key=lambda g: not g.is_rightmost)
-    kept: list[LanePoint] = []
-    xy = np.empty((0, 2))
-    for seg in segs:
-        lo, hi = spans[seg.index]
-        for s in np.arange(lo, hi + 1e-9, separation):
-            p = seg.point_at(float(s))
-            if len(xy) and (np.hypot(xy[:, 0] - p.x, xy[:, 1] - p.y) < separation).any():
-                continue
-            kept.append(p)
-            xy = np.vstack((xy, [p.x, p.y]))
-    return kept
 
 
 class World:
