@@ -68,7 +68,7 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
         if runtime is not None:
             _say_calls(console, model_cells, runtime)
         if with_map_picture:
-            from lmmcodrive.experiment.runner import scenario_key
+            from lmmcodrive.experiment.cells import scenario_key
             from lmmcodrive.experiment.setup import build_scenario
             from lmmcodrive.render.mapplot import save_network_png
 
@@ -118,7 +118,7 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
 
 
 def _say_calls(console, model_cells, runtime) -> None:
-    from lmmcodrive.experiment.runner import expected_cell_calls
+    from lmmcodrive.experiment.cells import expected_cell_calls
 
     calls = [expected_cell_calls(c) for c in model_cells]
     where = runtime.describe()
@@ -319,7 +319,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def _dry_run(experiment, args) -> int:
-    from lmmcodrive.experiment.runner import expected_cell_calls
+    from lmmcodrive.experiment.cells import expected_cell_calls
     from lmmcodrive.experiment.setup import needs_model
 
     size = experiment.size()
