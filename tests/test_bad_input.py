@@ -228,7 +228,8 @@ def test_every_numeric_setting_has_a_range_and_the_defaults_lie_in_it():
     import dataclasses
     import typing
 
-    from lmmcodrive.config import RANGES, ExperimentConfig, check_ranges
+    from lmmcodrive.config import ExperimentConfig, check_ranges
+    from lmmcodrive.ranges import RANGES
 
     config = ExperimentConfig()
     numeric = []

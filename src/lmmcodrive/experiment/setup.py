@@ -21,7 +21,7 @@ from lmmcodrive.sim.demand import point_distances, request_points
 
 
 def validate(config: ExperimentConfig) -> None:
-    """Reject settings that cannot run, naming the dotted path: each outside its range (``config.RANGES``), then
+    """Reject settings that cannot run, naming the dotted path: each outside its range (``ranges.RANGES``), then
     the relations between settings."""
     check_ranges(config)
     checks = [
