@@ -28,13 +28,17 @@ seconds have passed. A manoeuvre that has not ended after ``timeout`` seconds br
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from lmmcodrive.geometry import boxes_overlap
-from lmmcodrive.routing import Route
+from lmmcodrive.plan.reference import MIN_ROOM, speed_profile
+from lmmcodrive.routing import Route, _make_route
+from lmmcodrive.sim.records import Status
+from lmmcodrive.sim.recovery import connect_from_pose
 
 
 @dataclass(frozen=True)
@@ -185,3 +189,110 @@ class Manoeuvre:
     since: float
     reversing: bool = True
     conflicts_xy: np.ndarray | None = None
+
+
+class BackoffManoeuvres:
+    """The world's back-off manoeuvres (``World`` mixes them in; they act on its fleet arrays and routes): start
+    one in each knot that has lasted ``backoff.after`` seconds (``choose``), drive the reversing car back
+    (``_reverse_step``), end a back-off once the car has yielded, and hold the cars it stood in the way of
+    (``_hold_yielding``)."""
+
+    def _hold_yielding(self) -> None:
+        """While a car backs off, the cars it stood in the way of or was stopped by hold where they stand; once it
+        has, it holds while it yields (``sim.backoff``)."""
+        for i, m in self.manoeuvres.items():
+            for j in m.conflicts if m.reversing else (i,):
+                if self.routes[j] is not None and j not in self._replan:
+                    self.holds[j] = 0.0
+
+    def _footprints(self) -> Footprints:
+        v = self.config.vehicle
+        return Footprints(self.footprint_centres(), self.x[:, 2].copy(), v.length, v.width)
+
+    def _on_road(self, xy: np.ndarray) -> bool:
+        p = self.router.project(np.asarray(xy, dtype=float))
+        return math.hypot(p.x - xy[0], p.y - xy[1]) <= self.backoff.road_reach
+
+    def _resolve_knots(self) -> None:
+        """End the back-offs that are done, and start one in each knot that has lasted ``backoff.after`` seconds
+        and has none going."""
+        rule, v = self.backoff, self.config.vehicle
+        for i, m in list(self.manoeuvres.items()):
+            if m.reversing:
+                self._reverse_step(i, m)
+            elif self.routes[i] is None or self.time - m.since >= rule.hold - 1e-9 or self._yielded(i, m):
+                del self.manoeuvres[i]
+        # a knot waits while one of its cars reverses, and ``cooldown`` seconds after, while it yields
+        busy = {m.knot for m in self.manoeuvres.values() if m.reversing or self.time - m.since < rule.cooldown - 1e-9}
+        for knot in self.deadlocks.open:
+            if knot.id in busy or self.time - knot.start < rule.after - 1e-9:
+                continue
+            members = [i for i in sorted(knot.members) if i not in self.manoeuvres and i not in self._replan]
+            paths = {i: self.path_ahead(i, rule.look, rule.step) for i in members if self.routes[i] is not None}
+            picked = choose(members, self.x, paths, self._footprints(), v.center_offset, rule, self._on_road)
+            if picked is not None:
+                self._start_backoff(picked[0], picked[1], knot.id)
+
+    def _yielded(self, i: int, m: Manoeuvre) -> bool:
+        """A car that backed off has yielded once its path ahead is clear and the cars it stood in the way of or
+        was stopped by have moved ``backoff.moved`` metres since it began to yield."""
+        if self._blocked(i).any():
+            return False
+        if not m.conflicts:
+            return True
+        moved = np.linalg.norm(self.x[list(m.conflicts), :2] - m.conflicts_xy, axis=1)
+        return bool((moved >= self.backoff.moved - 1e-9).all())
+
+    def _blocked(self, i: int) -> np.ndarray:
+        rule = self.backoff
+        path = self.path_ahead(i, rule.look, rule.step)
+        return blocked_by(i, *path, self._footprints(), self.config.vehicle.center_offset, rule.margin)
+
+    def _start_backoff(self, i: int, distance: float, knot: int) -> None:
+        """Car ``i`` reverses ``distance`` [m] straight back: its route becomes the back path, in its flipped
+        frame (heading + pi), driven at up to ``backoff.speed``."""
+        rule, p = self.backoff, self.config.planner
+        others = frozenset(next(k.members for k in self.deadlocks.open if k.id == knot) - {i})
+        stopped_by = set(np.flatnonzero(self._blocked(i)).tolist())
+        in_way_of = {j for j in others if self.routes[j] is not None and self._blocked(j)[i]}
+        conflicts = tuple(sorted(stopped_by | in_way_of))
+        self.manoeuvres[i] = Manoeuvre(
+            knot, conflicts, self.routes[i], self.speeds[i], int(self.progress[i]), self.time, self.time
+        )
+        back = np.array([-math.cos(self.x[i, 2]), -math.sin(self.x[i, 2])])
+        d = np.arange(0.0, distance + 1e-9, rule.step)
+        old = self.routes[i]
+        path = _make_route(self.x[i, :2] + d[:, None] * back, old.segments, old.start, old.goal)
+        self.routes[i], self.speeds[i] = path, speed_profile(path, rule.speed, p.a_lat, p.a_dec)
+        self.junction_of[i] = None
+        self.progress[i] = 0
+        self.x[i, 3] = 0.0  # at a standstill (|v| <= backoff.standstill)
+        self.U[i] = 0.0
+        self.reversing[i] = True
+        self.backoffs += 1
+
+    def _reverse_step(self, i: int, m: Manoeuvre) -> None:
+        """A reversing car: brake at the timeout; once it stands at the end of its back path (or after the
+        timeout), back into its own frame, a connector into the route it left, and yield."""
+        rule = self.backoff
+        late = self.time - m.start >= rule.timeout - 1e-9
+        if late:
+            self.speeds[i] = np.zeros_like(self.speeds[i])
+        if abs(float(self.x[i, 3])) > rule.standstill or (self.route_left()[i] > rule.step and not late):
+            return
+        self.reversing[i] = False
+        self.x[i, 3] = 0.0
+        self.U[i] = 0.0
+        route, v = m.route, self.config.vehicle
+        lo = max(0, m.progress - 2 * self.config.planner.window_size)
+        near = lo + int(np.argmin(np.sum((route.xy[lo : m.progress + 1] - self.x[i, :2]) ** 2, axis=1)))
+        target = self.config.routing.curvature_ratio * np.tan(v.steer_max) / v.wheelbase
+        joined = connect_from_pose(route, self.x[i, :3], near, target, 0.5 * v.width + MIN_ROOM)
+        v_max = self.config.planner.v_cruise if self.status[i] == Status.FREE else self.config.planner.v_ref
+        if joined is not None:
+            p = self.config.planner
+            self._assign_route(i, joined, speed_profile(joined, v_max, p.a_lat, p.a_dec))
+        elif self._route_or_none(i, route.goal, v_max) is None:
+            self._route_ahead(i, v_max)
+        m.reversing, m.since = False, self.time
+        m.conflicts_xy = self.x[list(m.conflicts), :2].copy()
