@@ -492,9 +492,9 @@ def save_fig4(run_dir: Path, cell: str, frames=None, config=None) -> None:
     """The paper's Fig. 4 pair: the scheduling prompt (BEV and text, exactly as the LMM dispatcher sends them) of
     the initial scene and of the scene after ``render.fig4_round`` rounds of ``cell`` (its frames, or read back)."""
     from lmmcodrive.experiment.frames import load_frames
+    from lmmcodrive.lmm.integrator import schedule_prompt
     from lmmcodrive.maps import load_map
     from lmmcodrive.render.bev import BEVRenderer
-    from lmmcodrive.schedule.lmm import schedule_prompt
 
     config = config or _load_cell_config(run_dir, cell)
     if frames is None:

@@ -11,10 +11,10 @@ import numpy as np
 from lmmcodrive.config import LMMConfig
 from lmmcodrive.lmm.cache import AnswerCache
 from lmmcodrive.lmm.client import LMMClient
-from lmmcodrive.lmm.grouping import group_prompt
+from lmmcodrive.lmm.integrator import group_prompt, schedule_prompt
 from lmmcodrive.lmm.session import LMMSession, RunBudget
 from lmmcodrive.render.bev import BEVRenderer
-from lmmcodrive.schedule.lmm import LMMDispatcher, schedule_prompt
+from lmmcodrive.schedule.lmm import LMMDispatcher
 from tests.lmm.server import estimate_prompt_tokens, question_text
 from tests.support import released_world, small_config
 

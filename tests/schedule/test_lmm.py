@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from lmmcodrive.lmm.images import choose_frame, choose_frames, image_key
+from lmmcodrive.lmm.integrator import schedule_prompt
 from lmmcodrive.lmm.parse import AnswerError
 from lmmcodrive.render.bev import BEVRenderer
-from lmmcodrive.schedule.lmm import decode_assignment, schedule_prompt
+from lmmcodrive.schedule.lmm import decode_assignment
 from tests.support import released_world, shared_map, small_config
 
 

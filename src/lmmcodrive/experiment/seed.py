@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 from lmmcodrive.config import ExperimentConfig
 from lmmcodrive.lmm.experience import Experience
-from lmmcodrive.lmm.grouping import group_prompt
+from lmmcodrive.lmm.integrator import group_prompt, schedule_prompt
 from lmmcodrive.plan.grouping import ConditionalManhattan
 from lmmcodrive.render.bev import BEVRenderer
 
@@ -31,8 +31,6 @@ class _SeedingDispatcher:
         self.records = 0
 
     def assign(self, snapshot):
-        from lmmcodrive.schedule.lmm import schedule_prompt
-
         out = self.inner.assign(snapshot)
         if out and "scene" in snapshot.extras:
             prompt = schedule_prompt(snapshot.extras["scene"](), self.config, self.renderer)

@@ -21,41 +21,12 @@ from __future__ import annotations
 import numpy as np
 
 from lmmcodrive.config import ExperimentConfig
-from lmmcodrive.lmm.images import frame_text, framed_images
+from lmmcodrive.lmm.integrator import group_prompt
 from lmmcodrive.lmm.parse import AnswerError, extract_json, parse_id
-from lmmcodrive.lmm.prompts import GROUP_SCHEMA, load_template
-from lmmcodrive.lmm.session import LMMSession, Prompt
+from lmmcodrive.lmm.session import LMMSession
 from lmmcodrive.plan.grouping import ConditionalManhattan, GroupingResult, from_adjacency, partition_from_lists
 from lmmcodrive.render.bev import BEVRenderer
-from lmmcodrive.render.text import grouping_message, system_message
-from lmmcodrive.snapshot import GroupingSnapshot, WorldSnapshot
-
-
-def group_prompt(scene: WorldSnapshot, config: ExperimentConfig, renderer: BEVRenderer) -> Prompt:
-    """The question of one graph-evolution decision: the full text when it fits ``lmm.prompt_budget``, else the
-    large-fleet form (``render.text.grouping_message(compact=True)``)."""
-    c = config.lmm
-    horizon = config.planner.horizon * config.vehicle.dt
-    frames, images = framed_images(scene, c, renderer, "graph")
-    template = load_template("group")
-    frame = frame_text(frames, scene, "graph")
-    for compact in (False, True):
-        prompt = Prompt(
-            kind="group",
-            template=template,
-            system=system_message(scene.network, "graph"),
-            user=template.render(
-                frame=frame, decision=grouping_message(scene, horizon, compact), horizon=f"{horizon:g}"
-            ),
-            schema=GROUP_SCHEMA,
-            images=images,
-            detail=c.detail,
-            scene=scene,
-            frames=frames,
-        )
-        if prompt.estimated_tokens() <= c.prompt_budget:
-            break
-    return prompt
+from lmmcodrive.snapshot import GroupingSnapshot
 
 
 def decode_groups(text: str | None, vehicle_ids) -> tuple[list[list[int]], int]:

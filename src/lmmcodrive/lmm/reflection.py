@@ -12,29 +12,19 @@ show it. A failed reflection is logged and counted and never stops the run.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections import deque
 
 import numpy as np
 
 from lmmcodrive.config import ExperimentConfig
-from lmmcodrive.lmm.images import choose_frames, image_key, png_bytes, render_frame
+from lmmcodrive.lmm.integrator import reflect_prompt
 from lmmcodrive.lmm.memory import MemoryRecord
 from lmmcodrive.lmm.parse import AnswerError, extract_json
-from lmmcodrive.lmm.prompts import load_template
-from lmmcodrive.lmm.session import LMMSession, Prompt
+from lmmcodrive.lmm.session import LMMSession
 from lmmcodrive.render.bev import BEVRenderer
-from lmmcodrive.render.text import system_message
 
 log = logging.getLogger(__name__)
-
-LESSON_SCHEMA = {
-    "type": "object",
-    "properties": {"lesson": {"type": "string"}},
-    "required": ["lesson"],
-    "additionalProperties": False,
-}
 
 
 def decode_lesson(text: str | None) -> str:
@@ -82,42 +72,10 @@ class Reflector:
         decisions = self._decisions(when, a, b)
         if not decisions or not self.frames:
             return
-        c = self.config.lmm
         k = max(1, self.config.memory.reflect_frames)
         picks = [self.frames[int(j)] for j in np.unique(np.linspace(0, len(self.frames) - 1, k).round().astype(int))]
-        images, frames = [], []
-        for _, scene in picks:
-            pair = np.isin(scene.vehicle_ids, [a, b])
-            focus = scene
-            if pair.sum() == 2:  # frame the pair
-                fields = {"x": scene.x[pair], "vehicle_ids": scene.vehicle_ids[pair], "status": scene.status[pair]}
-                focus = dataclasses.replace(scene, **fields)
-            frame = choose_frames(focus, c.frame_margin, c.frame_min, "graph")[0]
-            images.append(
-                (
-                    png_bytes(render_frame(self.renderer, scene, frame, c.image_size, "graph")),
-                    image_key(scene, frame, c.image_size, "graph"),
-                )
-            )
-            frames.append(frame)
-        template = load_template("reflect")
-        lines = [f"- t = {d['time']:.1f} s, {d['kind']}: {d['shown']}" for d in decisions]
-        user = template.render(
-            time=f"{when:.1f}",
-            pair=f"V{a} and V{b}",
-            times=", ".join(f"{t:.1f}" for t, _ in picks),
-            decisions="\n".join(lines),
-        )
-        prompt = Prompt(
-            kind="reflect",
-            template=template,
-            system=system_message(picks[-1][1].network, "graph"),
-            user=user,
-            schema=LESSON_SCHEMA,
-            images=images,
-            detail=c.detail,
-            frames=frames,
-        )
+        prompt = reflect_prompt(picks, (a, b), decisions, when, self.config, self.renderer)
+        images, user = prompt.images, prompt.user
         outcome = self.session.ask(prompt, when, decode_lesson)
         if outcome.decision is None:
             log.info("reflection on the collision at t = %.1f s: no lesson (%s)", when, outcome.fallback)

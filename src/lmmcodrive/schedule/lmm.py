@@ -22,46 +22,13 @@ from __future__ import annotations
 import re
 
 from lmmcodrive.config import ExperimentConfig
-from lmmcodrive.lmm.images import frame_text, framed_images
+from lmmcodrive.lmm.integrator import schedule_prompt
 from lmmcodrive.lmm.parse import AnswerError, extract_json, parse_id
-from lmmcodrive.lmm.prompts import SCHEDULE_SCHEMA, load_template
 from lmmcodrive.lmm.session import LMMSession, Prompt
 from lmmcodrive.render.bev import BEVRenderer
-from lmmcodrive.render.text import decision_message, system_message
 from lmmcodrive.schedule.base import AssignmentError, validate_assignment
 from lmmcodrive.schedule.baselines import DistanceFirst
-from lmmcodrive.snapshot import DispatchSnapshot, WorldSnapshot
-
-#: The large-fleet forms of the decision text tried in turn when the full one exceeds ``lmm.prompt_budget``: the
-#: driving distances from the 3 nearest free vehicles per request, then from the nearest only.
-NEAREST = (3, 1)
-
-
-def schedule_prompt(scene: WorldSnapshot, config: ExperimentConfig, renderer: BEVRenderer) -> Prompt:
-    """The question of one scheduling decision (``scene`` with its free-vehicle distances): the full text
-    (``render.text.decision_message``) when the prompt fits ``lmm.prompt_budget``, else the first large-fleet form
-    that does (or the last, ``NEAREST``)."""
-    c = config.lmm
-    frames, images = framed_images(scene, c, renderer, "schedule")
-    template = load_template("schedule")
-    frame = frame_text(frames, scene, "schedule")
-    for nearest in (None, *NEAREST):
-        prompt = Prompt(
-            kind="schedule",
-            template=template,
-            system=system_message(scene.network, "schedule"),
-            user=template.render(
-                frame=frame, decision=decision_message(scene, nearest), period=f"{config.schedule.period:g}"
-            ),
-            schema=SCHEDULE_SCHEMA,
-            images=images,
-            detail=c.detail,
-            scene=scene,
-            frames=frames,
-        )
-        if prompt.estimated_tokens() <= c.prompt_budget:
-            break
-    return prompt
+from lmmcodrive.snapshot import DispatchSnapshot
 
 
 def decode_assignment(text: str | None, snapshot: DispatchSnapshot) -> dict[int, int]:
