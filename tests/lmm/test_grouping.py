@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 
 from lmmcodrive.config import apply_overrides
+from lmmcodrive.experiment.groupings import make_grouping
 from lmmcodrive.lmm.cache import AnswerCache
 from lmmcodrive.lmm.client import LMMClient
 from lmmcodrive.lmm.grouping import LMMGrouping, decode_groups
 from lmmcodrive.lmm.parse import AnswerError
 from lmmcodrive.lmm.session import LMMSession, RunBudget
-from lmmcodrive.plan.grouping import ConditionalManhattan, make_grouping
+from lmmcodrive.plan.grouping import ConditionalManhattan
 from tests.lmm.server import Reply, error
 from tests.support import released_world, small_config
 

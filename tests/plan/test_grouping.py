@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from lmmcodrive.errors import ConfigError
-from lmmcodrive.plan.grouping import AllTogether, ConditionalManhattan, Singletons, make_grouping, partition_from_lists
+from lmmcodrive.experiment.groupings import make_grouping
+from lmmcodrive.plan.grouping import AllTogether, ConditionalManhattan, Singletons, partition_from_lists
 from lmmcodrive.snapshot import GroupingSnapshot
 
 

@@ -134,7 +134,7 @@ def _crossings(a: np.ndarray, b: np.ndarray) -> list[float]:
 
 
 def _drive(config, world, crossings, rounds: int):
-    from lmmcodrive.plan.grouping import make_grouping
+    from lmmcodrive.experiment.groupings import make_grouping
     from lmmcodrive.plan.planner import make_planner
 
     planner = make_planner(config.planner, config.vehicle)

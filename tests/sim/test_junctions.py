@@ -83,8 +83,8 @@ def test_four_cars_crossing_one_junction_all_get_through(town):
     """Four cars reach a four-way junction of the built-in town at the same time, each going straight across (every
     path crosses two others): with the gate they go one after another (paths that do not cross together), none
     collides, none is held for good, and no knot forms."""
+    from lmmcodrive.experiment.groupings import make_grouping
     from lmmcodrive.experiment.setup import build_scenario
-    from lmmcodrive.plan.grouping import make_grouping
     from lmmcodrive.plan.planner import make_planner
     from lmmcodrive.sim.world import World
     from tests.support import four_way_approaches, small_config
@@ -116,10 +116,10 @@ def test_the_world_applies_a_hold_the_car_stops_before_the_entry_and_waits(town)
     """Two cars reach a four-way junction of the built-in town on crossing paths, one ahead of the other: the
     gate holds the second, its target speeds fall to 0 ``hold_back`` metres before the junction's entry, and it
     stands there until the first has crossed; then it goes."""
+    from lmmcodrive.experiment.groupings import make_grouping
     from lmmcodrive.experiment.setup import build_scenario
     from lmmcodrive.geometry import wrap_to_pi
     from lmmcodrive.plan.coupling import CouplingRule, couple
-    from lmmcodrive.plan.grouping import make_grouping
     from lmmcodrive.plan.planner import make_planner
     from lmmcodrive.sim.world import World
     from tests.support import four_way_approaches, small_config

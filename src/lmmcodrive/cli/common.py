@@ -115,7 +115,7 @@ def _add_experiment(p: argparse.ArgumentParser) -> None:
 
 def _grouping_names() -> list[str]:
     import lmmcodrive.lmm  # noqa: F401  (registers the LMM groupings)
-    from lmmcodrive.plan.grouping import GROUPINGS
+    from lmmcodrive.experiment.groupings import GROUPINGS
 
     return list(GROUPINGS)
 

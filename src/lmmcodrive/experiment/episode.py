@@ -12,12 +12,12 @@ from scipy.spatial import cKDTree
 
 from lmmcodrive.config import ExperimentConfig
 from lmmcodrive.experiment.frames import FrameLog
+from lmmcodrive.experiment.groupings import make_grouping
 from lmmcodrive.lmm.reflection import Reflector
 from lmmcodrive.lmm.session import LMMSession, empty_metrics
 from lmmcodrive.maps.network import LanePoint, RoadNetwork
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.coupling import CouplingRule, couple
-from lmmcodrive.plan.grouping import make_grouping
 from lmmcodrive.plan.problem import Planner
 from lmmcodrive.routing import Router
 from lmmcodrive.schedule import Dispatcher, validate_assignment

@@ -11,10 +11,10 @@ import math
 from lmmcodrive.config import ExperimentConfig, check_ranges
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.episode import Scenario
+from lmmcodrive.experiment.groupings import GROUPINGS, MODEL_GROUPINGS
 from lmmcodrive.lmm.runtime import validate_lmm
 from lmmcodrive.maps import load_map
 from lmmcodrive.pathfit import make_router
-from lmmcodrive.plan.grouping import GROUPINGS, MODEL_GROUPINGS
 from lmmcodrive.plan.planner import PLANNERS
 from lmmcodrive.schedule import DISPATCHERS, MODEL_METHODS
 from lmmcodrive.sim.demand import point_distances, request_points

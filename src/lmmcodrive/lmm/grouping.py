@@ -107,3 +107,11 @@ class LMMGrouping:
             self._in_flight = (snapshot.time + outcome.latency, outcome.decision)
         else:
             self._lists = outcome.decision
+
+
+#: name -> factory(dt, horizon, margin, session, config): the groupings that ask the model (``experiment.groupings``
+#: puts them beside graph evolution's rules).
+GROUPINGS = {
+    "lmm": lambda dt, horizon, margin, session, config: LMMGrouping(session, config),
+    "lmm+manhattan": lambda dt, horizon, margin, session, config: LMMGrouping(session, config, hybrid=True),
+}

@@ -28,7 +28,6 @@ from typing import Protocol
 import numpy as np
 
 from lmmcodrive.config import PlannerConfig
-from lmmcodrive.errors import ConfigError
 from lmmcodrive.geometry import wrap_to_pi
 from lmmcodrive.snapshot import GroupingSnapshot
 
@@ -155,34 +154,10 @@ def partition_from_lists(
     return from_adjacency(adjacency, ids)
 
 
-#: name -> factory(dt, horizon, margin). Groupings that ask a model are added from above (``lmmcodrive.lmm``)
-#: with ``register_grouping(..., model=True)``; their factories also take the keyword context of ``make_grouping``.
+#: name -> factory(dt, horizon, margin): graph evolution's rules. The LMM's groupings are ``lmm.grouping``'s; the
+#: registry of both, and ``make_grouping``, are ``experiment.groupings``.
 GROUPINGS = {
     "manhattan": lambda dt, horizon, margin: ConditionalManhattan(dt, horizon, margin),
     "all": lambda dt, horizon, margin: AllTogether(),
     "none": lambda dt, horizon, margin: Singletons(),
 }
-#: The registered groupings that need an LMM session.
-MODEL_GROUPINGS: set[str] = set()
-
-
-def register_grouping(name: str, factory, model: bool = False) -> None:
-    """Add a grouping to the registry (``model``: it needs an LMM session, passed by ``make_grouping``)."""
-    GROUPINGS[name] = factory
-    if model:
-        MODEL_GROUPINGS.add(name)
-
-
-def make_grouping(
-    name: str, dt: float, horizon: int, margin: float = PlannerConfig().grouping_margin, **context
-) -> Grouping:
-    """A grouping by registry name; model groupings get ``context`` (``session``, ``config``)."""
-    try:
-        factory = GROUPINGS[name]
-    except KeyError:
-        raise ConfigError(f"planner.grouping: unknown grouping {name!r}; known: {', '.join(GROUPINGS)}") from None
-    if name in MODEL_GROUPINGS:
-        if context.get("session") is None:
-            raise ConfigError(f"planner.grouping: {name!r} asks a model, and no LMM session was given")
-        return factory(dt, horizon, margin, **context)
-    return factory(dt, horizon, margin)
