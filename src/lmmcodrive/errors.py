@@ -27,3 +27,8 @@ class ReplayMiss(LMMError):
 
 class ExperimentError(LMMCoDriveError):
     """An experiment could not finish (a worker died, a Ray task failed); its finished cells are kept."""
+
+
+def unknown(key: str, what: str, name: object, known) -> ConfigError:
+    """The error for a name no registry has, as every registry words it: ``key: unknown <what> 'x'; known: a, b``."""
+    return ConfigError(f"{key}: unknown {what} {name!r}; known: {', '.join(known)}")

@@ -23,6 +23,7 @@ from pathlib import Path
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.rundir import read_run_config
 from lmmcodrive.experiment.runner import FollowUp
+from lmmcodrive.experiment.stats import number
 from lmmcodrive.experiment.tables import NAMES, method_label
 from lmmcodrive.files import read_json, read_yaml, write_text
 
@@ -41,15 +42,8 @@ def _read_csv(path: Path) -> list[dict]:
         raise ConfigError(f"{path}: damaged table, cannot be read ({exc})") from None
 
 
-def _num(v) -> float:
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return math.nan
-
-
 def _fmt(v, digits: int = 2) -> str:
-    x = _num(v)
+    x = number(v)
     if math.isnan(x):
         return "n/a" if v is None or isinstance(v, float) or str(v).lower() in ("", "nan") else html.escape(str(v))
     return f"{x:.{digits}f}"
@@ -289,7 +283,7 @@ def _statistics(page: _Page, run_dir: Path, rows: list[dict]) -> None:
             cells = [c for c in rows if _setting_key(c) == _setting_key(r) and c["method"] == r["method"]]
             line = [_e(_setting_label(r)), _e(method_label(r["method"], cells)), r["episodes"]]
             for m in metrics:
-                lo, hi = _num(r[f"{m}_ci_low"]), _num(r[f"{m}_ci_high"])
+                lo, hi = number(r[f"{m}_ci_low"]), number(r[f"{m}_ci_high"])
                 ci = "" if math.isnan(lo) else f" [{lo:.2f}, {hi:.2f}]"
                 line.append(_fmt(r[m]) + ci)
             body.append(line)
@@ -301,7 +295,7 @@ def _statistics(page: _Page, run_dir: Path, rows: list[dict]) -> None:
         head = ["setting", "metric", "methods", "mean difference", "95 % CI", "n", "p (paired t)"]
         body = []
         for r in paired:
-            lo, hi = _num(r["ci_low"]), _num(r["ci_high"])
+            lo, hi = number(r["ci_low"]), number(r["ci_high"])
             real = not math.isnan(lo) and (lo > 0 or hi < 0)
             ci = "n/a" if math.isnan(lo) else f"[{lo:.2f}, {hi:.2f}]" + (" *" if real else "")
             body.append(
@@ -329,10 +323,14 @@ def _distributions(page: _Page, rows: list[dict], requests: dict[str, list[dict]
         for m in methods:
             reqs = [q for r in members if r["method"] == m for q in requests[r["cell"]]]
             waits.append(
-                [_num(q["pickup_time"]) - _num(q["time"]) for q in reqs if not math.isnan(_num(q["pickup_time"]))]
+                [number(q["pickup_time"]) - number(q["time"]) for q in reqs if not math.isnan(number(q["pickup_time"]))]
             )
             tcs.append(
-                [_num(q["dropoff_time"]) - _num(q["time"]) for q in reqs if not math.isnan(_num(q["dropoff_time"]))]
+                [
+                    number(q["dropoff_time"]) - number(q["time"])
+                    for q in reqs
+                    if not math.isnan(number(q["dropoff_time"]))
+                ]
             )
         panels = [(d, name) for d, name in ((waits, "wait [s]"), (tcs, "task completion time [s]")) if any(d)]
         if not panels:  # no empty axes: say it
@@ -369,18 +367,18 @@ def _ablation(page: _Page, rows: list[dict], rounds: dict, lmm_logs: dict) -> No
         times, latency, collisions, recall = [], [], [], []
         for g in names:
             cells = groupings[g]
-            times.append([_num(x["planner_s"]) * 1000 for c in cells for x in rounds[c["cell"]]])
+            times.append([number(x["planner_s"]) * 1000 for c in cells for x in rounds[c["cell"]]])
             latency.append(
                 [
-                    _num(x.get("latency")) * 1000
+                    number(x.get("latency")) * 1000
                     for c in cells
                     for x in lmm_logs[c["cell"]]
                     if x.get("kind") == "group" and x.get("latency") is not None
                 ]
             )
-            collisions.append(sum(_num(c["collisions"]) for c in cells))
-            close = sum(_num(x.get("close_pairs", 0)) for c in cells for x in rounds[c["cell"]])
-            grouped = sum(_num(x.get("close_pairs_grouped", 0)) for c in cells for x in rounds[c["cell"]])
+            collisions.append(sum(number(c["collisions"]) for c in cells))
+            close = sum(number(x.get("close_pairs", 0)) for c in cells for x in rounds[c["cell"]])
+            grouped = sum(number(x.get("close_pairs_grouped", 0)) for c in cells for x in rounds[c["cell"]])
             recall.append(grouped / close if close else math.nan)
         # a panel is drawn only where it has something to show (no empty axes for no collisions, no latency)
         panels = ["time"] + ["latency"] * any(latency) + ["collisions"] * (sum(collisions) > 0)
@@ -430,7 +428,7 @@ def _timing(page: _Page, rows: list[dict], rounds: dict) -> None:
     fig, ax = plt.subplots(figsize=(10, 3.6))
     for r in chosen[:12]:
         rs = rounds[r["cell"]]
-        ax.plot([_num(x["time"]) for x in rs], [_num(x["planner_s"]) * 1000 for x in rs], lw=0.8, label=r["cell"])
+        ax.plot([number(x["time"]) for x in rs], [number(x["planner_s"]) * 1000 for x in rs], lw=0.8, label=r["cell"])
     ax.set_xlabel("simulated time [s]")
     ax.set_ylabel("planner time per round [ms]")
     ax.grid(alpha=0.3)

@@ -151,9 +151,7 @@ class Resources:
         try:
             planner.plan(problem)
         finally:
-            close = getattr(planner, "close", None)
-            if close is not None:
-                close()
+            planner.close()
 
     def runtime(self, config: ExperimentConfig, run: str):
         if self._given_runtime is not None:
@@ -213,9 +211,7 @@ def run_cell(
             lmm=session,
         )
     finally:
-        close = getattr(planner, "close", None)
-        if close is not None:
-            close()
+        planner.close()
         if session is not None:
             session.close()
     write_cell_files(work, cell, result, round(time.perf_counter() - started, 3))

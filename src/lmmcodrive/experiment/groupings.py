@@ -4,7 +4,7 @@ Manhattan, all, none) and the groupings that ask the model (``lmm.grouping``: ``
 from __future__ import annotations
 
 from lmmcodrive.config import PlannerConfig
-from lmmcodrive.errors import ConfigError
+from lmmcodrive.errors import ConfigError, unknown
 from lmmcodrive.lmm import grouping as model_groupings
 from lmmcodrive.plan import grouping as rules
 from lmmcodrive.plan.grouping import Grouping
@@ -22,7 +22,7 @@ def make_grouping(
     try:
         factory = GROUPINGS[name]
     except KeyError:
-        raise ConfigError(f"planner.grouping: unknown grouping {name!r}; known: {', '.join(GROUPINGS)}") from None
+        raise unknown("planner.grouping", "grouping", name, GROUPINGS) from None
     if name in MODEL_GROUPINGS:
         if context.get("session") is None:
             raise ConfigError(f"planner.grouping: {name!r} asks a model, and no LMM session was given")

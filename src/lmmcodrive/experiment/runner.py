@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from lmmcodrive.errors import ConfigError, ExperimentError
+from lmmcodrive.errors import ConfigError, ExperimentError, unknown
 from lmmcodrive.experiment.cells import (
     WORKER,
     Resources,
@@ -149,7 +149,7 @@ def run_cells(
     ``follow_up`` runs in the pool once its cell has finished here (behind the cells still queued, so on a worker
     that the last cells leave idle)."""
     if executor not in EXECUTORS:
-        raise ConfigError(f"--executor: unknown executor {executor!r}; known: {', '.join(EXECUTORS)}")
+        raise unknown("--executor", "executor", executor, EXECUTORS)
     progress = progress or Progress()
     results: dict[str, EpisodeResult] = {}
     todo = []

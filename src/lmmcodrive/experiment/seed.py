@@ -93,9 +93,7 @@ def seed_memory(
         try:
             run_episode(scenario, config, dispatcher, planner, ep, grouping=grouping, experience=experience)
         finally:
-            close = getattr(planner, "close", None)
-            if close is not None:
-                close()
+            planner.close()
         n = dispatcher.records + grouping.records
         total += n
         if on_episode is not None:

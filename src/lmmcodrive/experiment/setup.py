@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 
 from lmmcodrive.config import ExperimentConfig, check_ranges
-from lmmcodrive.errors import ConfigError
+from lmmcodrive.errors import ConfigError, unknown
 from lmmcodrive.experiment.episode import Scenario
 from lmmcodrive.experiment.groupings import GROUPINGS, MODEL_GROUPINGS
 from lmmcodrive.lmm.runtime import validate_lmm
@@ -56,14 +56,12 @@ def validate(config: ExperimentConfig) -> None:
         if twice:
             raise ConfigError(f"{key}: {', '.join(map(str, twice))} twice")
     if config.planner.name not in PLANNERS:
-        raise ConfigError(f"planner.name: unknown planner {config.planner.name!r}; known: {', '.join(PLANNERS)}")
+        raise unknown("planner.name", "planner", config.planner.name, PLANNERS)
     if config.planner.grouping not in GROUPINGS:
-        raise ConfigError(
-            f"planner.grouping: unknown grouping {config.planner.grouping!r}; known: {', '.join(GROUPINGS)}"
-        )
+        raise unknown("planner.grouping", "grouping", config.planner.grouping, GROUPINGS)
     for m in config.schedule.methods:
         if m not in DISPATCHERS:
-            raise ConfigError(f"schedule.methods: unknown method {m!r}; known: {', '.join(DISPATCHERS)}")
+            raise unknown("schedule.methods", "method", m, DISPATCHERS)
     validate_lmm(config.lmm)
 
 

@@ -31,7 +31,8 @@ def mean_ci(values: Sequence[float], level: float = 0.95) -> tuple[float, float,
     return m, m - half, m + half, n
 
 
-def _num(v) -> float:
+def number(v) -> float:
+    """A table cell as a float (a CSV's strings too); NaN for an empty or non-numeric cell."""
     try:
         return float(v)
     except (TypeError, ValueError):
@@ -50,7 +51,7 @@ def summary_rows(rows: Sequence[dict], keys: Sequence[str], metrics: Sequence[st
         for m in metrics:
             if m not in members[0]:
                 continue
-            mean, lo, hi, n = mean_ci([_num(r[m]) for r in members])
+            mean, lo, hi, n = mean_ci([number(r[m]) for r in members])
             row.update({m: mean, f"{m}_ci_low": lo, f"{m}_ci_high": hi, f"{m}_n": n})
         out.append(row)
     return out
@@ -82,6 +83,6 @@ def paired_rows(rows: Sequence[dict], keys: Sequence[str], metrics: Sequence[str
                 for m in metrics:
                     if not common or m not in methods[a][common[0]]:
                         continue
-                    res = paired([_num(methods[a][e][m]) for e in common], [_num(methods[b][e][m]) for e in common])
+                    res = paired([number(methods[a][e][m]) for e in common], [number(methods[b][e][m]) for e in common])
                     out.append({**dict(zip(keys, setting, strict=True)), "metric": m, "a": a, "b": b, **res})
     return out

@@ -18,7 +18,7 @@ from typing import Protocol
 
 import numpy as np
 
-from lmmcodrive.errors import ConfigError
+from lmmcodrive.errors import ConfigError, unknown
 from lmmcodrive.lmm.images import Frame
 from lmmcodrive.snapshot import WorldSnapshot
 
@@ -128,5 +128,5 @@ def make_embedder(name: str, swin_model: str | None = None) -> Embedder | None:
     try:
         factory = EMBEDDERS[name]
     except KeyError:
-        raise ConfigError(f"memory.retrieval: unknown embedder {name!r}; known: {', '.join(EMBEDDERS)}, off") from None
+        raise unknown("memory.retrieval", "embedder", name, [*EMBEDDERS, "off"]) from None
     return factory(swin_model)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import time
 
 from lmmcodrive.config import PlannerConfig, VehicleConfig
-from lmmcodrive.errors import ConfigError
+from lmmcodrive.errors import unknown
 from lmmcodrive.plan import ilqr
 from lmmcodrive.plan.cooperative import ADMMPlanner, CentralizedPlanner
 from lmmcodrive.plan.problem import Planner, PlanningProblem, PlanResult, vehicle_params
@@ -31,6 +31,9 @@ class IndependentPlanner:
             res.X, res.U, res.iterations, time.perf_counter() - t, (1,) * len(problem.x0), {"cost": res.cost}
         )
 
+    def close(self) -> None:
+        """Nothing to release."""
+
 
 #: name -> factory(planner config, vehicle config).
 PLANNERS = {"independent": IndependentPlanner, "admm": ADMMPlanner, "centralized": CentralizedPlanner}
@@ -40,5 +43,5 @@ def make_planner(planner: PlannerConfig, vehicle: VehicleConfig) -> Planner:
     try:
         factory = PLANNERS[planner.name]
     except KeyError:
-        raise ConfigError(f"planner.name: unknown planner {planner.name!r}; known: {', '.join(PLANNERS)}") from None
+        raise unknown("planner.name", "planner", planner.name, PLANNERS) from None
     return factory(planner, vehicle)

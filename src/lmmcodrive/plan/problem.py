@@ -54,6 +54,9 @@ class Planner(Protocol):
 
     def plan(self, problem: PlanningProblem) -> PlanResult: ...
 
+    def close(self) -> None:
+        """Release what the planner holds (a process pool); a planner that holds nothing does nothing."""
+
 
 def vehicle_params(config: VehicleConfig) -> VehicleParams:
     """The model parameters of a vehicle config."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from lmmcodrive.errors import ConfigError
+from lmmcodrive.errors import ConfigError, unknown
 from lmmcodrive.schedule.base import AssignmentError, Dispatcher, validate_assignment
 from lmmcodrive.schedule.baselines import FCFS, DistanceFirst, Hungarian
 from lmmcodrive.schedule.lmm import LMMDispatcher
@@ -41,7 +41,7 @@ def make_dispatcher(name: str, **context) -> Dispatcher:
     try:
         factory = DISPATCHERS[name]
     except KeyError:
-        raise ConfigError(f"unknown dispatcher {name!r}; known: {', '.join(DISPATCHERS)}") from None
+        raise unknown("schedule.methods", "method", name, DISPATCHERS) from None
     if name in MODEL_METHODS:
         if context.get("session") is None:
             raise ConfigError(f"method {name!r} asks a model, and no LMM session was given")
