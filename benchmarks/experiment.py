@@ -25,6 +25,7 @@ from pathlib import Path
 from _common import print_table, shared_map, write_json
 from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import experiment_from_dict
+from lmmcodrive.experiment.runner import Execution
 
 WALL = ("planner_ms", "_s")
 
@@ -71,7 +72,7 @@ def main() -> None:
             out = Path(tmp) / executor
             jobs = 1 if executor == "serial" else args.jobs
             t = time.perf_counter()
-            run_experiment(experiment, out, executor=executor, jobs=jobs)
+            run_experiment(experiment, out, Execution(executor=executor, jobs=jobs))
             wall = time.perf_counter() - t
             tables[executor] = _untimed(out / "cells.csv")
             cell_s = [json.loads(p.read_text())["wall_s"] for p in sorted(out.glob("episodes/*/cell.json"))]

@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from _common import median, percentile, print_table, shared_map, write_json
-from lmmcodrive.config import ExperimentConfig, apply_overrides
+from lmmcodrive.config import ExperimentConfig, WorldConfig, apply_overrides
 from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.maps.network import LanePoint
 from lmmcodrive.plan import admm, centralized, ilqr
@@ -215,7 +215,12 @@ def part2(map_path: str, fleet: int, rounds: int, parallel: str = "batch") -> di
     sc = build_scenario(config)
     rng = np.random.default_rng(1)
     world = World(
-        sc.network, sc.router, config, generate_requests(sc.points, sc.distances, rng, config.demand), rng, sc.points
+        sc.network,
+        sc.router,
+        WorldConfig.of(config),
+        generate_requests(sc.points, sc.distances, rng, config.demand),
+        rng,
+        sc.points,
     )
     planner = make_planner(config.planner, config.vehicle)
     grouping = ConditionalManhattan(config.vehicle.dt, config.planner.horizon)

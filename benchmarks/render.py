@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from _common import builtin_and, median, percentile, print_table, write_json
-from lmmcodrive.config import ExperimentConfig, apply_overrides
+from lmmcodrive.config import ExperimentConfig, WorldConfig, apply_overrides
 from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.plan.planner import IndependentPlanner
 from lmmcodrive.render.bev import BEVConfig, BEVRenderer
@@ -29,7 +29,12 @@ def scene(map_name: str):
     sc = build_scenario(config)
     rng = np.random.default_rng(1)
     world = World(
-        sc.network, sc.router, config, generate_requests(sc.points, sc.distances, rng, config.demand), rng, sc.points
+        sc.network,
+        sc.router,
+        WorldConfig.of(config),
+        generate_requests(sc.points, sc.distances, rng, config.demand),
+        rng,
+        sc.points,
     )
     planner = IndependentPlanner(config.planner, config.vehicle)
     for k in range(20):

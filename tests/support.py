@@ -79,14 +79,15 @@ def released_world(config, seed: int):
     assigned yet)."""
     import numpy as np
 
+    from lmmcodrive.config import WorldConfig
     from lmmcodrive.experiment.setup import build_scenario
     from lmmcodrive.sim.demand import generate_requests
     from lmmcodrive.sim.world import World
 
     sc = build_scenario(config)
     rng = np.random.default_rng(seed)
-    world = World(sc.network, sc.router, config, generate_requests(sc.points, sc.distances, rng, config.demand), rng,
-                  sc.points)  # fmt: skip
+    requests = generate_requests(sc.points, sc.distances, rng, config.demand)
+    world = World(sc.network, sc.router, WorldConfig.of(config), requests, rng, sc.points)
     world.release_requests()
     return world
 

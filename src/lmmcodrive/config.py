@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from lmmcodrive.errors import ConfigError
+from lmmcodrive.files import read_yaml
 from lmmcodrive.ranges import check_range
 
 T = TypeVar("T")
@@ -390,6 +391,40 @@ class ExperimentConfig:
     memory: MemoryConfig = field(default_factory=MemoryConfig)
 
 
+@dataclass(frozen=True)
+class WorldConfig:
+    """The sections of the experiment config the world reads (and nothing else: no model, memory or rendering)."""
+
+    vehicle: VehicleConfig
+    planner: PlannerConfig
+    fleet: FleetConfig
+    routing: RoutingConfig
+    schedule: ScheduleConfig
+    episode: EpisodeConfig
+
+    @classmethod
+    def of(cls, config: ExperimentConfig) -> WorldConfig:
+        return cls(config.vehicle, config.planner, config.fleet, config.routing, config.schedule, config.episode)
+
+
+_LIST_KEYS = {"schedule.methods", "episode.episodes"}  # list settings; a grid cell holds one value
+
+
+def apply_values(base: ExperimentConfig, values: dict[str, Any]) -> ExperimentConfig:
+    """``base`` with the values of dotted keys (a grid cell's axis values, e.g. ``{"fleet.vehicles": 50}``); a key
+    of a list setting (``schedule.methods``, ``episode.episodes``) takes one value."""
+    nested: dict = {}
+    for key, value in values.items():
+        if key in _LIST_KEYS:
+            value = [value]
+        node = nested
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return apply_overrides(base, nested)
+
+
 def parse_episodes(text: str) -> tuple[int, ...]:
     """Episode numbers from ``1,2,5``, ``101-110`` or both (``1-4,9``); ``ConfigError`` for anything else, for
     negative numbers (episode numbers are seeds) and for none."""
@@ -495,8 +530,6 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     """Defaults, then the YAML file at ``path`` (if any), then ``overrides`` (e.g. from CLI flags)."""
     config = ExperimentConfig()
     if path is not None:
-        from lmmcodrive.files import read_yaml
-
         path = Path(path)
         data = read_yaml(path, "config file")
         try:

@@ -21,11 +21,16 @@ from collections import defaultdict
 from pathlib import Path
 
 from lmmcodrive.errors import ConfigError
-from lmmcodrive.experiment.rundir import read_run_config
+from lmmcodrive.experiment.frames import load_frames
+from lmmcodrive.experiment.rundir import read_cell_config, read_run_config
 from lmmcodrive.experiment.runner import FollowUp
 from lmmcodrive.experiment.stats import number
 from lmmcodrive.experiment.tables import NAMES, method_label
 from lmmcodrive.files import read_json, read_yaml, write_text
+from lmmcodrive.lmm.integrator import schedule_prompt
+from lmmcodrive.maps import load_map
+from lmmcodrive.render.animate import write_animation
+from lmmcodrive.render.bev import BEVConfig, BEVRenderer
 
 INLINE_BYTES = 40_000_000  # pictures are inlined into report.html up to this total; beyond it, linked
 ANIMATION_FRAMES = 300  # at most this many frames in the report's animation (every k-th round)
@@ -151,11 +156,7 @@ def _setting_label(row: dict) -> str:
 def write_report(run_dir: str | Path, animation: bool = True) -> Path:
     """Write ``report.html`` (and ``plots/*.png``, ``animation.gif``) into a finished run directory."""
     run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise ConfigError(f"{run_dir}: {'a file, not a run directory' if run_dir.exists() else 'no such directory'}")
-    if not (run_dir / "config.yaml").is_file():
-        raise ConfigError(f"{run_dir}: not a run directory (no config.yaml)")
-    read_run_config(run_dir)  # a damaged config.yaml is named here, before any work
+    read_run_config(run_dir)  # not a run directory, or a damaged config.yaml, is named here before any work
     rows = _read_csv(run_dir / "cells.csv")
     if not rows:
         raise ConfigError(f"{run_dir}: no cells.csv (not a finished run; finish it with --resume {run_dir})")
@@ -475,26 +476,11 @@ def _stride_note(run_dir: Path) -> str:
     return "round"
 
 
-def _load_cell_config(run_dir: Path, cell: str):
-    from lmmcodrive.experiment.grid import _apply
-
-    config = read_run_config(run_dir)
-    info_path = run_dir / "episodes" / cell / "cell.json"
-    if info_path.is_file():
-        values = (read_json(info_path, "cell file") or {}).get("values", {})
-        config = _apply(config, values)
-    return config
-
-
 def save_fig4(run_dir: Path, cell: str, frames=None, config=None) -> None:
     """The paper's Fig. 4 pair: the scheduling prompt (BEV and text, exactly as the LMM dispatcher sends them) of
     the initial scene and of the scene after ``render.fig4_round`` rounds of ``cell`` (its frames, or read back)."""
-    from lmmcodrive.experiment.frames import load_frames
-    from lmmcodrive.lmm.integrator import schedule_prompt
-    from lmmcodrive.maps import load_map
-    from lmmcodrive.render.bev import BEVRenderer
 
-    config = config or _load_cell_config(run_dir, cell)
+    config = config or read_cell_config(run_dir, cell)
     if frames is None:
         path = run_dir / "episodes" / cell / "frames.npz"
         if not path.is_file():
@@ -525,12 +511,7 @@ def write_animation_of(run_dir: str, cell: str) -> None:
 
 
 def _animate(run_dir: Path, cell: str, out: Path) -> None:
-    from lmmcodrive.experiment.frames import load_frames
-    from lmmcodrive.maps import load_map
-    from lmmcodrive.render.animate import write_animation
-    from lmmcodrive.render.bev import BEVConfig
-
-    config = _load_cell_config(run_dir, cell)
+    config = read_cell_config(run_dir, cell)
     frames = load_frames(run_dir / "episodes" / cell / "frames.npz", load_map(config.map.name, step=config.map.step))
     stride = max(1, math.ceil(len(frames) / ANIMATION_FRAMES))
     size = ANIMATION_SIZE

@@ -10,7 +10,7 @@ BEV renderer and the supplementary text.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -31,7 +31,8 @@ class DispatchSnapshot:
         request_times: their request times ``(R,)`` [s].
         request_xy: their pick-up points ``(R, 2)`` [m].
         distance: route distance from vehicle to pick-up ``(V, R)`` [m], ``inf`` where unreachable.
-        extras: room for richer dispatchers (e.g. the BEV image and text of an LMM dispatcher).
+        scene: builds the ``WorldSnapshot`` of the whole scene with these distances (for the BEV and text an LMM
+            dispatcher needs); called only by dispatchers that want it. None where there is no world.
     """
 
     time: float
@@ -41,7 +42,7 @@ class DispatchSnapshot:
     request_times: np.ndarray
     request_xy: np.ndarray
     distance: np.ndarray
-    extras: dict = field(default_factory=dict)
+    scene: Callable[[], WorldSnapshot] | None = None
 
 
 @dataclass(frozen=True)

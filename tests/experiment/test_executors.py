@@ -18,7 +18,7 @@ import yaml
 from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import experiment_from_dict
 from lmmcodrive.experiment.rundir import write_run_metadata
-from lmmcodrive.experiment.runner import FollowUp
+from lmmcodrive.experiment.runner import Execution, FollowUp
 from lmmcodrive.report import animation_follow_up, write_report
 
 pytestmark = pytest.mark.slow
@@ -58,12 +58,12 @@ def _cells(run_dir):
 @pytest.fixture(scope="module")
 def serial_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("serial")
-    run_experiment(experiment_from_dict(GRID), out, executor="serial")
+    run_experiment(experiment_from_dict(GRID), out, Execution(executor="serial"))
     return out
 
 
 def test_the_pool_gives_the_cells_of_a_serial_run(serial_run, tmp_path):
-    results = run_experiment(experiment_from_dict(GRID), tmp_path, executor="pool", jobs=2)
+    results = run_experiment(experiment_from_dict(GRID), tmp_path, Execution(executor="pool", jobs=2))
     assert len(results) == 8
     assert _cells(tmp_path) == _cells(serial_run)
     assert _untimed(_csv(tmp_path / "cells.csv")) == _untimed(_csv(serial_run / "cells.csv"))
@@ -103,7 +103,7 @@ def test_cells_csv_and_parquet_hold_every_cell(serial_run):
 
 def test_ray_tasks_give_the_cells_of_the_pool(serial_run, tmp_path):
     pytest.importorskip("ray", reason='Ray is an optional extra: pip install "lmmcodrive[ray]"')
-    run_experiment(experiment_from_dict(GRID), tmp_path, executor="ray", jobs=2)
+    run_experiment(experiment_from_dict(GRID), tmp_path, Execution(executor="ray", jobs=2))
     # a local instance's workers run at the driver's priority, not Ray's default nice 15
     assert {json.loads(p.read_text())["nice"] for p in tmp_path.glob("episodes/*/cell.json")} == {os.nice(0)}
     assert _cells(tmp_path) == _cells(serial_run)
@@ -215,7 +215,7 @@ def test_a_worker_that_dies_stops_the_run_with_a_clear_error(tmp_path):
     killer = threading.Thread(target=kill_a_worker, daemon=True)
     killer.start()
     with pytest.raises(ExperimentError, match=r"a worker process died.*--resume"):
-        run_experiment(experiment_from_dict(GRID), tmp_path, executor="pool", jobs=2)
+        run_experiment(experiment_from_dict(GRID), tmp_path, Execution(executor="pool", jobs=2))
     killer.join(5)
     assert not (tmp_path / "cells.csv").exists()
 
@@ -230,7 +230,7 @@ def test_the_pool_animates_the_first_cell_behind_the_others(tmp_path, caplog):
     write_run_metadata(tmp_path, experiment.base, "lmmcodrive experiment tiny.yaml", {})
     follow = animation_follow_up(tmp_path, experiment.cells())
     assert follow is not None and follow.cell == experiment.cells()[0].name
-    run_experiment(experiment, tmp_path, executor="pool", jobs=2, follow_up=follow)
+    run_experiment(experiment, tmp_path, Execution(executor="pool", jobs=2, follow_up=follow))
     gif = tmp_path / "animation.gif"
     assert gif.is_file() and gif.read_bytes()[:6] == b"GIF89a"  # written in the pool, before any report
     made = gif.stat().st_mtime_ns
@@ -239,6 +239,6 @@ def test_the_pool_animates_the_first_cell_behind_the_others(tmp_path, caplog):
     assert animation_follow_up(tmp_path, experiment.cells()) is None  # nothing left to do
     failing = FollowUp(experiment.cells()[0].name, _fail, (str(tmp_path),), "a picture")
     with caplog.at_level("WARNING"):
-        run_experiment(experiment, tmp_path / "again", executor="pool", jobs=2, follow_up=failing)
+        run_experiment(experiment, tmp_path / "again", Execution(executor="pool", jobs=2, follow_up=failing))
     assert (tmp_path / "again" / "table1.md").is_file()
     assert any("a picture after" in r.getMessage() and "disk full" in r.getMessage() for r in caplog.records)

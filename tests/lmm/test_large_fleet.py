@@ -3,6 +3,7 @@ included), and every free vehicle and pending request is in it and can be assign
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 
@@ -37,7 +38,7 @@ def test_a_scheduling_question_at_100_cavs_fits_the_budget_and_any_free_vehicle_
     snapshot = world.dispatch_snapshot()
     assert len(snapshot.vehicle_ids) == 100 and len(snapshot.request_ids) == 100
     scene = world.snapshot(free_distance=snapshot.distance)
-    snapshot.extras["scene"] = lambda: scene
+    snapshot = dataclasses.replace(snapshot, scene=lambda: scene)
     far = {}  # each request to the free vehicle farthest from it: pairs the pruned table does not list
 
     def farthest(body, n):

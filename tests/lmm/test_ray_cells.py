@@ -9,6 +9,7 @@ import pytest
 
 from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import experiment_from_dict
+from lmmcodrive.experiment.runner import Execution
 from lmmcodrive.lmm.cache import AnswerCache
 from lmmcodrive.lmm.memory import MemoryStore
 from tests.lmm.server import reading_model
@@ -42,7 +43,7 @@ def test_ray_cells_return_their_answers_and_memory_to_the_driver(serve, tmp_path
     pytest.importorskip("ray", reason='Ray is an optional extra: pip install "lmmcodrive[ray]"')
     server = serve(reading_model)
     ray_run = tmp_path / "ray"
-    results = run_experiment(_grid(tmp_path, base_url=server.url), ray_run, executor="ray", jobs=2)
+    results = run_experiment(_grid(tmp_path, base_url=server.url), ray_run, Execution(executor="ray", jobs=2))
     asked = sum(r.metrics["lmm_calls"] - r.metrics["lmm_replayed"] for r in results)
     assert asked == len(server.requests) > 0
     cache = AnswerCache(tmp_path / "cache.sqlite")
@@ -55,7 +56,7 @@ def test_ray_cells_return_their_answers_and_memory_to_the_driver(serve, tmp_path
     assert len(remembered) == len(schedule) > 0 and {r.episode for r in remembered} == {"lmm-ep1", "lmm-ep2"}
 
     replay = tmp_path / "replay"
-    run_experiment(_grid(tmp_path, cache_mode="replay"), replay, executor="serial")
+    run_experiment(_grid(tmp_path, cache_mode="replay"), replay, Execution(executor="serial"))
     assert len(server.requests) == asked  # the replay asked nothing
     for cell in ("lmm-ep1", "lmm-ep2"):
         assert _decisions(replay, cell) == _decisions(ray_run, cell)

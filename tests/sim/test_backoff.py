@@ -93,13 +93,16 @@ def _knot_world(backoff: bool):
     """Four cars in a pinwheel knot in a junction of the built-in town: each on its straight path across, stopped
     with its nose 2.5 m short of the path of the next car, which stands across it; the ADMM brings them to rest
     with every pair at the margin, a knot no car can leave forwards."""
+    from lmmcodrive.config import WorldConfig
     from lmmcodrive.experiment.setup import build_scenario
     from lmmcodrive.sim.world import World
     from tests.support import four_way_approaches, small_config
 
     config = small_config(fleet={"vehicles": 4, "backoff": backoff})
     scenario = build_scenario(config)
-    world = World(scenario.network, scenario.router, config, [], np.random.default_rng(0), scenario.points)
+    world = World(
+        scenario.network, scenario.router, WorldConfig.of(config), [], np.random.default_rng(0), scenario.points
+    )
     trips = four_way_approaches(scenario.network, lane="inner")
     for i, (start, goal) in enumerate(trips):
         world.x[i] = [start.x, start.y, start.yaw, 0.0]

@@ -83,6 +83,7 @@ def test_four_cars_crossing_one_junction_all_get_through(town):
     """Four cars reach a four-way junction of the built-in town at the same time, each going straight across (every
     path crosses two others): with the gate they go one after another (paths that do not cross together), none
     collides, none is held for good, and no knot forms."""
+    from lmmcodrive.config import WorldConfig
     from lmmcodrive.experiment.groupings import make_grouping
     from lmmcodrive.experiment.setup import build_scenario
     from lmmcodrive.plan.planner import make_planner
@@ -91,7 +92,9 @@ def test_four_cars_crossing_one_junction_all_get_through(town):
 
     config = small_config(fleet={"vehicles": 4})
     scenario = build_scenario(config)
-    world = World(scenario.network, scenario.router, config, [], np.random.default_rng(0), scenario.points)
+    world = World(
+        scenario.network, scenario.router, WorldConfig.of(config), [], np.random.default_rng(0), scenario.points
+    )
     trips = four_way_approaches(scenario.network)
     for i, (start, goal) in enumerate(trips):
         world.x[i] = [start.x, start.y, start.yaw, 6.0]
@@ -116,6 +119,7 @@ def test_the_world_applies_a_hold_the_car_stops_before_the_entry_and_waits(town)
     """Two cars reach a four-way junction of the built-in town on crossing paths, one ahead of the other: the
     gate holds the second, its target speeds fall to 0 ``hold_back`` metres before the junction's entry, and it
     stands there until the first has crossed; then it goes."""
+    from lmmcodrive.config import WorldConfig
     from lmmcodrive.experiment.groupings import make_grouping
     from lmmcodrive.experiment.setup import build_scenario
     from lmmcodrive.geometry import wrap_to_pi
@@ -129,7 +133,9 @@ def test_the_world_applies_a_hold_the_car_stops_before_the_entry_and_waits(town)
     trips = four_way_approaches(scenario.network)
     first = trips[0]
     second = next(t for t in trips[1:] if abs(abs(float(wrap_to_pi(t[0].yaw - first[0].yaw))) - np.pi / 2) < 0.3)
-    world = World(scenario.network, scenario.router, config, [], np.random.default_rng(0), scenario.points)
+    world = World(
+        scenario.network, scenario.router, WorldConfig.of(config), [], np.random.default_rng(0), scenario.points
+    )
     # the first 8 m before the junction, crossing it at 3 m/s; the second 20 m before it at 7 m/s
     for i, ((start, goal), speed, ahead) in enumerate(zip((first, second), (3.0, 7.0), (12.0, 0.0), strict=True)):
         heading = np.array([np.cos(start.yaw), np.sin(start.yaw)])

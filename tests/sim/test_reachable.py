@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from lmmcodrive.cli import main
-from lmmcodrive.config import apply_overrides
+from lmmcodrive.config import WorldConfig, apply_overrides
 from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.maps.town import TownSpec, generate_town
 from lmmcodrive.sim.demand import Request
@@ -73,7 +73,7 @@ def test_an_unroutable_request_is_given_up_and_the_run_goes_on(change_only_town)
     good = scenario.points[0]
     requests = [Request(0, 0.0, nowhere, good, 100.0), Request(1, 0.0, good, scenario.points[1], 100.0)]
     rng = np.random.default_rng(1)
-    world = World(scenario.network, scenario.router, config, requests, rng, scenario.points)
+    world = World(scenario.network, scenario.router, WorldConfig.of(config), requests, rng, scenario.points)
     world.release_requests()
     for v in range(3):
         if 0 in world.pending:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from lmmcodrive.config import ExperimentConfig, apply_overrides
+from lmmcodrive.config import ExperimentConfig, WorldConfig, apply_overrides
 from lmmcodrive.experiment.episode import run_episode
 from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.plan.planner import IndependentPlanner, make_planner
@@ -23,7 +23,7 @@ def _world(config, n_requests=0, seed=1):
     scenario = build_scenario(config)
     rng = np.random.default_rng(seed)
     reqs = generate_requests(scenario.points, scenario.distances, rng, config.demand)[:n_requests]
-    return scenario, World(scenario.network, scenario.router, config, reqs, rng, scenario.points)
+    return scenario, World(scenario.network, scenario.router, WorldConfig.of(config), reqs, rng, scenario.points)
 
 
 def test_one_request_goes_through_every_state():

@@ -19,6 +19,7 @@ one fell back) exits with status 3; Ctrl-C and SIGTERM exit with 130, keeping th
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import signal
 import sys
@@ -37,10 +38,18 @@ from lmmcodrive.cli.common import (
     _episode_list,
     _int_in,
 )
-from lmmcodrive.cli.memory import cmd_memory
-from lmmcodrive.cli.runs import cmd_compare, cmd_experiment, cmd_report, cmd_run
-from lmmcodrive.cli.tools import cmd_lmm_check, cmd_map, cmd_maps, cmd_render
 from lmmcodrive.errors import LMMCoDriveError
+
+
+def _command(module: str, name: str):
+    """The function of a command, imported from ``lmmcodrive.cli.<module>`` when the command runs (so that
+    ``--help`` and a bad flag answer without loading the simulator)."""
+
+    def run(args: argparse.Namespace) -> int:
+        return getattr(importlib.import_module(f"lmmcodrive.cli.{module}"), name)(args)
+
+    run.__name__ = name
+    return run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -63,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(run)
     _add_experiment(run)
     _add_execution(run)
-    run.set_defaults(func=cmd_run)
+    run.set_defaults(func=_command("runs", "cmd_run"))
 
     cmp_ = sub.add_parser(
         "compare",
@@ -76,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(cmp_)
     _add_experiment(cmp_)
     _add_execution(cmp_)
-    cmp_.set_defaults(func=cmd_compare)
+    cmp_.set_defaults(func=_command("runs", "cmd_compare"))
 
     ex = sub.add_parser(
         "experiment",
@@ -98,13 +107,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_execution(ex)
     _add_lmm(ex, "LMM (over the file's base:; used only by cells whose method is lmm or grouping lmm...)")
     ex.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
-    ex.set_defaults(func=cmd_experiment)
+    ex.set_defaults(func=_command("runs", "cmd_experiment"))
 
     rp = sub.add_parser("report", help="write report.html of a run: tables, plots, ablation, BEVs, LMM decisions")
     rp.add_argument("run_dir", metavar="RUN_DIR", help="a directory written by run, compare or experiment")
     rp.add_argument("--no-animation", action="store_true", help="do not render the animation (it takes a while)")
     rp.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
-    rp.set_defaults(func=cmd_report)
+    rp.set_defaults(func=_command("runs", "cmd_report"))
 
     rd = sub.add_parser("render", help="animate a recorded episode of a run (GIF or MP4 of BEV frames)")
     rd.add_argument("run_dir", metavar="RUN_DIR", help="a directory written by run or compare")
@@ -117,16 +126,16 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--view", choices=["map", "window"], default="map", help="whole map or a window (default map)")
     rd.add_argument("--out", metavar="FILE", help="output file (default RUN_DIR/episodes/NAME/bev.<format>)")
     rd.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
-    rd.set_defaults(func=cmd_render)
+    rd.set_defaults(func=_command("tools", "cmd_render"))
 
     mp = sub.add_parser("map", help="load a map, route random trips, write map.png and summary.json")
     _add_common(mp)
     mp.add_argument("--trips", type=int, metavar="N", help="number of random trips (default 8)")
     mp.add_argument("--seed", type=int, help="seed of the trip sampler (default 0)")
-    mp.set_defaults(func=cmd_map)
+    mp.set_defaults(func=_command("tools", "cmd_map"))
 
     maps = sub.add_parser("maps", help="list the maps that --map can name")
-    maps.set_defaults(func=cmd_maps)
+    maps.set_defaults(func=_command("tools", "cmd_maps"))
 
     lmm = sub.add_parser("lmm", help="the LMM endpoint: 'lmm check' before spending on a comparison")
     lmm_sub = lmm.add_subparsers(dest="lmm_command", metavar="ACTION", required=True)
@@ -137,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--lmm-model", metavar="NAME", help="model name (default gpt-4o)")
     check.add_argument("--config", metavar="YAML", help="YAML file of config overrides (its lmm section)")
     check.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
-    check.set_defaults(func=cmd_lmm_check)
+    check.set_defaults(func=_command("tools", "cmd_lmm_check"))
 
     mem = sub.add_parser(
         "memory", help="the LMM's memory of past decisions: list, show, export, import, clear, stats, seed"
@@ -149,7 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--memory", metavar="PATH", help="memory file (default ~/.cache/lmmcodrive/memory.sqlite)")
         q.add_argument("--config", metavar="YAML", help="YAML file of config overrides (its memory section)")
         q.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
-        q.set_defaults(func=cmd_memory)
+        q.set_defaults(func=_command("memory", "cmd_memory"))
         return q
 
     q = memory_parser("list", "one line per record, newest first")

@@ -4,6 +4,12 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
+
+from lmmcodrive.config import apply_overrides, load_config, parse_episodes
+from lmmcodrive.errors import ConfigError
+from lmmcodrive.experiment.groupings import GROUPINGS
+from lmmcodrive.experiment.rundir import read_run_config
 
 EXIT_USER_ERROR = 2
 
@@ -45,8 +51,6 @@ def _int_in(lo: int, hi: int | None = None):
 
 def _episode_list(text: str) -> tuple[int, ...]:
     """argparse's type for episode numbers (``config.parse_episodes``)."""
-    from lmmcodrive.config import parse_episodes
-    from lmmcodrive.errors import ConfigError
 
     try:
         return parse_episodes(text)
@@ -114,9 +118,6 @@ def _add_experiment(p: argparse.ArgumentParser) -> None:
 
 
 def _grouping_names() -> list[str]:
-    import lmmcodrive.lmm  # noqa: F401  (registers the LMM groupings)
-    from lmmcodrive.experiment.groupings import GROUPINGS
-
     return list(GROUPINGS)
 
 
@@ -177,9 +178,6 @@ _FLAGS = {  # argparse dest -> (config section, field)
 
 
 def _config(args: argparse.Namespace):
-    from lmmcodrive.config import apply_overrides, load_config
-    from lmmcodrive.errors import ConfigError
-
     overrides: dict = {}
     for dest, (section, key) in _FLAGS.items():
         value = getattr(args, dest, None)
@@ -201,10 +199,6 @@ def _config(args: argparse.Namespace):
 
 def _resumed_config(args: argparse.Namespace):
     """The config of the run being resumed (its config.yaml); other options must not change it."""
-    from pathlib import Path
-
-    from lmmcodrive.errors import ConfigError
-    from lmmcodrive.experiment.rundir import read_run_config
 
     run_dir = Path(args.resume)
     config = read_run_config(run_dir, "--resume")
@@ -220,7 +214,6 @@ def _resumed_config(args: argparse.Namespace):
 def _executor(args: argparse.Namespace, cells: int) -> tuple[str, int]:
     """(executor, jobs): ``--executor ray``; else the pool with ``--jobs`` workers (default one per core), or
     this process when one job (or one cell) is left."""
-    from lmmcodrive.errors import ConfigError
 
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError("--jobs: need at least 1")

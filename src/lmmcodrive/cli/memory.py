@@ -3,39 +3,39 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import Progress
 
 from lmmcodrive.cli.common import _config
+from lmmcodrive.config import apply_overrides
+from lmmcodrive.errors import ConfigError
+from lmmcodrive.experiment.seed import seed_memory
+from lmmcodrive.experiment.setup import build_scenario
+from lmmcodrive.files import atomic_path
+from lmmcodrive.lmm.embed import make_embedder
+from lmmcodrive.lmm.experience import Experience
+from lmmcodrive.lmm.memory import MemoryStore, default_memory_path, export_kind, read_export
 
 
 def cmd_memory(args: argparse.Namespace) -> int:
-    import json
-    from pathlib import Path
-
-    from rich.console import Console
-
-    from lmmcodrive.config import apply_overrides
-    from lmmcodrive.errors import ConfigError
-    from lmmcodrive.lmm.memory import MemoryStore, default_memory_path
-
     config = _config(args)
     path = Path(config.memory.path) if config.memory.path else default_memory_path()
     action = args.memory_command
     if action in ("list", "show", "export", "stats") and not path.is_file():
         raise ConfigError(f"--memory {path}: no memory there (lmmcodrive memory seed makes one)")
     if action == "seed":  # the map and its request points first: a bad one must not leave a new memory behind
-        from lmmcodrive.experiment.setup import build_scenario
-
         if args.map:
             config = apply_overrides(config, {"map": {"name": args.map}})
             args.map = None
         build_scenario(config)
     if action == "import":
-        from lmmcodrive.lmm.memory import read_export
-
         incoming = read_export(args.file)  # a bad file stops here, before the memory is created
     if action == "export":
-        from lmmcodrive.lmm.memory import export_kind
-
         export_kind(Path(args.file))
     store = MemoryStore(path, config.memory.capacity, readonly=action in ("list", "show", "export", "stats"))
     console = Console(soft_wrap=True)
@@ -53,8 +53,6 @@ def cmd_memory(args: argparse.Namespace) -> int:
             for line in _fit_table(head, rows, right=(0, 5)):
                 print(line)
         elif action == "show":
-            from lmmcodrive.files import atomic_path
-
             r = store.get(args.id)
             if r is None:
                 raise ConfigError(f"{path}: no record {args.id}")
@@ -86,7 +84,6 @@ def cmd_memory(args: argparse.Namespace) -> int:
 def _fit_table(head, rows, right=(), width: int | None = None) -> list[str]:
     """Plain text columns, one line per row, that fit the terminal (``$COLUMNS``, else 80): every column but
     the last as wide as its widest entry, the last cut to what is left (with an ellipsis)."""
-    import shutil
 
     width = width or shutil.get_terminal_size((80, 24)).columns
     widths = [max(len(str(r[j])) for r in [head, *rows]) for j in range(len(head) - 1)]
@@ -118,14 +115,6 @@ def _outcome_text(record) -> str:
 
 
 def _seed(args, config, store) -> int:
-    import dataclasses
-
-    from rich.progress import Progress
-
-    from lmmcodrive.config import apply_overrides
-    from lmmcodrive.lmm.embed import make_embedder
-    from lmmcodrive.lmm.experience import Experience
-
     if args.map:
         config = apply_overrides(config, {"map": {"name": args.map}})
     config = dataclasses.replace(config, render=dataclasses.replace(config.render, record=False))
@@ -133,7 +122,6 @@ def _seed(args, config, store) -> int:
                              config.memory.swin_model)  # fmt: skip
     episodes = args.episodes or tuple(range(101, 111))
     experience = Experience(config.memory, store, embedder, None, False, run="seed")
-    from lmmcodrive.experiment.seed import seed_memory
 
     with Progress(transient=True) as progress:
         task = progress.add_task("seeding episodes", total=len(episodes))

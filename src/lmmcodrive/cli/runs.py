@@ -4,6 +4,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from lmmcodrive.cli.common import (
     _LMM_FLAGS,
@@ -14,12 +20,23 @@ from lmmcodrive.cli.common import (
     _overrides,
     _resumed_config,
 )
+from lmmcodrive.errors import ConfigError
+from lmmcodrive.experiment.cells import expected_cell_calls, scenario_key
+from lmmcodrive.experiment.execute import run_experiment
+from lmmcodrive.experiment.grid import comparison, experiment_from_dict, load_experiment, save_experiment
+from lmmcodrive.experiment.rundir import create_run_dir, discard_run_dir, write_run_metadata
+from lmmcodrive.experiment.runner import Execution, preflight
+from lmmcodrive.experiment.runner import Progress as RunProgress
+from lmmcodrive.experiment.setup import build_scenario, needs_model, validate
+from lmmcodrive.files import read_yaml
+from lmmcodrive.lmm.client import endpoint_host
+from lmmcodrive.lmm.runtime import open_runtime, resolve_base_url
+from lmmcodrive.lmm.session import model_failed
+from lmmcodrive.render.mapplot import save_network_png
+from lmmcodrive.report import animation_follow_up, save_fig4, write_report
 
 
 def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool) -> int:
-    from lmmcodrive.experiment.grid import comparison
-    from lmmcodrive.experiment.setup import validate
-
     if getattr(args, "resume", None):
         config = _resumed_config(args)
     else:
@@ -30,15 +47,6 @@ def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool
 
 def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture: bool) -> int:
     """Run an experiment's cells into a run directory with a progress bar; print Table I and a summary."""
-    from pathlib import Path
-
-    from rich.console import Console
-
-    from lmmcodrive.experiment.grid import save_experiment
-    from lmmcodrive.experiment.rundir import create_run_dir, discard_run_dir, write_run_metadata
-    from lmmcodrive.experiment.runner import preflight
-    from lmmcodrive.experiment.setup import needs_model
-    from lmmcodrive.lmm.runtime import open_runtime
 
     console = Console(stderr=True, soft_wrap=True)  # a line per message: logs and scripts read them whole
     if experiment.size() > 100:  # building and checking a large grid takes a while: say what is coming
@@ -68,10 +76,6 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
         if runtime is not None:
             _say_calls(console, model_cells, runtime)
         if with_map_picture:
-            from lmmcodrive.experiment.cells import scenario_key
-            from lmmcodrive.experiment.setup import build_scenario
-            from lmmcodrive.render.mapplot import save_network_png
-
             scenario = scenarios.get(scenario_key(cells[0].config)) or build_scenario(cells[0].config)
             save_network_png(
                 run_dir / "map.png",
@@ -94,14 +98,10 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
         if runtime is not None:
             runtime.close()
     if with_map_picture and results:
-        from lmmcodrive.report import save_fig4
-
         frames = results[0].frames.frames if results[0].frames is not None else None
         save_fig4(run_dir, cells[0].name, frames, cells[0].config)
     failed = _print_results(experiment, cells, results, run_dir, label, bool(model_cells))
     if not getattr(args, "no_report", False):
-        from lmmcodrive.report import write_report
-
         report = write_report(run_dir)
         Console(soft_wrap=True).print(f"report: {report}", markup=False, highlight=False)
     if failed:
@@ -118,8 +118,6 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
 
 
 def _say_calls(console, model_cells, runtime) -> None:
-    from lmmcodrive.experiment.cells import expected_cell_calls
-
     calls = [expected_cell_calls(c) for c in model_cells]
     where = runtime.describe()
     config = model_cells[0].config
@@ -137,9 +135,6 @@ def _say_calls(console, model_cells, runtime) -> None:
 
 def _cell_line(run_dir, cell, result, k: int, n: int) -> str:
     """One plain line for a finished cell (logs without a terminal): name, served, collisions, wall time."""
-    import json
-
-    from lmmcodrive.lmm.session import model_failed
 
     m = result.metrics
     info = run_dir / "episodes" / cell.name / "cell.json"
@@ -151,21 +146,6 @@ def _cell_line(run_dir, cell, result, k: int, n: int) -> str:
 
 
 def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, console, runtime, scenarios):
-    import time
-
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    from lmmcodrive.experiment.execute import run_experiment
-    from lmmcodrive.experiment.runner import Progress as RunProgress
-    from lmmcodrive.report import animation_follow_up
-
     cells = experiment.cells()
     cap = max(c.config.episode.time_cap for c in cells)
     plain = not console.is_terminal  # CI logs, | tee: a line per finished cell instead of bars
@@ -199,9 +179,7 @@ def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, consol
                 markup=False,
                 highlight=False,
             )
-        results = run_experiment(
-            experiment,
-            run_dir,
+        how = Execution(
             executor,
             jobs,
             resume,
@@ -211,6 +189,7 @@ def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, consol
             ray_address=getattr(args, "ray_address", None),
             follow_up=None if getattr(args, "no_report", False) else animation_follow_up(run_dir, cells),
         )
+        results = run_experiment(experiment, run_dir, how)
     if plain:
         console.print(
             f"{len(cells)} cells done in {time.perf_counter() - started:.0f} s", markup=False, highlight=False
@@ -220,11 +199,6 @@ def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, consol
 
 def _print_results(experiment, cells, results, run_dir, label, asked_model) -> list[str]:
     """Print Table I and a line per cell; the names of the cells whose every model decision fell back."""
-    from pathlib import Path
-
-    from rich.console import Console
-
-    from lmmcodrive.lmm.session import model_failed
 
     out = Console(soft_wrap=True)
     config = cells[0].config
@@ -284,12 +258,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from lmmcodrive.errors import ConfigError
-    from lmmcodrive.experiment.grid import experiment_from_dict, load_experiment
-    from lmmcodrive.files import read_yaml
-
     flags = {d: getattr(args, d) for d in _LMM_FLAGS if getattr(args, d, None) is not None}
     if args.resume:
         if args.file or args.out or flags:
@@ -319,9 +287,6 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def _dry_run(experiment, args) -> int:
-    from lmmcodrive.experiment.cells import expected_cell_calls
-    from lmmcodrive.experiment.setup import needs_model
-
     size = experiment.size()
     print(f"{size} cells", flush=True)  # before any work: a grid can be large
     executor, jobs = _executor(args, size)
@@ -335,9 +300,6 @@ def _dry_run(experiment, args) -> int:
             asking = asking or [cell]
         print(line)
     if asking:
-        from lmmcodrive.lmm.client import endpoint_host
-        from lmmcodrive.lmm.runtime import resolve_base_url
-
         lmm = asking[0].config.lmm
         where = endpoint_host(resolve_base_url(lmm)) or "OpenAI"
         print(f"LMM {lmm.model} at {where}, cache {lmm.cache or 'default'} ({lmm.cache_mode})")
@@ -347,7 +309,5 @@ def _dry_run(experiment, args) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from lmmcodrive.report import write_report
-
     print(f"wrote {write_report(args.run_dir, animation=not args.no_animation)}")
     return 0

@@ -5,23 +5,27 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import shutil
 import sys
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
 
 from lmmcodrive.cli.common import _config
+from lmmcodrive.errors import ConfigError, MapError
+from lmmcodrive.experiment.frames import load_frames
+from lmmcodrive.experiment.preview import run_preview
+from lmmcodrive.experiment.rundir import create_run_dir, read_run_config, write_run_metadata
+from lmmcodrive.lmm.check import check_endpoint
+from lmmcodrive.maps import MAPS_ENV, available_maps, load_map
+from lmmcodrive.render.animate import write_animation
+from lmmcodrive.render.bev import BEVConfig
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from rich.progress import Progress
-
-    from lmmcodrive.errors import ConfigError
-    from lmmcodrive.experiment.frames import load_frames
-    from lmmcodrive.experiment.rundir import read_run_config
-    from lmmcodrive.maps import load_map
-    from lmmcodrive.render.animate import write_animation
-    from lmmcodrive.render.bev import BEVConfig
-
     run_dir = Path(args.run_dir)
     config = read_run_config(run_dir)
     out = Path(args.out) if args.out else None
@@ -55,18 +59,6 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_map(args: argparse.Namespace) -> int:
-    import shutil
-    import time
-    from pathlib import Path
-
-    from rich.console import Console
-    from rich.table import Table
-
-    from lmmcodrive.errors import ConfigError
-    from lmmcodrive.experiment.preview import run_preview
-    from lmmcodrive.experiment.rundir import create_run_dir, write_run_metadata
-    from lmmcodrive.maps import load_map
-
     config = _config(args)
     if config.preview.trips < 1:
         raise ConfigError("--trips must be at least 1")
@@ -100,8 +92,6 @@ def cmd_map(args: argparse.Namespace) -> int:
 
 
 def cmd_lmm_check(args: argparse.Namespace) -> int:
-    from lmmcodrive.lmm.check import check_endpoint
-
     config = _config(args)
     result = check_endpoint(config.lmm)
     width = max(len(k) for k in result)
@@ -111,9 +101,6 @@ def cmd_lmm_check(args: argparse.Namespace) -> int:
 
 
 def cmd_maps(args: argparse.Namespace) -> int:
-    from lmmcodrive.errors import MapError
-    from lmmcodrive.maps import MAPS_ENV, available_maps, load_map
-
     directory = os.environ.get(MAPS_ENV)
     if directory and not os.path.isdir(directory):
         print(f"lmmcodrive: {MAPS_ENV}={directory}: no such directory", file=sys.stderr)

@@ -16,11 +16,19 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from lmmcodrive.config import ExperimentConfig, to_dict
+import numpy as np
+
+from lmmcodrive.config import ExperimentConfig, WorldConfig, to_dict
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.episode import EpisodeResult, Scenario, run_episode
 from lmmcodrive.experiment.grid import Cell
 from lmmcodrive.experiment.setup import build_scenario, expected_calls, needs_model
+from lmmcodrive.files import read_json
+from lmmcodrive.lmm.runtime import open_runtime
+from lmmcodrive.plan.planner import make_planner
+from lmmcodrive.schedule import make_dispatcher
+from lmmcodrive.sim.demand import generate_requests
+from lmmcodrive.sim.world import World
 
 log = logging.getLogger(__name__)
 EXECUTORS = ("serial", "pool", "ray")
@@ -50,7 +58,6 @@ def _read_rows(path: Path) -> list[dict]:
 def load_cell(run_dir: Path, name: str) -> EpisodeResult | None:
     """A finished cell read back (metrics, requests, rounds; no frames), or None if it is not finished;
     ``ConfigError`` naming the file when one of them is damaged."""
-    from lmmcodrive.files import read_json
 
     out = cell_dir(run_dir, name)
     if not (out / "metrics.json").is_file():
@@ -131,11 +138,6 @@ class Resources:
         """Once per process and planner: plan one round of a throwaway world, all its vehicles in one group, so
         that loading the compiled kernels (about half a second in a new process) is not timed as a cell's first
         MPC round. The cell's own world, planner and random numbers are untouched."""
-        import numpy as np
-
-        from lmmcodrive.plan.planner import make_planner
-        from lmmcodrive.sim.demand import generate_requests
-        from lmmcodrive.sim.world import World
 
         if config.planner.name in self._warm:
             return
@@ -143,7 +145,7 @@ class Resources:
         scenario = self.scenario(config)
         rng = np.random.default_rng(0)
         requests = generate_requests(scenario.points, scenario.distances, rng, config.demand, config.episode.time_cap)
-        world = World(scenario.network, scenario.router, config, requests, rng, scenario.points)
+        world = World(scenario.network, scenario.router, WorldConfig.of(config), requests, rng, scenario.points)
         problem = world.planning_problem()
         if config.planner.name != "independent" and len(problem.x0) > 1:
             problem = dataclasses.replace(problem, groups=(np.arange(len(problem.x0)),))
@@ -156,7 +158,6 @@ class Resources:
     def runtime(self, config: ExperimentConfig, run: str):
         if self._given_runtime is not None:
             return self._given_runtime
-        from lmmcodrive.lmm.runtime import open_runtime
 
         key = json.dumps([to_dict(config.lmm), to_dict(config.memory)], sort_keys=True, default=str)
         if key not in self._runtimes:
@@ -184,8 +185,6 @@ def run_cell(
     on_round: Callable[[object], None] | None = None,
 ) -> EpisodeResult:
     """Run one cell, writing its files into ``work`` (its ``lmm.jsonl`` as it goes)."""
-    from lmmcodrive.plan.planner import make_planner
-    from lmmcodrive.schedule import make_dispatcher
 
     config = cell.config
     resources.warm_up(config)

@@ -16,28 +16,17 @@ from __future__ import annotations
 from pathlib import Path
 
 from lmmcodrive.config import ExperimentConfig
-from lmmcodrive.experiment.episode import EpisodeResult, Scenario
+from lmmcodrive.experiment.episode import EpisodeResult
 from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import comparison
-from lmmcodrive.experiment.runner import Progress
+from lmmcodrive.experiment.runner import Execution
 from lmmcodrive.experiment.setup import validate
-from lmmcodrive.lmm.runtime import LMMRuntime
 
 
-def compare(
-    config: ExperimentConfig,
-    run_dir: Path,
-    scenario: Scenario | None = None,
-    progress: Progress | None = None,
-    runtime: LMMRuntime | None = None,
-    resume: bool = False,
-    executor: str = "serial",
-    jobs: int = 1,
-    ray_address: str | None = None,
-) -> list[EpisodeResult]:
+def compare(config: ExperimentConfig, run_dir: Path, how: Execution | None = None) -> list[EpisodeResult]:
     """Every method on every episode: the grid of ``grid.comparison(config)``. Each episode's files are written
-    as it finishes (``episodes/<method>-ep<k>``), then the tables. A run that asks the model uses ``runtime``
+    as it finishes (``episodes/<method>-ep<k>``), then the tables. A run that asks the model uses ``how.runtime``
     in the serial executor (default: one opened from ``config.lmm`` and closed at the end); each of its episodes
     that asks writes ``lmm.jsonl`` (and the images it sent) as it goes."""
     validate(config)
-    return run_experiment(comparison(config), run_dir, executor, jobs, resume, progress, runtime, scenario, ray_address)
+    return run_experiment(comparison(config), run_dir, how)

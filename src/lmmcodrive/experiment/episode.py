@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from lmmcodrive.config import ExperimentConfig
+from lmmcodrive.config import ExperimentConfig, WorldConfig
 from lmmcodrive.experiment.frames import FrameLog
 from lmmcodrive.experiment.groupings import make_grouping
 from lmmcodrive.lmm.reflection import Reflector
@@ -125,7 +125,7 @@ def run_episode(
     grouping that asks one (its ``lmm_*`` metrics join the episode's)."""
     rng = np.random.default_rng(episode)
     requests = generate_requests(scenario.points, scenario.distances, rng, config.demand, config.episode.time_cap)
-    world = World(scenario.network, scenario.router, config, requests, rng, scenario.points)
+    world = World(scenario.network, scenario.router, WorldConfig.of(config), requests, rng, scenario.points)
     period = config.schedule.period
     cooperative = config.planner.name != "independent"
     grouping = grouping or (
@@ -163,7 +163,6 @@ def run_episode(
         if world.time >= next_dispatch - 1e-9:
             t = time.perf_counter()
             snapshot = world.dispatch_snapshot()
-            snapshot.extras["scene"] = lambda s=snapshot: world.snapshot(free_distance=s.distance)
             assignment = validate_assignment(snapshot, dispatcher.assign(snapshot))
             world.apply_assignment(assignment)
             dispatch_s += time.perf_counter() - t
@@ -186,7 +185,7 @@ def run_episode(
         )
         world.execute(result)
         if reflector is not None:
-            reflector.on_round(world)
+            reflector.on_round(world.time, world.grouping_snapshot().scene(), world.collisions.events)
         sizes = result.group_sizes or (1,)
         rounds.append(
             {

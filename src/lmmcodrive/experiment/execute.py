@@ -14,11 +14,12 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
-from lmmcodrive.experiment.episode import EpisodeResult, Scenario
-from lmmcodrive.experiment.grid import Cell, Experiment
-from lmmcodrive.experiment.runner import FollowUp, Progress, run_cells
+from lmmcodrive.experiment.episode import EpisodeResult
+from lmmcodrive.experiment.grid import Cell, Experiment, axis_columns
+from lmmcodrive.experiment.runner import Execution, run_cells
 from lmmcodrive.experiment.stats import paired_rows, summary_rows
 from lmmcodrive.experiment.tables import table1_csv, table1_latex, table1_markdown
+from lmmcodrive.files import write_text
 
 #: cells.csv columns taken from each cell's config, whether or not the grid varies them
 CONFIG_COLUMNS = {
@@ -32,29 +33,16 @@ CONFIG_COLUMNS = {
 SETTING = ("map", "vehicles", "planner", "grouping")
 
 
-def run_experiment(
-    experiment: Experiment,
-    run_dir: Path,
-    executor: str = "serial",
-    jobs: int = 1,
-    resume: bool = False,
-    progress: Progress | None = None,
-    runtime=None,
-    scenario: Scenario | None = None,
-    ray_address: str | None = None,
-    follow_up: FollowUp | None = None,
-) -> list[EpisodeResult]:
-    """Run the experiment's cells (those not finished, when resuming; ``follow_up`` as ``run_cells`` runs it) and
-    write the run's tables."""
+def run_experiment(experiment: Experiment, run_dir: Path, how: Execution | None = None) -> list[EpisodeResult]:
+    """Run the experiment's cells as ``how`` says (``run_cells``) and write the run's tables."""
     cells = experiment.cells()
-    results = run_cells(cells, run_dir, executor, jobs, resume, progress, runtime, scenario, ray_address, follow_up)
+    results = run_cells(cells, run_dir, how)
     write_tables(run_dir, experiment, cells, results)
     return results
 
 
 def cell_rows(experiment: Experiment, cells: Sequence[Cell], results: Sequence[EpisodeResult]) -> list[dict]:
     """One row per cell: its name, the config columns, the grid's other dotted keys, then every metric."""
-    from lmmcodrive.experiment.grid import axis_columns
 
     named = {"map.name", "fleet.vehicles", "planner.name", "planner.grouping", "schedule.methods", "episode.episodes"}
     extra = [k for k in axis_columns(experiment) if k not in named]
@@ -88,7 +76,6 @@ def setting_keys(rows: Sequence[dict]) -> list[str]:
 
 def write_rows_csv(path: Path, rows: Sequence[dict], header: Sequence[str] = ()) -> None:
     """``rows`` as CSV, written whole (``files.write_text``); with no rows, the ``header`` alone."""
-    from lmmcodrive.files import write_text
 
     out = io.StringIO()
     writer = csv.DictWriter(out, fieldnames=list(rows[0]) if rows else list(header))
@@ -108,7 +95,6 @@ def write_parquet(path: Path, rows: Sequence[dict]) -> None:
 
 def write_tables(run_dir: Path, experiment: Experiment, cells: Sequence[Cell], results: Sequence[EpisodeResult]):
     """cells.csv/.parquet, summary.csv, paired.csv and Table I (one section per setting), each written whole."""
-    from lmmcodrive.files import write_text
 
     rows = cell_rows(experiment, cells, results)
     write_rows_csv(run_dir / "cells.csv", rows)

@@ -6,10 +6,12 @@ Frame 0 is the scene at t = 0 after the first requests are released and before a
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from lmmcodrive.errors import ConfigError
 from lmmcodrive.maps.network import RoadNetwork
 from lmmcodrive.sim.world import World
 from lmmcodrive.snapshot import WorldSnapshot
@@ -49,9 +51,6 @@ class FrameLog:
 def load_frames(path: Path, network: RoadNetwork) -> list[WorldSnapshot]:
     """The snapshots saved by ``FrameLog.save``, on ``network``; ``ConfigError`` naming the file when it is
     damaged (truncated, or not such an archive)."""
-    import zipfile
-
-    from lmmcodrive.errors import ConfigError
 
     try:
         with np.load(path) as z:

@@ -33,9 +33,11 @@ from typing import Any
 
 import yaml
 
-from lmmcodrive.config import ExperimentConfig, apply_overrides, to_dict
+from lmmcodrive.config import ExperimentConfig, apply_overrides, apply_values, parse_episodes, to_dict
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.setup import validate
+from lmmcodrive.files import read_yaml
+from lmmcodrive.lmm.client import redact_url
 
 #: axis name in a file -> dotted config key
 AXES = {
@@ -52,7 +54,6 @@ AXES = {
     "episodes": "episode.episodes",
     "episode": "episode.episodes",
 }
-_LIST_KEYS = {"schedule.methods", "episode.episodes"}  # config keys that hold a list; a cell holds one value
 
 
 @dataclass(frozen=True)
@@ -106,25 +107,12 @@ class Experiment:
             values: dict[str, Any] = {}
             for part in combo:
                 values.update(part)
-            config = _apply(self.base, values)
+            config = apply_values(self.base, values)
             name = _cell_name(order, combo, varying, config)
             if name in seen:
                 raise ConfigError(f"grid: two cells would share the directory {name!r} ({seen[name]} and {values})")
             seen[name] = values
             yield Cell(name, values, config)
-
-
-def _apply(base: ExperimentConfig, values: dict[str, Any]) -> ExperimentConfig:
-    nested: dict = {}
-    for key, value in values.items():
-        if key in _LIST_KEYS:
-            value = [value]
-        node = nested
-        *parents, leaf = key.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
-    return apply_overrides(base, nested)
 
 
 def _token(key: str, value: Any) -> str:
@@ -158,9 +146,7 @@ def _episodes(value: Any) -> list[int]:
     if isinstance(value, int):
         return [value]
     if isinstance(value, str):
-        from lmmcodrive.config import parse_episodes  # the command line's parser, same messages
-
-        try:
+        try:  # the command line's parser, same messages
             return list(parse_episodes(value))
         except ConfigError as exc:
             raise ConfigError(f"grid.episodes: {exc}") from None
@@ -221,8 +207,6 @@ def experiment_from_dict(data: Any, name: str = "experiment") -> Experiment:
 def load_experiment(path: str | Path, overrides: dict | None = None) -> Experiment:
     """Read an experiment file (see the module docstring); ``overrides`` (nested, e.g. from command-line flags)
     go over its ``base:``."""
-    from lmmcodrive.files import read_yaml
-
     path = Path(path)
     data = read_yaml(path, "experiment file")
     if overrides:
@@ -247,8 +231,6 @@ def comparison(config: ExperimentConfig, name: str = "compare") -> Experiment:
 
 def save_experiment(experiment: Experiment, path: Path) -> None:
     """``experiment.yaml`` of a run: the file as given (base and grid), to resume it."""
-    from lmmcodrive.lmm.client import redact_url
-
     data = dict(experiment.source)
     data.setdefault("name", experiment.name)
     lmm = (data.get("base") or {}).get("lmm")

@@ -10,6 +10,7 @@ import json
 import logging
 import os
 import shutil
+import sqlite3
 import tempfile
 from pathlib import Path
 
@@ -26,6 +27,8 @@ from lmmcodrive.experiment.cells import (
 )
 from lmmcodrive.experiment.grid import Cell
 from lmmcodrive.experiment.setup import needs_model
+from lmmcodrive.lmm.cache import AnswerCache, default_cache_path
+from lmmcodrive.lmm.memory import MemoryStore, default_memory_path
 
 log = logging.getLogger(__name__)
 EXECUTORS = ("serial", "pool", "ray")
@@ -68,8 +71,6 @@ def _ray_cell(cell: Cell, run: str, shipped: dict | None) -> dict:
 
 
 def _cache_rows(path: Path) -> dict:
-    import sqlite3
-
     db = sqlite3.connect(str(path))
     try:
         return {
@@ -83,7 +84,6 @@ def _cache_rows(path: Path) -> dict:
 def _new_memory(path: Path, base_max_id: int) -> list:
     if not path.is_file():
         return []
-    from lmmcodrive.lmm.memory import MemoryStore
 
     store = MemoryStore(path, capacity=10**9, readonly=True)
     try:
@@ -94,9 +94,6 @@ def _new_memory(path: Path, base_max_id: int) -> list:
 
 def _merge_cache(path: Path, rows: dict) -> None:
     """Answers keep the first writer (as in the cache itself); retrievals the last recording."""
-    import sqlite3
-
-    from lmmcodrive.lmm.cache import AnswerCache
 
     AnswerCache(path).close()  # creates the file and its tables if needed
     db = sqlite3.connect(str(path), timeout=30.0)
@@ -111,8 +108,6 @@ def _merge_cache(path: Path, rows: dict) -> None:
 
 def _ship(config: ExperimentConfig) -> dict:
     """Copies of the driver's cache and memory for Ray tasks (the memory's largest id, to tell its new records)."""
-    from lmmcodrive.lmm.cache import default_cache_path
-    from lmmcodrive.lmm.memory import MemoryStore, default_memory_path
 
     out: dict = {"cache": None, "memory": None, "memory_max_id": 0}
     cache = Path(config.lmm.cache) if config.lmm.cache else default_cache_path()
@@ -132,7 +127,6 @@ def _ship(config: ExperimentConfig) -> dict:
 
 def _sqlite_bytes(path: Path) -> bytes:
     """A consistent copy of a SQLite database (WAL included) as bytes."""
-    import sqlite3
 
     with tempfile.TemporaryDirectory() as tmp:
         copy = Path(tmp) / "copy.sqlite"
@@ -235,12 +229,8 @@ def _write_returned(run_dir: Path, cell: Cell, out: dict) -> None:
         path.write_bytes(out["files"][name])
     config = cell.config
     if out.get("cache_rows") and config.lmm.cache_mode == "record":
-        from lmmcodrive.lmm.cache import default_cache_path
-
         _merge_cache(Path(config.lmm.cache) if config.lmm.cache else default_cache_path(), out["cache_rows"])
     if out.get("memory_records"):
-        from lmmcodrive.lmm.memory import MemoryStore, default_memory_path
-
         store = MemoryStore(config.memory.path or default_memory_path(), config.memory.capacity)
         try:
             store.add_records(out["memory_records"])

@@ -13,8 +13,9 @@ from typing import Any
 import yaml
 
 from lmmcodrive import __version__
-from lmmcodrive.config import to_dict
+from lmmcodrive.config import ExperimentConfig, apply_overrides, apply_values, to_dict
 from lmmcodrive.errors import ConfigError
+from lmmcodrive.files import read_json, read_yaml
 from lmmcodrive.lmm.client import redact_url
 
 
@@ -105,9 +106,6 @@ def create_run_dir(base: str | Path, label: str, out: str | Path | None = None, 
 def read_run_config(run_dir: str | Path, flag: str | None = None):
     """The resolved config a run saved (``config.yaml``), read back; ``ConfigError`` naming the file when it is
     missing or damaged."""
-    from lmmcodrive.config import ExperimentConfig, apply_overrides
-    from lmmcodrive.files import read_yaml
-
     run_dir = Path(run_dir)
     where = f"{flag} {run_dir}" if flag else str(run_dir)
     if not run_dir.is_dir():
@@ -120,6 +118,17 @@ def read_run_config(run_dir: str | Path, flag: str | None = None):
         return apply_overrides(ExperimentConfig(), data or {})
     except ConfigError as exc:
         raise ConfigError(f"{path}: damaged, or written by another version ({exc})") from None
+
+
+def read_cell_config(run_dir: str | Path, cell: str) -> ExperimentConfig:
+    """The config cell ``cell`` of a run ran with: the run's ``config.yaml`` and the cell's axis values (its
+    ``cell.json``)."""
+    run_dir = Path(run_dir)
+    config = read_run_config(run_dir)
+    info_path = run_dir / "episodes" / cell / "cell.json"
+    if info_path.is_file():
+        config = apply_values(config, (read_json(info_path, "cell file") or {}).get("values", {}))
+    return config
 
 
 def _redact_word(word: str) -> str:

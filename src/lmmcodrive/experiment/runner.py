@@ -19,14 +19,19 @@ Executors:
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import contextlib
 import dataclasses
 import logging
+import multiprocessing as mp
 import os
+import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+
+import numpy as np
 
 from lmmcodrive.errors import ConfigError, ExperimentError, unknown
 from lmmcodrive.experiment.cells import (
@@ -41,6 +46,10 @@ from lmmcodrive.experiment.cells import (
 from lmmcodrive.experiment.episode import EpisodeResult, Scenario
 from lmmcodrive.experiment.grid import Cell
 from lmmcodrive.experiment.ray_tasks import run_ray
+from lmmcodrive.lmm.runtime import LMMRuntime
+from lmmcodrive.lmm.session import model_failed
+from lmmcodrive.sim.demand import generate_requests
+from lmmcodrive.sim.spawn import min_spawn_separation, spawn_points
 
 log = logging.getLogger(__name__)
 EXECUTORS = ("serial", "pool", "ray")
@@ -51,8 +60,6 @@ PROGRESS_EVERY = 10  # rounds between simulated-time reports from pool workers
 
 
 def _init_worker(queue, budget_share: int) -> None:
-    import signal
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's to handle: it cancels and stops us
     parent = os.getppid()
 
@@ -99,10 +106,6 @@ def preflight(cells: Sequence[Cell]) -> dict[str, Scenario]:
     """What would stop the cells at their start, found before any run directory exists: each distinct map is
     loaded with its request points (a bad map, no two points a trip apart), and the largest fleet asked of it is
     placed (too many vehicles). The scenarios built, by their key, for reuse."""
-    import numpy as np
-
-    from lmmcodrive.sim.demand import generate_requests
-    from lmmcodrive.sim.spawn import min_spawn_separation, spawn_points
 
     resources = Resources()
     largest: dict[str, Cell] = {}
@@ -132,32 +135,46 @@ class FollowUp:
     label: str
 
 
-def run_cells(
-    cells: Sequence[Cell],
-    run_dir: Path,
-    executor: str = "serial",
-    jobs: int = 1,
-    resume: bool = False,
-    progress: Progress | None = None,
-    runtime=None,
-    scenario: Scenario | None = None,
-    ray_address: str | None = None,
-    follow_up: FollowUp | None = None,
-) -> list[EpisodeResult]:
+@dataclasses.dataclass
+class Execution:
+    """How a run's cells are executed (see the module docstring).
+
+    Attributes:
+        executor: ``serial``, ``pool`` or ``ray``.
+        jobs: worker processes of a pool.
+        resume: keep the cells already finished in the run directory.
+        progress: the run's callbacks.
+        runtime: the LMM runtime the serial executor shares between its cells (None: each opens its own).
+        scenario: a scenario built already, for a serial run on one map.
+        ray_address: the Ray cluster (None: a local Ray instance).
+        follow_up: work run in the pool once its cell has finished (``FollowUp``).
+    """
+
+    executor: str = "serial"
+    jobs: int = 1
+    resume: bool = False
+    progress: Progress | None = None
+    runtime: LMMRuntime | None = None
+    scenario: Scenario | None = None
+    ray_address: str | None = None
+    follow_up: FollowUp | None = None
+
+
+def run_cells(cells: Sequence[Cell], run_dir: Path, how: Execution | None = None) -> list[EpisodeResult]:
     """Run every cell not yet finished in ``run_dir`` (all, unless ``resume``; resuming, a cell in which the
     model made none of the decisions is run again too); the results in cell order. With a process pool,
     ``follow_up`` runs in the pool once its cell has finished here (behind the cells still queued, so on a worker
     that the last cells leave idle)."""
-    if executor not in EXECUTORS:
-        raise unknown("--executor", "executor", executor, EXECUTORS)
-    progress = progress or Progress()
+    how = how or Execution()
+    if how.executor not in EXECUTORS:
+        raise unknown("--executor", "executor", how.executor, EXECUTORS)
+    progress = how.progress or Progress()
     results: dict[str, EpisodeResult] = {}
     todo = []
-    from lmmcodrive.lmm.session import model_failed
 
     for cell in cells:
         try:
-            done = load_cell(run_dir, cell.name) if resume else None
+            done = load_cell(run_dir, cell.name) if how.resume else None
         except ConfigError as exc:
             log.warning("%s; running the cell again", exc)
             done = None
@@ -170,12 +187,12 @@ def run_cells(
             if progress.cell_done:
                 progress.cell_done(cell, done)
     (run_dir / "episodes").mkdir(parents=True, exist_ok=True)
-    if todo and executor == "serial":
-        _run_serial(todo, run_dir, results, progress, runtime, scenario)
-    elif todo and executor == "pool":
-        _run_pool(todo, run_dir, results, progress, max(1, jobs), follow_up)
+    if todo and how.executor == "serial":
+        _run_serial(todo, run_dir, results, progress, how.runtime, how.scenario)
+    elif todo and how.executor == "pool":
+        _run_pool(todo, run_dir, results, progress, max(1, how.jobs), how.follow_up)
     elif todo:
-        run_ray(todo, run_dir, results, progress, ray_address)
+        run_ray(todo, run_dir, results, progress, how.ray_address)
     return [results[c.name] for c in cells]
 
 
@@ -198,9 +215,6 @@ def _run_serial(todo, run_dir, results, progress, runtime, scenario) -> None:
 
 
 def _run_pool(todo, run_dir, results, progress, jobs, follow_up: FollowUp | None = None) -> None:
-    import concurrent.futures as cf
-    import multiprocessing as mp
-
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     stop = threading.Event()

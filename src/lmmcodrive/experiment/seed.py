@@ -14,26 +14,28 @@ import json
 from collections.abc import Callable
 
 from lmmcodrive.config import ExperimentConfig
+from lmmcodrive.experiment.episode import run_episode
+from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.lmm.experience import Experience
 from lmmcodrive.lmm.integrator import group_prompt, schedule_prompt
 from lmmcodrive.plan.grouping import ConditionalManhattan
+from lmmcodrive.plan.planner import make_planner
 from lmmcodrive.render.bev import BEVRenderer
+from lmmcodrive.schedule import Hungarian
 
 
 class _SeedingDispatcher:
     name = "hungarian"
 
     def __init__(self, experience: Experience, config: ExperimentConfig, label: str) -> None:
-        from lmmcodrive.schedule import Hungarian
-
         self.inner, self.experience, self.config, self.label = Hungarian(), experience, config, label
         self.renderer = BEVRenderer()
         self.records = 0
 
     def assign(self, snapshot):
         out = self.inner.assign(snapshot)
-        if out and "scene" in snapshot.extras:
-            prompt = schedule_prompt(snapshot.extras["scene"](), self.config, self.renderer)
+        if out and snapshot.scene is not None:
+            prompt = schedule_prompt(snapshot.scene(), self.config, self.renderer)
             answer = {
                 "reasoning": "minimum total pick-up distance (Hungarian)",
                 "assignments": [{"request": f"R{r}", "vehicle": f"V{v}"} for r, v in out.items()],
@@ -79,9 +81,6 @@ def seed_memory(
     on_episode: Callable[[int, int], None] | None = None,
 ) -> int:
     """Run ``episodes`` and store their baseline decisions; the number of records written."""
-    from lmmcodrive.experiment.episode import run_episode
-    from lmmcodrive.experiment.setup import build_scenario
-    from lmmcodrive.plan.planner import make_planner
 
     scenario = build_scenario(config)
     total = 0

@@ -8,6 +8,7 @@ import math
 from collections.abc import Sequence
 
 from lmmcodrive.experiment.episode import EpisodeResult
+from lmmcodrive.lmm.session import model_share
 
 COLUMNS = ("T_atc", "T_stc", "T_mtc")
 _LATEX = {"T_atc": r"$T_{atc}$", "T_stc": r"$T_{stc}$", "T_mtc": r"$T_{mtc}$"}
@@ -24,7 +25,6 @@ def method_label(method: str, metrics: Sequence[dict]) -> str:
     """A method's name in a table, with the share of its decisions the model made over ``metrics`` (episodes'
     metrics, numbers or the strings of a CSV): ``LMMCoDrive (model 92 %)``, ``DF (LMM grouping 85 %)``. A row
     whose decisions fell back says so, so that a fallback's numbers never pass for the model's."""
-    from lmmcodrive.lmm.session import model_share
 
     parts = []
     for kind, word in (("schedule", "model"), ("group", "LMM grouping")):

@@ -22,6 +22,7 @@ from lmmcodrive.lmm.images import data_url, png_bytes
 from lmmcodrive.lmm.parse import AnswerError, extract_json
 from lmmcodrive.lmm.prompts import CHECK_SCHEMA, load_template
 from lmmcodrive.lmm.runtime import resolve_base_url
+from lmmcodrive.maps import load_map
 from lmmcodrive.render.bev import BEVConfig, render_bev
 from lmmcodrive.snapshot import WorldSnapshot
 
@@ -33,7 +34,6 @@ IMAGE_TOKENS_MIN = 32
 
 def check_scene() -> WorldSnapshot:
     """Three vehicles on three long segments of the built-in town, no requests."""
-    from lmmcodrive.maps import load_map
 
     net = load_map("gridtown")
     segs = sorted((s for s in net.segments if not s.is_junction), key=lambda s: -s.length)[:VEHICLES]

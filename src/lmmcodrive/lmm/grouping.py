@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from lmmcodrive.config import ExperimentConfig
+from lmmcodrive.lmm.decision import decide
 from lmmcodrive.lmm.integrator import group_prompt
 from lmmcodrive.lmm.parse import AnswerError, extract_json, parse_id
 from lmmcodrive.lmm.session import LMMSession
@@ -98,7 +99,7 @@ class LMMGrouping:
             lists, unknown[0] = decode_groups(text, snapshot.vehicle_ids)
             return lists
 
-        outcome = self.session.ask(prompt, snapshot.time, decode, lambda d: [[f"V{v}" for v in g] for g in d])
+        outcome = decide(self.session, prompt, snapshot.time, decode, lambda d: [[f"V{v}" for v in g] for g in d])
         if outcome.decision is None:
             self._lists = None  # Manhattan decides until the model answers again
             return

@@ -19,7 +19,9 @@ connection's own inserts and evictions update it in place, and it is rebuilt whe
 
 from __future__ import annotations
 
+import base64
 import dataclasses
+import hashlib
 import json
 import os
 import sqlite3
@@ -31,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from lmmcodrive.errors import ConfigError
+from lmmcodrive.files import atomic_path, read_text
 
 ORIGINS = ("lmm", "seeded", "lesson")
 KINDS = ("schedule", "group")
@@ -335,7 +338,6 @@ class MemoryStore:
         """Write every record to ``path``: a memory file (``.sqlite``, ``.sqlite3``, ``.db``) or JSON lines
         (``.jsonl``: one record per line, image and embedding included); the number written. The file appears
         whole or not at all; ``ConfigError`` for another extension."""
-        from lmmcodrive.files import atomic_path
 
         path = Path(path)
         kind = export_kind(path)
@@ -398,7 +400,6 @@ def export_kind(path: Path) -> str:
 def content_key(record: MemoryRecord) -> str:
     """What makes a record the same record wherever it was copied: everything but its id and the fields filled
     in later (outcome, lesson text, links, pinning)."""
-    import hashlib
 
     h = hashlib.sha256()
     for part in (record.kind, record.origin, repr(float(record.created)), record.run, record.episode,
@@ -411,7 +412,6 @@ def content_key(record: MemoryRecord) -> str:
 
 def record_to_json(record: MemoryRecord) -> dict:
     """A record as one JSON object (image base64, embedding a list of floats)."""
-    import base64
 
     data = dataclasses.asdict(record)
     data["image"] = base64.b64encode(record.image).decode("ascii") if record.image is not None else None
@@ -421,7 +421,6 @@ def record_to_json(record: MemoryRecord) -> dict:
 
 def record_from_json(data: Any) -> MemoryRecord:
     """The inverse of ``record_to_json``; ``ValueError`` for what is not such an object."""
-    import base64
 
     if not isinstance(data, dict):
         raise ValueError("not a JSON object")
@@ -463,8 +462,6 @@ def read_export(path: str | Path) -> list[MemoryRecord]:
 
 
 def _read_jsonl(path: Path) -> list[MemoryRecord]:
-    from lmmcodrive.files import read_text
-
     records = []
     try:
         text = read_text(path, "memory export")

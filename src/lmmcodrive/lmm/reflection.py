@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -23,6 +24,7 @@ from lmmcodrive.lmm.memory import MemoryRecord
 from lmmcodrive.lmm.parse import AnswerError, extract_json
 from lmmcodrive.lmm.session import LMMSession
 from lmmcodrive.render.bev import BEVRenderer
+from lmmcodrive.snapshot import WorldSnapshot
 
 log = logging.getLogger(__name__)
 
@@ -45,12 +47,13 @@ class Reflector:
         self.renderer = BEVRenderer()
         self.lessons: list[int] = []
 
-    def on_round(self, world) -> None:
-        t = world.time
-        self.frames.append((t, world.grouping_snapshot().scene()))
+    def on_round(self, t: float, scene: WorldSnapshot, collisions: Sequence[tuple[float, int, int]]) -> None:
+        """After the round that ended at ``t`` [s] with ``scene``: keep the scene, and reflect on each collision of
+        ``collisions`` (every ``(time, a, b)`` of the episode so far, oldest first) not seen before."""
+        self.frames.append((t, scene))
         while self.frames and self.frames[0][0] < t - self.window - 1e-9:
             self.frames.popleft()
-        events = world.collisions.events
+        events = collisions
         for when, a, b in events[self.seen :]:
             self._reflect(float(when), int(a), int(b))
         self.seen = len(events)

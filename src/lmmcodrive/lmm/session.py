@@ -207,7 +207,7 @@ class LMMSession:
             raise LMMError("an LMM session needs a client unless it replays")
         self.config, self.client, self.cache, self.budget = config, client, cache, budget
         self.episode = episode
-        self.experience = experience  # lmm.experience.Experience, or None (no memory)
+        self.experience = experience  # the episode's memory (lmm.experience.Experience), or None; read by lmm.decision
         self.decisions: list[dict] = []  # the usable decisions so far: kind, time, decision, shown, memory_id
         self.stats = _Stats()
         self._failures = 0
@@ -216,6 +216,8 @@ class LMMSession:
         self._log = log_path.open("a", encoding="utf-8") if log_path is not None else None
         self.image_dir: Path | None = None  # set: each question's images are saved there, named in its log lines
         self._shown: dict = {}
+        self._retrieved: list[int] = []  # the memory records shown as examples in the question being asked
+        self._memory_id: int | None = None  # the record its decision became
 
     @property
     def model(self) -> str:
@@ -234,27 +236,30 @@ class LMMSession:
 
     # -- one decision -----------------------------------------------------------------------------------------
 
+    def blocked(self, time: float) -> bool:
+        """Whether the circuit breaker is open at ``time``: a question now falls back without calling."""
+        return time < self._open_until
+
     def ask(
         self,
         prompt: Prompt,
         time: float,
         decode: Callable[[str | None], Any],
         describe: Callable[[Any], Any] = lambda d: d,
+        remember: Callable[[str, Any], int | None] | None = None,
     ) -> Outcome:
         """The decision for ``prompt`` at simulated ``time`` [s], or the fallback reason; ``describe`` turns a
-        decision into what the log line shows (JSON-able)."""
+        decision into what the log line shows (JSON-able). ``remember(answer text, decision)``, called once with a
+        usable decision before its log line is written, returns the memory record it became (named in the line);
+        ``lmm.decision.decide`` passes it (the session itself knows nothing of memory)."""
         self._shown = {}
         if prompt.kind in DECIDED:
             self.stats.asked[prompt.kind] += 1
-        if time < self._open_until:
+        self._retrieved, self._memory_id = [], None
+        if self.blocked(time):
             return self._fall_back(prompt, time, "circuit_open", 0.0, 0)
-        if self.experience is not None and prompt.kind in ("schedule", "group"):
-            prompt.examples = self.experience.retrieve(prompt, time, self.episode)
-            while prompt.examples and prompt.estimated_tokens() > self.config.prompt_budget:
-                prompt.examples = prompt.examples[:-1]  # the least similar example goes first
         self._retrieved = [ex.record["id"] for ex in prompt.examples]
         self._shown = {"prompt": prompt.user, "images": self._save_images(prompt)}
-        self._memory_id = None
         messages, keyed = prompt.messages(), prompt.messages(keyed=True)
         kind, template = prompt.kind, prompt.template
         latency, calls = 0.0, 0
@@ -289,10 +294,8 @@ class LMMSession:
                 messages, keyed = messages + turn, keyed + turn
                 kind, template = "repair", repair
                 continue
-            if self.experience is not None and prompt.kind in ("schedule", "group"):
-                self._memory_id = self.experience.remember(
-                    prompt, answer.text or "", _jsonable(decision), time, self.episode
-                )
+            if remember is not None:
+                self._memory_id = remember(answer.text or "", _jsonable(decision))
             shown = _jsonable(describe(decision))
             self._write(kind, time, template, key, answer, [], None, shown, replayed)
             if prompt.kind in DECIDED:
@@ -413,8 +416,8 @@ class LMMSession:
             "completion_tokens": answer.completion_tokens if answer is not None else None,
             "response_format": answer.response_format if answer is not None else None,
             "replayed": bool(replayed),
-            "retrieved": list(getattr(self, "_retrieved", [])),
-            "memory_id": getattr(self, "_memory_id", None),
+            "retrieved": list(self._retrieved),
+            "memory_id": self._memory_id,
             "images": self._shown.get("images", []),
             "prompt": self._shown.get("prompt"),
         }

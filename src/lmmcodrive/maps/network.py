@@ -18,6 +18,8 @@ from typing import NamedTuple
 import networkx as nx
 import numpy as np
 
+from lmmcodrive.errors import MapError
+
 
 class LaneId(NamedTuple):
     """OpenDRIVE identity of a lane segment: road id, lane-section index, lane id (negative = right of centre)."""
@@ -215,7 +217,6 @@ def sample_lane_points(
     none); default: the component, ``margin`` from the ends. Raises ``MapError`` if the map cannot hold that many
     points, unless ``partial``: then the points placed are returned.
     """
-    from lmmcodrive.errors import MapError
 
     spans = _spans(network, margin, intervals)
     pool = [

@@ -22,6 +22,7 @@ from __future__ import annotations
 import re
 
 from lmmcodrive.config import ExperimentConfig
+from lmmcodrive.lmm.decision import decide
 from lmmcodrive.lmm.integrator import schedule_prompt
 from lmmcodrive.lmm.parse import AnswerError, extract_json, parse_id
 from lmmcodrive.lmm.session import LMMSession, Prompt
@@ -79,12 +80,12 @@ class LMMDispatcher:
         if self._in_flight is not None:
             self.session.count("skipped_busy")
             return {}
-        scene_of = snapshot.extras.get("scene")
-        if scene_of is None:
-            raise ValueError("the lmm dispatcher needs the scene in DispatchSnapshot.extras['scene']")
-        prompt = schedule_prompt(scene_of(), self.config, self.renderer)
+        if snapshot.scene is None:
+            raise ValueError("the lmm dispatcher needs the scene (DispatchSnapshot.scene)")
+        prompt = schedule_prompt(snapshot.scene(), self.config, self.renderer)
         self.last_prompt = prompt
-        outcome = self.session.ask(
+        outcome = decide(
+            self.session,
             prompt,
             snapshot.time,
             lambda text: decode_assignment(text, snapshot),

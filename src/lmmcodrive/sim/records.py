@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import NamedTuple
 
 import numpy as np
 
@@ -34,11 +35,19 @@ class RequestRecord:
     pickup_distance: float = math.nan
 
 
+class Collision(NamedTuple):
+    """A pair of vehicles starting to overlap: when [s], and the two vehicle ids (``a < b``)."""
+
+    time: float
+    a: int
+    b: int
+
+
 @dataclass
 class CollisionLog:
     """Collision accounting: events (a pair starts to overlap), pair-steps overlapping, minimum centre distance."""
 
-    events: list[tuple[float, int, int]] = field(default_factory=list)
+    events: list[Collision] = field(default_factory=list)
     overlap_steps: int = 0
     min_distance: float = math.inf
 

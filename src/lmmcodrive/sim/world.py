@@ -15,27 +15,27 @@ they are counted, not prevented.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 
 import numpy as np
 
-from lmmcodrive.config import ExperimentConfig
+from lmmcodrive.config import WorldConfig
 from lmmcodrive.errors import RouteError
 from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.maps.network import LanePoint, RoadNetwork
 from lmmcodrive.pathfit import drivable_route
 from lmmcodrive.plan.problem import PlanningProblem, PlanResult, shift_inputs
-from lmmcodrive.plan.reference import MIN_ROOM, RefWindow, speed_profile, steer_along, window_into
+from lmmcodrive.plan.reference import MIN_ROOM, speed_profile
 from lmmcodrive.routing import Route, Router
 from lmmcodrive.sim.backoff import BackoffManoeuvres, BackoffRule, Manoeuvre
 from lmmcodrive.sim.deadlock import DeadlockTracker
 from lmmcodrive.sim.demand import Request
-from lmmcodrive.sim.junctions import GateRule, JunctionGate, held_speeds, next_crossing
+from lmmcodrive.sim.junctions import GateRule, JunctionGate, next_crossing
 from lmmcodrive.sim.lanechange import ChangeRule, next_change, transitions
 from lmmcodrive.sim.lanechange import decide as lane_change_holds
-from lmmcodrive.sim.records import CollisionLog, RequestRecord, Status, flip_states
+from lmmcodrive.sim.problem import PlanView, build_problem
+from lmmcodrive.sim.records import Collision, CollisionLog, RequestRecord, Status, flip_states
 from lmmcodrive.sim.recovery import connect_from_pose, off_route
 from lmmcodrive.sim.spawn import min_spawn_separation, spawn_points
 from lmmcodrive.snapshot import DispatchSnapshot, GroupingSnapshot, WorldSnapshot
@@ -54,7 +54,7 @@ class World(BackoffManoeuvres):
 
     Args:
         network, router: the road network and its router.
-        config: the experiment config (vehicle, planner, fleet, schedule, episode sections are used).
+        config: the sections of the experiment config it reads (``WorldConfig.of(config)``).
         requests: the episode's requests (``sim.demand.generate_requests``).
         rng: randomness for spawn positions and cruise destinations.
         cruise_points: destinations for cruising free vehicles (the request points).
@@ -64,7 +64,7 @@ class World(BackoffManoeuvres):
         self,
         network: RoadNetwork,
         router: Router,
-        config: ExperimentConfig,
+        config: WorldConfig,
         requests: list[Request],
         rng: np.random.Generator,
         cruise_points: list[LanePoint],
@@ -215,6 +215,7 @@ class World(BackoffManoeuvres):
             request_times=np.array([r.time for r in reqs]),
             request_xy=np.array([[r.origin.x, r.origin.y] for r in reqs]).reshape(-1, 2),
             distance=dist,
+            scene=lambda: self.snapshot(free_distance=dist),
         )
 
     def apply_assignment(self, assignment: dict[int, int]) -> None:
@@ -327,51 +328,6 @@ class World(BackoffManoeuvres):
             paths = lambda j, reach: self.path_ahead(j, reach, 1.0)[0] if self.routes[j] is not None else []  # noqa: E731
             self.holds.update(lane_change_holds(changes, self.x[:, :2], self.x[:, 2], self.x[:, 3], paths, rule))
 
-    def _target_speeds(self, i: int) -> np.ndarray:
-        if i not in self.holds:
-            return self.speeds[i]
-        route = self.routes[i]
-        rule = self.gate.rule if self.gate is not None else GateRule()
-        # the planners follow a falling target speed about a second late: the profile stops that much earlier
-        hold = max(self.holds[i] - abs(float(self.x[i, 3])) * rule.lag, 0.0)
-        return held_speeds(self.speeds[i], route.s, int(self.progress[i]), hold, rule.brake)
-
-    def reference_windows(self, index: np.ndarray) -> RefWindow:
-        p, v = self.config.planner, self.config.vehicle
-        self._gate_junctions(index)
-        self._hold_yielding()
-        n, size = len(index), p.window_size
-        xy, yaw, speed, room = np.empty((n, size, 2)), np.empty((n, size)), np.empty((n, size)), np.empty((n, size, 2))
-        steer = np.empty((n, p.horizon if p.steer_reference else 0))
-        for row, i in enumerate(index):
-            progress = int(self.progress[i])
-            self._window_start[i] = progress - p.window_back
-            speeds = self._target_speeds(int(i))
-            window_into(
-                self.routes[i], speeds, progress, p.window_back, v.width, xy[row], yaw[row], speed[row], room[row]
-            )
-            if p.steer_reference:
-                steer[row] = steer_along(
-                    self.routes[i],
-                    speeds,
-                    progress,
-                    abs(float(self.x[i, 3])),  # a reversing car's speed in its flipped state
-                    p.horizon,
-                    v.dt,
-                    v.wheelbase,
-                    v.steer_max,
-                    v.accel_max,
-                )
-        orient = np.where(self.reversing[index], -1.0, 1.0)
-        ref = RefWindow(xy, yaw, speed, room, steer, orient)
-        if not self.reversing.any():
-            return ref
-        knot = np.full(len(self.x), -1, dtype=np.int64)  # a reversing car and the cars of its knot (plan.admm)
-        for i, m in self.manoeuvres.items():
-            if m.reversing:
-                knot[[i, *m.conflicts]] = m.knot
-        return dataclasses.replace(ref, knot=knot[index])
-
     def grouping_snapshot(self) -> GroupingSnapshot:
         """What a grouping sees: the active vehicles (rows in the order of ``active``, as in ``planning_problem``)
         and the whole scene on demand."""
@@ -392,16 +348,27 @@ class World(BackoffManoeuvres):
             out[i] = np.column_stack((np.interp(s, route.s, route.xy[:, 0]), np.interp(s, route.s, route.xy[:, 1])))
         return out
 
-    def planning_problem(self) -> PlanningProblem:
-        """The MPC problem of the active vehicles (rows in the order of ``active``)."""
+    def plan_view(self) -> PlanView:
+        """This round's view for its planning problem (``sim.problem``), after the round's stateful decisions: the
+        junction gate's and the lane changes' holds, and the holds of the cars in a back-off's way."""
         idx = self.active
-        return PlanningProblem(self.planner_states(idx), self.U[idx].copy(), self.reference_windows(idx))
+        self._gate_junctions(idx)
+        self._hold_yielding()
+        knot = None
+        if self.reversing.any():
+            knot = np.full(len(self.x), -1, dtype=np.int64)  # a reversing car and the cars of its knot (plan.admm)
+            for i, m in self.manoeuvres.items():
+                if m.reversing:
+                    knot[[i, *m.conflicts]] = m.knot
+        return PlanView(idx, self.x, self.U, self.routes, self.speeds, self.progress, self.reversing, self.holds, knot)
 
-    def planner_states(self, idx: np.ndarray) -> np.ndarray:
-        """The states ``(len(idx), 4)`` the planner sees: a reversing car's flipped (heading + pi, speed -v), in
-        which the model drives it forwards along its back path (``RefWindow.orient`` -1 keeps its footprint)."""
-        x = self.x[idx].copy()
-        return np.where(self.reversing[idx, None], flip_states(x), x) if self.reversing.any() else x
+    def planning_problem(self) -> PlanningProblem:
+        """The MPC problem of the active vehicles (rows in the order of ``active``): ``build_problem`` of this
+        round's ``plan_view``."""
+        view = self.plan_view()
+        self._window_start[view.index] = self.progress[view.index] - self.config.planner.window_back
+        rule = self.gate.rule if self.gate is not None else GateRule()
+        return build_problem(view, self.config.planner, self.config.vehicle, rule)
 
     def execute(self, plan: PlanResult) -> None:
         """Advance T_e steps along ``plan`` (rows: ``active`` vehicles), recording events and collisions."""
@@ -568,7 +535,7 @@ class World(BackoffManoeuvres):
         before = self._overlap
         for k, t in enumerate(times):
             for p in np.flatnonzero(overlap[k] & ~before):
-                self.collisions.events.append((t, int(a[p]), int(b[p])))
+                self.collisions.events.append(Collision(t, int(a[p]), int(b[p])))
             before = overlap[k]
         self._overlap = before.copy()
         self.collisions.overlap_steps += int(overlap.sum())

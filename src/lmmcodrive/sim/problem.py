@@ -1,0 +1,92 @@
+"""The round's planning problem as a pure function of what the world shows the planner (DESIGN §6).
+
+The world first makes the round's stateful decisions (the junction gate's order, the lane-change and yield holds,
+which cars back off: ``World.plan_view``) and hands them over as a ``PlanView``; ``build_problem`` turns that view
+into the MPC problem and changes nothing: each active car's state (a reversing car's flipped, heading + pi and speed
+-v, so that the model drives it forwards along its back path while ``RefWindow.orient`` -1 keeps its footprint),
+the warm-start inputs, and its reference window along its route, the target speeds brought down to stop where a
+hold says.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from lmmcodrive.config import PlannerConfig, VehicleConfig
+from lmmcodrive.plan.problem import PlanningProblem
+from lmmcodrive.plan.reference import RefWindow, steer_along, window_into
+from lmmcodrive.routing import Route
+from lmmcodrive.sim.junctions import GateRule, held_speeds
+from lmmcodrive.sim.records import flip_states
+
+
+@dataclass(frozen=True)
+class PlanView:
+    """What the planning problem of one round is built from (arrays over the whole fleet, N vehicles).
+
+    Attributes:
+        index: the vehicles that plan this round ``(n,)``, in the problem's row order.
+        x: states ``(N, 4)`` (rear axle x, y [m], yaw [rad], speed [m/s]) in the cars' own frame.
+        U: the last plan's inputs shifted by the executed steps ``(N, T, 2)``, the warm start.
+        routes: each vehicle's route (None: none).
+        speeds: each route's target speed profile [m/s] (None: no route).
+        progress: index of each vehicle's nearest route point ``(N,)``.
+        reversing: the vehicles backing off ``(N,)``, planned in the flipped state.
+        holds: vehicle -> metres along its route ahead at which it must stand this round.
+        knot: each vehicle's knot id while one of its cars reverses, -1 otherwise ``(N,)`` (``plan.admm``); None
+            while no car reverses.
+    """
+
+    index: np.ndarray
+    x: np.ndarray
+    U: np.ndarray
+    routes: list[Route | None]
+    speeds: list[np.ndarray | None]
+    progress: np.ndarray
+    reversing: np.ndarray
+    holds: dict[int, float]
+    knot: np.ndarray | None = None
+
+
+def target_speeds(view: PlanView, i: int, rule: GateRule) -> np.ndarray:
+    """Vehicle ``i``'s target speed profile, brought down to stand at its hold (if it has one)."""
+    if i not in view.holds:
+        return view.speeds[i]
+    route = view.routes[i]
+    # the planners follow a falling target speed about a second late: the profile stops that much earlier
+    hold = max(view.holds[i] - abs(float(view.x[i, 3])) * rule.lag, 0.0)
+    return held_speeds(view.speeds[i], route.s, int(view.progress[i]), hold, rule.brake)
+
+
+def build_problem(view: PlanView, p: PlannerConfig, v: VehicleConfig, rule: GateRule) -> PlanningProblem:
+    """The MPC problem of ``view.index`` (see the module docstring)."""
+    index = view.index
+    n, size = len(index), p.window_size
+    xy, yaw, speed, room = np.empty((n, size, 2)), np.empty((n, size)), np.empty((n, size)), np.empty((n, size, 2))
+    steer = np.empty((n, p.horizon if p.steer_reference else 0))
+    for row, i in enumerate(index):
+        progress = int(view.progress[i])
+        speeds = target_speeds(view, int(i), rule)
+        window_into(view.routes[i], speeds, progress, p.window_back, v.width, xy[row], yaw[row], speed[row], room[row])
+        if p.steer_reference:
+            steer[row] = steer_along(
+                view.routes[i],
+                speeds,
+                progress,
+                abs(float(view.x[i, 3])),  # a reversing car's speed in its flipped state
+                p.horizon,
+                v.dt,
+                v.wheelbase,
+                v.steer_max,
+                v.accel_max,
+            )
+    orient = np.where(view.reversing[index], -1.0, 1.0)
+    ref = RefWindow(xy, yaw, speed, room, steer, orient)
+    if view.knot is not None:
+        ref = dataclasses.replace(ref, knot=view.knot[index])
+    x = view.x[index]  # a copy
+    x = np.where(view.reversing[index, None], flip_states(x), x) if view.reversing.any() else x
+    return PlanningProblem(x, view.U[index].copy(), ref)
