@@ -22,7 +22,7 @@ from pathlib import Path
 
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.frames import load_frames
-from lmmcodrive.experiment.rundir import read_cell_config, read_run_config
+from lmmcodrive.experiment.rundir import RunFiles, read_cell_config, read_run_config
 from lmmcodrive.experiment.runner import FollowUp
 from lmmcodrive.experiment.stats import number
 from lmmcodrive.experiment.tables import NAMES, method_label
@@ -62,7 +62,7 @@ class _Page:
     def __init__(self, run_dir: Path) -> None:
         self.run_dir = run_dir
         self.parts: list[str] = []
-        self.plots = run_dir / "plots"
+        self.plots = RunFiles(run_dir).plots
         self.inlined = 0
         self.linked: list[str] = []
 
@@ -157,17 +157,17 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
     """Write ``report.html`` (and ``plots/*.png``, ``animation.gif``) into a finished run directory."""
     run_dir = Path(run_dir)
     read_run_config(run_dir)  # not a run directory, or a damaged config.yaml, is named here before any work
-    rows = _read_csv(run_dir / "cells.csv")
+    rows = _read_csv(RunFiles(run_dir).cells_csv)
     if not rows:
         raise ConfigError(f"{run_dir}: no cells.csv (not a finished run; finish it with --resume {run_dir})")
     import matplotlib
 
     matplotlib.use("Agg")
     page = _Page(run_dir)
-    meta = read_json(run_dir / "run.json", "run file") if (run_dir / "run.json").is_file() else {}
+    meta = read_json(RunFiles(run_dir).run, "run file") if RunFiles(run_dir).run.is_file() else {}
     experiment = {}
-    if (run_dir / "experiment.yaml").is_file():
-        experiment = read_yaml(run_dir / "experiment.yaml", "experiment file") or {}
+    if RunFiles(run_dir).experiment.is_file():
+        experiment = read_yaml(RunFiles(run_dir).experiment, "experiment file") or {}
     if not isinstance(meta, dict) or not isinstance(experiment, dict):
         raise ConfigError(f"{run_dir}: damaged run.json or experiment.yaml (each holds a mapping)")
     title = f"lmmcodrive report: {experiment.get('name') or run_dir.name}"
@@ -184,9 +184,9 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
     )
     _table1(page, rows)
     _statistics(page, run_dir, rows)
-    requests = {r["cell"]: _read_csv(run_dir / "episodes" / r["cell"] / "requests.csv") for r in rows}
-    rounds = {r["cell"]: _read_csv(run_dir / "episodes" / r["cell"] / "rounds.csv") for r in rows}
-    lmm_logs = {r["cell"]: _read_jsonl(run_dir / "episodes" / r["cell"] / "lmm.jsonl") for r in rows}
+    requests = {r["cell"]: _read_csv(RunFiles(run_dir).cell(r["cell"]).requests) for r in rows}
+    rounds = {r["cell"]: _read_csv(RunFiles(run_dir).cell(r["cell"]).rounds) for r in rows}
+    lmm_logs = {r["cell"]: _read_jsonl(RunFiles(run_dir).cell(r["cell"]).lmm_log) for r in rows}
     _distributions(page, rows, requests)
     _ablation(page, rows, rounds, lmm_logs)
     _timing(page, rows, rounds)
@@ -204,7 +204,7 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
         f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{_e(title)}</title>'
         f'<link rel="icon" href="data:,"><style>{_CSS}</style></head><body>\n{body}\n</body></html>\n'
     )
-    return write_text(run_dir / "report.html", text)
+    return write_text(RunFiles(run_dir).report, text)
 
 
 def _read_jsonl(path: Path) -> list[dict]:
@@ -275,7 +275,7 @@ def _table1(page: _Page, rows: list[dict]) -> None:
 
 def _statistics(page: _Page, run_dir: Path, rows: list[dict]) -> None:
     page.h(2, "Means over episodes with 95 % confidence intervals", "stats")
-    summary = _read_csv(run_dir / "summary.csv")
+    summary = _read_csv(RunFiles(run_dir).summary)
     if summary:
         metrics = [m for m in ("T_atc", "wait_mean", "served", "collisions", "planner_ms_median") if m in summary[0]]
         head = ["setting", "method", "episodes", *metrics]
@@ -290,7 +290,7 @@ def _statistics(page: _Page, run_dir: Path, rows: list[dict]) -> None:
             body.append(line)
         page.table(head, body, "summary")
         page.p("Student's t interval over the episodes (one seed each); n/a with fewer than two episodes.")
-    paired = _read_csv(run_dir / "paired.csv")
+    paired = _read_csv(RunFiles(run_dir).paired)
     if paired:
         page.h(3, "Paired differences on the same episodes (second minus first)")
         head = ["setting", "metric", "methods", "mean difference", "95 % CI", "n", "p (paired t)"]
@@ -439,8 +439,8 @@ def _timing(page: _Page, rows: list[dict], rounds: dict) -> None:
 
 def _bev(page: _Page, run_dir: Path, rows: list[dict], animation: bool) -> None:
     page.h(2, "Bird's-eye views", "bev")
-    recorded = [r for r in rows if (run_dir / "episodes" / r["cell"] / "frames.npz").is_file()]
-    if recorded and not (run_dir / "bev_initial.png").is_file():
+    recorded = [r for r in rows if RunFiles(run_dir).cell(r["cell"]).frames.is_file()]
+    if recorded and not RunFiles(run_dir).bev_initial.is_file():
         save_fig4(run_dir, recorded[0]["cell"])
     pair = sorted(p.name for p in run_dir.glob("bev_*.png") if "-" not in p.stem)
     if pair:
@@ -455,7 +455,7 @@ def _bev(page: _Page, run_dir: Path, rows: list[dict], animation: bool) -> None:
                 page.raw(
                     f"<details><summary>{_e(t.name)}</summary><pre>{_e(t.read_text(encoding='utf-8'))}</pre></details>"
                 )
-    gif = run_dir / "animation.gif"
+    gif = RunFiles(run_dir).animation
     if recorded and animation and not gif.is_file():
         _animate(run_dir, recorded[0]["cell"], gif)
     if gif.is_file():
@@ -469,7 +469,7 @@ def _bev(page: _Page, run_dir: Path, rows: list[dict], animation: bool) -> None:
 
 
 def _stride_note(run_dir: Path) -> str:
-    note = run_dir / "plots" / "animation.json"
+    note = RunFiles(run_dir).animation_note
     if note.is_file():
         k = (read_json(note, "frames note") or {}).get("stride", 1)
         return "round" if k == 1 else f"{k}th round"
@@ -482,7 +482,7 @@ def save_fig4(run_dir: Path, cell: str, frames=None, config=None) -> None:
 
     config = config or read_cell_config(run_dir, cell)
     if frames is None:
-        path = run_dir / "episodes" / cell / "frames.npz"
+        path = RunFiles(run_dir).cell(cell).frames
         if not path.is_file():
             return
         frames = load_frames(path, load_map(config.map.name, step=config.map.step))
@@ -499,7 +499,7 @@ def save_fig4(run_dir: Path, cell: str, frames=None, config=None) -> None:
 def animation_follow_up(run_dir: Path, cells) -> FollowUp | None:
     """The report's animation as pool work (``experiment.runner.FollowUp``): it shows the first cell, which a
     process pool can animate while its last cells run, instead of the report after them."""
-    if not cells or not cells[0].config.render.record or (Path(run_dir) / "animation.gif").is_file():
+    if not cells or not cells[0].config.render.record or RunFiles(run_dir).animation.is_file():
         return None
     return FollowUp(cells[0].name, write_animation_of, (str(run_dir), cells[0].name), "the report's animation")
 
@@ -507,17 +507,17 @@ def animation_follow_up(run_dir: Path, cells) -> FollowUp | None:
 def write_animation_of(run_dir: str, cell: str) -> None:
     """Write ``animation.gif`` of ``cell`` into a run directory (``render.animate`` writes it whole or not at
     all)."""
-    _animate(Path(run_dir), cell, Path(run_dir) / "animation.gif")
+    _animate(Path(run_dir), cell, RunFiles(run_dir).animation)
 
 
 def _animate(run_dir: Path, cell: str, out: Path) -> None:
     config = read_cell_config(run_dir, cell)
-    frames = load_frames(run_dir / "episodes" / cell / "frames.npz", load_map(config.map.name, step=config.map.step))
+    frames = load_frames(RunFiles(run_dir).cell(cell).frames, load_map(config.map.name, step=config.map.step))
     stride = max(1, math.ceil(len(frames) / ANIMATION_FRAMES))
     size = ANIMATION_SIZE
     write_animation(frames[::stride], out, BEVConfig(width=size, height=size, font_size=10), fps=config.render.fps)
-    (run_dir / "plots").mkdir(exist_ok=True)
-    (run_dir / "plots" / "animation.json").write_text(json.dumps({"cell": cell, "stride": stride}) + "\n")
+    RunFiles(run_dir).plots.mkdir(exist_ok=True)
+    RunFiles(run_dir).animation_note.write_text(json.dumps({"cell": cell, "stride": stride}) + "\n")
 
 
 def _decisions(page: _Page, run_dir: Path, rows: list[dict], logs: dict[str, list[dict]]) -> None:
@@ -535,9 +535,9 @@ def _decisions(page: _Page, run_dir: Path, rows: list[dict], logs: dict[str, lis
         )
         for x in lines:
             imgs = "".join(
-                page.image(run_dir / "episodes" / r["cell"] / name, "image shown to the model", 'loading="lazy"')
+                page.image(RunFiles(run_dir).cell(r["cell"]).root / name, "image shown to the model", 'loading="lazy"')
                 for name in x.get("images") or []
-                if (run_dir / "episodes" / r["cell"] / name).is_file()
+                if (RunFiles(run_dir).cell(r["cell"]).root / name).is_file()
             )
             fb = f'<span class="fallback">fallback: {_e(x["fallback"])}</span> ' if x.get("fallback") else ""
             lat = x.get("latency")

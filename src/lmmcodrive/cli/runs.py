@@ -21,19 +21,17 @@ from lmmcodrive.cli.common import (
     _resumed_config,
 )
 from lmmcodrive.errors import ConfigError
-from lmmcodrive.experiment.cells import expected_cell_calls, scenario_key
-from lmmcodrive.experiment.execute import run_experiment
-from lmmcodrive.experiment.grid import comparison, experiment_from_dict, load_experiment, save_experiment
-from lmmcodrive.experiment.rundir import create_run_dir, discard_run_dir, write_run_metadata
-from lmmcodrive.experiment.runner import Execution, preflight
+from lmmcodrive.experiment.cells import expected_cell_calls
+from lmmcodrive.experiment.grid import comparison, experiment_from_dict, load_experiment
+from lmmcodrive.experiment.rundir import RunFiles
 from lmmcodrive.experiment.runner import Progress as RunProgress
-from lmmcodrive.experiment.setup import build_scenario, needs_model, validate
+from lmmcodrive.experiment.setup import needs_model, validate
 from lmmcodrive.files import read_yaml
+from lmmcodrive.job import JobSpec, run_job
 from lmmcodrive.lmm.client import endpoint_host
-from lmmcodrive.lmm.runtime import open_runtime, resolve_base_url
+from lmmcodrive.lmm.runtime import resolve_base_url
 from lmmcodrive.lmm.session import model_failed
-from lmmcodrive.render.mapplot import save_network_png
-from lmmcodrive.report import animation_follow_up, save_fig4, write_report
+from lmmcodrive.report import write_report
 
 
 def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool) -> int:
@@ -46,69 +44,44 @@ def _run_comparison(args: argparse.Namespace, label: str, with_map_picture: bool
 
 
 def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture: bool) -> int:
-    """Run an experiment's cells into a run directory with a progress bar; print Table I and a summary."""
-
+    """Run an experiment's cells into a run directory (``experiment.job``) with a progress bar; print Table I
+    and a line per cell."""
     console = Console(stderr=True, soft_wrap=True)  # a line per message: logs and scripts read them whole
     if experiment.size() > 100:  # building and checking a large grid takes a while: say what is coming
         console.print(f"{experiment.size()} cells: preparing", markup=False, highlight=False)
-    cells = experiment.cells()
-    executor, jobs = _executor(args, len(cells))
-    model_cells = [c for c in cells if needs_model(c.config, c.method)]
-    scenarios = preflight(cells)  # a bad map or a fleet that does not fit stops here, before any directory
-    runtime = None
-    if model_cells:  # fail here, in one line, if the model cannot be asked; describe it
-        runtime = open_runtime(model_cells[0].config.lmm, memory=model_cells[0].config.memory)
-    resume = bool(getattr(args, "resume", None))
-    run_dir, created = None, False
-    try:
-        maps = sorted({Path(c.config.map.name).stem for c in cells})
-        created = args.out is None or not Path(args.out).exists()
-        base_made = args.out is None and not Path(args.runs_dir).exists()
-        run_dir = create_run_dir(args.runs_dir, f"{label}-{'-'.join(maps[:3])}", args.out, resume=resume)
-        _RUNNING["dir"] = run_dir
-        if runtime is not None and runtime.experience is not None:
-            runtime.experience.run = run_dir.name
-        extra = {"lmm": runtime.describe()} if runtime is not None else {}
-        extra["executor"] = {"name": executor, "jobs": jobs, "ray_address": getattr(args, "ray_address", None)}
-        if not resume:
-            write_run_metadata(run_dir, experiment.base, " ".join(["lmmcodrive", *args.argv]), extra)
-            save_experiment(experiment, run_dir / "experiment.yaml")
-        if runtime is not None:
-            _say_calls(console, model_cells, runtime)
-        if with_map_picture:
-            scenario = scenarios.get(scenario_key(cells[0].config)) or build_scenario(cells[0].config)
-            save_network_png(
-                run_dir / "map.png",
-                scenario.network,
-                title=f"{scenario.network.name}: request points",
-                points=scenario.points,
-            )
-        if executor != "serial" and runtime is not None:
-            runtime.close()  # the workers open their own
-            runtime = None
-        results = _run_with_progress(args, experiment, run_dir, executor, jobs, resume, console, runtime, scenarios)
-    except BaseException:
-        if run_dir is not None and not resume and discard_run_dir(run_dir, created):
-            _RUNNING.pop("dir", None)  # nothing finished: no run to resume, and nothing left behind
-            if base_made:
-                with contextlib.suppress(OSError):
-                    Path(args.runs_dir).rmdir()  # the runs directory this command made, if it is empty
-        raise
-    finally:
-        if runtime is not None:
-            runtime.close()
-    if with_map_picture and results:
-        frames = results[0].frames.frames if results[0].frames is not None else None
-        save_fig4(run_dir, cells[0].name, frames, cells[0].config)
-    failed = _print_results(experiment, cells, results, run_dir, label, bool(model_cells))
-    if not getattr(args, "no_report", False):
-        report = write_report(run_dir)
+    executor, jobs = _executor(args, experiment.size())
+    spec = JobSpec(
+        label,
+        args.runs_dir,
+        args.out,
+        resume=bool(getattr(args, "resume", None)),
+        command=" ".join(["lmmcodrive", *args.argv]),
+        executor=executor,
+        jobs=jobs,
+        ray_address=getattr(args, "ray_address", None),
+        map_picture=with_map_picture,
+        report=not getattr(args, "no_report", False),
+    )
+
+    def created(run_dir):
+        if run_dir is None:
+            _RUNNING.pop("dir", None)
+        else:
+            _RUNNING["dir"] = run_dir
+
+    def say(line: str) -> None:
+        console.print(line, markup=False, highlight=False, soft_wrap=True)
+
+    job = run_job(experiment, spec, say, created, lambda run_dir, cells: _progress(console, run_dir, cells, spec))
+    failed = _print_results(job.cells, job.results, job.run_dir, label, bool(job.model_cells))
+    if spec.report:
+        report = write_report(job.run_dir)
         Console(soft_wrap=True).print(f"report: {report}", markup=False, highlight=False)
     if failed:
         console.print(
-            f"lmmcodrive: {len(failed)} of {len(model_cells)} cells that ask the model got no answer from it "
+            f"lmmcodrive: {len(failed)} of {len(job.model_cells)} cells that ask the model got no answer from it "
             f"({', '.join(failed[:3])}{', ...' if len(failed) > 3 else ''}): their rows are the fallback's. "
-            f"'lmmcodrive lmm check' tests the endpoint; --resume {run_dir} runs those cells again",
+            f"'lmmcodrive lmm check' tests the endpoint; --resume {job.run_dir} runs those cells again",
             markup=False,
             highlight=False,
             soft_wrap=True,
@@ -117,27 +90,11 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
     return 0
 
 
-def _say_calls(console, model_cells, runtime) -> None:
-    calls = [expected_cell_calls(c) for c in model_cells]
-    where = runtime.describe()
-    config = model_cells[0].config
-    console.print(
-        f"LMM {where['model']} at {where['endpoint_host'] or '(replay: no network)'}: {len(model_cells)} "
-        f"{'cell asks' if len(model_cells) == 1 else 'cells ask'} it, at most {max(c['schedule'] for c in calls)} "
-        f"scheduling and {max(c['group'] for c in calls)} grouping calls per cell, {sum(c['total'] for c in calls)} "
-        "in all before repairs (cache hits are free; spend guard "
-        f"lmm.max_calls {config.lmm.max_calls}); cache {where['cache'] or 'off'} ({config.lmm.cache_mode})",
-        markup=False,
-        highlight=False,
-        soft_wrap=True,
-    )
-
-
 def _cell_line(run_dir, cell, result, k: int, n: int) -> str:
     """One plain line for a finished cell (logs without a terminal): name, served, collisions, wall time."""
 
     m = result.metrics
-    info = run_dir / "episodes" / cell.name / "cell.json"
+    info = RunFiles(run_dir).cell(cell.name).info
     wall = json.loads(info.read_text(encoding="utf-8")).get("wall_s") if info.is_file() else None
     line = f"[{k}/{n}] {cell.name}: served {m['served']}/{m['requests']}, collisions {m['collisions']}"
     line += f", {wall:.1f} s" if isinstance(wall, (int, float)) else ""
@@ -145,16 +102,18 @@ def _cell_line(run_dir, cell, result, k: int, n: int) -> str:
     return line + (f"; failed: {why}" if why else "")
 
 
-def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, console, runtime, scenarios):
-    cells = experiment.cells()
+@contextlib.contextmanager
+def _progress(console: Console, run_dir: Path, cells: list, spec: JobSpec):
+    """Bars for the run and its running cells on a terminal; a line per finished cell elsewhere."""
     cap = max(c.config.episode.time_cap for c in cells)
     plain = not console.is_terminal  # CI logs, | tee: a line per finished cell instead of bars
     finished = [0]
     started = time.perf_counter()
+    jobs = f"{spec.jobs} job{'s' if spec.jobs > 1 else ''}"
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()]
     columns.append(TimeRemainingColumn())
     with Progress(*columns, console=console, transient=True, disable=plain) as bar:
-        overall = bar.add_task(f"cells ({executor}, {jobs} job{'s' if jobs > 1 else ''})", total=len(cells))
+        overall = bar.add_task(f"cells ({spec.executor}, {jobs})", total=len(cells))
         running: dict[str, int] = {}
 
         def sim_time(name, t):
@@ -174,30 +133,15 @@ def _run_with_progress(args, experiment, run_dir, executor, jobs, resume, consol
                 console.print(_cell_line(run_dir, cell, result, finished[0], len(cells)), markup=False, highlight=False)
 
         if plain:
-            console.print(
-                f"{len(cells)} cells ({executor}, {jobs} job{'s' if jobs > 1 else ''}) into {run_dir}",
-                markup=False,
-                highlight=False,
-            )
-        how = Execution(
-            executor,
-            jobs,
-            resume,
-            RunProgress(cell_done, sim_time),
-            runtime,
-            scenario=next(iter(scenarios.values())) if len(scenarios) == 1 else None,  # built by the preflight
-            ray_address=getattr(args, "ray_address", None),
-            follow_up=None if getattr(args, "no_report", False) else animation_follow_up(run_dir, cells),
-        )
-        results = run_experiment(experiment, run_dir, how)
+            console.print(f"{len(cells)} cells ({spec.executor}, {jobs}) into {run_dir}", markup=False, highlight=False)
+        yield RunProgress(cell_done, sim_time)
     if plain:
         console.print(
             f"{len(cells)} cells done in {time.perf_counter() - started:.0f} s", markup=False, highlight=False
         )
-    return results
 
 
-def _print_results(experiment, cells, results, run_dir, label, asked_model) -> list[str]:
+def _print_results(cells, results, run_dir, label, asked_model) -> list[str]:
     """Print Table I and a line per cell; the names of the cells whose every model decision fell back."""
 
     out = Console(soft_wrap=True)
@@ -213,7 +157,7 @@ def _print_results(experiment, cells, results, run_dir, label, asked_model) -> l
         )
     else:
         out.print("Task completion time [s] per setting", markup=False, highlight=False)
-    print((run_dir / "table1.md").read_text(encoding="utf-8").rstrip(), flush=True)  # a table must not wrap
+    print(RunFiles(run_dir).table1("md").read_text(encoding="utf-8").rstrip(), flush=True)  # a table must not wrap
     failed = []
     for cell, r in zip(cells, results, strict=True):
         m = r.metrics
@@ -264,7 +208,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             dropped = ["FILE"] * bool(args.file) + ["--out"] * bool(args.out)
             dropped += [f"--{d.replace('_', '-')}" for d in flags]
             raise ConfigError(f"--resume uses the run's own experiment.yaml; drop {', '.join(dropped)}")
-        source = Path(args.resume) / "experiment.yaml"
+        source = RunFiles(args.resume).experiment
         if not Path(args.resume).is_dir():
             raise ConfigError(f"--resume {args.resume}: no such directory")
         if not source.is_file():
@@ -281,9 +225,6 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.dry_run:
         return _dry_run(experiment, args)
     return _run_grid(args, experiment, experiment.name, with_map_picture=False)
-
-
-#: the LMM and memory options an experiment takes from the command line (over its base: section)
 
 
 def _dry_run(experiment, args) -> int:

@@ -18,7 +18,7 @@ from lmmcodrive.cli.common import _config
 from lmmcodrive.errors import ConfigError, MapError
 from lmmcodrive.experiment.frames import load_frames
 from lmmcodrive.experiment.preview import run_preview
-from lmmcodrive.experiment.rundir import create_run_dir, read_run_config, write_run_metadata
+from lmmcodrive.experiment.rundir import RunFiles, create_run_dir, read_run_config, write_run_metadata
 from lmmcodrive.lmm.check import check_endpoint
 from lmmcodrive.maps import MAPS_ENV, available_maps, load_map
 from lmmcodrive.render.animate import write_animation
@@ -34,16 +34,16 @@ def cmd_render(args: argparse.Namespace) -> int:
             args.format = out.suffix.lower()[1:]
         else:
             raise ConfigError(f"--out {out}: a .{args.format} file for --format {args.format}")
-    recorded = sorted(p.parent.name for p in (run_dir / "episodes").glob("*/frames.npz"))
+    recorded = sorted(p.parent.name for p in RunFiles(run_dir).episodes.glob("*/frames.npz"))
     if not recorded:
         raise ConfigError(f"{run_dir}: no recorded episodes (run with render.record: true)")
     name = args.episode or recorded[0]
     if name not in recorded:
         raise ConfigError(f"{run_dir}: no recorded episode {name!r}; recorded: {', '.join(recorded)}")
     network = load_map(config.map.name, step=config.map.step)
-    frames = load_frames(run_dir / "episodes" / name / "frames.npz", network)
+    frames = load_frames(RunFiles(run_dir).cell(name).frames, network)
     size = args.size or config.render.animation_size
-    out = out or run_dir / "episodes" / name / f"bev.{args.format}"
+    out = out or RunFiles(run_dir).cell(name).root / f"bev.{args.format}"
     bev = BEVConfig(width=size, height=size, view=args.view, font_size=max(10, size // 64))
     with Progress(transient=True) as progress:
         task = progress.add_task(f"rendering {name}", total=len(frames))

@@ -22,6 +22,7 @@ from lmmcodrive.config import ExperimentConfig, WorldConfig, to_dict
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.episode import EpisodeResult, Scenario, run_episode
 from lmmcodrive.experiment.grid import Cell
+from lmmcodrive.experiment.rundir import CellFiles, RunFiles
 from lmmcodrive.experiment.setup import build_scenario, expected_calls, needs_model
 from lmmcodrive.files import read_json
 from lmmcodrive.lmm.runtime import open_runtime
@@ -40,11 +41,11 @@ WORKER: dict = {}
 
 
 def cell_dir(run_dir: Path, name: str) -> Path:
-    return run_dir / "episodes" / name
+    return RunFiles(run_dir).cell(name).root
 
 
 def partial_cell_dir(run_dir: Path, name: str) -> Path:
-    return run_dir / "episodes" / f".{name}.partial"
+    return RunFiles(run_dir).partial(name).root
 
 
 def _read_rows(path: Path) -> list[dict]:
@@ -60,15 +61,16 @@ def load_cell(run_dir: Path, name: str) -> EpisodeResult | None:
     ``ConfigError`` naming the file when one of them is damaged."""
 
     out = cell_dir(run_dir, name)
-    if not (out / "metrics.json").is_file():
+    files = CellFiles(out)
+    if not files.metrics.is_file():
         return None
-    metrics = read_json(out / "metrics.json", "metrics file")
-    info = read_json(out / "cell.json", "cell file") if (out / "cell.json").is_file() else {}
+    metrics = read_json(files.metrics, "metrics file")
+    info = read_json(files.info, "cell file") if files.info.is_file() else {}
     if not isinstance(metrics, dict) or not isinstance(info, dict):
         raise ConfigError(f"{out}: damaged cell files (metrics.json and cell.json hold JSON objects)")
     method = info.get("method") or name.rsplit("-ep", 1)[0].rsplit("-", 1)[-1]
     episode = int(info.get("episode") or name.rsplit("-ep", 1)[1])
-    return EpisodeResult(method, episode, metrics, _read_rows(out / "requests.csv"), _read_rows(out / "rounds.csv"))
+    return EpisodeResult(method, episode, metrics, _read_rows(files.requests), _read_rows(files.rounds))
 
 
 def _write_rows(path: Path, rows: list[dict]) -> None:
@@ -87,12 +89,13 @@ def write_cell_files(out: Path, cell: Cell, result: EpisodeResult, wall_s: float
     out.mkdir(parents=True, exist_ok=True)
     info = {"name": cell.name, "method": result.method, "episode": result.episode, "values": cell.values,
             "wall_s": wall_s, "host": platform.node(), "pid": os.getpid(), "nice": os.nice(0)}  # fmt: skip
-    (out / "cell.json").write_text(json.dumps(info, indent=2, default=str) + "\n", encoding="utf-8")
-    _write_rows(out / "requests.csv", result.requests)
-    _write_rows(out / "rounds.csv", result.rounds)
+    files = CellFiles(out)
+    files.info.write_text(json.dumps(info, indent=2, default=str) + "\n", encoding="utf-8")
+    _write_rows(files.requests, result.requests)
+    _write_rows(files.rounds, result.rounds)
     if result.frames is not None:
-        result.frames.save(out / "frames.npz")
-    (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n", encoding="utf-8")
+        result.frames.save(files.frames)
+    files.metrics.write_text(json.dumps(result.metrics, indent=2) + "\n", encoding="utf-8")
 
 
 def finish_cell(run_dir: Path, name: str) -> None:
@@ -193,8 +196,8 @@ def run_cell(
     work.mkdir(parents=True)
     session = None
     if needs_model(config, cell.method):
-        session = resources.runtime(config, run).session(cell.name, work / "lmm.jsonl")
-        session.image_dir = work / "images"
+        session = resources.runtime(config, run).session(cell.name, CellFiles(work).lmm_log)
+        session.image_dir = CellFiles(work).images
     planner = make_planner(config.planner, config.vehicle)
     started = time.perf_counter()
     try:

@@ -13,27 +13,16 @@ from scipy.spatial import cKDTree
 from lmmcodrive.config import ExperimentConfig, WorldConfig
 from lmmcodrive.experiment.frames import FrameLog
 from lmmcodrive.experiment.groupings import make_grouping
+from lmmcodrive.experiment.setup import Scenario
 from lmmcodrive.lmm.reflection import Reflector
 from lmmcodrive.lmm.session import LMMSession, empty_metrics
-from lmmcodrive.maps.network import LanePoint, RoadNetwork
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.coupling import CouplingRule, couple
 from lmmcodrive.plan.problem import Planner
-from lmmcodrive.routing import Router
 from lmmcodrive.schedule import Dispatcher, validate_assignment
 from lmmcodrive.sim.demand import generate_requests
 from lmmcodrive.sim.metrics import summarize
 from lmmcodrive.sim.world import World
-
-
-@dataclass(frozen=True)
-class Scenario:
-    """What every episode on a map shares: the network, its router, request points and their distances."""
-
-    network: RoadNetwork
-    router: Router
-    points: list[LanePoint]
-    distances: np.ndarray
 
 
 @dataclass(frozen=True)

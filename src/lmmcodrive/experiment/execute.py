@@ -16,6 +16,7 @@ from pathlib import Path
 
 from lmmcodrive.experiment.episode import EpisodeResult
 from lmmcodrive.experiment.grid import Cell, Experiment, axis_columns
+from lmmcodrive.experiment.rundir import RunFiles
 from lmmcodrive.experiment.runner import Execution, run_cells
 from lmmcodrive.experiment.stats import paired_rows, summary_rows
 from lmmcodrive.experiment.tables import table1_csv, table1_latex, table1_markdown
@@ -97,12 +98,12 @@ def write_tables(run_dir: Path, experiment: Experiment, cells: Sequence[Cell], r
     """cells.csv/.parquet, summary.csv, paired.csv and Table I (one section per setting), each written whole."""
 
     rows = cell_rows(experiment, cells, results)
-    write_rows_csv(run_dir / "cells.csv", rows)
-    write_parquet(run_dir / "cells.parquet", rows)
-    write_rows_csv(run_dir / "summary.csv", summary_rows(rows, setting_keys(rows)))
+    write_rows_csv(RunFiles(run_dir).cells_csv, rows)
+    write_parquet(RunFiles(run_dir).cells_parquet, rows)
+    write_rows_csv(RunFiles(run_dir).summary, summary_rows(rows, setting_keys(rows)))
     keys = setting_keys(rows)
     paired_header = [*keys, "metric", "a", "b", "diff", "ci_low", "ci_high", "n", "p"]  # a one-method run: no pairs
-    write_rows_csv(run_dir / "paired.csv", paired_rows(rows, keys), paired_header)
+    write_rows_csv(RunFiles(run_dir).paired, paired_rows(rows, keys), paired_header)
     groups = settings(rows)
     md, tex = [], []
     for setting in groups:
@@ -113,10 +114,10 @@ def write_tables(run_dir: Path, experiment: Experiment, cells: Sequence[Cell], r
             tex.append(f"% {title}")
         md.append(table1_markdown(members) + "\n")
         tex.append(table1_latex(members))
-    write_text(run_dir / "table1.md", "\n".join(md))
-    write_text(run_dir / "table1.tex", "\n".join(tex))
+    write_text(RunFiles(run_dir).table1("md"), "\n".join(md))
+    write_text(RunFiles(run_dir).table1("tex"), "\n".join(tex))
     if len(groups) == 1:
-        write_text(run_dir / "table1.csv", table1_csv(results))
+        write_text(RunFiles(run_dir).table1("csv"), table1_csv(results))
     else:  # the long table, setting columns first
-        write_rows_csv(run_dir / "table1.csv", rows)
+        write_rows_csv(RunFiles(run_dir).table1("csv"), rows)
     return rows

@@ -36,6 +36,55 @@ def git_revision(path: Path | None = None) -> str | None:
     return rev or None
 
 
+class CellFiles:
+    """The files of one cell's directory (``episodes/<cell>``, or ``episodes/.<cell>.partial`` while it runs)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    metrics = property(lambda self: self.root / "metrics.json", doc="the episode's metrics, written last")
+    info = property(lambda self: self.root / "cell.json", doc="the cell's axis values, seed, wall time")
+    requests = property(lambda self: self.root / "requests.csv", doc="one row per request")
+    rounds = property(lambda self: self.root / "rounds.csv", doc="one row per MPC round")
+    frames = property(lambda self: self.root / "frames.npz", doc="the recorded frames (render.record)")
+    lmm_log = property(lambda self: self.root / "lmm.jsonl", doc="one line per call to the model")
+    images = property(lambda self: self.root / "images", doc="the images sent to the model")
+
+
+class RunFiles:
+    """Every path of a run directory, in one place (``docs/experiments.md`` says what each file holds)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    config = property(lambda self: self.root / "config.yaml", doc="the resolved config")
+    run = property(lambda self: self.root / "run.json", doc="command, version, revision, model, executor")
+    experiment = property(lambda self: self.root / "experiment.yaml", doc="the grid as given, to resume it")
+    map = property(lambda self: self.root / "map.png", doc="the map picture")
+    episodes = property(lambda self: self.root / "episodes", doc="the cells' directories")
+    cells_csv = property(lambda self: self.root / "cells.csv", doc="a row per cell: axes, then every metric")
+    cells_parquet = property(lambda self: self.root / "cells.parquet")
+    summary = property(lambda self: self.root / "summary.csv", doc="mean and 95 % CI per setting and method")
+    paired = property(lambda self: self.root / "paired.csv", doc="differences between methods, paired by episode")
+    report = property(lambda self: self.root / "report.html")
+    plots = property(lambda self: self.root / "plots")
+    animation = property(lambda self: self.root / "animation.gif")
+    animation_note = property(lambda self: self.root / "plots" / "animation.json", doc="its cell and stride")
+    bev_initial = property(lambda self: self.root / "bev_initial.png", doc="Fig. 4's BEV")
+
+    def table1(self, ext: str) -> Path:
+        """Table I as ``md``, ``tex`` or ``csv``."""
+        return self.root / f"table1.{ext}"
+
+    def cell(self, name: str) -> CellFiles:
+        """The files of finished cell ``name``."""
+        return CellFiles(self.episodes / name)
+
+    def partial(self, name: str) -> CellFiles:
+        """The files of cell ``name`` while it runs."""
+        return CellFiles(self.episodes / f".{name}.partial")
+
+
 # what a run directory holds before its first episode finishes (and nothing else)
 SKELETON = ("config.yaml", "run.json", "experiment.yaml", "episodes", "map.png")
 

@@ -46,6 +46,7 @@ from lmmcodrive.experiment.cells import (
 from lmmcodrive.experiment.episode import EpisodeResult, Scenario
 from lmmcodrive.experiment.grid import Cell
 from lmmcodrive.experiment.ray_tasks import run_ray
+from lmmcodrive.experiment.rundir import RunFiles
 from lmmcodrive.lmm.runtime import LMMRuntime
 from lmmcodrive.lmm.session import model_failed
 from lmmcodrive.sim.demand import generate_requests
@@ -186,7 +187,7 @@ def run_cells(cells: Sequence[Cell], run_dir: Path, how: Execution | None = None
             results[cell.name] = done
             if progress.cell_done:
                 progress.cell_done(cell, done)
-    (run_dir / "episodes").mkdir(parents=True, exist_ok=True)
+    RunFiles(run_dir).episodes.mkdir(parents=True, exist_ok=True)
     if todo and how.executor == "serial":
         _run_serial(todo, run_dir, results, progress, how.runtime, how.scenario)
     elif todo and how.executor == "pool":

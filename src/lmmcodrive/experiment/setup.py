@@ -7,17 +7,31 @@ experiment package: the comparison, the grid, the runner and the command line al
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+
+import numpy as np
 
 from lmmcodrive.config import ExperimentConfig, check_ranges
 from lmmcodrive.errors import ConfigError, unknown
-from lmmcodrive.experiment.episode import Scenario
 from lmmcodrive.experiment.groupings import GROUPINGS, MODEL_GROUPINGS
 from lmmcodrive.lmm.runtime import validate_lmm
 from lmmcodrive.maps import load_map
+from lmmcodrive.maps.network import LanePoint, RoadNetwork
 from lmmcodrive.pathfit import make_router
 from lmmcodrive.plan.planner import PLANNERS
+from lmmcodrive.routing import Router
 from lmmcodrive.schedule import DISPATCHERS, MODEL_METHODS
 from lmmcodrive.sim.demand import point_distances, request_points
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """What every episode on a map shares: the network, its router, request points and their distances."""
+
+    network: RoadNetwork
+    router: Router
+    points: list[LanePoint]
+    distances: np.ndarray
 
 
 def validate(config: ExperimentConfig) -> None:
