@@ -88,7 +88,7 @@ def test_components_against_scipy_on_random_graphs():
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    from lmmcodrive.plan.grouping import components
+    from lmmcodrive.graphs import components
 
     rng = np.random.default_rng(8)
     for n in (0, 1, 5, 30):

@@ -73,10 +73,10 @@ from functools import cached_property
 import numpy as np
 
 from lmmcodrive.config import PlannerConfig
+from lmmcodrive.graphs import components
 from lmmcodrive.plan import ilqr, kernels
 from lmmcodrive.plan.collision import EllipseModel
 from lmmcodrive.plan.dynamics import VehicleParams, rollout_applied
-from lmmcodrive.plan.grouping import components
 from lmmcodrive.plan.reference import RefWindow, nearest_on_window
 
 _DEFAULTS = PlannerConfig()  # the user-facing defaults (DESIGN §10) are defined once, in config.py

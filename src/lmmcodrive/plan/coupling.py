@@ -50,9 +50,9 @@ from scipy.spatial import cKDTree
 
 from lmmcodrive.config import PlannerConfig, VehicleConfig
 from lmmcodrive.geometry import wrap_to_pi
+from lmmcodrive.graphs import components
 from lmmcodrive.plan import kernels
 from lmmcodrive.plan.collision import EllipseModel, stand_off
-from lmmcodrive.plan.grouping import components
 from lmmcodrive.plan.problem import PlanningProblem
 from lmmcodrive.plan.reference import RefWindow
 

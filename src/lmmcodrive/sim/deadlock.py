@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lmmcodrive.plan.grouping import components
+from lmmcodrive.graphs import components
 
 
 @dataclass(frozen=True)
