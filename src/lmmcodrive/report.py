@@ -31,6 +31,7 @@ from lmmcodrive.lmm.integrator import schedule_prompt
 from lmmcodrive.maps import load_map
 from lmmcodrive.render.animate import write_animation
 from lmmcodrive.render.bev import BEVConfig, BEVRenderer
+from lmmcodrive.viewer import recorded_cells, write_viewer
 
 INLINE_BYTES = 40_000_000  # pictures are inlined into report.html up to this total; beyond it, linked
 ANIMATION_FRAMES = 300  # at most this many frames in the report's animation (every k-th round)
@@ -180,7 +181,7 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
     page.raw(
         '<nav><a href="#table1">Table I</a><a href="#stats">Statistics</a><a href="#distributions">Distributions</a>'
         '<a href="#ablation">Grouping ablation</a><a href="#timing">Timing</a><a href="#bev">BEV</a>'
-        '<a href="#lmm">LMM decisions</a></nav>'
+        '<a href="#lmm">LMM decisions</a><a href="#viewer">Viewer</a></nav>'
     )
     _table1(page, rows)
     _statistics(page, run_dir, rows)
@@ -192,6 +193,7 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
     _timing(page, rows, rounds)
     _bev(page, run_dir, rows, animation)
     _decisions(page, run_dir, rows, lmm_logs)
+    _viewer(page, run_dir)
     if page.linked:  # past the inline budget: say that the page needs its folder
         page.parts.insert(
             2,
@@ -205,6 +207,21 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
         f'<link rel="icon" href="data:,"><style>{_CSS}</style></head><body>\n{body}\n</body></html>\n'
     )
     return write_text(RunFiles(run_dir).report, text)
+
+
+def _viewer(page: _Page, run_dir: Path) -> None:
+    """``viewer.html`` of the recorded cells (``lmmcodrive view``), and a link to it per cell."""
+    cells = recorded_cells(run_dir)
+    page.h(2, "Episode viewer", "viewer")
+    if not cells:
+        page.p("No episode was recorded (render.record: false), so there is nothing to view.")
+        return
+    write_viewer(run_dir)
+    links = ", ".join(f'<a href="viewer.html#cell={_e(c)}">{_e(c)}</a>' for c in cells)
+    page.p(
+        "Each recorded episode in an interactive page (pan, zoom, timeline, plans, groups, gate holds, knots, "
+        f"collisions, the model's decisions): {links}."
+    )
 
 
 def _read_jsonl(path: Path) -> list[dict]:

@@ -15,6 +15,7 @@ import pytest
 import yaml
 
 from lmmcodrive.cli import main
+from tests.browser import headless_chromium
 from tests.lmm.server import reading_model
 from tests.support import REPO
 
@@ -24,28 +25,7 @@ ARTIFACTS = Path(os.environ.get("LMMCODRIVE_TEST_ARTIFACTS", REPO / "test-artifa
 
 
 def _browser():
-    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
-    driver = shutil.which("chromedriver")
-    if not chromium or not driver:
-        why = "needs Debian's chromium and chromium-driver (apt-get install chromium chromium-driver)"
-        if os.environ.get("CI"):
-            pytest.fail(f"the report test {why}; .ci/run installs them")
-        pytest.skip(f"the report test {why}")
-    webdriver = pytest.importorskip("selenium.webdriver", reason="needs selenium (the test extra)")
-    options = webdriver.ChromeOptions()
-    options.binary_location = chromium
-    for arg in (
-        "--headless=new",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--window-size=1280,2400",
-        "--disable-dev-shm-usage",
-    ):
-        options.add_argument(arg)
-    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    from selenium.webdriver.chrome.service import Service
-
-    return webdriver.Chrome(service=Service(driver), options=options)
+    return headless_chromium()
 
 
 @pytest.fixture(scope="module")

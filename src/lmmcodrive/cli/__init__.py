@@ -5,6 +5,7 @@ Subcommands:
   compare  methods x episodes on any map, with every option
   experiment  a grid from a YAML file (maps x fleet sizes x methods x groupings x planners x seeds x any key)
   report   report.html of a run (also written at the end of run, compare and experiment)
+  view     viewer.html of a run: its recorded episodes in an interactive page, offline
   render   turn a run's recorded episode into an animated GIF or MP4 of BEV frames
   map      load a map, route random trips, write map.png and summary.json
   maps     list the maps ``--map`` can name
@@ -114,6 +115,18 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-animation", action="store_true", help="do not render the animation (it takes a while)")
     rp.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
     rp.set_defaults(func=_command("runs", "cmd_report"))
+
+    vw = sub.add_parser(
+        "view",
+        help="write viewer.html of a run: the recorded episodes in an interactive page (offline, any browser)",
+        description="Write viewer.html into the run directory: every recorded episode (render.record) on its map, "
+        "with pan and zoom, a timeline, layers (plans, groups, coupled pairs, gate holds, knots, collisions), a "
+        "click inspector, charts and the model's decisions. Open it from the file; it loads nothing remote.",
+    )
+    vw.add_argument("run_dir", metavar="RUN_DIR", help="a directory written by run, compare or experiment")
+    vw.add_argument("--episode", metavar="CELL", help="only this cell, e.g. df-ep1 (default: every recorded one)")
+    vw.add_argument("-v", "--verbose", action="store_true", help="log progress and library messages")
+    vw.set_defaults(func=_command("tools", "cmd_view"))
 
     rd = sub.add_parser("render", help="animate a recorded episode of a run (GIF or MP4 of BEV frames)")
     rd.add_argument("run_dir", metavar="RUN_DIR", help="a directory written by run or compare")

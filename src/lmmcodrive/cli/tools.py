@@ -23,6 +23,7 @@ from lmmcodrive.lmm.check import check_endpoint
 from lmmcodrive.maps import MAPS_ENV, available_maps, load_map
 from lmmcodrive.render.animate import write_animation
 from lmmcodrive.render.bev import BEVConfig
+from lmmcodrive.viewer import write_viewer
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -114,4 +115,10 @@ def cmd_maps(args: argparse.Namespace) -> int:
         print(f"{name}\t{where}\t{state}")
     if len(found) == 1:
         print(f"(set {MAPS_ENV} to a directory of .xodr files to name more maps)")
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    page = write_viewer(args.run_dir, args.episode)
+    print(f"wrote {page} (open it in a browser; #cell=NAME picks an episode)")
     return 0

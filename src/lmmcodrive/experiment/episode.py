@@ -157,6 +157,7 @@ def run_episode(
             dispatch_s += time.perf_counter() - t
             next_dispatch += period
         problem = world.planning_problem()
+        active = world.active
         group_s, kinds = 0.0, {"joint": 0, "follow": 0, "ordered": 0}
         if grouping is not None:
             t = time.perf_counter()
@@ -172,6 +173,8 @@ def run_episode(
             problem.ref.orient,
             problem.follow,
         )
+        if frames is not None:
+            frames.add_round(world, active, problem, result)
         world.execute(result)
         if reflector is not None:
             reflector.on_round(world.time, world.grouping_snapshot().scene(), world.collisions.events)

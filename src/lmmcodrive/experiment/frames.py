@@ -2,6 +2,13 @@
 
 Frame 0 is the scene at t = 0 after the first requests are released and before any assignment (the paper's
 "initial BEV"); frame k is the scene after k MPC rounds.
+
+Beside the scenes, the log keeps what the viewer (``lmmcodrive view``) shows of each round's planning, in the same
+file: round k (planned from frame k - 1) has each car's planned positions (every ``PLAN_STRIDE``-th step of the
+horizon, NaN for a parked car), each new route (from the round it is first driven, every ``ROUTE_STRIDE``-th
+point), its group of graph evolution (-1: planned alone), whether the junction or
+lane-change gate held it, whether it was backing off, and the one-way couplings (follower, leader); frame k has
+each car's knot (``sim.deadlock``, -1: none). The episode's collisions are stored as ``(time, a, b)`` rows.
 """
 
 from __future__ import annotations
@@ -13,10 +20,13 @@ import numpy as np
 
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.maps.network import RoadNetwork
+from lmmcodrive.plan.problem import PlanningProblem, PlanResult
 from lmmcodrive.sim.world import World
 from lmmcodrive.snapshot import WorldSnapshot
 
 _FIELDS = ("time", "x", "status", "target_xy", "destination_xy", "lanes")
+PLAN_STRIDE = 2  # a planned position every this many steps of the horizon is kept for the viewer
+ROUTE_STRIDE = 4  # a route point every this many (about a metre apart) is kept for the viewer
 
 
 class FrameLog:
@@ -26,9 +36,44 @@ class FrameLog:
     def __init__(self, distance_frames: tuple[int, ...] = ()) -> None:
         self.frames: list[WorldSnapshot] = []
         self.distance_frames = distance_frames
+        self.plan: list[np.ndarray] = []  # per round (N, P, 2) float32
+        self.group: list[np.ndarray] = []  # per round (N,) int16
+        self.flags: list[np.ndarray] = []  # per round (N,) uint8: 1 held by a gate, 2 backing off
+        self.follow: list[np.ndarray] = []  # per round (F, 2) vehicle ids (follower, leader)
+        self.knot: list[np.ndarray] = []  # per frame (N,) int32
+        self.collisions = np.zeros((0, 3))
+        self.routes: list[tuple[int, int, np.ndarray]] = []  # (round, vehicle, (M, 2) every ROUTE_STRIDE-th point)
+        self._route_of: dict[int, object] = {}
 
     def add(self, world: World) -> None:
+        """The scene now (a frame), and the knots in it."""
         self.frames.append(world.snapshot(with_distances=len(self.frames) in self.distance_frames))
+        knot = np.full(len(world.x), -1, dtype=np.int32)
+        for k in world.deadlocks.open:
+            knot[list(k.members)] = k.id
+        self.knot.append(knot)
+        self.collisions = np.array([tuple(e) for e in world.collisions.events], dtype=float).reshape(-1, 3)
+
+    def add_round(self, world: World, active: np.ndarray, problem: PlanningProblem, result: PlanResult) -> None:
+        """This round's planning, before its plan is executed: ``active`` are the vehicles of ``problem``'s rows."""
+        n = len(world.x)
+        plan = np.full((n, len(range(0, result.X.shape[1], PLAN_STRIDE)), 2), np.nan, dtype=np.float32)
+        plan[active] = result.X[:, ::PLAN_STRIDE, :2]  # a reversing car's flipped state has the same position
+        group = np.full(n, -1, dtype=np.int16)
+        for k, rows in enumerate(problem.groups):
+            if len(rows) > 1:
+                group[active[np.asarray(rows, dtype=int)]] = k
+        flags = np.zeros(n, dtype=np.uint8)
+        flags[[i for i in world.holds if 0 <= i < n]] |= 1
+        flags[world.reversing] |= 2
+        self.plan.append(plan)
+        self.group.append(group)
+        self.flags.append(flags)
+        self.follow.append(active[np.asarray(problem.follow, dtype=int).reshape(-1, 2)])
+        for i, route in enumerate(world.routes):  # a route is kept once, from the round it is first driven
+            if route is not None and self._route_of.get(i) is not route:
+                self._route_of[i] = route
+                self.routes.append((len(self.plan) - 1, i, np.asarray(route.xy[::ROUTE_STRIDE], dtype=np.float32)))
 
     def save(self, path: Path) -> None:
         """Write the frames as arrays; pending requests are padded to the most pending at any frame."""
@@ -45,7 +90,27 @@ class FrameLog:
             request_xy=np.stack([pad(f.request_xy, np.nan, (2,)) for f in self.frames]),
             request_wait=np.stack([pad(f.request_wait, np.nan, ()) for f in self.frames]),
             footprint=np.array([first.vehicle_length, first.vehicle_width, first.center_offset]),
+            **self._rounds(),
         )
+
+    def _rounds(self) -> dict[str, np.ndarray]:
+        """The planning of each round and the knots of each frame, as arrays (none when no round was recorded)."""
+        if not self.plan:
+            return {}
+        counts = [len(f) for f in self.follow]
+        return {
+            "plan": np.stack(self.plan),
+            "group": np.stack(self.group),
+            "flags": np.stack(self.flags),
+            "follow": np.concatenate(self.follow).astype(np.int32).reshape(-1, 2),
+            "follow_count": np.array(counts, dtype=np.int32),
+            "knot": np.stack(self.knot),
+            "collisions": self.collisions,
+            "route_start": np.array([[k, i, len(xy)] for k, i, xy in self.routes], dtype=np.int32).reshape(-1, 3),
+            "route_xy": np.concatenate([xy for _, _, xy in self.routes]).reshape(-1, 2)
+            if self.routes
+            else np.zeros((0, 2)),
+        }
 
 
 def load_frames(path: Path, network: RoadNetwork) -> list[WorldSnapshot]:

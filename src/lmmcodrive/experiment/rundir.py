@@ -49,6 +49,7 @@ class CellFiles:
     frames = property(lambda self: self.root / "frames.npz", doc="the recorded frames (render.record)")
     lmm_log = property(lambda self: self.root / "lmm.jsonl", doc="one line per call to the model")
     images = property(lambda self: self.root / "images", doc="the images sent to the model")
+    view = property(lambda self: self.root / "view.js", doc="the cell's data for viewer.html")
 
 
 class RunFiles:
@@ -67,6 +68,7 @@ class RunFiles:
     summary = property(lambda self: self.root / "summary.csv", doc="mean and 95 % CI per setting and method")
     paired = property(lambda self: self.root / "paired.csv", doc="differences between methods, paired by episode")
     report = property(lambda self: self.root / "report.html")
+    viewer = property(lambda self: self.root / "viewer.html", doc="the episode viewer (lmmcodrive view)")
     plots = property(lambda self: self.root / "plots")
     animation = property(lambda self: self.root / "animation.gif")
     animation_note = property(lambda self: self.root / "plots" / "animation.json", doc="its cell and stride")
