@@ -108,7 +108,7 @@ def test_the_viewer_shows_an_episode_and_answers_the_user(run):
         )
         ActionChains(browser).move_to_element_with_offset(canvas, x - width / 2, y - height / 2).click().perform()
         info = browser.find_element("id", "info").text
-        assert info.startswith(f"V{vehicle} ") and "task:" in info, info
+        assert info.startswith(f"V{vehicle} ") and "task:" in info and "its group's solve:" in info, info
         assert browser.execute_script("return LMMV.state().selected")["id"] == vehicle
         # a layer toggle changes the drawing
         before = _pixels(browser)

@@ -7,7 +7,8 @@ Beside the scenes, the log keeps what the viewer (``lmmcodrive view``) shows of 
 file: round k (planned from frame k - 1) has each car's planned positions (every ``PLAN_STRIDE``-th step of the
 horizon, NaN for a parked car), each new route (from the round it is first driven, every ``ROUTE_STRIDE``-th
 point), its group of graph evolution (-1: planned alone), whether the junction or
-lane-change gate held it, whether it was backing off, and the one-way couplings (follower, leader); frame k has
+lane-change gate held it, whether it was backing off, its group's solve (outer iterations and status), and the
+one-way couplings (follower, leader); frame k has
 each car's knot (``sim.deadlock``, -1: none). The episode's collisions are stored as ``(time, a, b)`` rows.
 """
 
@@ -39,6 +40,9 @@ class FrameLog:
         self.plan: list[np.ndarray] = []  # per round (N, P, 2) float32
         self.group: list[np.ndarray] = []  # per round (N,) int16
         self.flags: list[np.ndarray] = []  # per round (N,) uint8: 1 held by a gate, 2 backing off
+        self.solve_iter: list[np.ndarray] = []  # per round (N,) int16: its group's outer iterations (-1: alone)
+        self.solve_status: list[np.ndarray] = []  # per round (N,) int16 into status_names (-1: alone)
+        self.status_names: list[str] = []
         self.follow: list[np.ndarray] = []  # per round (F, 2) vehicle ids (follower, leader)
         self.knot: list[np.ndarray] = []  # per frame (N,) int32
         self.collisions = np.zeros((0, 3))
@@ -66,9 +70,18 @@ class FrameLog:
         flags = np.zeros(n, dtype=np.uint8)
         flags[[i for i in world.holds if 0 <= i < n]] |= 1
         flags[world.reversing] |= 2
+        solve_iter = np.full(n, -1, dtype=np.int16)
+        solve_status = np.full(n, -1, dtype=np.int16)
+        for rows, iterations, status in result.info.get("solves", ()):
+            if status not in self.status_names:
+                self.status_names.append(status)
+            solve_iter[active[rows]] = iterations
+            solve_status[active[rows]] = self.status_names.index(status)
         self.plan.append(plan)
         self.group.append(group)
         self.flags.append(flags)
+        self.solve_iter.append(solve_iter)
+        self.solve_status.append(solve_status)
         self.follow.append(active[np.asarray(problem.follow, dtype=int).reshape(-1, 2)])
         for i, route in enumerate(world.routes):  # a route is kept once, from the round it is first driven
             if route is not None and self._route_of.get(i) is not route:
@@ -105,6 +118,9 @@ class FrameLog:
             "follow": np.concatenate(self.follow).astype(np.int32).reshape(-1, 2),
             "follow_count": np.array(counts, dtype=np.int32),
             "knot": np.stack(self.knot),
+            "solve_iter": np.stack(self.solve_iter),
+            "solve_status": np.stack(self.solve_status),
+            "status_names": np.array(self.status_names, dtype=str),
             "collisions": self.collisions,
             "route_start": np.array([[k, i, len(xy)] for k, i, xy in self.routes], dtype=np.int32).reshape(-1, 3),
             "route_xy": np.concatenate([xy for _, _, xy in self.routes]).reshape(-1, 2)

@@ -223,6 +223,7 @@ class _GroupPlanner:
             "coupled_pairs": 0,
             "follow_pairs": len(problem.follow),
             "levels": len(levels),
+            "solves": [],  # per group solved: (its rows, outer iterations, status), for the viewer
         }
         iterations = 0
         solved = np.zeros(n, dtype=bool)
@@ -249,6 +250,7 @@ class _GroupPlanner:
                 info["coupled_pairs"] += int(n_pairs)
                 info["status"].append(status)
                 info["group_seconds"].append(secs)
+                info["solves"].append((np.asarray(g, dtype=int), int(it), str(status)))
         info["failed_solves"] = sum(1 for st in info["status"] if str(st).startswith("fallback:"))
         info["retries"] = sum(1 for st in info["status"] if str(st).startswith(("retried:", "retry-kept-first:")))
         return PlanResult(X, U, iterations, time.perf_counter() - t0, tuple(len(g) for g in groups), info)

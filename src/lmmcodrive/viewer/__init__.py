@@ -165,6 +165,7 @@ def cell_data(run_dir: Path, cell: str) -> dict:
         "rounds": series,
         "requests": [{k: _num(r.get(k)) for k in req_cols} for r in requests],
         "decisions": _decisions(files.lmm_log, cell),
+        "solve_status_names": [str(x) for x in d.get("status_names", [])],
     }
     arrays = {
         "time": _b64(d["time"], np.float32),
@@ -184,6 +185,8 @@ def cell_data(run_dir: Path, cell: str) -> dict:
         "collisions": _b64(d["collisions"], np.float32),
         "route_start": _b64(d["route_start"], np.int32),
         "route_xy": _b64(d["route_xy"], np.float32),
+        "solve_iter": _b64(d.get("solve_iter", np.full(d["group"].shape, -1)), np.int16),
+        "solve_status": _b64(d.get("solve_status", np.full(d["group"].shape, -1)), np.int16),
     }
     return {"meta": meta, "arrays": arrays}
 

@@ -595,6 +595,14 @@ const LMMV = (() => {
     return `${len.toFixed(0)} m to (${xy[end].toFixed(1)}, ${xy[end + 1].toFixed(1)}), drawn dashed in cyan`;
   }
 
+  function groupSolve(i, r) {
+    // the ADMM solve of vehicle i's group in round r: its outer iterations and status
+    if (r < 0) return "its group's solve: none yet";
+    const c = S.cell, it = c.a.solve_iter.data[r * c.N + i], st = c.a.solve_status.data[r * c.N + i];
+    if (st < 0) return "its group's solve: planned alone (iLQR)";
+    return `its group's solve: ${it} outer iterations, ${c.meta.solve_status_names[st]}`;
+  }
+
   const fmt = (v) => (isNaN(v) ? "—" : v.toFixed(1) + " s");
 
   function roundRow(t) {
@@ -626,6 +634,7 @@ const LMMV = (() => {
         `route: ${routeText(i, S.last.r)}`,
         `group: ${group >= 0 ? `${group} (${size} cars)` : "planned alone"}${flags & 1 ? "; held by a gate" : ""}` +
           (knot >= 0 ? `; in knot ${knot}` : ""),
+        groupSolve(i, r),
         `round at ${fmt(rr.time[k])}: planner ${(1000 * rr.planner_s[k]).toFixed(1)} ms, ${rr.iterations[k]} iterations` +
           `, ${rr.failed_solves[k]} failed, ${rr.retries[k]} retried`,
         "history:",
