@@ -24,7 +24,7 @@ from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.frames import load_frames
 from lmmcodrive.experiment.rundir import RunFiles, read_cell_config, read_run_config
 from lmmcodrive.experiment.runner import FollowUp
-from lmmcodrive.experiment.stats import number
+from lmmcodrive.experiment.stats import cell_text, number
 from lmmcodrive.experiment.tables import NAMES, method_label
 from lmmcodrive.files import read_json, read_yaml, write_text
 from lmmcodrive.lmm.integrator import schedule_prompt
@@ -49,10 +49,7 @@ def _read_csv(path: Path) -> list[dict]:
 
 
 def _fmt(v, digits: int = 2) -> str:
-    x = number(v)
-    if math.isnan(x):
-        return "n/a" if v is None or isinstance(v, float) or str(v).lower() in ("", "nan") else html.escape(str(v))
-    return f"{x:.{digits}f}"
+    return html.escape(cell_text(v, digits))
 
 
 def _e(text) -> str:

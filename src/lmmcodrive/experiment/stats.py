@@ -39,6 +39,15 @@ def number(v) -> float:
         return math.nan
 
 
+def cell_text(v, digits: int = 2) -> str:
+    """How a table shows a cell: a number to ``digits`` decimals, ``n/a`` for a missing one, other text as it is
+    (Table I's Markdown and LaTeX, and the report's tables)."""
+    x = number(v)
+    if math.isnan(x):
+        return "n/a" if v is None or isinstance(v, float) or str(v).lower() in ("", "nan") else str(v)
+    return f"{x:.{digits}f}"
+
+
 def summary_rows(rows: Sequence[dict], keys: Sequence[str], metrics: Sequence[str] = METRICS) -> list[dict]:
     """Per setting and method: mean, 95 % CI and n over episodes, for each metric present."""
     groups: dict[tuple, list[dict]] = {}

@@ -8,6 +8,7 @@ import math
 from collections.abc import Sequence
 
 from lmmcodrive.experiment.episode import EpisodeResult
+from lmmcodrive.experiment.stats import cell_text
 from lmmcodrive.lmm.session import model_share
 
 COLUMNS = ("T_atc", "T_stc", "T_mtc")
@@ -53,17 +54,13 @@ def _grid(results: Sequence[EpisodeResult]) -> tuple[list[str], list[int], dict]
     return methods, episodes, cell, labels
 
 
-def _fmt(v: float) -> str:
-    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f}"
-
-
 def table1_markdown(results: Sequence[EpisodeResult]) -> str:
     """Markdown table: one row per method, three columns per episode (simulated seconds)."""
     methods, episodes, cell, labels = _grid(results)
     head = ["Method"] + [f"Ep{e} {c}" for e in episodes for c in COLUMNS]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m in methods:
-        vals = [_fmt(cell.get((m, e), {}).get(c, math.nan)) for e in episodes for c in COLUMNS]
+        vals = [cell_text(cell.get((m, e), {}).get(c, math.nan)) for e in episodes for c in COLUMNS]
         lines.append("| " + " | ".join([labels[m], *vals]) + " |")
     return "\n".join(lines)
 
@@ -95,7 +92,7 @@ def table1_latex(results: Sequence[EpisodeResult]) -> str:
         r"\midrule",
     ]
     for m in methods:
-        vals = [_fmt(cell.get((m, e), {}).get(c, math.nan)) for e in episodes for c in COLUMNS]
+        vals = [cell_text(cell.get((m, e), {}).get(c, math.nan)) for e in episodes for c in COLUMNS]
         lines.append(" & ".join([labels[m].replace("%", r"\%"), *vals]) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(lines) + "\n"
