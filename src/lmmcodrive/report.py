@@ -31,7 +31,7 @@ from lmmcodrive.lmm.integrator import schedule_prompt
 from lmmcodrive.maps import load_map
 from lmmcodrive.render.animate import write_animation
 from lmmcodrive.render.bev import BEVConfig, BEVRenderer
-from lmmcodrive.viewer import recorded_cells, write_viewer
+from lmmcodrive.viewer import recorded_cells, viewable, write_viewer
 
 INLINE_BYTES = 40_000_000  # pictures are inlined into report.html up to this total; beyond it, linked
 ANIMATION_FRAMES = 300  # at most this many frames in the report's animation (every k-th round)
@@ -208,10 +208,14 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
 
 def _viewer(page: _Page, run_dir: Path) -> None:
     """``viewer.html`` of the recorded cells (``lmmcodrive view``), and a link to it per cell."""
-    cells = recorded_cells(run_dir)
+    recorded = recorded_cells(run_dir)
+    cells = [c for c in recorded if viewable(run_dir, c)]
     page.h(2, "Episode viewer", "viewer")
-    if not cells:
+    if not recorded:
         page.p("No episode was recorded (render.record: false), so there is nothing to view.")
+        return
+    if not cells:
+        page.p("The episodes were recorded before the viewer existed; run them again to view them.")
         return
     write_viewer(run_dir)
     links = ", ".join(f'<a href="viewer.html#cell={_e(c)}">{_e(c)}</a>' for c in cells)

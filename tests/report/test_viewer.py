@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import time
 
 import pytest
@@ -150,3 +151,26 @@ def test_view_writes_one_cell_and_says_what_is_wrong(run, capsys):
     assert "nope-ep9" in err and cells[0] in err and len(err.strip().splitlines()) == 1
     assert main(["view", str(run / "episodes")]) == 2
     assert "not a run directory" in capsys.readouterr().err
+
+
+def test_a_run_recorded_before_the_viewer_still_gets_its_report(run, tmp_path, capsys):
+    """Frames written before the viewer existed (no round data): the report says so instead of failing, and
+    ``view`` says it in one line."""
+    import numpy as np
+
+    from lmmcodrive.viewer import ROUND_ARRAYS
+
+    old = tmp_path / "old"
+    shutil.copytree(run, old)
+    for path in (old / "episodes").glob("*/frames.npz"):
+        with np.load(path) as z:
+            kept = {k: z[k] for k in z.files if k not in ROUND_ARRAYS}
+        np.savez_compressed(path, **kept)
+    (old / "viewer.html").unlink()
+    assert main(["report", str(old), "--no-animation"]) == 0
+    assert "recorded before the viewer existed" in (old / "report.html").read_text()
+    assert not (old / "viewer.html").exists()
+    capsys.readouterr()
+    assert main(["view", str(old)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "recorded before the viewer existed" in err and len(err.splitlines()) == 1

@@ -107,25 +107,23 @@ class FrameLog:
         )
 
     def _rounds(self) -> dict[str, np.ndarray]:
-        """The planning of each round and the knots of each frame, as arrays (none when no round was recorded)."""
-        if not self.plan:
-            return {}
-        counts = [len(f) for f in self.follow]
+        """The planning of each round and the knots of each frame, as arrays (K rounds, N vehicles; an episode
+        that ended before its first round has K = 0)."""
+        n = len(self.frames[0].vehicle_ids)
+        stack = lambda parts, shape, dtype: np.stack(parts) if parts else np.zeros((0, *shape), dtype=dtype)  # noqa: E731
         return {
-            "plan": np.stack(self.plan),
-            "group": np.stack(self.group),
-            "flags": np.stack(self.flags),
-            "follow": np.concatenate(self.follow).astype(np.int32).reshape(-1, 2),
-            "follow_count": np.array(counts, dtype=np.int32),
-            "knot": np.stack(self.knot),
-            "solve_iter": np.stack(self.solve_iter),
-            "solve_status": np.stack(self.solve_status),
+            "plan": stack(self.plan, (n, 1, 2), np.float32),
+            "group": stack(self.group, (n,), np.int16),
+            "flags": stack(self.flags, (n,), np.uint8),
+            "follow": np.concatenate([np.zeros((0, 2), int), *self.follow]).astype(np.int32).reshape(-1, 2),
+            "follow_count": np.array([len(f) for f in self.follow], dtype=np.int32),
+            "knot": stack(self.knot, (n,), np.int32),
+            "solve_iter": stack(self.solve_iter, (n,), np.int16),
+            "solve_status": stack(self.solve_status, (n,), np.int16),
             "status_names": np.array(self.status_names, dtype=str),
             "collisions": self.collisions,
             "route_start": np.array([[k, i, len(xy)] for k, i, xy in self.routes], dtype=np.int32).reshape(-1, 3),
-            "route_xy": np.concatenate([xy for _, _, xy in self.routes]).reshape(-1, 2)
-            if self.routes
-            else np.zeros((0, 2)),
+            "route_xy": np.concatenate([np.zeros((0, 2), np.float32), *(xy for _, _, xy in self.routes)]),
         }
 
 

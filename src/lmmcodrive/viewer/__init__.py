@@ -196,10 +196,19 @@ def _asset(name: str) -> str:
 
 
 def recorded_cells(run_dir: Path) -> list[str]:
-    """The cells of a run that have frames to show, in the order of ``cells.csv`` (else by name)."""
+    """The cells of a run that have frames, in the order of ``cells.csv`` (else by name)."""
     files = RunFiles(run_dir)
     order = [r["cell"] for r in _read_csv(files.cells_csv)] or sorted(p.name for p in files.episodes.glob("*"))
     return [c for c in order if files.cell(c).frames.is_file()]
+
+
+def viewable(run_dir: Path, cell: str) -> bool:
+    """Whether a recorded cell holds what the viewer shows (cells recorded before the viewer existed do not)."""
+    try:
+        with np.load(RunFiles(run_dir).cell(cell).frames) as z:
+            return all(k in z.files for k in ROUND_ARRAYS)
+    except (OSError, ValueError, EOFError):
+        return False
 
 
 def write_viewer(run_dir: str | Path, cell: str | None = None) -> Path:
@@ -214,7 +223,11 @@ def write_viewer(run_dir: str | Path, cell: str | None = None) -> Path:
         if cell not in cells:
             known = ", ".join(cells[:8]) or "none"
             raise ConfigError(f"--episode {cell}: no recorded cell of that name in {run_dir} (recorded: {known})")
-        cells = [cell]
+        cells = [cell]  # one that cannot be shown says why (cell_data)
+    elif cells:
+        cells = [c for c in cells if viewable(run_dir, c)]
+        if not cells:
+            raise ConfigError(f"{run_dir}: its episodes were recorded before the viewer existed; run them again")
     if not cells:
         raise ConfigError(f"{run_dir}: no recorded cell to show (render.record was off, or nothing finished)")
     maps: dict[str, str] = {}
