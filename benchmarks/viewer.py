@@ -9,7 +9,7 @@ opened in headless Chromium (Debian's chromium and chromium-driver) and draws fr
 the time per drawn frame (mean, p90; at the map's full view and zoomed on the fleet's centre), the frames per
 second that makes, and the frames per second of real playback (requestAnimationFrame at 10x for three seconds).
 
-    python benchmarks/viewer.py [--out benchmarks/results/viewer.json]
+    python benchmarks/viewer.py [--only gridtown,Town10HD] [--time-cap S] [--frames N] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def run(label: str, map_name: str, vehicles: int, extra: dict, record: bool, tmp
     return out, json.loads((cell / "cell.json").read_text())["wall_s"]  # the episode alone, not the process
 
 
-def measure_page(page: Path) -> dict:
+def measure_page(page: Path, frames: int) -> dict:
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
@@ -61,9 +61,9 @@ def measure_page(page: Path) -> dict:
         while not driver.execute_script("return LMMV.state().ready"):
             time.sleep(0.05)
         load_s = time.perf_counter() - t
-        full = driver.execute_script("return LMMV.bench(300)")
+        full = driver.execute_script(f"return LMMV.bench({frames})")
         driver.execute_script("LMMV.seek(30); LMMV.zoomFleet()")
-        zoomed = driver.execute_script("return LMMV.bench(300)")
+        zoomed = driver.execute_script(f"return LMMV.bench({frames})")
         speed = "const s = document.getElementById('speed'); s.value = '10'; s.dispatchEvent(new Event('change'));"
         driver.execute_script(f"LMMV.seek(0); {speed} LMMV.play(true)")
         start = driver.execute_script("return LMMV.state().drawn")
@@ -78,11 +78,18 @@ def measure_page(page: Path) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", help="JSON output path (default benchmarks/results/viewer.json)")
+    parser.add_argument("--only", help="comma-separated episodes to keep (gridtown, Town10HD)")
+    parser.add_argument("--time-cap", type=float, help="episode time cap [simulated s] (default each case's)")
+    parser.add_argument("--frames", type=int, default=300, help="frames drawn per measurement (default 300)")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         for label, map_name, vehicles, extra in CASES:
+            if args.only and label not in args.only.split(","):
+                continue
+            if args.time_cap is not None:
+                extra = {**extra, "episode": {"time_cap": args.time_cap}}
             if map_name != "gridtown":
                 path = shared_map(map_name)
                 if path is None:
@@ -100,7 +107,7 @@ def main() -> None:
                 "map_js_mb": sum(p.stat().st_size for p in (out / "viewer").glob("*.js")) / 1e6,
                 "page_mb": (out / "viewer.html").stat().st_size / 1e6,
             }
-            page = measure_page(out / "viewer.html")
+            page = measure_page(out / "viewer.html", args.frames)
             rows.append(
                 {
                     "episode": f"{label} {vehicles} CAVs",

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.browser import headless_chromium
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -28,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
             ["--map", "gridtown", "--episodes", "1", "--time-cap", "5", "--executors", "serial,pool"],
             {"results"},
         ),
+        ("viewer.py", ["--only", "gridtown", "--time-cap", "20", "--frames", "5"], {"rows"}),
         ("retrieval.py", ["--sizes", "100", "--rounds", "2", "--queries", "2"], {"embedders", "sizes"}),
         (
             "dense.py",
@@ -43,6 +46,8 @@ ROOT = Path(__file__).resolve().parents[1]
     ],
 )
 def test_benchmark_runs_and_writes_json(tmp_path, script, args, keys):
+    if script == "viewer.py":
+        headless_chromium().quit()  # skips (fails on CI) without chromium and its driver, as the page tests do
     out = tmp_path / "result.json"
     done = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / script), *args, "--out", str(out)],
