@@ -79,9 +79,33 @@ def resolve_map(spec: str | os.PathLike | None) -> Path | str:
     raise MapError(f"{text}: no {text}.xodr in {MAPS_ENV}={directory} (maps there: {names})")
 
 
+_LOADED: dict[tuple, RoadNetwork] = {}  # the last few networks this process loaded, by file and version
+_KEEP = 4
+
+
 def load_map(spec: str | os.PathLike | None = None, *, step: float = 1.0) -> RoadNetwork:
-    """Load a road network by name or path (``None``: the built-in town). Raises ``MapError``."""
+    """Load a road network by name or path (``None``: the built-in town). Raises ``MapError``.
+
+    A process loads a map once: a network is never changed after loading, so a second call for the same file
+    (same path, size and modification time) and ``step`` returns the same network (the run's preflight, Fig. 4,
+    the report and the viewer each ask for it)."""
     target = resolve_map(spec)
     if target == BUILTIN_TOWN:
-        return network_from_xodr(generate_town(TownSpec()), BUILTIN_TOWN, f"builtin:{BUILTIN_TOWN}", step=step)
-    return network_from_xodr(read_xodr(target), Path(target).stem, str(target), step=step)
+        key: tuple = (BUILTIN_TOWN, step)
+    else:
+        try:
+            st = os.stat(target)
+        except OSError:
+            st = None  # read_xodr words the error
+        key = (str(target), step, st.st_size, st.st_mtime_ns) if st is not None else ()
+    if key and key in _LOADED:
+        return _LOADED[key]
+    if target == BUILTIN_TOWN:
+        network = network_from_xodr(generate_town(TownSpec()), BUILTIN_TOWN, f"builtin:{BUILTIN_TOWN}", step=step)
+    else:
+        network = network_from_xodr(read_xodr(target), Path(target).stem, str(target), step=step)
+    if key:
+        if len(_LOADED) >= _KEEP:
+            _LOADED.pop(next(iter(_LOADED)))
+        _LOADED[key] = network
+    return network
