@@ -205,8 +205,10 @@ const LMMV = (() => {
       x[p + 3] + alpha * (x[q + 3] - x[p + 3])];
   }
 
-  function corners(xs) {
-    const [L, W, off] = S.cell.meta.footprint;
+  function corners(xs, grow = 1) {
+    // the footprint's corners; ``grow`` enlarges it about its centre (to stay visible when zoomed far out)
+    const [L0, W0, off] = S.cell.meta.footprint;
+    const L = L0 * grow, W = W0 * grow;
     const [x, y, yaw] = xs;
     const c = Math.cos(yaw), s = Math.sin(yaw);
     const cx = x + off * c, cy = y + off * s;
@@ -313,9 +315,10 @@ const LMMV = (() => {
       }
     }
     if (layer("knots")) drawKnots(g, f, poses, px);
-    // cars
+    // cars: drawn at least about 8 pixels long, however far out the view is
+    const grow = Math.max(1, 8 / (m.footprint[0] * v.scale));
     for (let i = 0; i < N; i++) {
-      const pts = corners(poses[i]);
+      const pts = corners(poses[i], grow);
       g.beginPath();
       pts.forEach(([x, y], k) => (k ? g.lineTo(x, y) : g.moveTo(x, y)));
       g.closePath();
