@@ -84,3 +84,18 @@ def write_json(name: str, payload: dict, out: str | None = None) -> Path:
     path.write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
     print(f"wrote {path}")
     return path
+
+
+def demand_world(config, seed: int = 1):
+    """The scenario of ``config``'s map and a ``World`` on it with the demand of ``seed`` (nothing released yet)."""
+    import numpy as np
+
+    from lmmcodrive.config import WorldConfig
+    from lmmcodrive.experiment.setup import build_scenario
+    from lmmcodrive.sim.demand import generate_requests
+    from lmmcodrive.sim.world import World
+
+    sc = build_scenario(config)
+    rng = np.random.default_rng(seed)
+    requests = generate_requests(sc.points, sc.distances, rng, config.demand)
+    return sc, World(sc.network, sc.router, WorldConfig.of(config), requests, rng, sc.points)

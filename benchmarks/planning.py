@@ -31,9 +31,8 @@ import time
 
 import numpy as np
 
-from _common import median, percentile, print_table, shared_map, write_json
-from lmmcodrive.config import ExperimentConfig, WorldConfig, apply_overrides
-from lmmcodrive.experiment.setup import build_scenario
+from _common import demand_world, median, percentile, print_table, shared_map, write_json
+from lmmcodrive.config import ExperimentConfig, apply_overrides
 from lmmcodrive.maps.network import LanePoint
 from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.collision import pair_values
@@ -43,8 +42,6 @@ from lmmcodrive.plan.planner import make_planner
 from lmmcodrive.plan.reference import make_window, stack_windows
 from lmmcodrive.routing import _make_route
 from lmmcodrive.schedule import DistanceFirst
-from lmmcodrive.sim.demand import generate_requests
-from lmmcodrive.sim.world import World
 
 P = VehicleParams()
 SAME = admm.ADMMSettings(tail_time=0.0)  # DESIGN's problem, the one IPOPT solves
@@ -212,16 +209,7 @@ def part2(map_path: str, fleet: int, rounds: int, parallel: str = "batch") -> di
             "demand": {"initial_requests": max(10, fleet // 2)},
         },
     )
-    sc = build_scenario(config)
-    rng = np.random.default_rng(1)
-    world = World(
-        sc.network,
-        sc.router,
-        WorldConfig.of(config),
-        generate_requests(sc.points, sc.distances, rng, config.demand),
-        rng,
-        sc.points,
-    )
+    sc, world = demand_world(config)
     planner = make_planner(config.planner, config.vehicle)
     grouping = ConditionalManhattan(config.vehicle.dt, config.planner.horizon)
     times, sizes, n_pairs = [], [], []

@@ -11,31 +11,17 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
-
-from _common import builtin_and, median, percentile, print_table, write_json
-from lmmcodrive.config import ExperimentConfig, WorldConfig, apply_overrides
-from lmmcodrive.experiment.setup import build_scenario
+from _common import builtin_and, demand_world, median, percentile, print_table, write_json
+from lmmcodrive.config import ExperimentConfig, apply_overrides
 from lmmcodrive.plan.planner import IndependentPlanner
 from lmmcodrive.render.bev import BEVConfig, BEVRenderer
 from lmmcodrive.render.text import decision_message
 from lmmcodrive.schedule import DistanceFirst
-from lmmcodrive.sim.demand import generate_requests
-from lmmcodrive.sim.world import World
 
 
 def scene(map_name: str):
     config = apply_overrides(ExperimentConfig(), {"map": {"name": map_name}})
-    sc = build_scenario(config)
-    rng = np.random.default_rng(1)
-    world = World(
-        sc.network,
-        sc.router,
-        WorldConfig.of(config),
-        generate_requests(sc.points, sc.distances, rng, config.demand),
-        rng,
-        sc.points,
-    )
+    _, world = demand_world(config)
     planner = IndependentPlanner(config.planner, config.vehicle)
     for k in range(20):
         world.release_requests()

@@ -9,6 +9,7 @@ replaces a good file with a broken one.
 from __future__ import annotations
 
 import contextlib
+import csv
 import json
 import os
 from collections.abc import Iterator
@@ -52,6 +53,36 @@ def read_json(path: str | Path, what: str = "JSON file") -> Any:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise ConfigError(f"{path}: damaged {what}, not valid JSON ({exc.msg} at line {exc.lineno})") from None
+
+
+def read_rows(path: str | Path, missing_ok: bool = False) -> list[dict]:
+    """The rows of a CSV table written by a run (a dict per row; an empty file has none); ``ConfigError`` naming
+    the file when it is damaged, or missing unless ``missing_ok``."""
+    path = Path(path)
+    if missing_ok and not path.is_file():
+        return []
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            return list(csv.DictReader(f)) if path.stat().st_size else []
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ConfigError(f"{path}: damaged table, cannot be read ({exc})") from None
+
+
+def read_jsonl(path: str | Path) -> list[dict]:
+    """The records of a JSON-lines log (none when it is missing); a line cut by an interrupted write becomes a
+    record saying so (``fallback: unreadable``), not a silent gap."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        line = line.strip()
+        if line:
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                out.append({"kind": "?", "errors": ["unreadable log line"], "fallback": "unreadable"})
+    return out
 
 
 def make_parent(path: str | Path, flag: str | None = None) -> Path:

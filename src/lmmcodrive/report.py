@@ -12,7 +12,6 @@ answer, retrieved examples, fallback, tokens and latency.
 from __future__ import annotations
 
 import base64
-import csv
 import html
 import io
 import json
@@ -26,7 +25,7 @@ from lmmcodrive.experiment.rundir import RunFiles, read_cell_config, read_run_co
 from lmmcodrive.experiment.runner import FollowUp
 from lmmcodrive.experiment.stats import cell_text, number
 from lmmcodrive.experiment.tables import NAMES, method_label
-from lmmcodrive.files import read_json, read_yaml, write_text
+from lmmcodrive.files import read_json, read_jsonl, read_rows, read_yaml, write_text
 from lmmcodrive.lmm.integrator import schedule_prompt
 from lmmcodrive.maps import load_map
 from lmmcodrive.render.animate import write_animation
@@ -36,16 +35,6 @@ from lmmcodrive.viewer import recorded_cells, viewable, write_viewer
 INLINE_BYTES = 40_000_000  # pictures are inlined into report.html up to this total; beyond it, linked
 ANIMATION_FRAMES = 300  # at most this many frames in the report's animation (every k-th round)
 ANIMATION_SIZE = 360
-
-
-def _read_csv(path: Path) -> list[dict]:
-    if not path.is_file() or path.stat().st_size == 0:
-        return []
-    try:
-        with path.open(newline="", encoding="utf-8") as f:
-            return list(csv.DictReader(f))
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise ConfigError(f"{path}: damaged table, cannot be read ({exc})") from None
 
 
 def _fmt(v, digits: int = 2) -> str:
@@ -155,7 +144,7 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
     """Write ``report.html`` (and ``plots/*.png``, ``animation.gif``) into a finished run directory."""
     run_dir = Path(run_dir)
     read_run_config(run_dir)  # not a run directory, or a damaged config.yaml, is named here before any work
-    rows = _read_csv(RunFiles(run_dir).cells_csv)
+    rows = read_rows(RunFiles(run_dir).cells_csv, missing_ok=True)
     if not rows:
         raise ConfigError(f"{run_dir}: no cells.csv (not a finished run; finish it with --resume {run_dir})")
     import matplotlib
@@ -182,9 +171,9 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
     )
     _table1(page, rows)
     _statistics(page, run_dir, rows)
-    requests = {r["cell"]: _read_csv(RunFiles(run_dir).cell(r["cell"]).requests) for r in rows}
-    rounds = {r["cell"]: _read_csv(RunFiles(run_dir).cell(r["cell"]).rounds) for r in rows}
-    lmm_logs = {r["cell"]: _read_jsonl(RunFiles(run_dir).cell(r["cell"]).lmm_log) for r in rows}
+    requests = {r["cell"]: read_rows(RunFiles(run_dir).cell(r["cell"]).requests, missing_ok=True) for r in rows}
+    rounds = {r["cell"]: read_rows(RunFiles(run_dir).cell(r["cell"]).rounds, missing_ok=True) for r in rows}
+    lmm_logs = {r["cell"]: read_jsonl(RunFiles(run_dir).cell(r["cell"]).lmm_log) for r in rows}
     _distributions(page, rows, requests)
     _ablation(page, rows, rounds, lmm_logs)
     _timing(page, rows, rounds)
@@ -223,20 +212,6 @@ def _viewer(page: _Page, run_dir: Path) -> None:
         "Each recorded episode in an interactive page (pan, zoom, timeline, plans, groups, gate holds, knots, "
         f"collisions, the model's decisions): {links}."
     )
-
-
-def _read_jsonl(path: Path) -> list[dict]:
-    if not path.is_file():
-        return []
-    out = []
-    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
-        line = line.strip()
-        if line:
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:  # a line cut by an interrupted write: shown as such, not dropped silently
-                out.append({"kind": "?", "errors": ["unreadable log line"], "fallback": "unreadable"})
-    return out
 
 
 def _by_setting(rows: list[dict]) -> dict[tuple, list[dict]]:
@@ -293,7 +268,7 @@ def _table1(page: _Page, rows: list[dict]) -> None:
 
 def _statistics(page: _Page, run_dir: Path, rows: list[dict]) -> None:
     page.h(2, "Means over episodes with 95 % confidence intervals", "stats")
-    summary = _read_csv(RunFiles(run_dir).summary)
+    summary = read_rows(RunFiles(run_dir).summary, missing_ok=True)
     if summary:
         metrics = [m for m in ("T_atc", "wait_mean", "served", "collisions", "planner_ms_median") if m in summary[0]]
         head = ["setting", "method", "episodes", *metrics]
@@ -308,7 +283,7 @@ def _statistics(page: _Page, run_dir: Path, rows: list[dict]) -> None:
             body.append(line)
         page.table(head, body, "summary")
         page.p("Student's t interval over the episodes (one seed each); n/a with fewer than two episodes.")
-    paired = _read_csv(RunFiles(run_dir).paired)
+    paired = read_rows(RunFiles(run_dir).paired, missing_ok=True)
     if paired:
         page.h(3, "Paired differences on the same episodes (second minus first)")
         head = ["setting", "metric", "methods", "mean difference", "95 % CI", "n", "p (paired t)"]

@@ -12,11 +12,10 @@ import shutil
 from pathlib import Path
 
 import pytest
-import yaml
 
 from lmmcodrive.cli import main
 from tests.browser import headless_chromium
-from tests.lmm.server import reading_model
+from tests.report.scripted import run_with_scripted_model
 from tests.support import REPO
 
 pytestmark = pytest.mark.slow
@@ -31,37 +30,17 @@ def _browser():
 @pytest.fixture(scope="module")
 def lmm_run(tmp_path_factory):
     """A small grid with LMM scheduling and grouping cells, run through the CLI against a scripted server."""
-    from tests.lmm.conftest import SECRET
-    from tests.lmm.server import ScriptedServer
-
-    tmp = tmp_path_factory.mktemp("report")
-    server = ScriptedServer(reading_model, 300.0)
-    old = {k: os.environ.get(k) for k in ("OPENAI_API_KEY", "XDG_CACHE_HOME", "OPENAI_BASE_URL")}
-    os.environ.update(OPENAI_API_KEY=SECRET, XDG_CACHE_HOME=str(tmp / "xdg"))
-    os.environ.pop("OPENAI_BASE_URL", None)
-    try:
-        exp = {
-            "name": "report-test",
-            "base": {
-                "fleet": {"vehicles": 3},
-                "demand": {"initial_requests": 3, "duration": 10.0, "wave_max": 2},
-                "episode": {"time_cap": 70.0},
-                "lmm": {"base_url": server.url, "group_every": 5},
-            },
-            "grid": {"groupings": ["manhattan", "none", "lmm"], "methods": ["df", "lmm"], "episodes": [1, 2]},
-        }
-        path = tmp / "exp.yaml"
-        path.write_text(yaml.safe_dump(exp))
-        out = tmp / "run"
-        assert main(["experiment", str(path), "--out", str(out), "--jobs", "2"]) == 0
-        return out
-    finally:
-        server.close()
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    exp = {
+        "name": "report-test",
+        "base": {
+            "fleet": {"vehicles": 3},
+            "demand": {"initial_requests": 3, "duration": 10.0, "wave_max": 2},
+            "episode": {"time_cap": 70.0},
+            "lmm": {"group_every": 5},
+        },
+        "grid": {"groupings": ["manhattan", "none", "lmm"], "methods": ["df", "lmm"], "episodes": [1, 2]},
+    }
+    return run_with_scripted_model(tmp_path_factory.mktemp("report"), exp, jobs=2)
 
 
 def test_the_report_loads_offline_and_shows_what_the_run_measured(lmm_run):

@@ -7,16 +7,14 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil
 import time
 
 import pytest
-import yaml
 
 from lmmcodrive.cli import main
 from tests.browser import headless_chromium
-from tests.lmm.server import reading_model
+from tests.report.scripted import run_with_scripted_model
 from tests.report.test_report import ARTIFACTS
 
 pytestmark = pytest.mark.slow
@@ -25,37 +23,16 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     """Two cells on the built-in town, one of them asking a scripted model to schedule, through the CLI."""
-    from tests.lmm.conftest import SECRET
-    from tests.lmm.server import ScriptedServer
-
-    tmp = tmp_path_factory.mktemp("viewer")
-    server = ScriptedServer(reading_model, 300.0)
-    old = {k: os.environ.get(k) for k in ("OPENAI_API_KEY", "XDG_CACHE_HOME", "OPENAI_BASE_URL")}
-    os.environ.update(OPENAI_API_KEY=SECRET, XDG_CACHE_HOME=str(tmp / "xdg"))
-    os.environ.pop("OPENAI_BASE_URL", None)
-    try:
-        exp = {
-            "name": "viewer-test",
-            "base": {
-                "fleet": {"vehicles": 4},
-                "demand": {"initial_requests": 2, "duration": 60.0, "wave_max": 2},
-                "episode": {"time_cap": 150.0},
-                "lmm": {"base_url": server.url},
-            },
-            "grid": {"methods": ["df", "lmm"], "episodes": [1]},
-        }
-        path = tmp / "exp.yaml"
-        path.write_text(yaml.safe_dump(exp))
-        out = tmp / "run"
-        assert main(["experiment", str(path), "--out", str(out), "--jobs", "1"]) == 0
-        return out
-    finally:
-        server.close()
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    exp = {
+        "name": "viewer-test",
+        "base": {
+            "fleet": {"vehicles": 4},
+            "demand": {"initial_requests": 2, "duration": 60.0, "wave_max": 2},
+            "episode": {"time_cap": 150.0},
+        },
+        "grid": {"methods": ["df", "lmm"], "episodes": [1]},
+    }
+    return run_with_scripted_model(tmp_path_factory.mktemp("viewer"), exp, jobs=1)
 
 
 def _cells(run_dir):

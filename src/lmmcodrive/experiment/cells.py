@@ -24,7 +24,7 @@ from lmmcodrive.experiment.episode import EpisodeResult, Scenario, run_episode
 from lmmcodrive.experiment.grid import Cell
 from lmmcodrive.experiment.rundir import CellFiles, RunFiles
 from lmmcodrive.experiment.setup import build_scenario, expected_calls, needs_model
-from lmmcodrive.files import read_json
+from lmmcodrive.files import read_json, read_rows
 from lmmcodrive.lmm.runtime import open_runtime
 from lmmcodrive.plan.planner import make_planner
 from lmmcodrive.schedule import make_dispatcher
@@ -48,14 +48,6 @@ def partial_cell_dir(run_dir: Path, name: str) -> Path:
     return RunFiles(run_dir).partial(name).root
 
 
-def _read_rows(path: Path) -> list[dict]:
-    try:
-        with path.open(newline="", encoding="utf-8") as f:
-            return list(csv.DictReader(f)) if path.stat().st_size else []
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise ConfigError(f"{path}: damaged table, cannot be read ({exc})") from None
-
-
 def load_cell(run_dir: Path, name: str) -> EpisodeResult | None:
     """A finished cell read back (metrics, requests, rounds; no frames), or None if it is not finished;
     ``ConfigError`` naming the file when one of them is damaged."""
@@ -70,7 +62,7 @@ def load_cell(run_dir: Path, name: str) -> EpisodeResult | None:
         raise ConfigError(f"{out}: damaged cell files (metrics.json and cell.json hold JSON objects)")
     method = info.get("method") or name.rsplit("-ep", 1)[0].rsplit("-", 1)[-1]
     episode = int(info.get("episode") or name.rsplit("-ep", 1)[1])
-    return EpisodeResult(method, episode, metrics, _read_rows(files.requests), _read_rows(files.rounds))
+    return EpisodeResult(method, episode, metrics, read_rows(files.requests), read_rows(files.rounds))
 
 
 def _write_rows(path: Path, rows: list[dict]) -> None:

@@ -45,7 +45,7 @@ class FrameLog:
         self.status_names: list[str] = []
         self.follow: list[np.ndarray] = []  # per round (F, 2) vehicle ids (follower, leader)
         self.knot: list[np.ndarray] = []  # per frame (N,) int32
-        self.collisions = np.zeros((0, 3))
+        self._collisions: list = []  # the world's collision log (its events list), read when saving
         self.routes: list[tuple[int, int, np.ndarray]] = []  # (round, vehicle, (M, 2) every ROUTE_STRIDE-th point)
         self._route_of: dict[int, object] = {}
 
@@ -56,7 +56,7 @@ class FrameLog:
         for k in world.deadlocks.open:
             knot[list(k.members)] = k.id
         self.knot.append(knot)
-        self.collisions = np.array([tuple(e) for e in world.collisions.events], dtype=float).reshape(-1, 3)
+        self._collisions = world.collisions.events
 
     def add_round(self, world: World, active: np.ndarray, problem: PlanningProblem, result: PlanResult) -> None:
         """This round's planning, before its plan is executed: ``active`` are the vehicles of ``problem``'s rows."""
@@ -121,7 +121,7 @@ class FrameLog:
             "solve_iter": stack(self.solve_iter, (n,), np.int16),
             "solve_status": stack(self.solve_status, (n,), np.int16),
             "status_names": np.array(self.status_names, dtype=str),
-            "collisions": self.collisions,
+            "collisions": np.array([tuple(e) for e in self._collisions], dtype=float).reshape(-1, 3),
             "route_start": np.array([[k, i, len(xy)] for k, i, xy in self.routes], dtype=np.int32).reshape(-1, 3),
             "route_xy": np.concatenate([np.zeros((0, 2), np.float32), *(xy for _, _, xy in self.routes)]),
         }

@@ -19,19 +19,21 @@ and, between recorded rounds, interpolates the cars at the simulation's step.
 from __future__ import annotations
 
 import base64
-import csv
 import gzip
 import json
+import math
 import re
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
+from lmmcodrive.config import ExperimentConfig
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.frames import PLAN_STRIDE
 from lmmcodrive.experiment.rundir import RunFiles, read_cell_config
-from lmmcodrive.files import write_text
+from lmmcodrive.experiment.stats import number
+from lmmcodrive.files import read_jsonl, read_rows, write_text
 from lmmcodrive.maps import load_map
 from lmmcodrive.maps.network import RoadNetwork
 from lmmcodrive.render.bev import COLOURS
@@ -79,30 +81,10 @@ def map_data(network: RoadNetwork) -> dict:
     }
 
 
-def _read_csv(path: Path) -> list[dict]:
-    if not path.is_file():
-        return []
-    with path.open(newline="", encoding="utf-8") as f:
-        return list(csv.DictReader(f))
-
-
-def _num(v, default=float("nan")) -> float:
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return default
-
-
 def _decisions(path: Path, cell: str) -> list[dict]:
     """The model's decisions of a cell (``lmm.jsonl``), as the page lists them."""
     out = []
-    if not path.is_file():
-        return out
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            x = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # a line cut short by an interrupted run
+    for x in read_jsonl(path):
         reasoning = None
         try:
             answer = json.loads(x.get("response") or "")
@@ -111,7 +93,7 @@ def _decisions(path: Path, cell: str) -> list[dict]:
             pass
         out.append(
             {
-                "time": _num(x.get("time"), 0.0),
+                "time": number(x.get("time")) if math.isfinite(number(x.get("time"))) else 0.0,
                 "kind": x.get("kind"),
                 "model": x.get("model"),
                 "decision": x.get("decision"),
@@ -127,9 +109,10 @@ def _decisions(path: Path, cell: str) -> list[dict]:
     return out
 
 
-def cell_data(run_dir: Path, cell: str) -> dict:
+def cell_data(run_dir: Path, cell: str, config: ExperimentConfig) -> dict:
     """One recorded cell as the page takes it (see the module docstring); ``ConfigError`` when it was not recorded
-    (``render.record: false``) or was recorded before the viewer existed."""
+    (``render.record: false``) or was recorded before the viewer existed. ``config``: the cell's
+    (``read_cell_config``)."""
     files = RunFiles(run_dir).cell(cell)
     if not files.frames.is_file():
         raise ConfigError(f"{cell}: no frames.npz (the cell ran with render.record: false)")
@@ -141,11 +124,10 @@ def cell_data(run_dir: Path, cell: str) -> dict:
     missing = [k for k in ("time", "x", "status", *ROUND_ARRAYS) if k not in d]
     if missing:
         raise ConfigError(f"{files.frames}: recorded before the viewer (no {', '.join(missing)}); run the cell again")
-    config = read_cell_config(run_dir, cell)
-    rounds = _read_csv(files.rounds)
-    requests = _read_csv(files.requests)
+    rounds = read_rows(files.rounds, missing_ok=True)
+    requests = read_rows(files.requests, missing_ok=True)
     keys = ("time", "planner_s", "max_group", "groups", "min_gap", "iterations", "failed_solves", "retries")
-    series = {k: [_num(r.get(k)) for r in rounds] for k in keys}
+    series = {k: [number(r.get(k)) for r in rounds] for k in keys}
     req_cols = ("id", "time", "origin_x", "origin_y", "destination_x", "destination_y", "vehicle", "assign_time",
                 "pickup_time", "dropoff_time")  # fmt: skip
     length, width, offset = (float(v) for v in d["footprint"])
@@ -163,7 +145,7 @@ def cell_data(run_dir: Path, cell: str) -> dict:
         "status_names": list(STATUS_NAMES),
         "colours": {k: "#{:02x}{:02x}{:02x}".format(*v) for k, v in COLOURS.items()},  # the BEV's
         "rounds": series,
-        "requests": [{k: _num(r.get(k)) for k in req_cols} for r in requests],
+        "requests": [{k: number(r.get(k)) for k in req_cols} for r in requests],
         "decisions": _decisions(files.lmm_log, cell),
         "solve_status_names": [str(x) for x in d.get("status_names", [])],
     }
@@ -198,7 +180,9 @@ def _asset(name: str) -> str:
 def recorded_cells(run_dir: Path) -> list[str]:
     """The cells of a run that have frames, in the order of ``cells.csv`` (else by name)."""
     files = RunFiles(run_dir)
-    order = [r["cell"] for r in _read_csv(files.cells_csv)] or sorted(p.name for p in files.episodes.glob("*"))
+    order = [r["cell"] for r in read_rows(files.cells_csv, missing_ok=True)] or sorted(
+        p.name for p in files.episodes.glob("*")
+    )
     return [c for c in order if files.cell(c).frames.is_file()]
 
 
@@ -233,8 +217,8 @@ def write_viewer(run_dir: str | Path, cell: str | None = None) -> Path:
     maps: dict[str, str] = {}
     listed = []
     for name in cells:
-        data = cell_data(run_dir, name)
         config = read_cell_config(run_dir, name)
+        data = cell_data(run_dir, name, config)
         key = _safe(Path(config.map.name).stem)
         if key not in maps:
             network = load_map(config.map.name, step=config.map.step)
