@@ -208,3 +208,24 @@ def test_footprints_touch_is_the_worlds_box_check_and_mirrors_a_reversing_car():
         flipped[1, :, 2] += np.pi
         assert footprints_touch(flipped, np.array([1.0, -1.0, 1.0]), v) == touch
     assert seen == {True, False}
+
+
+def test_a_stop_line_stops_a_car_the_reference_would_drive_on():
+    """``PlanningProblem.stops``: a car held 6 m ahead at 6 m/s (room to stop at 3 m/s^2) keeps its rear axle
+    behind the line although its reference asks for 6 m/s throughout; without the stop it drives on. A standing
+    car placed at the stop line's pose is what keeps it (``Obstacles.with_standing``), solved through the ADMM."""
+    from lmmcodrive.plan.collision import EllipseModel, stand_off
+
+    c = _config(name="admm")
+    planner = make_planner(c.planner, c.vehicle)
+    T, W = c.planner.horizon, c.planner.window_size
+    xy = np.column_stack((np.arange(W) - 5.0, np.zeros(W)))
+    ref = RefWindow(xy[None], np.zeros((1, W)), np.full((1, W), 6.0))
+    x0, U0 = np.array([[0.0, 0.0, 0.0, 6.0]]), np.zeros((1, T, 2))
+    line = 6.0
+    gap = stand_off(EllipseModel(eps=c.planner.collision_margin))
+    held = PlanningProblem(x0, U0, ref, stops=np.array([[0, line + gap, 0.0, 0.0]]))
+    X = planner.plan(held).X
+    assert X[0, :, 0].max() <= line + 0.1 and X[0, -1, 3] < 3.0  # braking, its tail able to stop behind
+    free = planner.plan(PlanningProblem(x0, U0, ref)).X
+    assert free[0, -1, 0] > line + 2.0

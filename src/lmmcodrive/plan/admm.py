@@ -163,6 +163,18 @@ class Obstacles:
         """No obstacle, for a horizon of ``T`` steps and ``J`` tail states."""
         return cls(np.zeros((0, T + 1, 4)), np.zeros((0, J, 4)), np.zeros(0), np.zeros((0, 2), dtype=np.int64))
 
+    def with_standing(self, states: np.ndarray, rows: np.ndarray) -> Obstacles:
+        """These obstacles and cars standing still at ``states: (S, 4)``, the one of row ``rows[k]`` kept clear
+        of by that row alone."""
+        T1, J = self.X.shape[1], self.E.shape[1]
+        first = len(self.X)
+        return Obstacles(
+            np.concatenate((self.X, np.repeat(states[:, None], T1, axis=1))),
+            np.concatenate((self.E, np.repeat(states[:, None], J, axis=1))),
+            np.concatenate((self.orient, np.ones(len(states)))),
+            np.concatenate((self.pairs, np.column_stack((rows, first + np.arange(len(states)))))).astype(np.int64),
+        )
+
     def take(self, rows: np.ndarray) -> Obstacles:
         """The obstacle pairs of the vehicles ``rows`` (an index array; a vehicle may appear more than once),
         renumbered as positions in ``rows``."""

@@ -70,6 +70,17 @@ def _solve_admm_batch(args):
     return out
 
 
+def _alone(problem: PlanningProblem, rows: np.ndarray) -> np.ndarray:
+    """Which of ``rows`` are in no joint group of ``problem`` (a mask): only these keep clear of their stop line
+    through a standing car. In a joint group the window's end holds a car (``sim.problem.stop_line``): a wall
+    there left a follower too close behind it no joint plan, and the two touched (Town02, Hungarian, episode 1)."""
+    joint = np.zeros(len(problem.x0), dtype=bool)
+    for g in problem.groups:
+        if len(g) > 1:
+            joint[np.asarray(g)] = True
+    return ~joint[rows]
+
+
 @functools.lru_cache(maxsize=64)
 def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Every pair ``i < j`` of ``n`` vehicles (``np.triu_indices`` takes 50 us, more than the check itself)."""
@@ -278,8 +289,10 @@ class ADMMPlanner(_GroupPlanner):
         self.model = EllipseModel(eps=planner.collision_margin)
 
     def _solved_alone(self, problem: PlanningProblem) -> np.ndarray:
-        """Followers: they keep clear of their leaders' worst case through the ADMM's obstacle rows."""
-        return np.unique(problem.follow[:, 0])
+        """Followers and held cars: they keep clear of their leaders' plans or worst case and of their stop lines
+        through the ADMM's obstacle rows."""
+        held = problem.stops[:, 0].astype(int)
+        return np.unique(np.concatenate((problem.follow[:, 0], held[_alone(problem, held)])))
 
     def _solve(self, problem, groups, X, solved):
         obstacles = self._obstacles(problem, X, solved)
@@ -291,19 +304,25 @@ class ADMMPlanner(_GroupPlanner):
     def _obstacles(self, problem: PlanningProblem, X: np.ndarray, solved: np.ndarray) -> admm.Obstacles:
         """What each follower of ``problem.follow`` keeps clear of: its leader's plan with that plan's braking tail
         where the leader is already ``solved`` (``X``), else its worst case (braking at full force from now along
-        its reference), and the pairs (follower row, obstacle)."""
+        its reference), and the pairs (follower row, obstacle); and what each held car planned alone keeps clear
+        of: a car standing just beyond its stop line (``PlanningProblem.stops``)."""
         s, T = self.settings, problem.U0.shape[1]
-        if not len(problem.follow):
-            return admm.Obstacles.none(T, len(s.tail_taus))
-        leaders, which = np.unique(problem.follow[:, 1], return_inverse=True)
-        ref = problem.ref.take(leaders)
-        Xo, Eo = worst_case(problem.x0[leaders], ref, T, self.params.dt, s.tail_taus, -self.params.accel_min)
-        known = solved[leaders]
-        if known.any():
-            Xo[known] = X[leaders[known]]
-            Eo[known] = admm.braking_tails(Xo[known, -1], ref.take(np.flatnonzero(known)), s)[0]
-        pairs = np.column_stack((problem.follow[:, 0], which)).astype(np.int64)
-        return admm.Obstacles(Xo, Eo, ref.orient, pairs)
+        obstacles = admm.Obstacles.none(T, len(s.tail_taus))
+        if len(problem.follow):
+            leaders, which = np.unique(problem.follow[:, 1], return_inverse=True)
+            ref = problem.ref.take(leaders)
+            Xo, Eo = worst_case(problem.x0[leaders], ref, T, self.params.dt, s.tail_taus, -self.params.accel_min)
+            known = solved[leaders]
+            if known.any():
+                Xo[known] = X[leaders[known]]
+                Eo[known] = admm.braking_tails(Xo[known, -1], ref.take(np.flatnonzero(known)), s)[0]
+            pairs = np.column_stack((problem.follow[:, 0], which)).astype(np.int64)
+            obstacles = admm.Obstacles(Xo, Eo, ref.orient, pairs)
+        stops = problem.stops[_alone(problem, problem.stops[:, 0].astype(int))]
+        if len(stops):  # a standing car just beyond each stop line of a car planned alone
+            pose = np.column_stack((stops[:, 1:], np.zeros(len(stops))))
+            obstacles = obstacles.with_standing(pose, stops[:, 0].astype(np.int64))
+        return obstacles
 
     def _batch_args(self, problem, groups: list[np.ndarray], obstacles: admm.Obstacles, settings=None):
         idx = np.concatenate(groups)

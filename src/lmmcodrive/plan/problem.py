@@ -23,8 +23,12 @@ from lmmcodrive.plan.reference import RefWindow
 class PlanningProblem:
     """One MPC round: ``x0: (N, 4)``, ``U0: (N, T, 2)``, ``ref`` windows of the N vehicles, ``groups`` (index
     arrays into 0..N-1, empty when the planner should decide or plan each vehicle alone), and ``follow: (F, 2)``,
-    one-way couplings (follower row, leader row; ``plan.coupling``) for a planner that takes them, and the level
-    of each group (``levels: (G,)``; a group is solved after the groups of its leaders; None: all at once)."""
+    one-way couplings (follower row, leader row; ``plan.coupling``) for a planner that takes them, the level
+    of each group (``levels: (G,)``; a group is solved after the groups of its leaders; None: all at once), and
+    ``stops: (S, 4)``, stop lines: a row that must not pass a point this round (a junction or lane-change hold)
+    and the pose ``(x, y, yaw)`` of a standing car just beyond it, which a planner that takes obstacles keeps the
+    row clear of where the row is planned alone (``plan.cooperative``), as a traffic simulator stops a car at a
+    red light behind a virtual standing leader."""
 
     x0: np.ndarray
     U0: np.ndarray
@@ -32,6 +36,7 @@ class PlanningProblem:
     groups: tuple[np.ndarray, ...] = ()
     follow: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=int))
     levels: np.ndarray | None = None
+    stops: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lmmcodrive.config import PlannerConfig, VehicleConfig
+from lmmcodrive.plan.collision import EllipseModel, stand_off
 from lmmcodrive.plan.problem import PlanningProblem
 from lmmcodrive.plan.reference import RefWindow, steer_along, window_into
 from lmmcodrive.routing import Route
@@ -61,9 +62,37 @@ def target_speeds(view: PlanView, i: int, rule: GateRule) -> np.ndarray:
     return held_speeds(view.speeds[i], route.s, int(view.progress[i]), hold, rule.brake)
 
 
+def stop_line(route: Route, progress: int, back: int, hold: float, xy: np.ndarray, yaw: np.ndarray, v: np.ndarray):
+    """End a held car's reference window at its hold point, ``hold`` metres ahead of route point ``progress``:
+    the window's points beyond it repeat it, with target speed 0, as at a route's end."""
+    end = int(np.searchsorted(route.s, route.s[progress] + hold, side="right")) - 1
+    w = max(end - (progress - back), 0)
+    if w + 1 < len(v):
+        xy[w + 1 :] = xy[w]
+        yaw[w + 1 :] = yaw[w]
+        v[w:] = 0.0
+
+
+def stop_pose(route: Route, progress: int, hold: float, gap: float) -> tuple[float, float, float]:
+    """The pose ``(x, y, yaw)`` of a car standing ``gap`` metres beyond the hold point, ``hold`` metres ahead of
+    route point ``progress`` (along the route, then straight on past its end)."""
+    s = float(route.s[progress]) + hold + gap
+    yaw = np.unwrap(route.yaw)
+    if s <= route.length:
+        return (
+            float(np.interp(s, route.s, route.xy[:, 0])),
+            float(np.interp(s, route.s, route.xy[:, 1])),
+            float(np.interp(s, route.s, yaw)),
+        )
+    beyond, (x, y), h = s - route.length, route.xy[-1], float(yaw[-1])
+    return float(x + beyond * np.cos(h)), float(y + beyond * np.sin(h)), h
+
+
 def build_problem(view: PlanView, p: PlannerConfig, v: VehicleConfig, rule: GateRule) -> PlanningProblem:
     """The MPC problem of ``view.index`` (see the module docstring)."""
     index = view.index
+    gap = stand_off(EllipseModel(eps=p.collision_margin))
+    stops = []
     n, size = len(index), p.window_size
     xy, yaw, speed, room = np.empty((n, size, 2)), np.empty((n, size)), np.empty((n, size)), np.empty((n, size, 2))
     steer = np.empty((n, p.horizon if p.steer_reference else 0))
@@ -71,6 +100,10 @@ def build_problem(view: PlanView, p: PlannerConfig, v: VehicleConfig, rule: Gate
         progress = int(view.progress[i])
         speeds = target_speeds(view, int(i), rule)
         window_into(view.routes[i], speeds, progress, p.window_back, v.width, xy[row], yaw[row], speed[row], room[row])
+        if int(i) in view.holds:
+            hold = view.holds[int(i)]
+            stop_line(view.routes[i], progress, p.window_back, hold, xy[row], yaw[row], speed[row])
+            stops.append((row, *stop_pose(view.routes[i], progress, hold, gap)))
         if p.steer_reference:
             steer[row] = steer_along(
                 view.routes[i],
@@ -89,4 +122,4 @@ def build_problem(view: PlanView, p: PlannerConfig, v: VehicleConfig, rule: Gate
         ref = dataclasses.replace(ref, knot=view.knot[index])
     x = view.x[index]  # a copy
     x = np.where(view.reversing[index, None], flip_states(x), x) if view.reversing.any() else x
-    return PlanningProblem(x, view.U[index].copy(), ref)
+    return PlanningProblem(x, view.U[index].copy(), ref, stops=np.array(stops, dtype=float).reshape(-1, 4))
