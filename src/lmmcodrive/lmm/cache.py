@@ -71,11 +71,27 @@ class AnswerCache:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._db = sqlite3.connect(str(self.path), timeout=30.0, isolation_level=None)
-            self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA busy_timeout=30000")
-            self._db.executescript(_SCHEMA)
+            self._open_shared()
         except (OSError, sqlite3.Error) as exc:
             raise ConfigError(f"--lmm-cache {self.path}: cannot open the cache ({exc})") from None
+
+    def _open_shared(self, wait: float = 30.0) -> None:
+        """Write-ahead logging and the tables, retried while another process holds the file: four processes
+        opening one new cache at once under load (the full test suite on two cores) saw "database is locked" from
+        these statements although the connection waits up to 30 s for a lock elsewhere."""
+        deadline = time.monotonic() + wait
+        pause = 0.01
+        while True:
+            try:
+                self._db.execute("PRAGMA journal_mode=WAL")
+                self._db.executescript(_SCHEMA)
+                return
+            except sqlite3.OperationalError as exc:
+                if "locked" not in str(exc) or time.monotonic() > deadline:
+                    raise
+                time.sleep(pause)
+                pause = min(2 * pause, 0.5)
 
     def get(self, key: str) -> dict | None:
         row = self._db.execute("SELECT answer FROM answers WHERE key = ?", (key,)).fetchone()
