@@ -161,6 +161,16 @@ def test_projection_with_heading_picks_the_lane_of_that_direction(town):
     assert router.project(left, yaw=p.yaw + np.pi).segment != seg.index
 
 
+def test_projecting_many_points_at_once_finds_the_lanes_of_one_at_a_time(town, rng):
+    router = Router(town)
+    pts = np.concatenate([s.xy for s in town.segments])
+    xy = pts[rng.choice(len(pts), 60, replace=False)] + rng.normal(0.0, 1.5, (60, 2))
+    yaw = rng.uniform(-np.pi, np.pi, 60)
+    one = [router.project(p, yaw=float(a)).segment for p, a in zip(xy, yaw, strict=True)]
+    assert router.project_segments(xy, yaw).tolist() == one
+    assert router.project_segments(np.zeros((0, 2)), np.zeros(0)).shape == (0,)
+
+
 def test_outside_component_is_a_route_error(town10hd):
     # without lane changes part of Town10HD is outside the component
     network = dataclasses.replace(town10hd, component=town10hd.component_without_changes)

@@ -198,6 +198,17 @@ class Router:
         score = dist + 5.0 * np.abs(wrap_to_pi(self._proj_yaw[idx] - yaw))
         return self._lane_point(int(idx[int(np.argmin(score))]))
 
+    def project_segments(self, xy: np.ndarray, yaw: np.ndarray, k: int = 48) -> np.ndarray:
+        """The segment ``(M,)`` of ``project(xy[j], yaw[j])`` for each of ``xy: (M, 2)``, in one tree query (a
+        frame's lanes)."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        if not len(xy):
+            return np.zeros(0, dtype=int)
+        dist, idx = self._proj_tree.query(xy, k=k)
+        dist, idx = dist.reshape(len(xy), -1), idx.reshape(len(xy), -1)
+        score = dist + 5.0 * np.abs(wrap_to_pi(self._proj_yaw[idx] - np.asarray(yaw, dtype=float)[:, None]))
+        return self._proj_seg[idx[np.arange(len(xy)), np.argmin(score, axis=1)]]
+
     def junction_ids(self, xy: np.ndarray) -> np.ndarray:
         """Junction id ``(M,)`` of the nearest lane to each of ``xy: (M, 2)``; -1 where that lane is no junction."""
         _, idx = self._proj_tree.query(np.asarray(xy, dtype=float))

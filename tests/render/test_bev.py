@@ -165,3 +165,23 @@ def test_graph_variant_draws_paths_and_groups_without_requests(town):
 def test_unknown_view_is_an_error(town):
     with pytest.raises(ValueError, match="view"):
         BEVRenderer().render(snapshot(town, [[0, 0, 0, 0]], [0]), BEVConfig(view="orbit"))
+
+
+@pytest.mark.parametrize("text", ["V0", "R123", "D47", "V9999"])
+def test_a_pasted_label_has_the_pixels_of_one_drawn_in_place(text):
+    """Labels and the legend are drawn once and pasted: their box is opaque and must hold all of their text."""
+    from PIL import Image, ImageDraw
+
+    from lmmcodrive.render.bev import _font, _label_sprite, _text_box
+
+    font = _font(14)
+    left, top, right, bottom = _text_box(font, text)
+    w, h = right - left + 4, bottom - top + 2
+    drawn = Image.new("RGB", (80, 60), COLOURS["road"])
+    draw = ImageDraw.Draw(drawn)
+    draw.rectangle((17, 9, 17 + w, 9 + h), fill=COLOURS["label_bg"], outline=(0, 0, 0))
+    draw.text((17 + 2 - left, 9 + 1 - top), text, fill=COLOURS["label_fg"], font=font)
+    pasted = Image.new("RGB", (80, 60), COLOURS["road"])
+    pasted.paste(_label_sprite(font, text, "RGB"), (17, 9))
+    assert np.array_equal(np.asarray(drawn), np.asarray(pasted))
+    assert (np.asarray(drawn) != COLOURS["road"]).any(axis=-1).sum() == (w + 1) * (h + 1)  # all inside the box

@@ -12,7 +12,6 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy import stats
 
 #: the metrics summarised (lower is better for all but served)
 METRICS = ("T_atc", "T_stc", "T_mtc", "wait_mean", "served", "collisions", "deadlocks", "planner_ms_median")
@@ -27,6 +26,8 @@ def mean_ci(values: Sequence[float], level: float = 0.95) -> tuple[float, float,
     m = float(x.mean())
     if n < 2:
         return m, math.nan, math.nan, 1
+    from scipy import stats  # imported where an interval is asked for: 0.6 s that a one-episode run never needs
+
     half = float(stats.t.ppf(0.5 + level / 2, n - 1) * x.std(ddof=1) / math.sqrt(n))
     return m, m - half, m + half, n
 
@@ -72,6 +73,8 @@ def paired(a: Sequence[float], b: Sequence[float], level: float = 0.95) -> dict:
     mean, lo, hi, n = mean_ci(d, level)
     p = math.nan
     if n >= 2:
+        from scipy import stats
+
         p = 1.0 if float(np.ptp(d)) == 0.0 and mean == 0.0 else float(stats.ttest_1samp(d, 0.0).pvalue)
     return {"diff": mean, "ci_low": lo, "ci_high": hi, "n": n, "p": p}
 

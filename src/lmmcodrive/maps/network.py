@@ -158,9 +158,9 @@ class RoadNetwork:
         """Ids of the junctions that lanes pass through."""
         return frozenset(seg.junction_id for seg in self.segments if seg.is_junction)
 
-    @property
+    @cached_property
     def bounds(self) -> tuple[float, float, float, float]:
-        """``(xmin, ymin, xmax, ymax)`` of all centrelines [m]."""
+        """``(xmin, ymin, xmax, ymax)`` of all centrelines [m] (computed once: every BEV frame asks)."""
         pts = np.concatenate([seg.xy for seg in self.segments])
         return (*pts.min(axis=0), *pts.max(axis=0))
 

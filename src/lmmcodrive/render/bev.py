@@ -119,7 +119,6 @@ class BEVLayout:
     transform: ViewTransform
 
 
-@functools.lru_cache(maxsize=8)
 @functools.lru_cache(maxsize=16)
 def _font(size: int) -> ImageFont.FreeTypeFont:
     return ImageFont.load_default(size=size)
@@ -131,13 +130,24 @@ def _text_box(font: ImageFont.FreeTypeFont, text: str) -> tuple[int, int, int, i
     return ImageDraw.Draw(Image.new("RGB", (1, 1))).textbbox((0, 0), text, font=font)
 
 
+@functools.lru_cache(maxsize=4096)
+def _label_sprite(font: ImageFont.FreeTypeFont, text: str, mode: str) -> Image.Image:
+    """A label as ``_Painter._label`` draws it (its box, outlined, with the text inside), drawn once per text and
+    pasted after: the box is opaque and holds all of the text, so pasting gives the same pixels as drawing."""
+    left, top, right, bottom = _text_box(font, text)
+    w, h = right - left + 4, bottom - top + 2
+    sprite = Image.new(mode, (w + 1, h + 1))
+    draw = ImageDraw.Draw(sprite)
+    draw.rectangle((0, 0, w, h), fill=COLOURS["label_bg"], outline=(0, 0, 0))
+    draw.text((2 - left, 1 - top), text, fill=COLOURS["label_fg"], font=font)
+    return sprite
+
+
 #: Where ``_Painter._label`` tries a label, in order: (du, dv) directions at growing radii [px].
-_LABEL_TRIES = np.array(
-    [
-        (du, dv, radius)
-        for radius in (10, 18, 28, 40, 56, 80)
-        for du, dv in ((1, -1), (1, 1), (-1, -1), (-1, 1), (0, -1.4), (0, 1.4), (1.4, 0), (-1.4, 0))
-    ]
+_LABEL_TRIES = tuple(
+    (float(du), float(dv), float(radius))
+    for radius in (10, 18, 28, 40, 56, 80)
+    for du, dv in ((1, -1), (1, 1), (-1, -1), (-1, 1), (0, -1.4), (0, 1.4), (1.4, 0), (-1.4, 0))
 )
 
 
@@ -346,45 +356,42 @@ class _Painter:
     def _vehicles(self, snap: WorldSnapshot) -> None:
         corners = box_corners(snap.centres, snap.x[:, 2], snap.vehicle_length, snap.vehicle_width)
         px = self.tf.world_to_pixel(corners)
-        for i in range(len(snap.x)):
-            self._obstacle(px[i])
+        lo, hi = np.floor(px.min(axis=1)).astype(int).tolist(), np.ceil(px.max(axis=1)).astype(int).tolist()
+        self.boxes.extend((a[0], a[1], b[0], b[1]) for a, b in zip(lo, hi, strict=True))
+        centres = snap.centres
+        head = np.column_stack((np.cos(snap.x[:, 2]), np.sin(snap.x[:, 2])))
+        noses = self.tf.world_to_pixel(np.stack((centres, centres + 0.5 * snap.vehicle_length * head), axis=1))
+        tips = self.tf.world_to_pixel(centres + (0.5 * snap.vehicle_length + 3.0) * head)
         for i in range(len(snap.x)):
             self.draw.polygon([tuple(p) for p in px[i]], fill=self._fill(snap, i), outline=(0, 0, 0))
-            c = snap.centres[i]
-            head = np.array([np.cos(snap.x[i, 2]), np.sin(snap.x[i, 2])])
-            nose = self.tf.world_to_pixel(np.array([c, c + 0.5 * snap.vehicle_length * head]))
-            self.draw.line([tuple(p) for p in nose], fill=(0, 0, 0), width=2)
+            self.draw.line([tuple(p) for p in noses[i]], fill=(0, 0, 0), width=2)
             if self.config.variant == "graph":
-                tip = self.tf.world_to_pixel(c + (0.5 * snap.vehicle_length + 3.0) * head)
-                self.draw.line([tuple(nose[1]), tuple(tip)], fill=(255, 255, 255), width=2)
+                self.draw.line([tuple(noses[i, 1]), tuple(tips[i])], fill=(255, 255, 255), width=2)
+        anchors = self.tf.world_to_pixel(centres)
         for i in range(len(snap.x)):
-            self._label(f"V{int(snap.vehicle_ids[i])}", self.tf.world_to_pixel(snap.centres[i]))
+            self._label(f"V{int(snap.vehicle_ids[i])}", anchors[i])
 
     def _requests(self, snap: WorldSnapshot) -> None:
         half = max(4.0, 1.75 * self.tf.scale)
-        for xy in snap.request_xy:
-            u, v = self.tf.world_to_pixel(xy)
+        pixels = self.tf.world_to_pixel(np.asarray(snap.request_xy, dtype=float).reshape(-1, 2))
+        for u, v in pixels:
             self.draw.rectangle((u - half, v - half, u + half, v + half), fill=COLOURS["request"], outline=(0, 0, 0))
-            self._obstacle(np.array([[u - half, v - half], [u + half, v + half]]))
-        for rid, xy in zip(snap.request_ids, snap.request_xy, strict=True):
-            self._label(f"R{int(rid)}", self.tf.world_to_pixel(xy))
+            self.boxes.append((math.floor(u - half), math.floor(v - half), math.ceil(u + half), math.ceil(v + half)))
+        for rid, uv in zip(snap.request_ids, pixels, strict=True):
+            self._label(f"R{int(rid)}", uv)
 
     def _targets(self, snap: WorldSnapshot) -> None:
         half = max(4.0, 1.75 * self.tf.scale)
+        targets, destinations = self.tf.world_to_pixel(snap.target_xy), self.tf.world_to_pixel(snap.destination_xy)
         for i in range(len(snap.x)):
             if np.isfinite(snap.target_xy[i]).all():
-                u, v = self.tf.world_to_pixel(snap.target_xy[i])
+                u, v = targets[i]
                 self.draw.rectangle((u - half, v - half, u + half, v + half), outline=COLOURS["assigned"], width=3)
             if np.isfinite(snap.destination_xy[i]).all():
-                u, v = self.tf.world_to_pixel(snap.destination_xy[i])
+                u, v = destinations[i]
                 diamond = [(u, v - half * 1.3), (u + half * 1.3, v), (u, v + half * 1.3), (u - half * 1.3, v)]
                 self.draw.polygon(diamond, outline=COLOURS["destination"], width=3)
-                self._label(f"D{int(snap.vehicle_ids[i])}", np.array([u, v]))
-
-    def _obstacle(self, pixels: np.ndarray) -> None:
-        """Keep labels off the bounding box of ``pixels: (K, 2)`` (a car or a request square)."""
-        lo, hi = np.floor(pixels.min(axis=0)), np.ceil(pixels.max(axis=0))
-        self.boxes.append((int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1])))
+                self._label(f"D{int(snap.vehicle_ids[i])}", destinations[i])
 
     def _label(self, text: str, anchor: np.ndarray) -> None:
         """Place ``text`` near ``anchor`` (pixels) where it overlaps no earlier label; keep it in the image.
@@ -395,22 +402,14 @@ class _Painter:
             return
         left, top, right, bottom = _text_box(self.font, text)
         w, h = right - left + 4, bottom - top + 2
-        du, dv, radius = _LABEL_TRIES.T
-        u0 = u + du * radius - np.where(du < 0, w, np.where(du > 0, 0, w / 2))
-        v0 = v + dv * radius - np.where(dv < 0, h, np.where(dv > 0, 0, h / 2))
-        x0 = np.trunc(np.minimum(np.maximum(u0, 0), W - w)).astype(int)
-        y0 = np.trunc(np.minimum(np.maximum(v0, 0), H - h)).astype(int)
         placed = None
-        if self.boxes:  # the first try whose box overlaps no earlier one
-            B = np.asarray(self.boxes)
-            across = (x0[:, None] < B[:, 2]) & (B[:, 0] < x0[:, None] + w)
-            hit = (across & (y0[:, None] < B[:, 3]) & (B[:, 1] < y0[:, None] + h)).any(axis=1)
-            free = np.flatnonzero(~hit)
-            k = int(free[0]) if len(free) else None
-        else:
-            k = 0
-        if k is not None:
-            placed = (int(x0[k]), int(y0[k]), int(x0[k]) + w, int(y0[k]) + h)
+        for du, dv, radius in _LABEL_TRIES:  # the first try whose box overlaps no earlier one
+            x0 = int(min(max(u + du * radius - (w if du < 0 else 0 if du > 0 else w / 2), 0), W - w))
+            y0 = int(min(max(v + dv * radius - (h if dv < 0 else 0 if dv > 0 else h / 2), 0), H - h))
+            x1, y1 = x0 + w, y0 + h
+            if not any(x0 < b2 and b0 < x1 and y0 < b3 and b1 < y1 for b0, b1, b2, b3 in self.boxes):
+                placed = (x0, y0, x1, y1)
+                break
         if placed is None:  # crowded: accept an overlap rather than drop the id
             u0 = int(min(max(u + 10, 0), W - w))
             v0 = int(min(max(v - 10 - h, 0), H - h))
@@ -418,27 +417,37 @@ class _Painter:
         cu, cv = 0.5 * (placed[0] + placed[2]), 0.5 * (placed[1] + placed[3])
         if math.hypot(cu - u, cv - v) > 14:
             self.draw.line([(u, v), (cu, cv)], fill=COLOURS["label_bg"], width=1)
-        self.draw.rectangle(placed, fill=COLOURS["label_bg"], outline=(0, 0, 0))
-        self.draw.text((placed[0] + 2 - left, placed[1] + 1 - top), text, fill=COLOURS["label_fg"], font=self.font)
+        self.img.paste(_label_sprite(self.font, text, self.img.mode), placed[:2])
         self.boxes.append(placed)
         self.labels[text] = placed
 
     def _legend(self) -> tuple[int, int, int, int]:
-        entries = [("free", "free CAV"), ("assigned", "assigned CAV"), ("occupied", "occupied CAV")]
-        if self.config.variant == "schedule":
-            entries += [("request", "request R<id>"), ("destination", "destination D<id>")]
-        font = _font(max(10, self.config.font_size - 2))
-        line = font.size + 6
-        width = 10 + 18 + max(int(self.draw.textlength(t, font=font)) for _, t in entries) + 10
-        height = 8 + line * len(entries)
+        sprite = _legend_sprite(self.config.variant, self.config.font_size, self.img.mode)
+        width, height = sprite.width - 1, sprite.height - 1
         x0, y1 = 6, self.img.size[1] - 6
-        y0 = y1 - height
-        self.draw.rectangle((x0, y0, x0 + width, y1), fill=(255, 255, 255), outline=(0, 0, 0))
-        for k, (colour, text) in enumerate(entries):
-            y = y0 + 6 + k * line
-            self.draw.rectangle((x0 + 8, y + 2, x0 + 22, y + line - 6), fill=COLOURS[colour], outline=(0, 0, 0))
-            self.draw.text((x0 + 28, y), text, fill=(0, 0, 0), font=font)
-        return (x0, y0, x0 + width, y1)
+        self.img.paste(sprite, (x0, y1 - height))
+        return (x0, y1 - height, x0 + width, y1)
+
+
+@functools.lru_cache(maxsize=16)
+def _legend_sprite(variant: str, font_size: int, mode: str) -> Image.Image:
+    """The colour legend, boxed (drawn once per variant and size, then pasted: its box is opaque)."""
+    entries = [("free", "free CAV"), ("assigned", "assigned CAV"), ("occupied", "occupied CAV")]
+    if variant == "schedule":
+        entries += [("request", "request R<id>"), ("destination", "destination D<id>")]
+    font = _font(max(10, font_size - 2))
+    line = font.size + 6
+    draw = ImageDraw.Draw(Image.new(mode, (1, 1)))
+    width = 10 + 18 + max(int(draw.textlength(t, font=font)) for _, t in entries) + 10
+    height = 8 + line * len(entries)
+    sprite = Image.new(mode, (width + 1, height + 1))
+    draw = ImageDraw.Draw(sprite)
+    draw.rectangle((0, 0, width, height), fill=(255, 255, 255), outline=(0, 0, 0))
+    for k, (colour, text) in enumerate(entries):
+        y = 6 + k * line
+        draw.rectangle((8, y + 2, 22, y + line - 6), fill=COLOURS[colour], outline=(0, 0, 0))
+        draw.text((28, y), text, fill=(0, 0, 0), font=font)
+    return sprite
 
 
 _DEFAULT = BEVRenderer()

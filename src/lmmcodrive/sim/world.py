@@ -257,7 +257,8 @@ class World(BackoffManoeuvres):
                 req = self._by_id[int(self.task[i])]
                 p = req.origin if self.status[i] == Status.ASSIGNED else req.destination
                 (target if self.status[i] == Status.ASSIGNED else dest)[i] = (p.x, p.y)
-        lanes = np.array([tuple(self.network.segments[self._lane_point(i).segment].lane_id) for i in range(n)])
+        on = self.router.project_segments(self.x[:, :2], self.x[:, 2])  # one tree query for the fleet
+        lanes = np.array([tuple(self.network.segments[k].lane_id) for k in on])
         reqs = [self._by_id[r] for r in self.pending]
         dist = free_distance
         if dist is None and with_distances:
