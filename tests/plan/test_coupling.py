@@ -144,3 +144,30 @@ def test_a_leader_not_yet_solved_counts_by_its_worst_case():
     plan = np.repeat(x0[None], 16, axis=0).transpose(1, 0, 2)  # a leader standing where it is
     solved = planner._obstacles(problem, plan, np.array([False, True]))
     assert np.allclose(solved.X[0], plan[1]) and unsolved.pairs.tolist() == solved.pairs.tolist() == [[0, 0]]
+
+
+def _held(ref, row, metres):
+    """``ref`` with row ``row``'s window ending ``metres`` ahead of its start, as a stop line ends it."""
+    xy, yaw, v = ref.xy.copy(), ref.yaw.copy(), ref.v.copy()
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy[row], axis=0), axis=1))])
+    end = int(np.searchsorted(s, metres, side="right")) - 1
+    xy[row, end + 1 :], yaw[row, end + 1 :], v[row, end:] = xy[row, end], yaw[row, end], 0.0
+    return dataclasses.replace(ref, xy=xy, yaw=yaw, v=v)
+
+
+def test_a_follower_too_close_behind_a_held_car_is_ordered_after_it():
+    # 6 m behind, 5 m/s against 2 m/s: too close to follow by its leader's worst case, so the pair was joint and
+    # the solve could push the held car past its line; held 8 m ahead, the leader stands there at the latest
+    x0, _, ref = scenario([(0, 0), (6, 0)], [(1, 0), (1, 0)], [5, 2])
+    free = classify(x0, ref, _all_pairs(2), RULE)
+    assert free.joint == 1 and len(free.follow) == 0
+    ref = _held(ref, 1, 8.0)
+    assert classify(x0, ref, _all_pairs(2), RULE).joint == 1  # not told which car is held
+    held = classify(x0, ref, _all_pairs(2), RULE, held=np.array([False, True]))
+    assert held.follow.tolist() == [[0, 1]] and held.kinds["ordered"] == 1 and held.joint == 0
+    level = {int(g[0]): int(k) for g, k in zip(held.groups, held.levels, strict=True)}
+    assert level[1] < level[0]  # the held car is planned first, then its follower against its plan
+    # a follower that could not stop behind the line either stays joint
+    x0, _, ref = scenario([(0, 0), (6, 0)], [(1, 0), (1, 0)], [9, 2])
+    too_fast = classify(x0, _held(ref, 1, 2.0), _all_pairs(2), RULE, held=np.array([False, True]))
+    assert too_fast.joint == 1 and len(too_fast.follow) == 0

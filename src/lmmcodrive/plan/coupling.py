@@ -130,7 +130,8 @@ def candidate_pairs(groups: tuple[np.ndarray, ...]) -> np.ndarray:
 def _path_pieces(x0: np.ndarray, ref: RefWindow, rule: CouplingRule):
     """Each car's path piece: its footprint axis now (rear, centre, front) and its reference from ``rear`` behind
     to its reach ahead. Returns the points ``(K, 2)``, their owner ``(K,)``, their arc position ahead of the car's
-    rear axle ``(K,)`` [m] (footprint points: 0) and the reference heading there ``(K,)``."""
+    rear axle ``(K,)`` [m] (footprint points: 0), the reference heading there ``(K,)``, and how far ahead of its
+    rear axle each car's window ends ``(N,)`` [m] (a held car's: its stop line, ``sim.problem.stop_line``)."""
     n, w = ref.yaw.shape
     seg = np.linalg.norm(np.diff(ref.xy, axis=1), axis=-1)
     s = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)
@@ -154,17 +155,24 @@ def _path_pieces(x0: np.ndarray, ref: RefWindow, rule: CouplingRule):
         np.concatenate([np.repeat(np.arange(n), 3), owner]),
         np.concatenate([np.zeros(3 * n), ahead]),
         np.concatenate([np.repeat(heading, 3), yaw]),
+        s_rel[:, -1],
     )
 
 
-def classify(x0: np.ndarray, ref: RefWindow, candidates: np.ndarray, rule: CouplingRule = CouplingRule()) -> Coupling:
+def classify(
+    x0: np.ndarray,
+    ref: RefWindow,
+    candidates: np.ndarray,
+    rule: CouplingRule = CouplingRule(),
+    held: np.ndarray | None = None,
+) -> Coupling:
     """Classify the linked pairs ``candidates: (P, 2)`` of vehicles ``x0: (N, 4)`` on reference windows ``ref``
-    (module docstring)."""
+    (module docstring); ``held``: the rows that stop at a stop line this round (``PlanningProblem.stops``)."""
     n = len(x0)
     candidates = np.asarray(candidates, dtype=int).reshape(-1, 2)
     if n == 0 or not len(candidates):
         return Coupling(tuple(np.array([i]) for i in range(n)), np.zeros((0, 2), dtype=int), 0, 0)
-    points, owner, ahead, yaw = _path_pieces(x0, ref, rule)
+    points, owner, ahead, yaw, window_end = _path_pieces(x0, ref, rule)
     tree = cKDTree(points)
     close = tree.query_pairs(rule.path_gap, output_type="ndarray")
     close = close[owner[close[:, 0]] != owner[close[:, 1]]]
@@ -190,19 +198,29 @@ def classify(x0: np.ndarray, ref: RefWindow, candidates: np.ndarray, rule: Coupl
     # a follower must be able to stop behind wherever its leader could stop
     v = np.maximum(x0[:, 3], 0.0)
     room = rule.stand_off + (v[:, None] ** 2 - v[None, :] ** 2) / (2.0 * rule.brake) - rule.gap_slack
+    # behind a held leader: the leader stops at its line whatever the follower does, so a follower that can stop
+    # behind the line is ordered after it, however close it is now (joint, the follower would push it on)
+    behind_held = on_path & ~on_path.T & (gap < room)
+    if held is not None and held.any():
+        line = gap + np.maximum(window_end, 0.0)[None, :]  # follower i to where its leader j stands at the latest
+        behind_held &= held[None, :] & (line >= rule.stand_off + v[:, None] ** 2 / (2.0 * rule.brake) - rule.gap_slack)
+    else:
+        behind_held[:] = False
     on_path &= gap >= room
     i, j = candidates[:, 0], candidates[:, 1]
     special = (ref.orient[i] < 0) | (ref.orient[j] < 0) | ((ref.knot[i] >= 0) & (ref.knot[i] == ref.knot[j]))
     i_follows = on_path[i, j] & ~on_path[j, i] & ~special
     j_follows = on_path[j, i] & ~on_path[i, j] & ~special
+    i_after_held = behind_held[i, j] & ~special
+    j_after_held = behind_held[j, i] & ~special
     # crossing or merging paths: the car that can stop short of the conflict and would reach it later yields
-    rest = near[i, j] & ~i_follows & ~j_follows & ~special
+    rest = near[i, j] & ~i_follows & ~j_follows & ~i_after_held & ~j_after_held & ~special
     si, sj = conflict[i, j], conflict[j, i]
     stop_i = si - rule.front - v[i] ** 2 / (2.0 * rule.brake) > rule.gap_slack
     stop_j = sj - rule.front - v[j] ** 2 / (2.0 * rule.brake) > rule.gap_slack
     ti, tj = si / np.maximum(v[i], 1.0), sj / np.maximum(v[j], 1.0)
-    i_yields = rest & stop_i & (~stop_j | (ti > tj) | ((ti == tj) & (i > j)))
-    j_yields = rest & stop_j & ~i_yields
+    i_yields = (rest & stop_i & (~stop_j | (ti > tj) | ((ti == tj) & (i > j)))) | i_after_held
+    j_yields = (rest & stop_j & ~i_yields) | j_after_held
     ordered = np.concatenate([np.column_stack((i, j))[i_yields], np.column_stack((j, i))[j_yields]])
     follow = np.concatenate([np.column_stack((i, j))[i_follows], np.column_stack((j, i))[j_follows]])
     one_way = i_follows | j_follows | i_yields | j_yields
@@ -291,5 +309,7 @@ def couple(problem: PlanningProblem, groups: tuple[np.ndarray, ...], rule: Coupl
     if rule is None:
         joint = len(candidate_pairs(groups))
         return replace(problem, groups=groups), Coupling(groups, np.zeros((0, 2), dtype=int), joint, 0)
-    coupling = classify(problem.x0, problem.ref, candidate_pairs(groups), rule)
+    held = np.zeros(len(problem.x0), dtype=bool)
+    held[problem.stops[:, 0].astype(int)] = True
+    coupling = classify(problem.x0, problem.ref, candidate_pairs(groups), rule, held)
     return replace(problem, groups=coupling.groups, follow=coupling.follow, levels=coupling.levels), coupling
