@@ -85,6 +85,13 @@ def read_jsonl(path: str | Path) -> list[dict]:
     return out
 
 
+def user_cache_dir() -> Path:
+    """The project's directory in the user's cache (``$XDG_CACHE_HOME/lmmcodrive``, else ``~/.cache/lmmcodrive``):
+    the LMM's answers, the memory store, the generated town's OpenDRIVE text."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "lmmcodrive"
+
+
 def make_parent(path: str | Path, flag: str | None = None) -> Path:
     """Create the directory ``path`` goes into; ``ConfigError`` naming ``flag`` (or the path) when it cannot be."""
     path = Path(path)

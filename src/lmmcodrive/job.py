@@ -12,6 +12,7 @@ empty); one interrupted later keeps its finished cells for ``--resume``.
 from __future__ import annotations
 
 import contextlib
+import functools
 from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
@@ -22,12 +23,12 @@ from lmmcodrive.experiment.episode import EpisodeResult
 from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import Cell, Experiment, save_experiment
 from lmmcodrive.experiment.rundir import RunFiles, create_run_dir, discard_run_dir, write_run_metadata
-from lmmcodrive.experiment.runner import Execution, Progress, preflight
+from lmmcodrive.experiment.runner import Aside, Execution, Progress, preflight
 from lmmcodrive.experiment.setup import build_scenario, needs_model
 from lmmcodrive.lmm.runtime import LMMRuntime, open_runtime
 from lmmcodrive.lmm.session import model_failed
 from lmmcodrive.render.mapplot import save_network_png
-from lmmcodrive.report import animation_follow_up, save_fig4
+from lmmcodrive.report import animate_aside, animation_follow_up, save_fig4
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,7 @@ class JobResult:
     results: list[EpisodeResult]
     model_cells: list[Cell]
     failed: list[str]
+    animation: Aside | None = None  # the report's animation, rendering in another process (report.animate_aside)
 
 
 def calls_line(model_cells: list[Cell], runtime: LMMRuntime) -> str:
@@ -99,7 +101,7 @@ def run_job(
     runtime = None
     if model_cells:  # fail here, in one line, if the model cannot be asked
         runtime = open_runtime(model_cells[0].config.lmm, memory=model_cells[0].config.memory)
-    run_dir, made = None, False
+    run_dir, made, picture = None, False, None
     try:
         maps = sorted({Path(c.config.map.name).stem for c in cells})
         made = spec.out is None or not Path(spec.out).exists()
@@ -118,7 +120,8 @@ def run_job(
         if spec.map_picture:
             scenario = scenarios.get(scenario_key(cells[0].config)) or build_scenario(cells[0].config)
             title = f"{scenario.network.name}: request points"
-            save_network_png(RunFiles(run_dir).map, scenario.network, title=title, points=scenario.points)
+            draw = functools.partial(save_network_png, title=title, points=scenario.points)
+            picture = Aside(draw, (RunFiles(run_dir).map, scenario.network), "the map picture")  # beside the cells
         if spec.executor != "serial" and runtime is not None:
             runtime.close()  # the workers open their own
             runtime = None
@@ -135,6 +138,8 @@ def run_job(
             )
             results = run_experiment(experiment, run_dir, how)
     except BaseException:
+        if picture is not None:
+            picture.cancel()
         if run_dir is not None and not spec.resume and discard_run_dir(run_dir, made):
             created(None)  # nothing finished: no run to resume, and nothing left behind
             if base_made:
@@ -144,8 +149,11 @@ def run_job(
     finally:
         if runtime is not None:
             runtime.close()
+    animation = animate_aside(run_dir, [c.name for c in cells]) if spec.report else None  # beside Fig. 4
+    if picture is not None:
+        picture.wait()
     if spec.map_picture and results:
         frames = results[0].frames.frames if results[0].frames is not None else None
         save_fig4(run_dir, cells[0].name, frames, cells[0].config)
     failed = [c.name for c, r in zip(cells, results, strict=True) if model_failed(r.metrics) is not None]
-    return JobResult(run_dir, cells, results, model_cells, failed)
+    return JobResult(run_dir, cells, results, model_cells, failed, animation)

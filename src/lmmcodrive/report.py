@@ -22,7 +22,7 @@ from pathlib import Path
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.frames import load_frames
 from lmmcodrive.experiment.rundir import RunFiles, read_cell_config, read_run_config
-from lmmcodrive.experiment.runner import FollowUp
+from lmmcodrive.experiment.runner import Aside, FollowUp
 from lmmcodrive.experiment.stats import cell_text, number
 from lmmcodrive.experiment.tables import NAMES, method_label
 from lmmcodrive.files import read_json, read_jsonl, read_rows, read_yaml, write_text
@@ -140,8 +140,9 @@ def _setting_label(row: dict) -> str:
     return ", ".join(parts)
 
 
-def write_report(run_dir: str | Path, animation: bool = True) -> Path:
-    """Write ``report.html`` (and ``plots/*.png``, ``animation.gif``) into a finished run directory."""
+def write_report(run_dir: str | Path, animation: bool = True, animator: Aside | None = None) -> Path:
+    """Write ``report.html`` (and ``plots/*.png``, ``animation.gif``) into a finished run directory; ``animator``:
+    the animation, already rendering (``animate_aside``)."""
     run_dir = Path(run_dir)
     read_run_config(run_dir)  # not a run directory, or a damaged config.yaml, is named here before any work
     rows = read_rows(RunFiles(run_dir).cells_csv, missing_ok=True)
@@ -169,6 +170,8 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
         '<a href="#ablation">Grouping ablation</a><a href="#timing">Timing</a><a href="#bev">BEV</a>'
         '<a href="#lmm">LMM decisions</a><a href="#viewer">Viewer</a></nav>'
     )
+    if animation and animator is None:  # drawn on another core while the figures are drawn here
+        animator = animate_aside(run_dir, [r["cell"] for r in rows])
     _table1(page, rows)
     _statistics(page, run_dir, rows)
     requests = {r["cell"]: read_rows(RunFiles(run_dir).cell(r["cell"]).requests, missing_ok=True) for r in rows}
@@ -177,7 +180,7 @@ def write_report(run_dir: str | Path, animation: bool = True) -> Path:
     _distributions(page, rows, requests)
     _ablation(page, rows, rounds, lmm_logs)
     _timing(page, rows, rounds)
-    _bev(page, run_dir, rows, animation)
+    _bev(page, run_dir, rows, animation, animator)
     _decisions(page, run_dir, rows, lmm_logs)
     _viewer(page, run_dir)
     if page.linked:  # past the inline budget: say that the page needs its folder
@@ -430,8 +433,19 @@ def _timing(page: _Page, rows: list[dict], rounds: dict) -> None:
     page.figure(fig, "timing", f"Planner time per MPC round, episode {first} of each setting and method")
 
 
-def _bev(page: _Page, run_dir: Path, rows: list[dict], animation: bool) -> None:
+def animate_aside(run_dir: Path, cells: list[str]) -> Aside | None:
+    """The report's animation (of the first of ``cells`` that was recorded) rendering in another process
+    (``experiment.runner.Aside``) while the caller goes on; None when it exists already or nothing was recorded."""
+    recorded = [c for c in cells if RunFiles(run_dir).cell(c).frames.is_file()]
+    if not recorded or RunFiles(run_dir).animation.is_file():
+        return None
+    return Aside(write_animation_of, (str(run_dir), recorded[0]), "the report's animation")
+
+
+def _bev(page: _Page, run_dir: Path, rows: list[dict], animation: bool, animator: Aside | None) -> None:
     page.h(2, "Bird's-eye views", "bev")
+    if animator is not None:
+        animator.wait()
     recorded = [r for r in rows if RunFiles(run_dir).cell(r["cell"]).frames.is_file()]
     if recorded and not RunFiles(run_dir).bev_initial.is_file():
         save_fig4(run_dir, recorded[0]["cell"])

@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -18,7 +19,7 @@ import yaml
 from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import experiment_from_dict
 from lmmcodrive.experiment.rundir import write_run_metadata
-from lmmcodrive.experiment.runner import Execution, FollowUp
+from lmmcodrive.experiment.runner import Aside, Execution, FollowUp
 from lmmcodrive.report import animation_follow_up, write_report
 
 pytestmark = pytest.mark.slow
@@ -242,3 +243,39 @@ def test_the_pool_animates_the_first_cell_behind_the_others(tmp_path, caplog):
         run_experiment(experiment, tmp_path / "again", Execution(executor="pool", jobs=2, follow_up=failing))
     assert (tmp_path / "again" / "table1.md").is_file()
     assert any("a picture after" in r.getMessage() and "disk full" in r.getMessage() for r in caplog.records)
+
+
+def _note_pid(path: str, only_in: int = -1) -> None:  # an Aside's work: says which process did it
+    if only_in >= 0 and os.getpid() != only_in:
+        raise OSError(f"{path}: disk full")
+    Path(path).write_text(str(os.getpid()))
+
+
+def test_aside_work_runs_in_another_process_and_is_done_when_waited_for(tmp_path):
+    out = tmp_path / "pid"
+    aside = Aside(_note_pid, (str(out),), "a picture")
+    aside.wait()
+    assert out.read_text() != str(os.getpid())  # forked (the suite's workers run no threads of their own)
+
+
+def test_aside_work_that_fails_there_is_done_here_and_its_error_raised_here(tmp_path, caplog):
+    out = tmp_path / "pid"
+    with caplog.at_level("WARNING"):
+        Aside(_note_pid, (str(out), os.getpid()), "a picture").wait()  # fails in the child only
+    assert out.read_text() == str(os.getpid()) and "a picture" in caplog.text and "status 1" in caplog.text
+    with pytest.raises(OSError, match="disk full"):
+        Aside(_note_pid, (str(out), 0), "a picture").wait()  # fails everywhere: the error is raised here
+
+
+def test_no_fork_while_threads_run(tmp_path):
+    out, release = tmp_path / "pid", threading.Event()
+    busy = threading.Thread(target=release.wait)
+    busy.start()
+    try:
+        aside = Aside(_note_pid, (str(out),), "a picture")
+        assert aside.proc is None and not out.exists()  # done when waited for, here
+        aside.wait()
+    finally:
+        release.set()
+        busy.join()
+    assert out.read_text() == str(os.getpid())

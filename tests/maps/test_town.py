@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import collections
+import logging
 import xml.etree.ElementTree as ET
 
-from lmmcodrive.maps.town import TownSpec, generate_town
+from lmmcodrive.maps.town import TownSpec, generate_town, town_text
 
 
 def test_component_is_the_whole_town(town):
@@ -69,3 +70,32 @@ def test_no_constant_curvature_spirals_are_written():
     root = ET.fromstring(generate_town(TownSpec()))
     for spiral in root.iter("spiral"):
         assert spiral.get("curvStart") != spiral.get("curvEnd")
+
+
+def test_the_town_text_is_kept_in_the_user_cache_and_read_back(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    spec = TownSpec(columns=3, rows=2)
+    text = town_text(spec)
+    kept = list((tmp_path / "lmmcodrive" / "towns").glob("gridtown-*.xodr"))
+    assert len(kept) == 1 and kept[0].read_text(encoding="utf-8") == text == generate_town(spec)
+    kept[0].write_text(text.replace("<road ", "<road data-read-back='1' ", 1), encoding="utf-8")
+    assert "data-read-back" in town_text(spec)  # the second call reads the file
+    assert len(list(kept[0].parent.iterdir())) == 1  # the same spec, the same file
+    town_text(TownSpec(columns=3, rows=3))
+    assert len(list(kept[0].parent.iterdir())) == 2  # another spec, another file
+
+
+def test_a_torn_or_unwritable_town_cache_still_gives_the_town(tmp_path, monkeypatch, caplog):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    spec = TownSpec(columns=3, rows=2)
+    town_text(spec)
+    (kept,) = (tmp_path / "lmmcodrive" / "towns").iterdir()
+    kept.write_text(generate_town(spec)[:500], encoding="utf-8")  # cut short
+    assert town_text(spec) == generate_town(spec)
+    assert kept.read_text(encoding="utf-8") == generate_town(spec)  # written again whole
+    blocked = tmp_path / "file"
+    blocked.write_text("not a directory")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(blocked))
+    with caplog.at_level(logging.WARNING):
+        assert town_text(spec) == generate_town(spec)
+    assert "not kept" in caplog.text

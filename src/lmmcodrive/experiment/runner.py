@@ -26,6 +26,7 @@ import logging
 import multiprocessing as mp
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -123,6 +124,45 @@ def preflight(cells: Sequence[Cell]) -> dict[str, Scenario]:
         spawn_points(scenario.network, rng, config.fleet.vehicles, config.fleet.spawn_separation,
                      min_spawn_separation(config.vehicle), starts)  # fmt: skip
     return dict(resources._scenarios)
+
+
+class Aside:
+    """``fn(*args)`` in a forked process, beside the work that goes on here (``start_aside``); ``wait()`` joins
+    it, and runs ``fn`` here when that process failed or none was forked, so that its product is made when
+    ``wait`` returns and an error it raises is raised here, with its message. A run of one cell leaves a core
+    idle; the map picture and the report's animation use it."""
+
+    def __init__(self, fn: Callable, args: tuple, label: str) -> None:
+        self.fn, self.args, self.label = fn, args, label
+        self.proc = None
+        # fork only: a spawned process would import the project again (seconds); never with threads running,
+        # whose locks a fork could copy held
+        if "fork" in mp.get_all_start_methods() and threading.active_count() == 1:
+            self.proc = mp.get_context("fork").Process(target=_aside_child, args=(fn, args), daemon=True)
+            self.proc.start()
+
+    def wait(self) -> None:
+        if self.proc is not None:
+            self.proc.join()
+            code, self.proc = self.proc.exitcode, None
+            if code == 0:
+                return
+            log.warning("%s: its process ended with status %s; made here instead", self.label, code)
+        self.fn(*self.args)
+
+    def cancel(self) -> None:
+        """Stop the process, if one runs (the run it works for is being discarded)."""
+        if self.proc is not None:
+            self.proc.terminate()
+            self.proc.join()
+            self.proc = None
+
+
+def _aside_child(fn: Callable, args: tuple) -> None:
+    try:
+        fn(*args)
+    except BaseException:  # Aside.wait does the work again in the parent, where an error is raised and shown (a
+        sys.exit(1)  # Ctrl-C reaches the parent as well): no second traceback from here
 
 
 @dataclasses.dataclass(frozen=True)

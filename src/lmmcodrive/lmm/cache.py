@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sqlite3
 import time
 from pathlib import Path
 
 from lmmcodrive.errors import ConfigError
+from lmmcodrive.files import user_cache_dir
 
 MODES = ("record", "replay", "off")
 
@@ -47,9 +47,8 @@ CREATE TABLE IF NOT EXISTS memory_snapshot (
 
 
 def default_cache_path() -> Path:
-    """``lmm.sqlite`` in the user's cache directory (``$XDG_CACHE_HOME/lmmcodrive``, else ``~/.cache/lmmcodrive``)."""
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "lmmcodrive" / "lmm.sqlite"
+    """``lmm.sqlite`` in the user's cache directory (``files.user_cache_dir``)."""
+    return user_cache_dir() / "lmm.sqlite"
 
 
 def cache_key(model: str, parameters: dict, template: str, messages: list[dict]) -> str:

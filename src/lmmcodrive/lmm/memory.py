@@ -23,7 +23,6 @@ import base64
 import dataclasses
 import hashlib
 import json
-import os
 import sqlite3
 import time
 from dataclasses import dataclass, field
@@ -33,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from lmmcodrive.errors import ConfigError
-from lmmcodrive.files import atomic_path, read_text
+from lmmcodrive.files import atomic_path, read_text, user_cache_dir
 
 ORIGINS = ("lmm", "seeded", "lesson")
 KINDS = ("schedule", "group")
@@ -65,8 +64,7 @@ CREATE INDEX IF NOT EXISTS records_kind ON records (kind, embedder);
 
 def default_memory_path() -> Path:
     """``memory.sqlite`` in the user's cache directory (beside the LMM answer cache)."""
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "lmmcodrive" / "memory.sqlite"
+    return user_cache_dir() / "memory.sqlite"
 
 
 @dataclass

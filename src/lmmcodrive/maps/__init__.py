@@ -12,7 +12,7 @@ from pathlib import Path
 from lmmcodrive.errors import MapError
 from lmmcodrive.maps.network import LaneId, LanePoint, LaneSegment, Marking, RoadNetwork, sample_lane_points
 from lmmcodrive.maps.opendrive import network_from_xodr, read_xodr
-from lmmcodrive.maps.town import BUILTIN_TOWN, TownSpec, generate_town
+from lmmcodrive.maps.town import BUILTIN_TOWN, TownSpec, town_text
 
 __all__ = [
     "BUILTIN_TOWN",
@@ -101,7 +101,7 @@ def load_map(spec: str | os.PathLike | None = None, *, step: float = 1.0) -> Roa
     if key and key in _LOADED:
         return _LOADED[key]
     if target == BUILTIN_TOWN:
-        network = network_from_xodr(generate_town(TownSpec()), BUILTIN_TOWN, f"builtin:{BUILTIN_TOWN}", step=step)
+        network = network_from_xodr(town_text(TownSpec()), BUILTIN_TOWN, f"builtin:{BUILTIN_TOWN}", step=step)
     else:
         network = network_from_xodr(read_xodr(target), Path(target).stem, str(target), step=step)
     if key:

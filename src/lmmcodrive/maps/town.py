@@ -11,10 +11,19 @@ into, and are entered by right turns from, the one-lane roads. The default (4 x 
 from __future__ import annotations
 
 import functools
+import hashlib
+import importlib.metadata
+import logging
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+from lmmcodrive.errors import ConfigError
+from lmmcodrive.files import user_cache_dir, write_text
+
+log = logging.getLogger(__name__)
 
 #: Name under which the built-in town is known to ``--map``.
 BUILTIN_TOWN = "gridtown"
@@ -168,6 +177,41 @@ def generate_town(spec: TownSpec = TownSpec()) -> str:
     for index, (site, lst) in enumerate(sorted(arms.items())):
         odr.add_junction_creator(_junction(index, site, lst, spec))
     return finish_xodr(odr)
+
+
+def town_text(spec: TownSpec = TownSpec()) -> str:
+    """``generate_town(spec)``, kept in the user's cache (``files.user_cache_dir() / "towns"``) after the first
+    call: writing the town takes about a second (the writer's import and its road geometry), reading it back a
+    millisecond, and every process of a run loads the map. The file's name is a hash of the spec, of this module's
+    source and of the writer's version, so an edited generator or another ``scenariogeneration`` writes a new file.
+    A cache that cannot be written is said once and the town generated in each process."""
+    path = _cached_town_path(spec)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        text = ""
+    if text.rstrip().endswith("</OpenDRIVE>"):  # written whole (files.write_text), never a torn file
+        return text
+    text = generate_town(spec)
+    try:
+        write_text(path, text)
+    except (ConfigError, OSError) as exc:  # the town is still generated, only not kept
+        if str(path) not in _UNWRITABLE:
+            log.warning("the generated town is not kept in %s (%s); it is generated in each process", path, exc)
+        _UNWRITABLE.add(str(path))
+    return text
+
+
+_UNWRITABLE: set[str] = set()  # cache files this process could not write (each said once)
+
+
+def _cached_town_path(spec: TownSpec) -> Path:
+    try:
+        writer = importlib.metadata.version("scenariogeneration")
+    except importlib.metadata.PackageNotFoundError:
+        writer = "?"
+    blob = repr(spec).encode() + Path(__file__).read_bytes() + writer.encode()
+    return user_cache_dir() / "towns" / f"{BUILTIN_TOWN}-{hashlib.sha256(blob).hexdigest()[:20]}.xodr"
 
 
 def finish_xodr(odr) -> str:
