@@ -9,7 +9,7 @@ planner ms per round (median, p90), the ratio of the median to the 10-CAV median
 group (median), the mean speed of the fleet (vehicle-km over CAVs x simulated time), wall seconds.
 
     python benchmarks/dense.py [--methods df,hungarian] [--episodes 1,2] [--duration S] [--time-cap S]
-        [--only Town10HD,bigtown] [--jobs N] [--out results.json]
+        [--only Town10HD,bigtown] [--jobs N] [--set planner.coupling=joint] [--out results.json]
 
 The defaults are the full targets (200 s of demand, 600 s cap); ``--duration 60 --time-cap 150`` is the quick look.
 Towns missing from ../shared/maps are skipped and said so.
@@ -22,8 +22,11 @@ import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 
+import yaml
+
 from _common import median, percentile, print_table, shared_map, write_json
 from lmmcodrive.config import load_config
+from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.episode import run_episode
 from lmmcodrive.experiment.setup import build_scenario
 from lmmcodrive.maps.town import TownSpec, generate_town
@@ -50,9 +53,11 @@ def demand(vehicles: int, separation: float) -> dict:
 
 
 def cell(args: tuple) -> dict:
-    """One episode: (town label, map, CAVs, point separation, method, episode, duration, cap) -> its row."""
-    label, map_name, vehicles, separation, method, episode, duration, time_cap = args
-    overrides: dict = {"map": {"name": map_name}, "fleet": {"vehicles": vehicles}}
+    """One episode: (town label, map, CAVs, point separation, method, episode, duration, cap, settings) -> its
+    row."""
+    label, map_name, vehicles, separation, method, episode, duration, time_cap, settings = args
+    overrides: dict = {section: dict(values) for section, values in settings.items()}
+    overrides |= {"map": {"name": map_name}, "fleet": {**overrides.get("fleet", {}), "vehicles": vehicles}}
     overrides["demand"] = demand(vehicles, separation) | ({"duration": duration} if duration is not None else {})
     if time_cap is not None:
         overrides["episode"] = {"time_cap": time_cap}
@@ -97,7 +102,25 @@ def main() -> None:
     parser.add_argument("--only", help="comma-separated towns to keep (e.g. Town10HD,bigtown)")
     parser.add_argument("--jobs", type=int, default=1, help="episodes run at once, one process each")
     parser.add_argument("--out", help="JSON output path (default benchmarks/results/dense.json)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="a config setting for every episode, the value in YAML (e.g. planner.joint_max=8); repeatable",
+    )
     args = parser.parse_args()
+    settings: dict = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not sep or not dot or not section or not name:
+            parser.error(f"--set {item}: expected SECTION.KEY=VALUE")
+        settings.setdefault(section, {})[name] = yaml.safe_load(value)
+    try:
+        load_config(None, settings)  # an unknown key or a bad value stops here, in one line
+    except ConfigError as exc:
+        parser.error(f"--set: {exc}")
     tmp = tempfile.TemporaryDirectory()
     towns = {}
     for label, _, _ in CASES:
@@ -113,7 +136,7 @@ def main() -> None:
     keep = {t.lower() for t in args.only.split(",")} if args.only else None
     cases = [c for c in CASES if c[0] in towns and (keep is None or c[0].lower() in keep)]
     cells = [
-        (label, towns[label], n, sep, method, int(e), args.duration, args.time_cap)
+        (label, towns[label], n, sep, method, int(e), args.duration, args.time_cap, settings)
         for label, vehicles, sep in cases
         for n in (vehicles, 10)
         for method in args.methods.split(",")
@@ -170,7 +193,7 @@ def main() -> None:
         ],
         table_rows,
     )
-    write_json("dense", {"rows": rows, "wall_s": wall, "table": table}, args.out)
+    write_json("dense", {"rows": rows, "settings": settings, "wall_s": wall, "table": table}, args.out)
     tmp.cleanup()
 
 
