@@ -169,3 +169,19 @@ def test_a_four_car_knot_in_a_junction_clears_when_one_car_backs_off(town, backo
     assert world.backoffs == 1 and reversed_.sum() == 1  # one car reversed
     assert passed.all()  # and every car got across
     assert summary["deadlocks_open"] == 0 and summary["deadlock_max_s"] < 30.0
+
+
+def test_a_lone_car_astray_of_its_path_backs_off_for_a_run_up():
+    """A car standing alone, nothing in its way, is no knot to back out of, unless it stands off its path where
+    no connector reaches its route (``World._astray``): then it backs off, if it has room behind."""
+    rule = BackoffRule()
+    x = np.array([[0.0, 0.0, 1.0, 0.2]])  # creeping at 0.2 m/s
+    args = (x, _paths(x, rule), _boxes(x), OFFSET, rule, lambda xy: True)
+    assert choose([0], *args) is None  # on its way: it only waits
+    assert choose([0], *args, astray=frozenset({0})) == (0, rule.distance)
+    fast = x.copy()
+    fast[0, 3] = 1.0  # still driving
+    assert choose([0], fast, *args[1:], astray=frozenset({0})) is None
+    wall = np.array([[-(LENGTH + 0.5) * np.cos(1.0), -(LENGTH + 0.5) * np.sin(1.0), 1.0, 0.0]])  # 0.5 m behind
+    both = np.concatenate([x, wall])
+    assert choose([0], both, _paths(both, rule), _boxes(both), OFFSET, rule, lambda xy: True, frozenset({0})) is None

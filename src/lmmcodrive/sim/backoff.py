@@ -15,7 +15,9 @@ standing. Once a knot (``sim.deadlock``) has lived ``after`` seconds, the world 
 
 Of these, the car in the way of most others backs off (then the one with most room, then the higher index: the
 later car yields). If none qualifies but one would except for a car standing close behind it, that car backs off
-first (the one with most room). A knot has one back-off at a time: the next one may start ``cooldown`` seconds
+first (the one with most room). A knot of one car that stands off its path (slower than ``astray_speed``: it
+creeps) where no connector reaches its route backs off too, though nothing blocks it: the distance gives the
+connector its run-up. A knot has one back-off at a time: the next one may start ``cooldown`` seconds
 after the last car has stopped reversing.
 
 The car reverses straight back at up to ``speed`` m/s, planned like every other car (its state handed to the
@@ -38,7 +40,7 @@ from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.plan.reference import MIN_ROOM, speed_profile
 from lmmcodrive.routing import Route, _make_route
 from lmmcodrive.sim.records import Status
-from lmmcodrive.sim.recovery import connect_from_pose
+from lmmcodrive.sim.recovery import connect_from_pose, off_route
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,7 @@ class BackoffRule:
     road_reach: float = 2.5
     speed: float = 1.5
     standstill: float = 0.05
+    astray_speed: float = 0.5
     hold: float = 10.0
     moved: float = 4.0
     cooldown: float = 5.0
@@ -133,6 +136,7 @@ def choose(
     offset: float,
     rule: BackoffRule,
     on_road: Callable[[np.ndarray], bool],
+    astray: frozenset[int] = frozenset(),
 ) -> tuple[int, float] | None:
     """The car of a knot that backs off and how far [m], or None (see the module docstring).
 
@@ -141,6 +145,9 @@ def choose(
         paths: each member's path ahead over ``rule.look`` metres, rear-axle points and headings.
         boxes: every car's footprint; offset: box centre ahead of the rear axle [m].
         on_road: whether a rear-axle position ``(2,)`` is on the road.
+        astray: cars standing off their path that no connector reaches from where they stand; alone in a knot,
+            such a car backs off though nothing blocks it, for the run-up a connector needs (when slower than
+            ``rule.astray_speed``: such a car creeps, its plans turning it no further towards its path).
     """
     blocked = {i: blocked_by(i, *paths[i], boxes, offset, rule.margin) for i in members if i in paths}
     distances: dict[int, float] = {}
@@ -170,6 +177,10 @@ def choose(
                     key = (0, distance(k), k)
                     if best is None or key > best[0]:
                         best = (key, k, distance(k))
+    if best is None and len(members) == 1 and members[0] in astray:
+        i = members[0]
+        if abs(float(x[i, 3])) <= rule.astray_speed and distance(i) >= rule.min_distance - 1e-9:
+            best = ((0, distance(i), i), i, distance(i))
     return None if best is None else (best[1], best[2])
 
 
@@ -229,9 +240,25 @@ class BackoffManoeuvres:
                 continue
             members = [i for i in sorted(knot.members) if i not in self.manoeuvres and i not in self._replan]
             paths = {i: self.path_ahead(i, rule.look, rule.step) for i in members if self.routes[i] is not None}
-            picked = choose(members, self.x, paths, self._footprints(), v.center_offset, rule, self._on_road)
+            astray = frozenset(i for i in members if len(members) == 1 and self._astray(i))
+            picked = choose(members, self.x, paths, self._footprints(), v.center_offset, rule, self._on_road, astray)
             if picked is not None:
                 self._start_backoff(picked[0], picked[1], knot.id)
+
+    def _astray(self, i: int) -> bool:
+        """Car ``i`` stands off its path (``routing.recover_offset``, ``recover_heading``) and no connector reaches
+        its route from where it stands (traced on the generated star town, Hungarian episode 2: a car that had
+        swerved round a car braking ahead stood 60 degrees off its lane for 230 s, routed again from where it stood
+        every 10 s, creeping further off)."""
+        route = self.routes[i]
+        if route is None:
+            return False
+        rc, v = self.config.routing, self.config.vehicle
+        lateral, heading = off_route(route, self.x[i, :3], int(self.progress[i]))
+        if lateral <= rc.recover_offset and heading <= rc.recover_heading:
+            return False
+        target = rc.curvature_ratio * np.tan(v.steer_max) / v.wheelbase
+        return connect_from_pose(route, self.x[i, :3], int(self.progress[i]), target, 0.5 * v.width + MIN_ROOM) is None
 
     def _yielded(self, i: int, m: Manoeuvre) -> bool:
         """A car that backed off has yielded once its path ahead is clear and the cars it stood in the way of or
