@@ -252,11 +252,13 @@ class World(BackoffManoeuvres):
         n = len(self.x)
         target = np.full((n, 2), np.nan)
         dest = np.full((n, 2), np.nan)
-        for i in range(n):
-            if self.task[i] >= 0:
-                req = self._by_id[int(self.task[i])]
-                p = req.origin if self.status[i] == Status.ASSIGNED else req.destination
-                (target if self.status[i] == Status.ASSIGNED else dest)[i] = (p.x, p.y)
+        for i, task, status in zip(range(n), self.task.tolist(), self.status.tolist(), strict=True):
+            if task >= 0:
+                req = self._by_id[task]
+                if status == _ASSIGNED:
+                    target[i] = req.origin.x, req.origin.y
+                else:
+                    dest[i] = req.destination.x, req.destination.y
         on = self.router.project_segments(self.x[:, :2], self.x[:, 2])  # one tree query for the fleet
         lanes = np.array([tuple(self.network.segments[k].lane_id) for k in on])
         reqs = [self._by_id[r] for r in self.pending]
