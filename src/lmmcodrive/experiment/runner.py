@@ -127,7 +127,7 @@ def preflight(cells: Sequence[Cell]) -> dict[str, Scenario]:
 
 
 class Aside:
-    """``fn(*args)`` in a forked process, beside the work that goes on here (``start_aside``); ``wait()`` joins
+    """``fn(*args)`` in a forked process, started on construction beside the work that goes on here; ``wait()`` joins
     it, and runs ``fn`` here when that process failed or none was forked, so that its product is made when
     ``wait`` returns and an error it raises is raised here, with its message. A run of one cell leaves a core
     idle; the map picture and the report's animation use it."""
