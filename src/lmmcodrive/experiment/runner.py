@@ -135,9 +135,10 @@ class Aside:
     def __init__(self, fn: Callable, args: tuple, label: str) -> None:
         self.fn, self.args, self.label = fn, args, label
         self.proc = None
-        # fork only: a spawned process would import the project again (seconds); never with threads running,
-        # whose locks a fork could copy held
-        if "fork" in mp.get_all_start_methods() and threading.active_count() == 1:
+        # fork only: a spawned process would import the project again (seconds); on Linux only (macOS's system
+        # frameworks are not safe to fork, which is why its Python spawns); never with threads running, whose
+        # locks a fork could copy held
+        if sys.platform.startswith("linux") and "fork" in mp.get_all_start_methods() and threading.active_count() == 1:
             self.proc = mp.get_context("fork").Process(target=_aside_child, args=(fn, args), daemon=True)
             self.proc.start()
 
