@@ -58,9 +58,10 @@ def cell(args: tuple) -> dict:
     label, map_name, vehicles, separation, method, episode, duration, time_cap, settings = args
     overrides: dict = {section: dict(values) for section, values in settings.items()}
     overrides |= {"map": {"name": map_name}, "fleet": {**overrides.get("fleet", {}), "vehicles": vehicles}}
-    overrides["demand"] = demand(vehicles, separation) | ({"duration": duration} if duration is not None else {})
+    scaled = demand(vehicles, separation) | ({"duration": duration} if duration is not None else {})
+    overrides["demand"] = {**overrides.get("demand", {}), **scaled}
     if time_cap is not None:
-        overrides["episode"] = {"time_cap": time_cap}
+        overrides["episode"] = {**overrides.get("episode", {}), "time_cap": time_cap}
     config = load_config(None, overrides)
     key = (map_name, config.demand.request_points, config.demand.point_separation)
     if key not in _SCENARIOS:
@@ -107,7 +108,7 @@ def main() -> None:
         action="append",
         default=[],
         metavar="SECTION.KEY=VALUE",
-        help="a config setting for every episode, the value in YAML (e.g. planner.joint_max=8); repeatable",
+        help="a config setting for every episode, the value in YAML (e.g. planner.name=independent); repeatable",
     )
     args = parser.parse_args()
     settings: dict = {}

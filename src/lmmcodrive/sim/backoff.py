@@ -240,7 +240,7 @@ class BackoffManoeuvres:
                 continue
             members = [i for i in sorted(knot.members) if i not in self.manoeuvres and i not in self._replan]
             paths = {i: self.path_ahead(i, rule.look, rule.step) for i in members if self.routes[i] is not None}
-            astray = frozenset(i for i in members if len(members) == 1 and self._astray(i))
+            astray = frozenset(members) if len(members) == 1 and self._astray(members[0]) else frozenset()
             picked = choose(members, self.x, paths, self._footprints(), v.center_offset, rule, self._on_road, astray)
             if picked is not None:
                 self._start_backoff(picked[0], picked[1], knot.id)
@@ -253,12 +253,18 @@ class BackoffManoeuvres:
         route = self.routes[i]
         if route is None:
             return False
-        rc, v = self.config.routing, self.config.vehicle
+        rc = self.config.routing
         lateral, heading = off_route(route, self.x[i, :3], int(self.progress[i]))
         if lateral <= rc.recover_offset and heading <= rc.recover_heading:
             return False
-        target = rc.curvature_ratio * np.tan(v.steer_max) / v.wheelbase
-        return connect_from_pose(route, self.x[i, :3], int(self.progress[i]), target, 0.5 * v.width + MIN_ROOM) is None
+        return self._connector(i, route, int(self.progress[i])) is None
+
+    def _connector(self, i: int, route: Route, index: int) -> Route | None:
+        """``sim.recovery.connect_from_pose`` from car ``i``'s pose into ``route`` ahead of point ``index``, at
+        most ``routing.curvature_ratio`` of full lock, leaving ``MIN_ROOM`` beside the car; None if none fits."""
+        v = self.config.vehicle
+        target = self.config.routing.curvature_ratio * np.tan(v.steer_max) / v.wheelbase
+        return connect_from_pose(route, self.x[i, :3], index, target, 0.5 * v.width + MIN_ROOM)
 
     def _yielded(self, i: int, m: Manoeuvre) -> bool:
         """A car that backed off has yielded once its path ahead is clear and the cars it stood in the way of or
@@ -310,11 +316,10 @@ class BackoffManoeuvres:
         self.reversing[i] = False
         self.x[i, 3] = 0.0
         self.U[i] = 0.0
-        route, v = m.route, self.config.vehicle
+        route = m.route
         lo = max(0, m.progress - 2 * self.config.planner.window_size)
         near = lo + int(np.argmin(np.sum((route.xy[lo : m.progress + 1] - self.x[i, :2]) ** 2, axis=1)))
-        target = self.config.routing.curvature_ratio * np.tan(v.steer_max) / v.wheelbase
-        joined = connect_from_pose(route, self.x[i, :3], near, target, 0.5 * v.width + MIN_ROOM)
+        joined = self._connector(i, route, near)
         v_max = self.config.planner.v_cruise if self.status[i] == Status.FREE else self.config.planner.v_ref
         if joined is not None:
             p = self.config.planner

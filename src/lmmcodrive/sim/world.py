@@ -26,7 +26,7 @@ from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.maps.network import LanePoint, RoadNetwork
 from lmmcodrive.pathfit import drivable_route
 from lmmcodrive.plan.problem import PlanningProblem, PlanResult, shift_inputs
-from lmmcodrive.plan.reference import MIN_ROOM, speed_profile
+from lmmcodrive.plan.reference import speed_profile
 from lmmcodrive.routing import Route, Router
 from lmmcodrive.sim.backoff import BackoffManoeuvres, BackoffRule, Manoeuvre
 from lmmcodrive.sim.deadlock import DeadlockTracker
@@ -36,7 +36,7 @@ from lmmcodrive.sim.lanechange import ChangeRule, next_change, transitions
 from lmmcodrive.sim.lanechange import decide as lane_change_holds
 from lmmcodrive.sim.problem import PlanView, build_problem
 from lmmcodrive.sim.records import Collision, CollisionLog, RequestRecord, Status, flip_states
-from lmmcodrive.sim.recovery import connect_from_pose, off_route
+from lmmcodrive.sim.recovery import off_route
 from lmmcodrive.sim.spawn import min_spawn_separation, spawn_points
 from lmmcodrive.snapshot import DispatchSnapshot, GroupingSnapshot, WorldSnapshot
 
@@ -483,9 +483,7 @@ class World(BackoffManoeuvres):
         far = rc.rejoin_distance > 0 and off > rc.rejoin_distance
         if lateral <= rc.recover_offset and heading <= rc.recover_heading and not far:
             return
-        v = self.config.vehicle
-        target = rc.curvature_ratio * np.tan(v.steer_max) / v.wheelbase
-        joined = connect_from_pose(route, self.x[i, :3], progress, target, 0.5 * v.width + MIN_ROOM)
+        joined = self._connector(i, route, progress)
         v_max = self.config.planner.v_cruise if self.status[i] == Status.FREE else self.config.planner.v_ref
         if joined is not None:
             p = self.config.planner
