@@ -99,6 +99,39 @@ class RefWindow:
         return np.ascontiguousarray(self.steer, dtype=float)
 
 
+def start_room(x: np.ndarray, xy: np.ndarray, yaw: np.ndarray, room: np.ndarray, curvature: float) -> None:
+    """Widen the lateral room ``room: (N, W, 2)`` of windows ``xy: (N, W, 2)``, ``yaw: (N, W)`` in place where a
+    car at ``x: (N, 4)`` stands beyond it or heads out of it: on that side the room becomes at least the car's
+    lateral offset plus the excursion of turning back at ``curvature`` [1/m] (``psi^2 / 2 kappa`` for a heading
+    error ``psi`` outwards), narrowing back to the lane's along that return arc.
+
+    The road rows keep a car inside the room, and a car cannot move sideways: one that stands outside it with its
+    heading pointing further out (a car routed again from where it stood, a new route's first point beside it)
+    drives further out with any move forwards, so the plan that breaks the rows least was standing still, round
+    after round (traced on Town10HD at 100 CAVs: the free heads of the longest knots stood 0.2-0.4 m outside their
+    room, 0.2-0.3 rad off their path's heading; with the room widened each planned off at once). A car inside its
+    room and parallel to its path is left as it is, so the room cannot creep outwards round by round; the caller
+    widens only standing cars' rooms (``sim.problem.START_ROOM_SPEED``)."""
+    n, w = yaw.shape
+    if n == 0 or w == 0:
+        return
+    d = np.sum((xy - x[:, None, :2]) ** 2, axis=-1)
+    k = np.argmin(d, axis=1)
+    rows = np.arange(n)
+    normal = np.column_stack((-np.sin(yaw[rows, k]), np.cos(yaw[rows, k])))
+    e0 = np.sum((x[:, :2] - xy[rows, k]) * normal, axis=1)
+    psi = (x[:, 2] - yaw[rows, k] + np.pi) % (2.0 * np.pi) - np.pi
+    side = np.where(np.abs(e0) > 1e-3, np.sign(e0), np.sign(psi))
+    out = np.maximum(psi * side, 0.0)
+    peak = np.abs(e0) + out**2 / (2.0 * curvature)  # how far out it gets before it heads back
+    s = np.concatenate([np.zeros((n, 1)), np.cumsum(np.linalg.norm(np.diff(xy, axis=1), axis=-1), axis=1)], axis=1)
+    past = np.maximum(s - s[rows, k][:, None] - (out / curvature)[:, None], 0.0)
+    env = peak[:, None] - 0.5 * curvature * past**2
+    left = side > 0
+    room[left, :, 1] = np.maximum(room[left, :, 1], env[left])
+    room[~left, :, 0] = np.minimum(room[~left, :, 0], -env[~left])
+
+
 def window_arrays(
     route: Route, speeds: np.ndarray, progress: int, back: int, size: int, car_width: float = VehicleConfig().width
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

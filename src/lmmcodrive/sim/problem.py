@@ -5,7 +5,7 @@ which cars back off: ``World.plan_view``) and hands them over as a ``PlanView``;
 into the MPC problem and changes nothing: each active car's state (a reversing car's flipped, heading + pi and speed
 -v, so that the model drives it forwards along its back path while ``RefWindow.orient`` -1 keeps its footprint),
 the warm-start inputs, and its reference window along its route, the target speeds brought down to stop where a
-hold says.
+hold says, and the lane's room widened for a car that stands outside it (``plan.reference.start_room``).
 """
 
 from __future__ import annotations
@@ -18,10 +18,18 @@ import numpy as np
 from lmmcodrive.config import PlannerConfig, VehicleConfig
 from lmmcodrive.plan.collision import EllipseModel, stand_off
 from lmmcodrive.plan.problem import PlanningProblem
-from lmmcodrive.plan.reference import RefWindow, steer_along, window_into
+from lmmcodrive.plan.reference import RefWindow, start_room, steer_along, window_into
 from lmmcodrive.routing import Route
 from lmmcodrive.sim.junctions import GateRule, held_speeds
 from lmmcodrive.sim.records import flip_states
+
+#: A car at most this fast [m/s] that stands outside its room, or heads out of it, gets room to drive back into it
+#: (``plan.reference.start_room``), turning back at ``START_ROOM_TURN`` of its full-lock curvature. Only a standing
+#: car: one that moves can steer back, and widening the room of moving cars let them drift into the next lane in
+#: jams (Town10HD, 100 CAVs, DF and Hungarian episodes 1-2: 45 collisions at any speed with half of full lock,
+#: 32 so).
+START_ROOM_SPEED = 0.3
+START_ROOM_TURN = 0.8
 
 
 @dataclass(frozen=True)
@@ -116,6 +124,12 @@ def build_problem(view: PlanView, p: PlannerConfig, v: VehicleConfig, rule: Gate
                 v.steer_max,
                 v.accel_max,
             )
+    forward = ~view.reversing[index] & (np.abs(view.x[index, 3]) <= START_ROOM_SPEED)
+    if forward.any():  # a car standing outside its lane's room, or heading out of it, may drive back into it
+        sub = room[forward]
+        turn = START_ROOM_TURN * np.tan(v.steer_max) / v.wheelbase
+        start_room(view.x[index][forward], xy[forward], yaw[forward], sub, turn)
+        room[forward] = sub
     orient = np.where(view.reversing[index], -1.0, 1.0)
     ref = RefWindow(xy, yaw, speed, room, steer, orient)
     if view.knot is not None:
