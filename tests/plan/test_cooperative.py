@@ -11,12 +11,18 @@ import pytest
 from lmmcodrive.config import ExperimentConfig, apply_overrides
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.plan.collision import pair_values
-from lmmcodrive.plan.cooperative import ADMMPlanner, closest_pair, closest_pair_value, footprints_touch
+from lmmcodrive.plan.cooperative import (
+    ADMMPlanner,
+    closest_pair,
+    closest_pair_value,
+    footprints_touch,
+    touching_pairs,
+)
 from lmmcodrive.plan.dynamics import rollout, rollout_applied
 from lmmcodrive.plan.planner import make_planner
 from lmmcodrive.plan.problem import PlanningProblem, vehicle_params
 from lmmcodrive.plan.reference import RefWindow
-from tests.plan.scenarios import SCENARIOS, boxes_touch
+from tests.plan.scenarios import SCENARIOS, boxes_touch, scenario
 
 
 def _two_groups_and_a_single() -> PlanningProblem:
@@ -208,6 +214,38 @@ def test_footprints_touch_is_the_worlds_box_check_and_mirrors_a_reversing_car():
         flipped[1, :, 2] += np.pi
         assert footprints_touch(flipped, np.array([1.0, -1.0, 1.0]), v) == touch
     assert seen == {True, False}
+
+
+def test_touching_pairs_are_the_pairs_whose_boxes_meet_in_the_order_they_first_do():
+    v = ExperimentConfig().vehicle
+    X = np.zeros((3, 6, 4))
+    X[:, :, 0] = np.array([0.0, 30.0, 60.0])[:, None]
+    X[2, 4:, 0] = 33.0  # car 2 meets car 1 at step 4
+    X[0, 2:, 0] = 28.0  # car 0 meets car 1 at step 2
+    assert touching_pairs(X, np.ones(3), v).tolist() == [[0, 1], [1, 2]]
+    assert touching_pairs(X, np.ones(3), v, steps=3).tolist() == [[0, 1]]
+    assert touching_pairs(X[:, :2], np.ones(3), v).shape == (0, 2)
+
+
+def test_a_plan_still_touching_after_the_retry_brakes_the_car_that_runs_into_the_other():
+    """A car at 8 m/s planned on at its speed into a car standing 12 m ahead: braking at full force it stops 1 m
+    short; braking the standing car changes nothing, so the one that runs into it brakes. Where braking either car
+    leaves it touching (both already overlap), the plan is kept as it was."""
+    c = ExperimentConfig()
+    x0, U0, ref = scenario([(0.0, 0.0), (12.0, 0.0)], [(1, 0), (1, 0)], [8.0, 0.0])
+    problem = PlanningProblem(x0, U0, ref, (np.array([0, 1]),))
+    planner = ADMMPlanner(c.planner, c.vehicle)
+    params = vehicle_params(c.vehicle)
+    X, U = rollout_applied(x0, U0, params)
+    assert len(touching_pairs(X, np.ones(2), c.vehicle))
+    Xb, Ub, braked = planner._yield_by_braking(problem, np.array([0, 1]), X, U)
+    assert braked == 1 and np.all(Ub[0, :, 1] <= 0.0) and np.allclose(Ub[1], U[1])
+    assert not len(touching_pairs(Xb, np.ones(2), c.vehicle))
+    assert np.allclose(rollout_applied(x0, Ub, params)[0], Xb)  # a plan the cars can drive
+    close = PlanningProblem(x0 + np.array([8.0, 0.0, 0.0, 0.0]) * [[1], [0]], U0, ref, (np.array([0, 1]),))
+    Xc, _ = rollout_applied(close.x0, U0, params)
+    Xk, _, braked = planner._yield_by_braking(close, np.array([0, 1]), Xc, U)
+    assert braked == 0 and np.array_equal(Xk, Xc)
 
 
 def test_a_stop_line_stops_a_car_the_reference_would_drive_on():

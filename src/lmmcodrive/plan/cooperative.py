@@ -90,24 +90,39 @@ def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     return a, b
 
 
-def footprints_touch(X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig) -> bool:
-    """Whether the world's footprints (``vehicle``'s boxes) of two of the vehicles ``X: (n, T+1, 4)`` overlap at
-    a planned step after the first (``orient: (n,)``, ``RefWindow.orient``: -1 for a car reversing in a flipped
-    state, whose box centre lies behind its reference point)."""
+def touching_pairs(X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig, steps: int | None = None) -> np.ndarray:
+    """The pairs ``(P, 2)`` (rows of ``X: (n, T+1, 4)``, by their first such step) whose world footprints
+    (``vehicle``'s boxes) overlap at a planned step after the first, up to step ``steps`` (None: all);
+    ``orient: (n,)``, ``RefWindow.orient``: -1 for a car reversing in a flipped state, whose box centre lies
+    behind its reference point."""
     n = len(X)
     if n < 2:
-        return False
-    yaw = X[:, 1:, 2]
+        return np.zeros((0, 2), dtype=int)
+    X = X[:, 1 : None if steps is None else steps + 1]
+    yaw = X[..., 2]
     off = vehicle.center_offset * np.asarray(orient, dtype=float)[:, None]
-    centre = X[:, 1:, :2] + off[..., None] * np.stack((np.cos(yaw), np.sin(yaw)), -1)
+    centre = X[..., :2] + off[..., None] * np.stack((np.cos(yaw), np.sin(yaw)), -1)
     a, b = _pairs(n)
     d = centre[a] - centre[b]
     near = np.einsum("ptk,ptk->pt", d, d) <= vehicle.length**2 + vehicle.width**2  # within the boxes' diagonal
     if not near.any():
-        return False
+        return np.zeros((0, 2), dtype=int)
     p, t = np.nonzero(near)
-    ya, yb = yaw[a[p], t], yaw[b[p], t]
-    return bool(boxes_overlap(centre[a[p], t], ya, centre[b[p], t], yb, vehicle.length, vehicle.width).any())
+    hit = boxes_overlap(centre[a[p], t], yaw[a[p], t], centre[b[p], t], yaw[b[p], t], vehicle.length, vehicle.width)
+    if not hit.any():
+        return np.zeros((0, 2), dtype=int)
+    p, t = p[hit], t[hit]
+    first = {}
+    for q, k in zip(p.tolist(), t.tolist(), strict=True):
+        first.setdefault(q, k)
+    order = sorted(first, key=lambda q: (first[q], q))
+    return np.column_stack((a[order], b[order])).astype(int)
+
+
+def footprints_touch(X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig) -> bool:
+    """Whether the world's footprints of two of the vehicles ``X: (n, T+1, 4)`` overlap at a planned step after
+    the first (``touching_pairs``)."""
+    return len(touching_pairs(X, orient, vehicle)) > 0
 
 
 def closest_pair_value(X: np.ndarray, orient: np.ndarray, model: EllipseModel) -> float:
@@ -381,7 +396,51 @@ class ADMMPlanner(_GroupPlanner):
             else:
                 Xr, Ur, it, status, n_pairs, secs = chosen
                 out[k] = (Xr, Ur, max(int(it), int(results[k][2])), f"retried:{status}", n_pairs, secs)
+            Xk, Uk, braked = self._yield_by_braking(problem, multi[k], out[k][0], out[k][1])
+            if braked:
+                out[k] = (Xk, Uk, out[k][2], f"{out[k][3]}:braked {braked}", *out[k][4:])
         return out
+
+    def _yield_by_braking(self, problem, g, X, U) -> tuple[np.ndarray, np.ndarray, int]:
+        """A group's plan ``X, U`` whose footprints still touch within the executed steps after the retry: one car
+        of each touching pair, in the order they touch, brakes at full force along its planned steering instead
+        (rolled out through the model), where that leaves it touching no car of the group; the other keeps its
+        plan. Of the two, the one that leaves fewer pairs touching brakes, then the slower one. Returns the plan
+        and how many cars brake.
+
+        Executing a touching plan is a collision (at 100 CAVs on Town10HD every collision was a joint group whose
+        retry still touched); braking both cars of the pair was tried and stood cars in the jams."""
+        steps, orient, x0 = None, problem.ref.orient[g], problem.x0[g]
+        pairs = touching_pairs(X, orient, self.vehicle, steps)
+        if not len(pairs):
+            return X, U, 0
+        X, U = X.copy(), U.copy()
+        braked: set[int] = set()
+        tried: set[tuple[int, int]] = set()
+        while True:
+            pending = [(int(a), int(b)) for a, b in pairs if (int(a), int(b)) not in tried]
+            if not pending:
+                return X, U, len(braked)
+            a, b = pending[0]
+            tried.add((a, b))
+            best = None
+            for c in (a, b):
+                if c in braked or orient[c] < 0:
+                    continue
+                Uc = U[c].copy()
+                Uc[:, 1] = self.params.accel_min
+                Xc, Uc = rollout_applied(x0[c], Uc, self.params)
+                trial = X.copy()
+                trial[c] = Xc
+                left = touching_pairs(trial, orient, self.vehicle, steps)
+                if np.any(left == c):
+                    continue
+                key = (len(left), abs(float(x0[c, 3])), c)
+                if best is None or key < best[0]:
+                    best = (key, c, Xc, Uc, left)
+            if best is not None:
+                _, c, X[c], U[c], pairs = best
+                braked.add(c)
 
     def _rank(self, X, g, orient) -> tuple[bool, float]:
         return (not footprints_touch(X, orient[g], self.vehicle), closest_pair_value(X, orient[g], self.model))
