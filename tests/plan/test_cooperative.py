@@ -10,6 +10,7 @@ import pytest
 
 from lmmcodrive.config import ExperimentConfig, apply_overrides
 from lmmcodrive.errors import ConfigError
+from lmmcodrive.plan import admm
 from lmmcodrive.plan.collision import pair_values
 from lmmcodrive.plan.cooperative import (
     ADMMPlanner,
@@ -190,6 +191,23 @@ def test_a_plan_whose_footprints_touch_is_solved_again_and_the_cars_kept_apart()
     assert closest_pair_value(result.X, orient, planner.model) > closest_pair_value(first.X, orient, planner.model)
     X, _ = rollout_applied(problem.x0, result.U, vehicle_params(c.vehicle))
     assert np.allclose(X, result.X)  # a plan the cars can drive: the rollout of its own inputs
+
+
+def test_a_touching_pair_is_solved_again_on_its_own_against_the_other_plans():
+    """The lane-change round without its retry: the pair that touches (rows 0 and 2) solved as a group of two, the
+    other two cars' plans fixed, is parted; the others keep their plans, and the new plans are drivable."""
+    problem = _lane_change_group()
+    c = ExperimentConfig()
+    orient = problem.ref.orient
+    first = make_planner(dataclasses.replace(c.planner, retry_offset=0.0), c.vehicle).plan(problem)
+    assert touching_pairs(first.X, orient, c.vehicle).tolist() == [[0, 2]]
+    planner = ADMMPlanner(c.planner, c.vehicle)
+    none = admm.Obstacles.none(problem.U0.shape[1], len(planner.settings.tail_taus))
+    X, U, repaired = planner._repair_pairs(problem, np.arange(4), first.X, first.U, none)
+    assert repaired == 1 and not len(touching_pairs(X, orient, c.vehicle))
+    assert np.array_equal(X[[1, 3]], first.X[[1, 3]]) and np.array_equal(U[[1, 3]], first.U[[1, 3]])
+    assert np.allclose(rollout_applied(problem.x0, U, vehicle_params(c.vehicle))[0], X, atol=1e-6)
+    assert planner._repair_pairs(problem, np.arange(4), X, U, none)[2] == 0  # nothing touches: nothing to do
 
 
 def test_plans_that_keep_their_footprints_apart_are_not_solved_again():

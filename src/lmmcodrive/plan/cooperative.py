@@ -396,10 +396,73 @@ class ADMMPlanner(_GroupPlanner):
             else:
                 Xr, Ur, it, status, n_pairs, secs = chosen
                 out[k] = (Xr, Ur, max(int(it), int(results[k][2])), f"retried:{status}", n_pairs, secs)
+            Xk, Uk, repaired = self._repair_pairs(problem, multi[k], out[k][0], out[k][1], obstacles)
+            if repaired:
+                out[k] = (Xk, Uk, out[k][2], f"{out[k][3]}:repaired {repaired}", *out[k][4:])
             Xk, Uk, braked = self._yield_by_braking(problem, multi[k], out[k][0], out[k][1])
             if braked:
                 out[k] = (Xk, Uk, out[k][2], f"{out[k][3]}:braked {braked}", *out[k][4:])
         return out
+
+    #: touching pairs of one group solved again on their own after the retry, at most
+    REPAIR_PAIRS = 8
+
+    def _repair_pairs(self, problem, g, X, U, obstacles) -> tuple[np.ndarray, np.ndarray, int]:
+        """A group's plan ``X, U`` whose footprints still touch after the retry: each touching pair (the first
+        ``REPAIR_PAIRS``, in the order they touch) is solved again as a group of two, the plans of the group's other
+        cars near it fixed (obstacle rows, as a follower keeps clear of its leader's plan: P-DMPC's priorities
+        inside the group), from its own plan and from each of the two braking at full force; the first answer in
+        that order that leaves neither car touching any car of the group replaces the pair's plans. Returns the
+        plan and how many pairs were parted.
+
+        A group of two converges where a large group's bounded retry does not (at 100 CAVs on Town10HD every
+        collision traced was a joint group of 4-93 cars whose retry still touched); each pair costs one batched
+        call of at most three two-car solves."""
+        orient = problem.ref.orient[g]
+        pairs = touching_pairs(X, orient, self.vehicle)
+        if not len(pairs):
+            return X, U, 0
+        X, U = X.copy(), U.copy()
+        settings = self.retry_settings or self.settings
+        repaired = 0
+        for a, b in pairs[: self.REPAIR_PAIRS].tolist():
+            now = touching_pairs(X, orient, self.vehicle)
+            if not np.any(np.all(now == (a, b), axis=1)) or orient[a] < 0 or orient[b] < 0:
+                continue  # parted by an earlier repair; a reversing car keeps its back path
+            rows = np.array([g[a], g[b]])
+            centre = X[:, :, :2]
+            gap = np.linalg.norm(centre[:, None] - centre[[a, b]][None], axis=-1).min(axis=(1, 2))
+            others = np.array([k for k in range(len(g)) if k not in (a, b) and gap[k] < 15.0], dtype=int)
+            starts = [U[[a, b]]]
+            for c in (0, 1):
+                brake = U[[a, b]].copy()
+                brake[c, :, 1] = self.params.accel_min
+                starts.append(brake)
+            copies = np.tile(rows, len(starts))
+            fixed = obstacles.take(copies)
+            if len(others):
+                tails = admm.braking_tails(X[others, -1], problem.ref.take(g[others]), settings)[0]
+                extra = np.array([(pos, len(fixed.X) + m) for pos in range(len(copies)) for m in range(len(others))])
+                fixed = admm.Obstacles(
+                    np.concatenate((fixed.X, X[others])),
+                    np.concatenate((fixed.E, tails)),
+                    np.concatenate((fixed.orient, orient[others])),
+                    np.concatenate((fixed.pairs, extra)).astype(np.int64),
+                )
+            labels = np.repeat(np.arange(len(starts)), 2)
+            args = (
+                problem.x0[copies], np.concatenate(starts), problem.ref.take(copies), labels, self.params,
+                self.weights, settings, fixed,
+            )  # fmt: skip
+            for Xp, Up, *_ in _solve_admm_batch(args):
+                trial = X.copy()
+                trial[[a, b]] = Xp
+                left = touching_pairs(trial, orient, self.vehicle)
+                if not np.any((left == a) | (left == b)):
+                    X[[a, b]], U[[a, b]] = Xp, Up
+                    repaired += 1
+                    break
+        return X, U, repaired
 
     def _yield_by_braking(self, problem, g, X, U) -> tuple[np.ndarray, np.ndarray, int]:
         """A group's plan ``X, U`` whose footprints still touch within the executed steps after the retry: one car
