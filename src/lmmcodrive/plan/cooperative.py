@@ -302,6 +302,11 @@ class ADMMPlanner(_GroupPlanner):
             dataclasses.replace(self.settings, penalty_offset=planner.retry_offset) if strict else None
         )
         self.model = EllipseModel(eps=planner.collision_margin)
+        self._repairs_left = self.REPAIR_PAIRS
+
+    def plan(self, problem: PlanningProblem) -> PlanResult:
+        self._repairs_left = self.REPAIR_PAIRS  # the round's budget of pair repairs (_repair_pairs)
+        return super().plan(problem)
 
     def _solved_alone(self, problem: PlanningProblem) -> np.ndarray:
         """Followers and held cars: they keep clear of their leaders' plans or worst case and of their stop lines
@@ -404,20 +409,21 @@ class ADMMPlanner(_GroupPlanner):
                 out[k] = (Xk, Uk, out[k][2], f"{out[k][3]}:braked {braked}", *out[k][4:])
         return out
 
-    #: touching pairs of one group solved again on their own after the retry, at most
-    REPAIR_PAIRS = 8
+    #: touching pairs solved again on their own after the retry, at most, in a round (all groups together)
+    REPAIR_PAIRS = 3
 
     def _repair_pairs(self, problem, g, X, U, obstacles) -> tuple[np.ndarray, np.ndarray, int]:
-        """A group's plan ``X, U`` whose footprints still touch after the retry: each touching pair (the first
-        ``REPAIR_PAIRS``, in the order they touch) is solved again as a group of two, the plans of the group's other
-        cars near it fixed (obstacle rows, as a follower keeps clear of its leader's plan: P-DMPC's priorities
-        inside the group), from its own plan and from each of the two braking at full force; the first answer in
-        that order that leaves neither car touching any car of the group replaces the pair's plans. Returns the
-        plan and how many pairs were parted.
+        """A group's plan ``X, U`` whose footprints still touch after the retry: each touching pair (in the order
+        they touch, while the round has repairs left: ``REPAIR_PAIRS``) is solved again as a group of two, the
+        plans of the group's other cars near it fixed (obstacle rows, as a follower keeps clear of its leader's
+        plan: P-DMPC's priorities inside the group), from its own plan and from each of the two braking at full
+        force; the first answer in that order that leaves neither car touching any car of the group replaces the
+        pair's plans. Returns the plan and how many pairs were parted.
 
         A group of two converges where a large group's bounded retry does not (at 100 CAVs on Town10HD every
         collision traced was a joint group of 4-93 cars whose retry still touched); each pair costs one batched
-        call of at most three two-car solves."""
+        call of three two-car solves, and a round at most ``REPAIR_PAIRS`` such calls (8 a group made a jam's p90
+        round 1.96 s against 0.47 s without the repair)."""
         orient = problem.ref.orient[g]
         pairs = touching_pairs(X, orient, self.vehicle)
         if not len(pairs):
@@ -425,7 +431,9 @@ class ADMMPlanner(_GroupPlanner):
         X, U = X.copy(), U.copy()
         settings = self.retry_settings or self.settings
         repaired = 0
-        for a, b in pairs[: self.REPAIR_PAIRS].tolist():
+        for a, b in pairs.tolist():
+            if self._repairs_left <= 0:
+                break
             now = touching_pairs(X, orient, self.vehicle)
             if not np.any(np.all(now == (a, b), axis=1)) or orient[a] < 0 or orient[b] < 0:
                 continue  # parted by an earlier repair; a reversing car keeps its back path
@@ -449,6 +457,7 @@ class ADMMPlanner(_GroupPlanner):
                     np.concatenate((fixed.orient, orient[others])),
                     np.concatenate((fixed.pairs, extra)).astype(np.int64),
                 )
+            self._repairs_left -= 1
             labels = np.repeat(np.arange(len(starts)), 2)
             args = (
                 problem.x0[copies], np.concatenate(starts), problem.ref.take(copies), labels, self.params,
