@@ -84,6 +84,9 @@ def test_a_car_outside_its_room_heading_out_gets_room_to_turn_back_and_drives_of
     assert np.allclose(left[:, 1], -room[:, 0]) and np.array_equal(left[:, 0], lane[:, 0])
     moving = build_problem(_off_view(-1.1, -0.27, 2.0), c.planner, c.vehicle, GateRule()).ref.room[0]
     assert np.array_equal(moving, lane)  # a moving car steers back on its own (sim.problem.START_ROOM_SPEED)
+    boxed = _off_view(-1.1, -0.27)
+    boxed.x[1] = [16.0, 1.0, 0.0, 0.0]  # a car standing on its way, 6 m ahead
+    assert np.array_equal(build_problem(boxed, c.planner, c.vehicle, GateRule()).ref.room[0], lane)
     # planned as the follower of the car ahead (ADMM with road rows): with the lane's room alone any move
     # forwards breaks its road rows further, and the plan barely moves
     problem = dataclasses.replace(

@@ -20,6 +20,7 @@ from lmmcodrive.plan.collision import EllipseModel, stand_off
 from lmmcodrive.plan.problem import PlanningProblem
 from lmmcodrive.plan.reference import RefWindow, start_room, steer_along, window_into
 from lmmcodrive.routing import Route
+from lmmcodrive.sim.backoff import Footprints, blocked_by
 from lmmcodrive.sim.junctions import GateRule, held_speeds
 from lmmcodrive.sim.records import flip_states
 
@@ -30,6 +31,11 @@ from lmmcodrive.sim.records import flip_states
 #: 32 so).
 START_ROOM_SPEED = 0.3
 START_ROOM_TURN = 0.8
+#: ... and only where the car's box, moved along its path for ``START_ROOM_FREE`` metres, meets no other car's box
+#: grown by ``START_ROOM_MARGIN`` [m]: the traced heads had nothing on their path; a car boxed in by others, given
+#: room, squeezed into them (the full 600-s scenario, Hungarian episode 1: 195 collisions against 24 before).
+START_ROOM_FREE = 8.0
+START_ROOM_MARGIN = 0.2
 
 
 @dataclass(frozen=True)
@@ -96,6 +102,37 @@ def stop_pose(route: Route, progress: int, hold: float, gap: float) -> tuple[flo
     return float(x + beyond * np.cos(h)), float(y + beyond * np.sin(h)), h
 
 
+def _start_rooms(view: PlanView, v: VehicleConfig, xy: np.ndarray, yaw: np.ndarray, room: np.ndarray) -> None:
+    """Widen ``room`` (rows of ``view.index``) in place for the standing cars outside their room whose way ahead
+    is free (``plan.reference.start_room``, ``START_ROOM_SPEED``, ``START_ROOM_FREE``)."""
+    index = view.index
+    forward = np.flatnonzero(~view.reversing[index] & (np.abs(view.x[index, 3]) <= START_ROOM_SPEED))
+    if not len(forward):
+        return
+    wide = room[forward]
+    start_room(
+        view.x[index[forward]], xy[forward], yaw[forward], wide, START_ROOM_TURN * np.tan(v.steer_max) / v.wheelbase
+    )
+    changed = np.flatnonzero(np.any(wide != room[forward], axis=(1, 2)))
+    if not len(changed):
+        return
+    heading = view.x[:, 2]
+    boxes = Footprints(
+        view.x[:, :2] + v.center_offset * np.column_stack((np.cos(heading), np.sin(heading))),
+        heading,
+        v.length,
+        v.width,
+    )
+    for k in changed:
+        row = forward[k]
+        i = int(index[row])
+        near = int(np.argmin(np.sum((xy[row] - view.x[i, :2]) ** 2, axis=1)))
+        s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(xy[row, near:], axis=0), axis=1))))
+        ahead = slice(near + 1, near + int(np.searchsorted(s, START_ROOM_FREE, side="right")))
+        if not blocked_by(i, xy[row, ahead], yaw[row, ahead], boxes, v.center_offset, START_ROOM_MARGIN).any():
+            room[row] = wide[k]
+
+
 def build_problem(view: PlanView, p: PlannerConfig, v: VehicleConfig, rule: GateRule) -> PlanningProblem:
     """The MPC problem of ``view.index`` (see the module docstring)."""
     index = view.index
@@ -124,12 +161,7 @@ def build_problem(view: PlanView, p: PlannerConfig, v: VehicleConfig, rule: Gate
                 v.steer_max,
                 v.accel_max,
             )
-    forward = ~view.reversing[index] & (np.abs(view.x[index, 3]) <= START_ROOM_SPEED)
-    if forward.any():  # a car standing outside its lane's room, or heading out of it, may drive back into it
-        sub = room[forward]
-        turn = START_ROOM_TURN * np.tan(v.steer_max) / v.wheelbase
-        start_room(view.x[index][forward], xy[forward], yaw[forward], sub, turn)
-        room[forward] = sub
+    _start_rooms(view, v, xy, yaw, room)
     orient = np.where(view.reversing[index], -1.0, 1.0)
     ref = RefWindow(xy, yaw, speed, room, steer, orient)
     if view.knot is not None:
