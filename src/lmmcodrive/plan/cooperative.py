@@ -111,11 +111,8 @@ def touching_pairs(X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig, st
     hit = boxes_overlap(centre[a[p], t], yaw[a[p], t], centre[b[p], t], yaw[b[p], t], vehicle.length, vehicle.width)
     if not hit.any():
         return np.zeros((0, 2), dtype=int)
-    p, t = p[hit], t[hit]
-    first = {}
-    for q, k in zip(p.tolist(), t.tolist(), strict=True):
-        first.setdefault(q, k)
-    order = sorted(first, key=lambda q: (first[q], q))
+    q, first = np.unique(p[hit], return_index=True)  # np.nonzero runs t upwards within each pair
+    order = q[np.lexsort((q, t[hit][first]))]
     return np.column_stack((a[order], b[order])).astype(int)
 
 
@@ -474,7 +471,7 @@ class ADMMPlanner(_GroupPlanner):
         return X, U, repaired
 
     def _yield_by_braking(self, problem, g, X, U) -> tuple[np.ndarray, np.ndarray, int]:
-        """A group's plan ``X, U`` whose footprints still touch within the executed steps after the retry: one car
+        """A group's plan ``X, U`` whose footprints still touch after the retry and the pair repair: one car
         of each touching pair, in the order they touch, brakes at full force along its planned steering instead
         (rolled out through the model), where that leaves it touching no car of the group; the other keeps its
         plan. Of the two, the one that leaves fewer pairs touching brakes, then the slower one. Returns the plan
@@ -482,8 +479,8 @@ class ADMMPlanner(_GroupPlanner):
 
         Executing a touching plan is a collision (at 100 CAVs on Town10HD every collision was a joint group whose
         retry still touched); braking both cars of the pair was tried and stood cars in the jams."""
-        steps, orient, x0 = None, problem.ref.orient[g], problem.x0[g]
-        pairs = touching_pairs(X, orient, self.vehicle, steps)
+        orient, x0 = problem.ref.orient[g], problem.x0[g]
+        pairs = touching_pairs(X, orient, self.vehicle)
         if not len(pairs):
             return X, U, 0
         X, U = X.copy(), U.copy()
@@ -504,7 +501,7 @@ class ADMMPlanner(_GroupPlanner):
                 Xc, Uc = rollout_applied(x0[c], Uc, self.params)
                 trial = X.copy()
                 trial[c] = Xc
-                left = touching_pairs(trial, orient, self.vehicle, steps)
+                left = touching_pairs(trial, orient, self.vehicle)
                 if np.any(left == c):
                     continue
                 key = (len(left), abs(float(x0[c, 3])), c)

@@ -111,7 +111,7 @@ def start_room(x: np.ndarray, xy: np.ndarray, yaw: np.ndarray, room: np.ndarray,
     after round (traced on Town10HD at 100 CAVs: the free heads of the longest knots stood 0.2-0.4 m outside their
     room, 0.2-0.3 rad off their path's heading; with the room widened each planned off at once). A car inside its
     room and parallel to its path is left as it is, so the room cannot creep outwards round by round; the caller
-    widens only standing cars' rooms (``sim.problem.START_ROOM_SPEED``)."""
+    widens only the rooms of standing cars with a free way ahead (``sim.problem._start_rooms``)."""
     n, w = yaw.shape
     if n == 0 or w == 0:
         return

@@ -27,8 +27,8 @@ from lmmcodrive.sim.records import flip_states
 #: A car at most this fast [m/s] that stands outside its room, or heads out of it, gets room to drive back into it
 #: (``plan.reference.start_room``), turning back at ``START_ROOM_TURN`` of its full-lock curvature. Only a standing
 #: car: one that moves can steer back, and widening the room of moving cars let them drift into the next lane in
-#: jams (Town10HD, 100 CAVs, DF and Hungarian episodes 1-2: 45 collisions at any speed with half of full lock,
-#: 32 so).
+#: jams (Town10HD, 100 CAVs, DF and Hungarian episodes 1-2, 150 s: 19 collisions before; 57 widening every car's
+#: room, turning back at half of full lock; 45 for cars up to 1 m/s; 32 up to 0.3 m/s at 0.8 of full lock).
 START_ROOM_SPEED = 0.3
 START_ROOM_TURN = 0.8
 #: ... and only where the car's box, moved along its path for ``START_ROOM_FREE`` metres, meets no other car's box
