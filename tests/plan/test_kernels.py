@@ -513,3 +513,19 @@ def test_steer_positions_are_the_numpy_loop_to_the_bit():
         s0, v0 = float(rng.uniform(0.0, s_route[-1] + 5.0)), float(rng.uniform(0.0, 12.0))  # also past the end
         got = kernels.steer_positions(s_route, speeds, s0, v0, 15, 0.1, 3.0)
         assert np.array_equal(got, steer_positions_numpy(s_route, speeds, s0, v0, 15, 0.1, 3.0))
+
+
+def test_brake_back_is_the_python_loop_to_the_bit():
+    from lmmcodrive.plan import kernels
+
+    rng = np.random.default_rng(6)
+    for _ in range(300):
+        n = int(rng.integers(1, 300))
+        v = np.minimum(rng.uniform(0.0, 15.0, n), 10.0)
+        ds = rng.uniform(0.0, 1.5, max(n - 1, 0))
+        a_dec = float(rng.uniform(0.5, 4.0))
+        want = v.copy()
+        for i in range(n - 2, -1, -1):  # the loop speed_profile ran in Python
+            want[i] = min(want[i], np.sqrt(want[i + 1] ** 2 + 2.0 * a_dec * ds[i]))
+        kernels.brake_back(v, ds, a_dec, 2.0)
+        assert np.array_equal(v, want)

@@ -79,6 +79,47 @@ def test_next_crossing_and_held_speeds():
     assert v[18] == 0.0 and v[30] == 0.0 and np.all(np.diff(v[5:19]) <= 0) and v[5] == np.sqrt(2 * 3.0 * 13.0)
 
 
+def _next_crossing_numpy(xy, s, junction, progress, look, exit_room):
+    """The array search ``next_crossing`` ran before its compiled one: (junction, enter, leave, ahead, path, exit)."""
+    first = progress
+    if junction[progress] >= 0:
+        j = int(junction[progress])
+        enter = progress
+        while enter > 0 and junction[enter - 1] == j:
+            enter -= 1
+        first = max(enter, progress - 2)
+    else:
+        ahead = np.flatnonzero((junction[progress:] >= 0) & (s[progress:] - s[progress] <= look))
+        if not len(ahead):
+            return None
+        enter = first = progress + int(ahead[0])
+        j = int(junction[enter])
+    leave = enter
+    while leave < len(junction) and junction[leave] == j:
+        leave += 1
+    past = (s >= s[leave - 1]) & (s <= s[leave - 1] + exit_room)
+    return j, enter, leave, max(0.0, float(s[enter] - s[progress])), xy[first:leave], xy[past]
+
+
+def test_next_crossing_is_the_array_search_on_random_routes():
+    rng = np.random.default_rng(3)
+    for _ in range(400):
+        n = int(rng.integers(2, 120))
+        s = np.concatenate([[0.0], np.cumsum(rng.choice([0.0, 0.5, 1.0, 1.3], n - 1))])  # repeated s too
+        xy = rng.normal(size=(n, 2))
+        junction = np.where(rng.random(n) < 0.3, rng.integers(0, 3, n), -1)
+        progress, look, room = int(rng.integers(0, n)), float(rng.uniform(0, 30)), float(rng.uniform(0, 10))
+        got, want = (
+            next_crossing(7, xy, s, junction, progress, look, room),
+            _next_crossing_numpy(xy, s, junction, progress, look, room),
+        )
+        if want is None:
+            assert got is None
+            continue
+        assert (got.car, got.junction, got.enter, got.leave, got.ahead) == (7, *want[:4])
+        assert np.array_equal(got.path, want[4]) and np.array_equal(got.exit_path, want[5])
+
+
 def test_four_cars_crossing_one_junction_all_get_through(town):
     """Four cars reach a four-way junction of the built-in town at the same time, each going straight across (every
     path crosses two others): with the gate they go one after another (paths that do not cross together), none

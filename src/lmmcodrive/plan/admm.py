@@ -128,8 +128,9 @@ class ADMMResult:
         consensus_residual, dual_residual: per inner iteration, max |y_i - y_j| over pair rows and
             sigma * max |z - z_prev|.
         collision_penalty: per group, final ``sum min(l - penalty_offset, 0)^2`` over steps 1..T and the braking
-            tails of every pair of its coupled components (``score``); cost: per vehicle tracking cost.
+            tails of every pair of its coupled components (``score``).
         pairs: the coupled pairs ``(P, 2)``; wall_time [s].
+        ref, weights: the windows and weights tracked, for ``cost``.
     """
 
     X: np.ndarray
@@ -140,9 +141,15 @@ class ADMMResult:
     consensus_residual: np.ndarray
     dual_residual: np.ndarray
     collision_penalty: np.ndarray
-    cost: np.ndarray
     pairs: np.ndarray
     wall_time: float
+    ref: RefWindow
+    weights: ilqr.TrackingWeights
+
+    @property
+    def cost(self) -> np.ndarray:
+        """The tracking cost per vehicle ``(N,)``, computed when asked (the planner never asks)."""
+        return ilqr.tracking_cost(self.X, self.U, self.ref, self.weights)
 
 
 @dataclass(frozen=True)
@@ -560,7 +567,8 @@ def solve(
         np.asarray(cons_hist),
         np.asarray(dual_hist),
         _group_sums(penalty_g, group_of, n_in),
-        ilqr.tracking_cost(X_out, U_out, full_ref, w),
         all_pairs,
         time.perf_counter() - t_start,
+        full_ref,
+        w,
     )

@@ -27,9 +27,7 @@ def speed_profile(route: Route, v_max: float, a_lat: float, a_dec: float, v_end:
     kappa = np.abs(route.curvature)
     v = np.minimum(v_max, np.sqrt(a_lat / np.maximum(kappa, 1e-6)))
     v[-1] = min(v[-1], v_end)
-    ds = np.diff(route.s)
-    for i in range(len(v) - 2, -1, -1):  # backward pass: be able to brake to the next point's target
-        v[i] = min(v[i], np.sqrt(v[i + 1] ** 2 + 2.0 * a_dec * ds[i]))
+    kernels.brake_back(v, np.diff(route.s), float(a_dec), 2.0)  # be able to brake to the next point's target
     return v
 
 

@@ -30,7 +30,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba as nb
 import numpy as np
+
+from lmmcodrive.plan.kernels.common import JIT
 
 
 @dataclass(frozen=True)
@@ -77,24 +80,42 @@ def next_crossing(
     exit path runs ``exit_room`` metres past the junction. For a car inside, the run is taken from where it entered
     (its identity across rounds) and its path from just behind the car: the way it has left behind no longer
     conflicts with anyone's."""
+    j, enter, first, leave = _junction_run(s, junction, progress, look)
+    if j < 0:
+        return None
+    # s never decreases along a route: the points within exit_room past the junction's last are one run
+    end = s[leave - 1]
+    past = slice(int(np.searchsorted(s, end, "left")), int(np.searchsorted(s, end + exit_room, "right")))
+    return Crossing(car, j, enter, leave, max(0.0, float(s[enter] - s[progress])), xy[first:leave], xy[past])
+
+
+@nb.njit(**JIT)
+def _junction_run(s, junction, progress, look):
+    """``next_crossing``'s search: the junction ``j`` (-1: none within ``look``), where the car entered or will
+    enter its run of points, the first point of its path, and the point past the run."""
     first = progress
     if junction[progress] >= 0:  # inside one: back to where it entered
-        j = int(junction[progress])
+        j = junction[progress]
         enter = progress
         while enter > 0 and junction[enter - 1] == j:
             enter -= 1
         first = max(enter, progress - 2)
     else:
-        ahead = np.flatnonzero((junction[progress:] >= 0) & (s[progress:] - s[progress] <= look))
-        if not len(ahead):
-            return None
-        enter = first = progress + int(ahead[0])
-        j = int(junction[enter])
+        enter = -1
+        for k in range(progress, len(junction)):
+            if s[k] - s[progress] > look:  # s never decreases: none further on is within look either
+                break
+            if junction[k] >= 0:
+                enter = k
+                break
+        if enter < 0:
+            return -1, -1, -1, -1
+        first = enter
+        j = junction[enter]
     leave = enter
     while leave < len(junction) and junction[leave] == j:
         leave += 1
-    past = (s >= s[leave - 1]) & (s <= s[leave - 1] + exit_room)
-    return Crossing(car, j, enter, leave, max(0.0, float(s[enter] - s[progress])), xy[first:leave], xy[past])
+    return j, enter, first, leave
 
 
 def _conflict(a: Crossing, b: Crossing, rule: GateRule) -> bool:

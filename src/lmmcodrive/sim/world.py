@@ -25,6 +25,7 @@ from lmmcodrive.errors import RouteError
 from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.maps.network import LanePoint, RoadNetwork
 from lmmcodrive.pathfit import drivable_route
+from lmmcodrive.plan import kernels
 from lmmcodrive.plan.problem import PlanningProblem, PlanResult, shift_inputs
 from lmmcodrive.plan.reference import speed_profile
 from lmmcodrive.routing import Route, Router
@@ -386,11 +387,19 @@ class World(BackoffManoeuvres):
         states[1:, idx] = np.swapaxes(X[:, 1 : steps + 1], 0, 1)
         moved = np.linalg.norm(np.diff(states[..., :2], axis=0), axis=-1)  # (steps, N)
         times = [self.time + k * dt for k in range(1, steps + 1)]
+        radius = self.config.schedule.pickup_radius
+        # candidates of every step at once; the exact test is the scalar one in _events
+        near = np.hypot(states[1:, watch, 0] - targets[:, 0], states[1:, watch, 1] - targets[:, 1]) <= radius + 1e-6
+        empty = self.status != _OCCUPIED
         for k in range(1, steps + 1):
             self.odometer += moved[k - 1]
-            self.empty_odometer += np.where(self.status == _OCCUPIED, 0.0, moved[k - 1])
-            self.x = states[k].copy()
-            changed |= self._events(times[k - 1], watch, targets)
+            self.empty_odometer += np.where(empty, moved[k - 1], 0.0)
+            if near[k - 1].any():
+                events = self._events(times[k - 1], states[k], watch[near[k - 1]], targets[near[k - 1]])
+                if events:
+                    changed |= events
+                    empty = self.status != _OCCUPIED
+        self.x = states[steps].copy()
         self._check_collisions(times, states[1:])
         self.U[idx] = shift_inputs(plan.U, steps)
         self.time = round(self.time + steps * dt, 9)
@@ -422,18 +431,16 @@ class World(BackoffManoeuvres):
                 targets[row] = self.routes[i].xy[-1]
         return np.asarray(watch, dtype=int), targets
 
-    def _events(self, t: float, watch: np.ndarray, targets: np.ndarray) -> set[int]:
-        """Pick-ups and drop-offs at time ``t``: a vehicle of ``watch`` within ``pickup_radius`` of its target."""
+    def _events(self, t: float, x: np.ndarray, watch: np.ndarray, targets: np.ndarray) -> set[int]:
+        """Pick-ups and drop-offs at time ``t`` with the fleet at ``x: (N, 4)``: a vehicle of ``watch`` within
+        ``pickup_radius`` of its target ``targets: (M, 2)``."""
         radius = self.config.schedule.pickup_radius
         changed: set[int] = set()
-        if len(watch) == 0:
-            return changed
-        gap = np.hypot(self.x[watch, 0] - targets[:, 0], self.x[watch, 1] - targets[:, 1])
-        for row in np.flatnonzero(gap <= radius + 1e-6):  # candidates; the exact test is the scalar one below
+        for row in range(len(watch)):
             i = int(watch[row])
             if i in self._replan:
                 continue
-            if math.hypot(self.x[i, 0] - targets[row, 0], self.x[i, 1] - targets[row, 1]) > radius:
+            if math.hypot(x[i, 0] - targets[row, 0], x[i, 1] - targets[row, 1]) > radius:
                 continue
             rec = self.records.get(int(self.task[i]))
             if self.status[i] == _ASSIGNED:
@@ -465,9 +472,9 @@ class World(BackoffManoeuvres):
             route = self.routes[i]
             lo = max(0, int(self._window_start[i]))
             hi = min(len(route.xy), lo + size)
-            d = np.sum((route.xy[lo:hi] - self.x[i, :2]) ** 2, axis=1)
-            self.progress[i] = lo + int(np.argmin(d))
-            self._rejoin_if_off_route(int(i), math.sqrt(float(d.min())))
+            k, d = kernels.nearest_vertex(route.xy, lo, hi, self.x[i, 0], self.x[i, 1])
+            self.progress[i] = k
+            self._rejoin_if_off_route(int(i), math.sqrt(d))
 
     def _rejoin_if_off_route(self, i: int, off: float) -> None:
         """A slow car off its path gets a connector from its pose into its route (``sim.recovery``); one that
@@ -533,12 +540,10 @@ class World(BackoffManoeuvres):
             overlap[step, near] = boxes_overlap(
                 c[step, an], states[step, an, 2], c[step, bn], states[step, bn, 2], v.length, v.width
             )
-        before = self._overlap
-        for k, t in enumerate(times):
-            for p in np.flatnonzero(overlap[k] & ~before):
-                self.collisions.events.append(Collision(t, int(a[p]), int(b[p])))
-            before = overlap[k]
-        self._overlap = before.copy()
+        starts = overlap & ~np.concatenate((self._overlap[None], overlap[:-1]))  # touching now, not the step before
+        for k, p in zip(*np.nonzero(starts), strict=True):  # in step order, then pair order
+            self.collisions.events.append(Collision(times[k], int(a[p]), int(b[p])))
+        self._overlap = overlap[-1].copy()
         self.collisions.overlap_steps += int(overlap.sum())
         self.collisions.min_distance = min(self.collisions.min_distance, float(distance.min()))
 

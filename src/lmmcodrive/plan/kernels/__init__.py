@@ -15,7 +15,9 @@ from lmmcodrive.plan.kernels.ellipse import ellipse_rows, pair_penalty
 from lmmcodrive.plan.kernels.lqr import backward_pass, lqr_forward, riccati_factor, riccati_solve
 from lmmcodrive.plan.kernels.model import feedback_rollout
 from lmmcodrive.plan.kernels.windows import (
+    brake_back,
     nearest_on_polylines,
+    nearest_vertex,
     steer_into,
     steer_positions,
     tail_states,
@@ -26,11 +28,13 @@ __all__ = [
     "NR",
     "admm_inner",
     "backward_pass",
+    "brake_back",
     "ellipse_rows",
     "feedback_rollout",
     "linearize",
     "lqr_forward",
     "nearest_on_polylines",
+    "nearest_vertex",
     "outer_iteration",
     "outer_loop",
     "pair_penalty",

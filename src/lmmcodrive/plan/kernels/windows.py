@@ -151,3 +151,27 @@ def steer_into(s_route, speeds, curvature, progress, v0, dt, wheelbase, steer_ma
     kappa = np.interp(s, s_route, curvature)
     for t in range(out.shape[0]):
         out[t] = min(max(np.arctan(wheelbase * kappa[t]), -steer_max), steer_max)
+
+
+@nb.njit(**JIT)
+def brake_back(v, ds, a_dec, two):
+    """The backward pass of ``plan.reference.speed_profile``, in place on the target speeds ``v: (M,)``: each point's
+    target at most what brakes at ``a_dec`` into the next one's over ``ds: (M - 1,)`` [m]. The same arithmetic as
+    the numpy loop it replaced, to the bit: numpy's scalar ``v ** 2`` is libm's ``pow``, which now and then differs
+    from ``v * v`` in the last bit, and an exponent the compiler cannot see (``two``: pass 2.0) keeps it from
+    folding ``pow(v, 2)`` into ``v * v``."""
+    for i in range(v.shape[0] - 2, -1, -1):
+        v[i] = min(v[i], np.sqrt(v[i + 1] ** two + 2.0 * a_dec * ds[i]))
+
+
+@nb.njit(**JIT)
+def nearest_vertex(xy, lo, hi, px, py):
+    """The point ``k`` of ``xy[lo:hi]`` (rows of a polyline ``(M, 2)``) nearest to ``(px, py)`` (the first of
+    equals) and its squared distance: ``numpy.argmin`` of the squared distances, to the bit."""
+    best, k = np.inf, lo
+    for m in range(lo, hi):
+        dx, dy = xy[m, 0] - px, xy[m, 1] - py
+        d = dx * dx + dy * dy
+        if d < best:
+            best, k = d, m
+    return k, best
