@@ -29,3 +29,12 @@ def test_the_prefilter_finds_every_close_pair(n, seed, monkeypatch):
     assert got == want and want[0] > 0  # the fleets are dense enough to have close pairs
     assert len(a) < n * (n - 1) // 2  # and sparse enough for the filter to drop pairs
     assert (a < b).all() and np.all(np.diff(a * n + b) > 0)  # triu order
+
+
+def test_closest_approach_is_the_least_distance_between_two_plans():
+    from lmmcodrive.plan import kernels
+
+    xy = _fleet(12, 5)[:, 1:11, :2]
+    a, b = np.triu_indices(12, 1)
+    want = np.linalg.norm(xy[a, :, None] - xy[b, None, :], axis=-1).min(axis=(1, 2))
+    assert np.allclose(np.sqrt(kernels.closest_approach(np.ascontiguousarray(xy), a, b)), want, rtol=1e-12)

@@ -91,7 +91,7 @@ def test_components_against_scipy_on_random_graphs():
     from lmmcodrive.graphs import components
 
     rng = np.random.default_rng(8)
-    for n in (0, 1, 5, 30):
+    for n in (0, 1, 5, 30, 200):
         pairs = rng.integers(0, max(n, 1), (n, 2)) if n else np.zeros((0, 2), int)
         count, labels = components(n, pairs)
         if n == 0:
@@ -101,3 +101,17 @@ def test_components_against_scipy_on_random_graphs():
             coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)), directed=False
         )
         assert count == want_count and np.array_equal(labels, want)  # both number by smallest vertex
+
+
+def test_groups_of_lists_each_component_largest_first():
+    from lmmcodrive.graphs import components, groups_of
+
+    rng = np.random.default_rng(9)
+    for n in (1, 2, 7, 40):
+        for _ in range(20):
+            pairs = rng.integers(0, n, (int(rng.integers(0, n + 1)), 2))
+            _, labels = components(n, pairs)
+            want = sorted((np.flatnonzero(labels == g) for g in np.unique(labels)), key=lambda g: (-len(g), g[0]))
+            got = groups_of(labels)
+            assert len(got) == len(want) and all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+    assert groups_of(np.zeros(0, dtype=int)) == ()

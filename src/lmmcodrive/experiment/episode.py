@@ -14,8 +14,10 @@ from lmmcodrive.config import ExperimentConfig, WorldConfig
 from lmmcodrive.experiment.frames import FrameLog
 from lmmcodrive.experiment.groupings import make_grouping
 from lmmcodrive.experiment.setup import Scenario
+from lmmcodrive.graphs import all_pairs
 from lmmcodrive.lmm.reflection import Reflector
 from lmmcodrive.lmm.session import LMMSession, empty_metrics
+from lmmcodrive.plan import kernels
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.coupling import CouplingRule, couple
 from lmmcodrive.plan.problem import Planner
@@ -44,7 +46,7 @@ def _candidate_pairs(paths: np.ndarray, reach: float) -> tuple[np.ndarray, np.nd
     come within ``reach``: the exact distances of the others decide."""
     n = len(paths)
     if n <= 24:
-        return np.triu_indices(n, 1)
+        return all_pairs(n)
     centre = paths.mean(axis=1)
     radius = np.linalg.norm(paths - centre[:, None], axis=-1).max(axis=1)
     pairs = cKDTree(centre).query_pairs(reach + 2.0 * float(radius.max()) + 1e-6, output_type="ndarray")
@@ -56,6 +58,10 @@ def _candidate_pairs(paths: np.ndarray, reach: float) -> tuple[np.ndarray, np.nd
     pairs = pairs[bound < reach + 1e-6]
     pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
     return pairs[:, 0], pairs[:, 1]
+
+
+#: Rear axles farther apart than this [m] keep ``l`` far above any margin (both cars' reach of their ellipse).
+_CLOSE_REACH = 2.0 * (EllipseModel().semi_axes[0] + EllipseModel().center_offset) + 1.0
 
 
 def close_pairs(
@@ -75,10 +81,9 @@ def close_pairs(
     if n < 2:
         return 0, 0
     states = X[:, 1 : steps + 1]
-    reach = 2.0 * (EllipseModel().semi_axes[0] + EllipseModel().center_offset) + 1.0
-    a, b = _candidate_pairs(states[..., :2], reach)
-    gap = np.linalg.norm(states[a, :, None, :2] - states[b, None, :, :2], axis=-1).min(axis=(1, 2))
-    near = gap < reach  # farther apart than this, l is far above any margin
+    a, b = _candidate_pairs(states[..., :2], _CLOSE_REACH)
+    gap2 = kernels.closest_approach(np.ascontiguousarray(states[..., :2]), a.astype(np.int64), b.astype(np.int64))
+    near = gap2 < _CLOSE_REACH**2  # farther apart than this, l is far above any margin
     if not near.any():
         return 0, 0
     pairs = np.column_stack((a[near], b[near]))

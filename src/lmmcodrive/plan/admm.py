@@ -73,7 +73,7 @@ from functools import cached_property
 import numpy as np
 
 from lmmcodrive.config import PlannerConfig
-from lmmcodrive.graphs import components
+from lmmcodrive.graphs import all_pairs, components
 from lmmcodrive.plan import ilqr, kernels
 from lmmcodrive.plan.collision import EllipseModel
 from lmmcodrive.plan.dynamics import VehicleParams, rollout_applied
@@ -301,7 +301,7 @@ def coupled_pairs(X: np.ndarray, labels: np.ndarray, distance: float, E: np.ndar
     """Pairs ``(P, 2)`` (i < j) of the same group whose trajectories (and braking tails ``E: (N, J, 4)``, if
     given) come within ``distance`` [m] at a common step."""
     n = len(X)
-    i, j = np.triu_indices(n, k=1)
+    i, j = all_pairs(n)
     same = labels[i] == labels[j]
     i, j = i[same], j[same]
     if len(i) == 0:
@@ -507,13 +507,13 @@ def solve(
     n_in = int(groups.max()) + 1 if len(groups) else 0
     X, U = rollout_applied(x0, U0, p)
     pairs = coupled_pairs(X, groups, s.couple_distance, braking_tails(X[:, -1], ref, s)[0])
-    all_pairs = pairs
+    coupled = pairs
     # Vehicles of a group that no chain of coupled pairs joins share no row: each connected component of the
     # pair graph is its own problem (own line search, own stopping rule), and the group's result gathers them.
     n_groups, labels = components(len(x0), pairs)
     group_of = np.zeros(n_groups, dtype=int)
     group_of[labels] = groups
-    i, j = np.triu_indices(len(x0), k=1)
+    i, j = all_pairs(len(x0))
     group_pairs = np.column_stack((i, j))[labels[i] == labels[j]].astype(int)
     st = DualState.zeros(len(x0), len(pairs), U.shape[1], U.shape[1] + len(s.tail_taus), len(obstacles.pairs))
     sc = score(X[None], U[None], ref, labels, group_pairs, n_groups, w, s, obstacles)
@@ -567,7 +567,7 @@ def solve(
         np.asarray(cons_hist),
         np.asarray(dual_hist),
         _group_sums(penalty_g, group_of, n_in),
-        all_pairs,
+        coupled,
         time.perf_counter() - t_start,
         full_ref,
         w,

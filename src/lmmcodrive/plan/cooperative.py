@@ -15,7 +15,6 @@ many small groups), for IPOPT one task per group; serial when there is one group
 from __future__ import annotations
 
 import dataclasses
-import functools
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -25,6 +24,7 @@ import numpy as np
 from lmmcodrive.config import PlannerConfig, VehicleConfig
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.geometry import boxes_overlap
+from lmmcodrive.graphs import all_pairs
 from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.coupling import worst_case
@@ -81,15 +81,6 @@ def _alone(problem: PlanningProblem, rows: np.ndarray) -> np.ndarray:
     return ~joint[rows]
 
 
-@functools.lru_cache(maxsize=64)
-def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Every pair ``i < j`` of ``n`` vehicles (``np.triu_indices`` takes 50 us, more than the check itself)."""
-    a, b = np.triu_indices(n, k=1)
-    a.setflags(write=False)
-    b.setflags(write=False)
-    return a, b
-
-
 def touching_pairs(X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig, steps: int | None = None) -> np.ndarray:
     """The pairs ``(P, 2)`` (rows of ``X: (n, T+1, 4)``, by their first such step) whose world footprints
     (``vehicle``'s boxes) overlap at a planned step after the first, up to step ``steps`` (None: all);
@@ -102,7 +93,7 @@ def touching_pairs(X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig, st
     yaw = X[..., 2]
     off = vehicle.center_offset * np.asarray(orient, dtype=float)[:, None]
     centre = X[..., :2] + off[..., None] * np.stack((np.cos(yaw), np.sin(yaw)), -1)
-    a, b = _pairs(n)
+    a, b = all_pairs(n)
     d = centre[a] - centre[b]
     near = np.einsum("ptk,ptk->pt", d, d) <= vehicle.length**2 + vehicle.width**2  # within the boxes' diagonal
     if not near.any():
@@ -124,13 +115,13 @@ def footprints_touch(X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig) 
 
 def closest_pair_value(X: np.ndarray, orient: np.ndarray, model: EllipseModel) -> float:
     """The smallest ``l`` of any pair of ``X: (n, T+1, 4)`` at any step after the first."""
-    a, b = _pairs(len(X))
+    a, b = all_pairs(len(X))
     return float(pair_values(X[:, 1:], np.column_stack((a, b)), model, orient).min())
 
 
 def closest_pair(X: np.ndarray, orient: np.ndarray, model: EllipseModel) -> tuple[int, int]:
     """The pair ``(i, j)`` of ``X: (n, T+1, 4)`` with the smallest ``l`` at a step after the first."""
-    a, b = _pairs(len(X))
+    a, b = all_pairs(len(X))
     worst = int(pair_values(X[:, 1:], np.column_stack((a, b)), model, orient).min(axis=(1, 2)).argmin())
     return int(a[worst]), int(b[worst])
 

@@ -50,7 +50,7 @@ from scipy.spatial import cKDTree
 
 from lmmcodrive.config import PlannerConfig, VehicleConfig
 from lmmcodrive.geometry import wrap_to_pi
-from lmmcodrive.graphs import components
+from lmmcodrive.graphs import all_pairs, components, groups_of
 from lmmcodrive.plan import kernels
 from lmmcodrive.plan.collision import EllipseModel, stand_off
 from lmmcodrive.plan.problem import PlanningProblem
@@ -120,7 +120,7 @@ class Coupling:
 
 def candidate_pairs(groups: tuple[np.ndarray, ...]) -> np.ndarray:
     """Every pair ``(P, 2)`` (i < j) of rows in one group: the pairs a partition links."""
-    out = [np.column_stack(np.triu_indices(len(g), k=1)) for g in groups if len(g) > 1]
+    out = [np.column_stack(all_pairs(len(g))) for g in groups if len(g) > 1]
     if not out:
         return np.zeros((0, 2), dtype=int)
     rows = [np.sort(np.asarray(g, dtype=int)) for g in groups if len(g) > 1]
@@ -263,7 +263,7 @@ def _ordered_groups(n: int, joint: np.ndarray, behind: np.ndarray, ordered: np.n
     if merged:
         _, labels = components(n, np.concatenate([joint, edges[merge]]))
     between = labels[edges[:, 0]] != labels[edges[:, 1]]
-    groups = sorted((np.flatnonzero(labels == g) for g in np.unique(labels)), key=lambda g: (-len(g), g[0]))
+    groups = groups_of(labels)
     index = np.empty(n, dtype=int)
     for k, g in enumerate(groups):
         index[g] = k

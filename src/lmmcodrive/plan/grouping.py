@@ -29,7 +29,7 @@ import numpy as np
 
 from lmmcodrive.config import PlannerConfig
 from lmmcodrive.geometry import wrap_to_pi
-from lmmcodrive.graphs import components
+from lmmcodrive.graphs import components, groups_of
 from lmmcodrive.snapshot import GroupingSnapshot
 
 
@@ -60,7 +60,7 @@ def from_adjacency(adjacency: np.ndarray, vehicle_ids: np.ndarray | None = None)
     if n == 0:
         return GroupingResult(np.zeros(0, dtype=int), (), adjacency, vehicle_ids)
     _, labels = components(n, np.argwhere(np.triu(adjacency, 1)))
-    groups = sorted((np.flatnonzero(labels == g) for g in np.unique(labels)), key=lambda g: (-len(g), g[0]))
+    groups = groups_of(labels)
     relabel = np.empty(n, dtype=int)
     for k, g in enumerate(groups):
         relabel[g] = k

@@ -125,3 +125,20 @@ def pair_penalty(X, E, pairs, orient, ellipse, offset, OX, OE, opairs, oorient, 
                 scratch_a, scratch_b,
             )  # fmt: skip
     return out, out_o
+
+
+@nb.njit(**JIT)
+def closest_approach(xy, a, b):
+    """The least squared distance ``(P,)`` between any point of path ``a[p]`` and any point of path ``b[p]`` of
+    ``xy: (N, S, 2)`` (every step against every step: where two plans come nearest, whenever)."""
+    out = np.empty(a.shape[0])
+    S = xy.shape[1]
+    for p in range(a.shape[0]):
+        best = np.inf
+        for s in range(S):
+            for t in range(S):
+                dx = xy[a[p], s, 0] - xy[b[p], t, 0]
+                dy = xy[a[p], s, 1] - xy[b[p], t, 1]
+                best = min(best, dx * dx + dy * dy)
+        out[p] = best
+    return out
