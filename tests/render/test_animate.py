@@ -47,6 +47,27 @@ def test_gif_and_mp4_have_one_frame_per_round(tmp_path):
     assert reader.count_frames() == len(frames) and reader.get_data(0).shape == (160, 160, 3)
 
 
+def test_gif_frames_keep_the_flat_colours_exact(tmp_path):
+    """Every frame is mapped onto one palette that holds the renderer's named colours: a pixel painted in one of
+    them reads back the same from the GIF, and the rest (labels' and lines' blends) stay close."""
+    from PIL import Image
+
+    from lmmcodrive.render.bev import COLOURS, BEVRenderer
+
+    _, res = _recorded(tmp_path)
+    frames = res.frames.frames
+    cfg = BEVConfig(width=200, height=200, font_size=10)
+    gif = Image.open(write_animation(frames, tmp_path / "a.gif", cfg, fps=5))
+    flat = np.array(list(COLOURS.values()))
+    for k in (0, len(frames) // 2, len(frames) - 1):
+        want = BEVRenderer().render(frames[k], cfg)[0].astype(int)
+        gif.seek(k)
+        got = np.asarray(gif.convert("RGB")).astype(int)
+        exact = (want[..., None, :] == flat).all(-1).any(-1)
+        assert exact.mean() > 0.5 and np.array_equal(got[exact], want[exact])
+        assert np.abs(got - want).max() <= 64
+
+
 def test_render_command_on_a_run(tmp_path):
     out = lmmcodrive(
         "run",

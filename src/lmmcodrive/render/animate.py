@@ -9,7 +9,7 @@ import imageio.v2 as imageio
 
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.files import atomic_path
-from lmmcodrive.render.bev import BEVConfig, BEVRenderer
+from lmmcodrive.render.bev import FLAT_COLOURS, BEVConfig, BEVRenderer
 from lmmcodrive.snapshot import WorldSnapshot
 
 
@@ -32,15 +32,18 @@ def write_animation(
         raise ConfigError(f"fps: must be in 1..100, got {fps}")
     renderer = BEVRenderer()
     if suffix == ".gif":
-        # Pillow writes the GIF from frames quantised by its fast octree: imageio's writer let Pillow's median cut
-        # take 13 ms of a 360 px frame's 28 (for no difference one sees in a BEV's flat colours), and it held every
-        # frame as RGB until the end (a third of that as palette images here)
+        # Pillow writes the GIF, every frame mapped onto one palette (``_gif_palette``): imageio's writer let
+        # Pillow's median cut take 13 ms of a 360 px frame's 28, and a palette of each frame's own (the fast
+        # octree) 1.4 ms of it, where mapping onto a palette made once takes 0.3 ms; one palette also keeps a
+        # colour from shifting between frames. Frames are kept as palette images, a third of their RGB size.
         from PIL import Image
 
-        paletted = []
+        palette, paletted = None, []
         for k, frame in enumerate(frames):
             rgb = Image.fromarray(renderer.render(frame, config)[0])
-            paletted.append(rgb.quantize(256, method=Image.Quantize.FASTOCTREE))
+            if palette is None:
+                palette = _gif_palette(renderer, frames, config, rgb)
+            paletted.append(rgb.quantize(palette=palette, dither=Image.Dither.NONE))
             if on_frame is not None:
                 on_frame(k)
         if not paletted:
@@ -55,3 +58,36 @@ def write_animation(
             if on_frame is not None:
                 on_frame(k)
     return path
+
+
+#: How far [RGB levels] a blended colour of the palette keeps from every flat one (``_gif_palette``).
+_FLAT_APART = 16.0
+
+
+def _gif_palette(renderer: BEVRenderer, frames, config: BEVConfig, first, samples: int = 12):
+    """One palette (a Pillow ``P`` image) for every frame of an animation: the colours the renderer paints flat,
+    exactly (``bev.COLOURS``), then the fast octree's colours of the first frame and, when ``frames`` is a
+    sequence, of up to ``samples`` frames spread over it side by side (what labels and anti-aliased edges
+    blend)."""
+    import numpy as np
+    from PIL import Image
+
+    tiles = [np.asarray(first)]
+    if isinstance(frames, Sequence) and len(frames) > 1:
+        picks = np.unique(np.linspace(0, len(frames) - 1, min(samples, len(frames))).round().astype(int))
+        tiles += [renderer.render(frames[int(k)], config)[0] for k in picks if k > 0]
+    flat: list[tuple[int, int, int]] = []
+    for c in FLAT_COLOURS:  # the BEV's named colours first; a group's colour that close to one is left to it
+        if all(np.linalg.norm(np.subtract(c, f)) >= _FLAT_APART for f in flat):
+            flat.append(c)
+    octree = Image.fromarray(np.concatenate(tiles, axis=1)).quantize(256 - len(flat), method=Image.Quantize.FASTOCTREE)
+    colours = np.asarray(octree.getpalette()[: 3 * (256 - len(flat))]).reshape(-1, 3)
+    # Pillow maps a pixel to its palette through a cache of colour boxes, which can pick an entry a few levels
+    # off over an exact one: blends that close to a flat colour are left to it, so that it comes out exact
+    apart = np.linalg.norm(colours[:, None, :] - np.asarray(flat)[None], axis=-1).min(axis=1) >= _FLAT_APART
+    for c in map(tuple, colours[apart].tolist()):
+        if c not in flat:
+            flat.append(c)
+    palette = Image.new("P", (1, 1))
+    palette.putpalette([v for c in flat[:256] for v in c])
+    return palette

@@ -59,6 +59,8 @@ _GROUP_PALETTE = [
     (200, 200, 0),
     (120, 120, 255),
 ]
+#: Every colour the renderer paints flat (an animation's palette keeps them exact, ``render.animate``).
+FLAT_COLOURS = tuple(dict.fromkeys([*COLOURS.values(), *_GROUP_PALETTE, (0, 0, 0)]))
 _DASH = (3.0, 3.0)  # broken markings: 3 m painted, 3 m gap
 #: Side of a static tile of the ``frame`` view [px], and how many tiles a renderer keeps per network.
 TILE = 512
