@@ -67,3 +67,70 @@ def all_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     a.setflags(write=False)
     b.setflags(write=False)
     return a, b
+
+
+def strong_components(k: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """A label ``(k,)`` per vertex of the directed graph ``src[e] -> dst[e]`` that two vertices share when each
+    reaches the other (Tarjan's algorithm; scipy's ``connected_components(connection="strong")`` costs a third of
+    a millisecond a call, and the coupling asks up to three times a round)."""
+    labels = np.empty(k, dtype=np.int64)
+    _tarjan(np.asarray(src, dtype=np.int64), np.asarray(dst, dtype=np.int64), labels)
+    return labels
+
+
+@nb.njit(**JIT)
+def _tarjan(src, dst, labels):
+    k, m = labels.shape[0], src.shape[0]
+    start = np.zeros(k + 1, dtype=np.int64)  # the edges out of each vertex, as compressed rows
+    for e in range(m):
+        start[src[e] + 1] += 1
+    for u in range(k):
+        start[u + 1] += start[u]
+    adj, fill = np.empty(m, dtype=np.int64), start[:-1].copy()
+    for e in range(m):
+        adj[fill[src[e]]] = dst[e]
+        fill[src[e]] += 1
+    index, low = np.full(k, -1, dtype=np.int64), np.zeros(k, dtype=np.int64)
+    on_stack = np.zeros(k, dtype=np.bool_)
+    stack, frames, next_edge = np.empty(k, dtype=np.int64), np.empty(k, dtype=np.int64), np.empty(k, dtype=np.int64)
+    top, counter, comp = 0, 0, 0
+    for root in range(k):
+        if index[root] >= 0:
+            continue
+        frames[0], next_edge[0] = root, start[root]
+        index[root] = low[root] = counter
+        counter += 1
+        stack[top] = root
+        top += 1
+        on_stack[root] = True
+        depth = 1
+        while depth > 0:  # the depth-first search, its call stack kept by hand
+            v, e = frames[depth - 1], next_edge[depth - 1]
+            if e < start[v + 1]:
+                next_edge[depth - 1] = e + 1
+                w = adj[e]
+                if index[w] < 0:
+                    index[w] = low[w] = counter
+                    counter += 1
+                    stack[top] = w
+                    top += 1
+                    on_stack[w] = True
+                    frames[depth], next_edge[depth] = w, start[w]
+                    depth += 1
+                elif on_stack[w]:
+                    low[v] = min(low[v], index[w])
+                continue
+            if low[v] == index[v]:  # v roots a component: pop it
+                while True:
+                    top -= 1
+                    w = stack[top]
+                    on_stack[w] = False
+                    labels[w] = comp
+                    if w == v:
+                        break
+                comp += 1
+            depth -= 1
+            if depth > 0:
+                u = frames[depth - 1]
+                low[u] = min(low[u], low[v])
+    return comp

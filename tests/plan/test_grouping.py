@@ -115,3 +115,19 @@ def test_groups_of_lists_each_component_largest_first():
             got = groups_of(labels)
             assert len(got) == len(want) and all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
     assert groups_of(np.zeros(0, dtype=int)) == ()
+
+
+def test_strong_components_against_scipy_on_random_digraphs():
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from lmmcodrive.graphs import strong_components
+
+    rng = np.random.default_rng(10)
+    for k in (1, 2, 5, 12, 60):
+        for _ in range(30):
+            m = int(rng.integers(0, 3 * k))
+            src, dst = rng.integers(0, k, m), rng.integers(0, k, m)
+            got = strong_components(k, src, dst)
+            _, want = connected_components(coo_matrix((np.ones(m), (src, dst)), shape=(k, k)), connection="strong")
+            assert np.array_equal(got[:, None] == got[None, :], want[:, None] == want[None, :])  # the same partition

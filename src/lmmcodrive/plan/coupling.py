@@ -50,7 +50,7 @@ from scipy.spatial import cKDTree
 
 from lmmcodrive.config import PlannerConfig, VehicleConfig
 from lmmcodrive.geometry import wrap_to_pi
-from lmmcodrive.graphs import all_pairs, components, groups_of
+from lmmcodrive.graphs import all_pairs, components, groups_of, strong_components
 from lmmcodrive.plan import kernels
 from lmmcodrive.plan.collision import EllipseModel, stand_off
 from lmmcodrive.plan.problem import PlanningProblem
@@ -239,9 +239,6 @@ def _ordered_groups(n: int, joint: np.ndarray, behind: np.ndarray, ordered: np.n
     whatever the leader plans). So the order is taken from every edge where it makes no cycle; a cycle of groups
     (cars queued all round a block, crossing orders that go round) first drops its behind edges from the order,
     and the ordered cycles left are merged into one joint group each."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     edges = np.concatenate([behind, ordered]).reshape(-1, 2)
     is_ordered = np.concatenate([np.zeros(len(behind), bool), np.ones(len(ordered), bool)])
     _, labels = components(n, joint)
@@ -252,8 +249,7 @@ def _ordered_groups(n: int, joint: np.ndarray, behind: np.ndarray, ordered: np.n
         keep = use & (ga != gb)
         if int(keep.sum()) < 2:  # a cycle of groups needs two edges at least (most rounds have none)
             return np.zeros(len(edges), dtype=bool)
-        graph = coo_matrix((np.ones(int(keep.sum())), (ga[keep], gb[keep])), shape=(k, k))
-        _, scc = connected_components(graph, directed=True, connection="strong")
+        scc = strong_components(k, ga[keep], gb[keep])
         return keep & (scc[ga] == scc[gb])  # edges inside a cycle
 
     use = np.ones(len(edges), dtype=bool)
