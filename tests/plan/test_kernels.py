@@ -529,3 +529,16 @@ def test_brake_back_is_the_python_loop_to_the_bit():
             want[i] = min(want[i], np.sqrt(want[i + 1] ** 2 + 2.0 * a_dec * ds[i]))
         kernels.brake_back(v, ds, a_dec, 2.0)
         assert np.array_equal(v, want)
+
+
+def test_nearest_at_a_step_is_numpys_norm_to_the_bit():
+    from lmmcodrive.plan import kernels
+
+    rng = np.random.default_rng(7)
+    X, E = rng.normal(0, 10, (6, 16, 4)), rng.normal(0, 10, (6, 3, 4))
+    a, b = np.triu_indices(6, 1)
+    Y = np.concatenate([X, E], axis=1)
+    want = np.linalg.norm(Y[a, :, :2] - Y[b, :, :2], axis=-1).min(axis=1)
+    assert np.array_equal(kernels.nearest_at_a_step(X, E, a, b), want)
+    assert np.array_equal(kernels.nearest_at_a_step(X, np.zeros((6, 0, 4)), a, b),
+                          np.linalg.norm(X[a, :, :2] - X[b, :, :2], axis=-1).min(axis=1))  # fmt: skip

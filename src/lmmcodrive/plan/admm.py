@@ -306,8 +306,8 @@ def coupled_pairs(X: np.ndarray, labels: np.ndarray, distance: float, E: np.ndar
     i, j = i[same], j[same]
     if len(i) == 0:
         return np.zeros((0, 2), dtype=int)
-    Y = X if E is None else np.concatenate([X, E], axis=1)
-    gap = np.linalg.norm(Y[i, :, :2] - Y[j, :, :2], axis=-1).min(axis=1)
+    E = np.zeros((n, 0, 4)) if E is None else E
+    gap = kernels.nearest_at_a_step(np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(E, dtype=float), i, j)
     keep = gap < distance
     return np.column_stack((i[keep], j[keep])).astype(int)
 
@@ -445,8 +445,18 @@ def score(
     return Scores(cost, cost_g, pen_g, (foot, yaw, v), (E, JE))
 
 
+def _dense_labels(labels) -> np.ndarray:
+    """``np.unique(labels, return_inverse=True)[1]``: each label's rank among the distinct labels, without
+    numpy's sort machinery (50 us for the handful of labels of a round's groups)."""
+    values = np.asarray(labels).ravel().tolist()
+    rank = {v: k for k, v in enumerate(sorted(set(values)))}
+    return np.array([rank[v] for v in values], dtype=np.intp)
+
+
 def _group_sums(values: np.ndarray, labels: np.ndarray, n_groups: int) -> np.ndarray:
     """Sums over the last axis of ``values`` by ``labels``: ``(..., M)`` -> ``(..., n_groups)``."""
+    if values.ndim == 1:  # in label order, as np.add.at adds them
+        return np.bincount(labels, weights=values, minlength=n_groups).astype(float)
     out = np.zeros((*values.shape[:-1], n_groups))
     np.add.at(np.moveaxis(out, -1, 0), labels, np.moveaxis(values, -1, 0))
     return out
@@ -503,7 +513,7 @@ def solve(
     the vehicles of ``obstacles.pairs`` also keep clear of those fixed trajectories."""
     t_start = time.perf_counter()
     obstacles = obstacles or Obstacles.none(U0.shape[1], len(s.tail_taus))
-    _, groups = np.unique(np.asarray(labels), return_inverse=True)
+    groups = _dense_labels(labels)
     n_in = int(groups.max()) + 1 if len(groups) else 0
     X, U = rollout_applied(x0, U0, p)
     pairs = coupled_pairs(X, groups, s.couple_distance, braking_tails(X[:, -1], ref, s)[0])
@@ -544,6 +554,8 @@ def solve(
         keep = active[labels]
         if not keep.all():  # retire the groups that stopped
             X_out[work[~keep]], U_out[work[~keep]] = X[~keep], U[~keep]
+            if not keep.any():  # all stopped: nothing left to carry on with
+                break
             remap = np.cumsum(keep) - 1
             pair_keep = keep[pairs[:, 0]]
             st = st.take(keep, pair_keep, keep[obstacles.pairs[:, 0]])

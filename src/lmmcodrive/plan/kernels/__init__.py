@@ -11,7 +11,7 @@ first use and cached on disk (``JIT``).
 """
 
 from lmmcodrive.plan.kernels.admm import NR, admm_inner, linearize, outer_iteration, outer_loop, score_candidates
-from lmmcodrive.plan.kernels.ellipse import closest_approach, ellipse_rows, pair_penalty
+from lmmcodrive.plan.kernels.ellipse import closest_approach, ellipse_rows, nearest_at_a_step, pair_penalty
 from lmmcodrive.plan.kernels.lqr import backward_pass, lqr_forward, riccati_factor, riccati_solve
 from lmmcodrive.plan.kernels.model import feedback_rollout
 from lmmcodrive.plan.kernels.windows import (
@@ -34,6 +34,7 @@ __all__ = [
     "feedback_rollout",
     "linearize",
     "lqr_forward",
+    "nearest_at_a_step",
     "nearest_on_polylines",
     "nearest_vertex",
     "outer_iteration",

@@ -142,3 +142,21 @@ def closest_approach(xy, a, b):
                 best = min(best, dx * dx + dy * dy)
         out[p] = best
     return out
+
+
+@nb.njit(**JIT)
+def nearest_at_a_step(X, E, a, b):
+    """The least distance ``(P,)`` between the rear axles of cars ``a[p]`` and ``b[p]`` at a common step of their
+    trajectories ``X: (N, T+1, 4)`` and then of their braking tails ``E: (N, J, 4)`` (``plan.admm.coupled_pairs``;
+    numpy's norm, to the bit)."""
+    out = np.empty(a.shape[0])
+    for p in range(a.shape[0]):
+        best = np.inf
+        for t in range(X.shape[1]):
+            dx, dy = X[a[p], t, 0] - X[b[p], t, 0], X[a[p], t, 1] - X[b[p], t, 1]
+            best = min(best, np.sqrt(dx * dx + dy * dy))
+        for t in range(E.shape[1]):
+            dx, dy = E[a[p], t, 0] - E[b[p], t, 0], E[a[p], t, 1] - E[b[p], t, 1]
+            best = min(best, np.sqrt(dx * dx + dy * dy))
+        out[p] = best
+    return out
