@@ -245,13 +245,28 @@ def part2(map_path: str, fleet: int, rounds: int, parallel: str = "batch") -> di
     }
 
 
+def _fleet_sizes(text: str) -> list[int]:
+    """``--fleets``: comma-separated fleet sizes, or ``none``."""
+    if text.strip().lower() in ("", "none"):
+        return []
+    try:
+        sizes = [int(f) for f in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"whole numbers separated by commas, or none: {text!r}") from None
+    if any(n < 1 for n in sizes):
+        raise argparse.ArgumentTypeError(f"a fleet has at least one car: {text!r}")
+    return sizes
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--rounds", type=int, default=40)
     parser.add_argument("--ipopt-max", type=int, default=8, help="largest group also solved by IPOPT")
     parser.add_argument("--ipopt-runs", type=int, default=3, help="timed IPOPT runs per group, after a warm-up")
-    parser.add_argument("--fleets", default="10,20,50,100")
+    parser.add_argument(
+        "--fleets", type=_fleet_sizes, default="10,20,50,100", help="fleet sizes of part 2 (none: skip it)"
+    )
     parser.add_argument("--out", help="JSON output path (default benchmarks/results/planning.json)")
     args = parser.parse_args()
     print("part 1: junction groups")
@@ -300,9 +315,9 @@ def main() -> None:
             for r in p1
         ],
     )
-    fleets = [int(f) for f in args.fleets.split(",")]
+    fleets = args.fleets
     p2, p3 = [], []
-    for name in ("Town10HD", "Town04"):
+    for name in ("Town10HD", "Town04") if fleets else ():
         path = shared_map(name)
         if path is None:
             print(f"skip {name}: not found in ../shared/maps (set LMMCODRIVE_TEST_MAPS)")
