@@ -37,11 +37,15 @@ def read_text(path: str | Path, what: str = "file") -> str:
         raise ConfigError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
 
 
+#: libyaml's safe loader where PyYAML was built with it (a run's config.yaml in 3 ms, not 30), else PyYAML's own.
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def read_yaml(path: str | Path, what: str = "YAML file") -> Any:
     """The YAML document in ``path`` (see ``read_text`` for the errors; invalid YAML names its first problem)."""
     text = read_text(path, what)
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=_SAFE_LOADER)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
 

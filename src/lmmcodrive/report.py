@@ -172,6 +172,8 @@ def write_report(run_dir: str | Path, animation: bool = True, animator: Aside | 
     )
     if animation and animator is None:  # drawn on another core while the figures are drawn here
         animator = animate_aside(run_dir, [r["cell"] for r in rows])
+    viewable_cells = [c for c in recorded_cells(run_dir) if viewable(run_dir, c)]
+    viewer = Aside(write_viewer, (run_dir,), "the episode viewer") if viewable_cells else None  # beside the figures
     _table1(page, rows)
     _statistics(page, run_dir, rows)
     requests = {r["cell"]: read_rows(RunFiles(run_dir).cell(r["cell"]).requests, missing_ok=True) for r in rows}
@@ -182,7 +184,7 @@ def write_report(run_dir: str | Path, animation: bool = True, animator: Aside | 
     _timing(page, rows, rounds)
     _bev(page, run_dir, rows, animation, animator)
     _decisions(page, run_dir, rows, lmm_logs)
-    _viewer(page, run_dir)
+    _viewer(page, run_dir, viewer)
     if page.linked:  # past the inline budget: say that the page needs its folder
         page.parts.insert(
             2,
@@ -198,8 +200,9 @@ def write_report(run_dir: str | Path, animation: bool = True, animator: Aside | 
     return write_text(RunFiles(run_dir).report, text)
 
 
-def _viewer(page: _Page, run_dir: Path) -> None:
-    """``viewer.html`` of the recorded cells (``lmmcodrive view``), and a link to it per cell."""
+def _viewer(page: _Page, run_dir: Path, writing: Aside | None = None) -> None:
+    """``viewer.html`` of the recorded cells (``lmmcodrive view``), and a link to it per cell; ``writing``: that
+    page, being written in another process."""
     recorded = recorded_cells(run_dir)
     cells = [c for c in recorded if viewable(run_dir, c)]
     page.h(2, "Episode viewer", "viewer")
@@ -209,7 +212,10 @@ def _viewer(page: _Page, run_dir: Path) -> None:
     if not cells:
         page.p("The episodes were recorded before the viewer existed; run them again to view them.")
         return
-    write_viewer(run_dir)
+    if writing is not None:
+        writing.wait()
+    else:
+        write_viewer(run_dir)
     links = ", ".join(f'<a href="viewer.html#cell={_e(c)}">{_e(c)}</a>' for c in cells)
     page.p(
         "Each recorded episode in an interactive page (pan, zoom, timeline, plans, groups, gate holds, knots, "
