@@ -97,6 +97,7 @@ class World(BackoffManoeuvres):
         self.collisions = CollisionLog()
         self._pairs = np.triu_indices(n, k=1)
         self._overlap = np.zeros(len(self._pairs[0]), dtype=bool)
+        self._lanes_at = (np.full((n, 3), np.nan), np.zeros((n, 3), dtype=int))  # the poses and lanes last seen
         self._window_start = np.zeros(n, dtype=int)
         self._replan: set[int] = set()  # vehicles whose task changed this round; new route next round
         self.rejoins = 0  # connectors or new routes for vehicles that stood off their path (sim.recovery)
@@ -260,8 +261,7 @@ class World(BackoffManoeuvres):
                     target[i] = req.origin.x, req.origin.y
                 else:
                     dest[i] = req.destination.x, req.destination.y
-        on = self.router.project_segments(self.x[:, :2], self.x[:, 2])  # one tree query for the fleet
-        lanes = np.array([tuple(self.network.segments[k].lane_id) for k in on])
+        lanes = self._lanes()
         reqs = [self._by_id[r] for r in self.pending]
         dist = free_distance
         if dist is None and with_distances:
@@ -285,6 +285,17 @@ class World(BackoffManoeuvres):
             vehicle_width=v.width,
             center_offset=v.center_offset,
         )
+
+    def _lanes(self) -> np.ndarray:
+        """The lane ``(N, 3)`` each car is on (``Router.project_segments``: one tree query for the cars that moved
+        since the last snapshot; a car that stands, parked or waiting, keeps its lane)."""
+        seen, lanes = self._lanes_at
+        moved = np.flatnonzero(~np.all(self.x[:, :3] == seen, axis=1))
+        if len(moved):
+            on = self.router.project_segments(self.x[moved, :2], self.x[moved, 2])
+            lanes[moved] = [tuple(self.network.segments[k].lane_id) for k in on]
+            seen[moved] = self.x[moved, :3]
+        return lanes.copy()
 
     # -- planning and execution -----------------------------------------------------------------------------
 
