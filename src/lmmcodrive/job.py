@@ -28,7 +28,7 @@ from lmmcodrive.experiment.setup import build_scenario, needs_model
 from lmmcodrive.lmm.runtime import LMMRuntime, open_runtime
 from lmmcodrive.lmm.session import model_failed
 from lmmcodrive.render.mapplot import save_network_png
-from lmmcodrive.report import animate_aside, animation_follow_up, save_fig4
+from lmmcodrive.report import animate_aside, first_cell_follow_up, save_fig4
 
 
 @dataclass(frozen=True)
@@ -134,7 +134,7 @@ def run_job(
                 runtime,
                 scenario=next(iter(scenarios.values())) if len(scenarios) == 1 else None,  # built by the preflight
                 ray_address=spec.ray_address,
-                follow_up=animation_follow_up(run_dir, cells) if spec.report else None,
+                follow_up=first_cell_follow_up(run_dir, cells, fig4=spec.map_picture, animation=spec.report),
             )
             results = run_experiment(experiment, run_dir, how)
     except BaseException:
@@ -152,7 +152,7 @@ def run_job(
     animation = animate_aside(run_dir, [c.name for c in cells]) if spec.report else None  # beside Fig. 4
     if picture is not None:
         picture.wait()
-    if spec.map_picture and results:
+    if spec.map_picture and results and not RunFiles(run_dir).bev_initial.is_file():  # not drawn in the pool
         frames = results[0].frames.frames if results[0].frames is not None else None
         save_fig4(run_dir, cells[0].name, frames, cells[0].config)
     failed = [c.name for c, r in zip(cells, results, strict=True) if model_failed(r.metrics) is not None]

@@ -509,12 +509,26 @@ def save_fig4(run_dir: Path, cell: str, frames=None, config=None) -> None:
         (run_dir / f"{name}.txt").write_text(text + "\n", encoding="utf-8")
 
 
-def animation_follow_up(run_dir: Path, cells) -> FollowUp | None:
-    """The report's animation as pool work (``experiment.runner.FollowUp``): it shows the first cell, which a
-    process pool can animate while its last cells run, instead of the report after them."""
-    if not cells or not cells[0].config.render.record or RunFiles(run_dir).animation.is_file():
+def first_cell_follow_up(run_dir: Path, cells, fig4: bool = True, animation: bool = True) -> FollowUp | None:
+    """The pictures of the first cell as pool work (``experiment.runner.FollowUp``): the paper's Fig. 4 pair
+    (``fig4``) and the report's animation (``animation``), which a process pool draws while its last cells run,
+    instead of the job and the report after them. None when the cell is not recorded or both exist already."""
+    if not cells or not cells[0].config.render.record:
         return None
-    return FollowUp(cells[0].name, write_animation_of, (str(run_dir), cells[0].name), "the report's animation")
+    fig4 = fig4 and not RunFiles(run_dir).bev_initial.is_file()
+    animation = animation and not RunFiles(run_dir).animation.is_file()
+    if not fig4 and not animation:
+        return None
+    what = " and ".join(w for w, on in (("Fig. 4", fig4), ("the report's animation", animation)) if on)
+    return FollowUp(cells[0].name, draw_first_cell, (str(run_dir), cells[0].name, fig4, animation), what)
+
+
+def draw_first_cell(run_dir: str, cell: str, fig4: bool, animation: bool) -> None:
+    """``first_cell_follow_up``'s work: Fig. 4 (``save_fig4``) and the animation (``write_animation_of``)."""
+    if fig4:
+        save_fig4(Path(run_dir), cell)
+    if animation:
+        write_animation_of(run_dir, cell)
 
 
 def write_animation_of(run_dir: str, cell: str) -> None:

@@ -20,7 +20,7 @@ from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import experiment_from_dict
 from lmmcodrive.experiment.rundir import write_run_metadata
 from lmmcodrive.experiment.runner import Aside, Execution, FollowUp
-from lmmcodrive.report import animation_follow_up, write_report
+from lmmcodrive.report import first_cell_follow_up, write_report
 
 pytestmark = pytest.mark.slow
 
@@ -229,15 +229,16 @@ def test_the_pool_animates_the_first_cell_behind_the_others(tmp_path, caplog):
     grid = {**GRID, "base": {**GRID["base"], "render": {"record": True}}, "grid": {"methods": ["df", "fcfs"]}}
     experiment = experiment_from_dict(grid)
     write_run_metadata(tmp_path, experiment.base, "lmmcodrive experiment tiny.yaml", {})
-    follow = animation_follow_up(tmp_path, experiment.cells())
+    follow = first_cell_follow_up(tmp_path, experiment.cells())
     assert follow is not None and follow.cell == experiment.cells()[0].name
     run_experiment(experiment, tmp_path, Execution(executor="pool", jobs=2, follow_up=follow))
     gif = tmp_path / "animation.gif"
     assert gif.is_file() and gif.read_bytes()[:6] == b"GIF89a"  # written in the pool, before any report
+    assert (tmp_path / "bev_initial.png").is_file() and (tmp_path / "bev_initial.txt").is_file()  # Fig. 4 too
     made = gif.stat().st_mtime_ns
     assert 'class="animation"' in write_report(tmp_path).read_text()
     assert gif.stat().st_mtime_ns == made  # the report shows it and does not render it again
-    assert animation_follow_up(tmp_path, experiment.cells()) is None  # nothing left to do
+    assert first_cell_follow_up(tmp_path, experiment.cells()) is None  # nothing left to do
     failing = FollowUp(experiment.cells()[0].name, _fail, (str(tmp_path),), "a picture")
     with caplog.at_level("WARNING"):
         run_experiment(experiment, tmp_path / "again", Execution(executor="pool", jobs=2, follow_up=failing))
