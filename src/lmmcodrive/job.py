@@ -23,7 +23,7 @@ from lmmcodrive.experiment.episode import EpisodeResult
 from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import Cell, Experiment, save_experiment
 from lmmcodrive.experiment.rundir import RunFiles, create_run_dir, discard_run_dir, write_run_metadata
-from lmmcodrive.experiment.runner import Aside, Execution, Progress, preflight
+from lmmcodrive.experiment.runner import Aside, Execution, Progress, preflight, start_workers
 from lmmcodrive.experiment.setup import build_scenario, needs_model
 from lmmcodrive.lmm.runtime import LMMRuntime, open_runtime
 from lmmcodrive.lmm.session import model_failed
@@ -101,7 +101,7 @@ def run_job(
     runtime = None
     if model_cells:  # fail here, in one line, if the model cannot be asked
         runtime = open_runtime(model_cells[0].config.lmm, memory=model_cells[0].config.memory)
-    run_dir, made, picture = None, False, None
+    run_dir, made, picture, workers = None, False, None, None
     try:
         maps = sorted({Path(c.config.map.name).stem for c in cells})
         made = spec.out is None or not Path(spec.out).exists()
@@ -125,6 +125,8 @@ def run_job(
         if spec.executor != "serial" and runtime is not None:
             runtime.close()  # the workers open their own
             runtime = None
+        if spec.executor == "pool":  # before the progress bar's thread runs: forked where that is safe
+            workers = start_workers(min(spec.jobs, len(cells)), scenarios, budget_share=spec.jobs)
         with watch(run_dir, cells) if watch is not None else contextlib.nullcontext(Progress()) as progress:
             how = Execution(
                 spec.executor,
@@ -135,6 +137,7 @@ def run_job(
                 scenario=next(iter(scenarios.values())) if len(scenarios) == 1 else None,  # built by the preflight
                 ray_address=spec.ray_address,
                 follow_up=first_cell_follow_up(run_dir, cells, fig4=spec.map_picture, animation=spec.report),
+                workers=workers,
             )
             results = run_experiment(experiment, run_dir, how)
     except BaseException:
@@ -149,6 +152,8 @@ def run_job(
     finally:
         if runtime is not None:
             runtime.close()
+        if workers is not None:
+            workers.close()  # shut down by the run already, unless it stopped before taking them
     animation = animate_aside(run_dir, [c.name for c in cells]) if spec.report else None  # beside Fig. 4
     if picture is not None:
         picture.wait()

@@ -19,7 +19,7 @@ import yaml
 from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import experiment_from_dict
 from lmmcodrive.experiment.rundir import write_run_metadata
-from lmmcodrive.experiment.runner import Aside, Execution, FollowUp
+from lmmcodrive.experiment.runner import Aside, Execution, FollowUp, start_workers
 from lmmcodrive.report import first_cell_follow_up, write_report
 
 pytestmark = pytest.mark.slow
@@ -69,6 +69,43 @@ def test_the_pool_gives_the_cells_of_a_serial_run(serial_run, tmp_path):
     assert _cells(tmp_path) == _cells(serial_run)
     assert _untimed(_csv(tmp_path / "cells.csv")) == _untimed(_csv(serial_run / "cells.csv"))
     assert (tmp_path / "table1.md").read_text() == (serial_run / "table1.md").read_text()
+
+
+def test_workers_are_forked_with_the_scenarios_built_here_or_spawned_while_a_thread_runs(serial_run, tmp_path):
+    from lmmcodrive.experiment.cells import Resources
+    from lmmcodrive.experiment.runner import preflight
+
+    experiment = experiment_from_dict(GRID)
+    scenarios = preflight(experiment.cells())
+    workers = start_workers(2, scenarios)
+    try:
+        assert workers.forked  # the suite's workers run no thread of their own
+        key = Resources.key(experiment.cells()[0].config)
+        assert workers.pool.submit(_scenario_points, key).result() == len(scenarios[key].points)  # not built again
+        run_experiment(experiment, tmp_path / "forked", Execution(executor="pool", jobs=2, workers=workers))
+    finally:
+        workers.close()
+    assert _cells(tmp_path / "forked") == _cells(serial_run)
+    release = threading.Event()
+    busy = threading.Thread(target=release.wait)
+    busy.start()
+    try:
+        spawned = start_workers(2)
+        try:
+            assert not spawned.forked
+            run_experiment(experiment, tmp_path / "spawned", Execution(executor="pool", jobs=2, workers=spawned))
+        finally:
+            spawned.close()
+    finally:
+        release.set()
+        busy.join()
+    assert _cells(tmp_path / "spawned") == _cells(serial_run)
+
+
+def _scenario_points(key: str) -> int:  # in a worker: the scenario it was given (module level: the pool pickles it)
+    from lmmcodrive.experiment.cells import WORKER
+
+    return len(WORKER["resources"]._scenarios[key].points)
 
 
 def test_cells_csv_and_parquet_hold_every_cell(serial_run):

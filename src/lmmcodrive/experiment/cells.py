@@ -109,8 +109,14 @@ def scenario_key(config: ExperimentConfig) -> str:
 class Resources:
     """Scenarios (one per map, routing and demand) and LMM runtimes (one per lmm and memory config) of a process."""
 
-    def __init__(self, runtime=None, scenario: Scenario | None = None, budget_share: int = 1) -> None:
-        self._scenarios: dict[str, Scenario] = {}
+    def __init__(
+        self,
+        runtime=None,
+        scenario: Scenario | None = None,
+        budget_share: int = 1,
+        scenarios: dict[str, Scenario] | None = None,
+    ) -> None:
+        self._scenarios: dict[str, Scenario] = dict(scenarios or {})  # built already, by ``key``
         self._runtimes: dict[str, object] = {}
         self._given_runtime = runtime
         self._given_scenario = scenario

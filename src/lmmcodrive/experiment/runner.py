@@ -7,8 +7,10 @@ leaves a cell that looks finished; ``resume`` reads the finished cells back and 
 Executors:
 
 * ``serial``: in this process, sharing one scenario per map and one LMM runtime (what ``compare`` always did).
-* ``pool``: ``jobs`` worker processes (spawned; each keeps its scenarios and LMM runtime between cells). Inside a
-  pool ``planner.parallel`` is ``batch``, so pools never nest. Workers write their cells' directories; an LMM
+* ``pool``: ``jobs`` worker processes (each keeps its scenarios and LMM runtime between cells). They are forked
+  from this process where that is safe (``start_workers``: Linux, no other thread running), so they start with its
+  imports and the scenarios its preflight built; else spawned, importing the project afresh. Inside a pool
+  ``planner.parallel`` is ``batch``, so pools never nest. Workers write their cells' directories; an LMM
   cell's workers share the answer cache and memory (SQLite in WAL mode, several writers are safe). The spend
   guard (``lmm.max_calls``, ``lmm.max_tokens``) is divided between the workers, so the run as a whole keeps it.
 * ``ray``: each cell is a Ray task (a local Ray instance, or a cluster at ``ray_address``). A task shares no file
@@ -61,8 +63,9 @@ PROGRESS_EVERY = 10  # rounds between simulated-time reports from pool workers
 # -- pool workers ----------------------------------------------------------------------------------------------
 
 
-def _init_worker(queue, budget_share: int) -> None:
+def _init_worker(queue, budget_share: int, scenarios: dict | None = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's to handle: it cancels and stops us
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a forked worker inherits the command's SIGTERM handler
     parent = os.getppid()
 
     def watch() -> None:  # a driver killed outright (SIGKILL) takes its workers with it: no orphan runs on
@@ -73,7 +76,49 @@ def _init_worker(queue, budget_share: int) -> None:
 
     threading.Thread(target=watch, daemon=True).start()
     WORKER["queue"] = queue
-    WORKER["resources"] = Resources(budget_share=budget_share)
+    WORKER["resources"] = Resources(budget_share=budget_share, scenarios=scenarios)
+
+
+def _started() -> None:
+    """The task that makes a pool start its workers (``start_workers``)."""
+
+
+@dataclasses.dataclass
+class Workers:
+    """A pool's worker processes, started ahead of its cells (``start_workers``), and their progress queue."""
+
+    pool: cf.ProcessPoolExecutor
+    queue: object
+    jobs: int
+    forked: bool
+
+    def close(self) -> None:
+        """Stop the workers if no run took them (idempotent)."""
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def can_fork() -> bool:
+    """Whether worker processes can be forked from this one: on Linux (macOS's system frameworks are not safe to
+    fork, which is why its Python spawns), with no other thread running (a fork copies the locks a thread holds)."""
+    return sys.platform.startswith("linux") and "fork" in mp.get_all_start_methods() and threading.active_count() == 1
+
+
+def start_workers(jobs: int, scenarios: dict[str, Scenario] | None = None, budget_share: int | None = None) -> Workers:
+    """``jobs`` pool workers, started now: forked where ``can_fork`` (they share this process's imports and the
+    ``scenarios`` built, by ``Resources.key``: a spawned worker spent about 2 s importing the project and building
+    its scenario before its first cell), else spawned. Start them before any thread (a progress bar's, a queue's)
+    runs here. ``budget_share``: what the LMM spend guard is divided by (default ``jobs``)."""
+    forked = can_fork()
+    ctx = mp.get_context("fork" if forked else "spawn")
+    queue = ctx.Queue()
+    pool = cf.ProcessPoolExecutor(
+        max_workers=jobs,
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(queue, budget_share or jobs, scenarios if forked else None),
+    )
+    pool.submit(_started)  # a forking pool starts every worker on its first task, before its own thread
+    return Workers(pool, queue, jobs, forked)
 
 
 def _pool_cell(cell: Cell, run_dir: str, run: str) -> str:
@@ -135,10 +180,8 @@ class Aside:
     def __init__(self, fn: Callable, args: tuple, label: str) -> None:
         self.fn, self.args, self.label = fn, args, label
         self.proc = None
-        # fork only: a spawned process would import the project again (seconds); on Linux only (macOS's system
-        # frameworks are not safe to fork, which is why its Python spawns); never with threads running, whose
-        # locks a fork could copy held
-        if sys.platform.startswith("linux") and "fork" in mp.get_all_start_methods() and threading.active_count() == 1:
+        # fork only (``can_fork``): a spawned process would import the project again (seconds)
+        if can_fork():
             self.proc = mp.get_context("fork").Process(target=_aside_child, args=(fn, args), daemon=True)
             self.proc.start()
 
@@ -190,6 +233,7 @@ class Execution:
         scenario: a scenario built already, for a serial run on one map.
         ray_address: the Ray cluster (None: a local Ray instance).
         follow_up: work run in the pool once its cell has finished (``FollowUp``).
+        workers: the pool's workers, started already (``start_workers``; None: the pool starts its own).
     """
 
     executor: str = "serial"
@@ -200,6 +244,7 @@ class Execution:
     scenario: Scenario | None = None
     ray_address: str | None = None
     follow_up: FollowUp | None = None
+    workers: Workers | None = None
 
 
 def run_cells(cells: Sequence[Cell], run_dir: Path, how: Execution | None = None) -> list[EpisodeResult]:
@@ -232,7 +277,7 @@ def run_cells(cells: Sequence[Cell], run_dir: Path, how: Execution | None = None
     if todo and how.executor == "serial":
         _run_serial(todo, run_dir, results, progress, how.runtime, how.scenario)
     elif todo and how.executor == "pool":
-        _run_pool(todo, run_dir, results, progress, max(1, how.jobs), how.follow_up)
+        _run_pool(todo, run_dir, results, progress, max(1, how.jobs), how.follow_up, how.workers)
     elif todo:
         run_ray(todo, run_dir, results, progress, how.ray_address)
     return [results[c.name] for c in cells]
@@ -256,9 +301,10 @@ def _run_serial(todo, run_dir, results, progress, runtime, scenario) -> None:
         resources.close()
 
 
-def _run_pool(todo, run_dir, results, progress, jobs, follow_up: FollowUp | None = None) -> None:
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
+def _run_pool(todo, run_dir, results, progress, jobs, follow_up: FollowUp | None = None, workers=None) -> None:
+    if workers is None:
+        workers = start_workers(min(jobs, len(todo)), budget_share=jobs)
+    pool, queue = workers.pool, workers.queue
     stop = threading.Event()
 
     def pump() -> None:  # simulated-time reports from the workers
@@ -273,9 +319,6 @@ def _run_pool(todo, run_dir, results, progress, jobs, follow_up: FollowUp | None
     reader = threading.Thread(target=pump, daemon=True)
     reader.start()
     by_name = {c.name: c for c in todo}
-    pool = cf.ProcessPoolExecutor(
-        max_workers=min(jobs, len(todo)), mp_context=ctx, initializer=_init_worker, initargs=(queue, jobs)
-    )
     try:
         futures = [pool.submit(_pool_cell, batch_planner(c), str(run_dir), run_dir.name) for c in todo]
         extra = None
