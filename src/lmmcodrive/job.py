@@ -70,6 +70,7 @@ class JobResult:
     model_cells: list[Cell]
     failed: list[str]
     animation: Aside | None = None  # the report's animation, rendering in another process (report.animate_aside)
+    fig4: Aside | None = None  # the Fig. 4 pair, being drawn in another process (for the report to wait for)
 
 
 def calls_line(model_cells: list[Cell], runtime: LMMRuntime) -> str:
@@ -157,8 +158,12 @@ def run_job(
     animation = animate_aside(run_dir, [c.name for c in cells]) if spec.report else None  # beside Fig. 4
     if picture is not None:
         picture.wait()
+    fig4 = None
     if spec.map_picture and results and not RunFiles(run_dir).bev_initial.is_file():  # not drawn in the pool
         frames = results[0].frames.frames if results[0].frames is not None else None
-        save_fig4(run_dir, cells[0].name, frames, cells[0].config)
+        fig4 = Aside(save_fig4, (run_dir, cells[0].name, frames, cells[0].config), "Fig. 4")  # beside the report
+        if not spec.report:
+            fig4.wait()
+            fig4 = None
     failed = [c.name for c, r in zip(cells, results, strict=True) if model_failed(r.metrics) is not None]
-    return JobResult(run_dir, cells, results, model_cells, failed, animation)
+    return JobResult(run_dir, cells, results, model_cells, failed, animation, fig4)

@@ -140,9 +140,11 @@ def _setting_label(row: dict) -> str:
     return ", ".join(parts)
 
 
-def write_report(run_dir: str | Path, animation: bool = True, animator: Aside | None = None) -> Path:
+def write_report(
+    run_dir: str | Path, animation: bool = True, animator: Aside | None = None, fig4: Aside | None = None
+) -> Path:
     """Write ``report.html`` (and ``plots/*.png``, ``animation.gif``) into a finished run directory; ``animator``:
-    the animation, already rendering (``animate_aside``)."""
+    the animation, already rendering (``animate_aside``); ``fig4``: the Fig. 4 pair, being drawn."""
     run_dir = Path(run_dir)
     read_run_config(run_dir)  # not a run directory, or a damaged config.yaml, is named here before any work
     rows = read_rows(RunFiles(run_dir).cells_csv, missing_ok=True)
@@ -182,7 +184,7 @@ def write_report(run_dir: str | Path, animation: bool = True, animator: Aside | 
     _distributions(page, rows, requests)
     _ablation(page, rows, rounds, lmm_logs)
     _timing(page, rows, rounds)
-    _bev(page, run_dir, rows, animation, animator)
+    _bev(page, run_dir, rows, animation, animator, fig4)
     _decisions(page, run_dir, rows, lmm_logs)
     _viewer(page, run_dir, viewer)
     if page.linked:  # past the inline budget: say that the page needs its folder
@@ -448,10 +450,13 @@ def animate_aside(run_dir: Path, cells: list[str]) -> Aside | None:
     return Aside(write_animation_of, (str(run_dir), recorded[0]), "the report's animation")
 
 
-def _bev(page: _Page, run_dir: Path, rows: list[dict], animation: bool, animator: Aside | None) -> None:
+def _bev(
+    page: _Page, run_dir: Path, rows: list[dict], animation: bool, animator: Aside | None, fig4: Aside | None
+) -> None:
     page.h(2, "Bird's-eye views", "bev")
-    if animator is not None:
-        animator.wait()
+    for aside in (animator, fig4):
+        if aside is not None:
+            aside.wait()
     recorded = [r for r in rows if RunFiles(run_dir).cell(r["cell"]).frames.is_file()]
     if recorded and not RunFiles(run_dir).bev_initial.is_file():
         save_fig4(run_dir, recorded[0]["cell"])
