@@ -8,7 +8,7 @@ import functools
 import numba as nb
 import numpy as np
 
-from lmmcodrive.plan.kernels.common import JIT
+from lmmcodrive.jit import JIT
 
 
 def components(n: int, pairs: np.ndarray) -> tuple[int, np.ndarray]:

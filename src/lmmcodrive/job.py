@@ -161,9 +161,10 @@ def run_job(
     fig4 = None
     if spec.map_picture and results and not RunFiles(run_dir).bev_initial.is_file():  # not drawn in the pool
         frames = results[0].frames.frames if results[0].frames is not None else None
-        fig4 = Aside(save_fig4, (run_dir, cells[0].name, frames, cells[0].config), "Fig. 4")  # beside the report
-        if not spec.report:
-            fig4.wait()
-            fig4 = None
+        args = (run_dir, cells[0].name, frames, cells[0].config)
+        if spec.report:
+            fig4 = Aside(save_fig4, args, "Fig. 4")  # beside the report's figures, which wait for it
+        else:
+            save_fig4(*args)
     failed = [c.name for c, r in zip(cells, results, strict=True) if model_failed(r.metrics) is not None]
     return JobResult(run_dir, cells, results, model_cells, failed, animation, fig4)

@@ -89,7 +89,6 @@ class Workers:
 
     pool: cf.ProcessPoolExecutor
     queue: object
-    jobs: int
     forked: bool
 
     def close(self) -> None:
@@ -118,7 +117,7 @@ def start_workers(jobs: int, scenarios: dict[str, Scenario] | None = None, budge
         initargs=(queue, budget_share or jobs, scenarios if forked else None),
     )
     pool.submit(_started)  # a forking pool starts every worker on its first task, before its own thread
-    return Workers(pool, queue, jobs, forked)
+    return Workers(pool, queue, forked)
 
 
 def _pool_cell(cell: Cell, run_dir: str, run: str) -> str:

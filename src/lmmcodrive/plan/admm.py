@@ -456,7 +456,7 @@ def _dense_labels(labels) -> np.ndarray:
 def _group_sums(values: np.ndarray, labels: np.ndarray, n_groups: int) -> np.ndarray:
     """Sums over the last axis of ``values`` by ``labels``: ``(..., M)`` -> ``(..., n_groups)``."""
     if values.ndim == 1:  # in label order, as np.add.at adds them
-        return np.bincount(labels, weights=values, minlength=n_groups).astype(float)
+        return np.bincount(labels, weights=values, minlength=n_groups)
     out = np.zeros((*values.shape[:-1], n_groups))
     np.add.at(np.moveaxis(out, -1, 0), labels, np.moveaxis(values, -1, 0))
     return out

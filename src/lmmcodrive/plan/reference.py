@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lmmcodrive.config import VehicleConfig
+from lmmcodrive.geometry import wrap_to_pi
 from lmmcodrive.plan import kernels
 from lmmcodrive.routing import DEFAULT_CORRIDOR, Route
 
@@ -118,7 +119,7 @@ def start_room(x: np.ndarray, xy: np.ndarray, yaw: np.ndarray, room: np.ndarray,
     rows = np.arange(n)
     normal = np.column_stack((-np.sin(yaw[rows, k]), np.cos(yaw[rows, k])))
     e0 = np.sum((x[:, :2] - xy[rows, k]) * normal, axis=1)
-    psi = (x[:, 2] - yaw[rows, k] + np.pi) % (2.0 * np.pi) - np.pi
+    psi = wrap_to_pi(x[:, 2] - yaw[rows, k])
     side = np.where(np.abs(e0) > 1e-3, np.sign(e0), np.sign(psi))
     out = np.maximum(psi * side, 0.0)
     peak = np.abs(e0) + out**2 / (2.0 * curvature)  # how far out it gets before it heads back

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numba as nb
 import numpy as np
 
-from lmmcodrive.plan.kernels.common import JIT
+from lmmcodrive.jit import JIT
 
 
 @dataclass(frozen=True)

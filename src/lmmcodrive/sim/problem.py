@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lmmcodrive.config import PlannerConfig, VehicleConfig
+from lmmcodrive.geometry import arc_length
 from lmmcodrive.plan.collision import EllipseModel, stand_off
 from lmmcodrive.plan.problem import PlanningProblem
 from lmmcodrive.plan.reference import RefWindow, start_room, steer_along, window_into
@@ -127,7 +128,7 @@ def _start_rooms(view: PlanView, v: VehicleConfig, xy: np.ndarray, yaw: np.ndarr
         row = forward[k]
         i = int(index[row])
         near = int(np.argmin(np.sum((xy[row] - view.x[i, :2]) ** 2, axis=1)))
-        s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(xy[row, near:], axis=0), axis=1))))
+        s = arc_length(xy[row, near:])
         ahead = slice(near + 1, near + int(np.searchsorted(s, START_ROOM_FREE, side="right")))
         if not blocked_by(i, xy[row, ahead], yaw[row, ahead], boxes, v.center_offset, START_ROOM_MARGIN).any():
             room[row] = wide[k]

@@ -1,12 +1,13 @@
-"""What every compiled kernel shares: the compilation options and angle wrapping."""
+"""What every compiled kernel shares: the compilation options (``lmmcodrive.jit``) and angle wrapping."""
 
 from __future__ import annotations
 
 import numba as nb
 import numpy as np
 
-#: numba options of every kernel: compiled on first use and cached on disk.
-JIT = {"cache": True, "nogil": True, "fastmath": False}
+from lmmcodrive.jit import JIT
+
+__all__ = ["JIT", "wrap"]
 
 
 @nb.njit(**JIT)
