@@ -185,3 +185,33 @@ def test_a_pasted_label_has_the_pixels_of_one_drawn_in_place(text):
     pasted.paste(_label_sprite(font, text, "RGB"), (17, 9))
     assert np.array_equal(np.asarray(drawn), np.asarray(pasted))
     assert (np.asarray(drawn) != COLOURS["road"]).any(axis=-1).sum() == (w + 1) * (h + 1)  # all inside the box
+
+
+def _first_free_python(boxes, u, v, w, h, W, H):
+    """The label search ``_Painter._label`` ran before its compiled one: the first try clear of every box."""
+    from lmmcodrive.render.bev import _LABEL_TRIES
+
+    for k, (du, dv, radius) in enumerate(_LABEL_TRIES):
+        x0 = int(min(max(u + du * radius - (w if du < 0 else 0 if du > 0 else w / 2), 0), W - w))
+        y0 = int(min(max(v + dv * radius - (h if dv < 0 else 0 if dv > 0 else h / 2), 0), H - h))
+        x1, y1 = x0 + w, y0 + h
+        if not any(x0 < b2 and b0 < x1 and y0 < b3 and b1 < y1 for b0, b1, b2, b3 in boxes):
+            return k
+    return -1
+
+
+def test_the_label_search_is_the_python_search_on_random_scenes(rng):
+    from lmmcodrive.render.bev import _TRY_DU, _TRY_DV, _TRY_LEFT, _TRY_UP, _first_free
+
+    found = set()
+    for _ in range(400):
+        W, H = (int(s) for s in rng.integers(20, 400, size=2))
+        k = int(rng.integers(0, 120))
+        corner = rng.uniform(-20, max(W, H), size=(k, 2)).round()
+        boxes = np.column_stack((corner, corner + rng.integers(2, 40, size=(k, 2))))
+        u, v = rng.uniform(0, W), rng.uniform(0, H)
+        w, h = (int(s) for s in rng.integers(8, 60, size=2))
+        got = _first_free(boxes.astype(float), u, v, w, h, W, H, _TRY_DU, _TRY_DV, _TRY_LEFT, _TRY_UP)
+        assert got == _first_free_python(boxes.tolist(), u, v, w, h, W, H)
+        found.add(got)
+    assert -1 in found and 0 in found and len(found) > 5  # crowded, clear and in-between scenes were drawn

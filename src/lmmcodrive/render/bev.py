@@ -22,10 +22,12 @@ import math
 import weakref
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from lmmcodrive.geometry import arc_length, box_corners
+from lmmcodrive.jit import JIT
 from lmmcodrive.maps.network import RoadNetwork
 from lmmcodrive.snapshot import WorldSnapshot
 
@@ -151,6 +153,12 @@ _LABEL_TRIES = tuple(
     for radius in (10, 18, 28, 40, 56, 80)
     for du, dv in ((1, -1), (1, 1), (-1, -1), (-1, 1), (0, -1.4), (0, 1.4), (1.4, 0), (-1.4, 0))
 )
+#: The tries as arrays: offsets ``du * radius`` and ``dv * radius`` [px] and the box's share of its width and height
+#: to the left of and above the offset point (1 left or above, 0 right or below, 1/2 centred).
+_TRY_DU = np.array([du * r for du, _, r in _LABEL_TRIES])
+_TRY_DV = np.array([dv * r for _, dv, r in _LABEL_TRIES])
+_TRY_LEFT = np.array([1.0 if du < 0 else 0.0 if du > 0 else 0.5 for du, _, _ in _LABEL_TRIES])
+_TRY_UP = np.array([1.0 if dv < 0 else 0.0 if dv > 0 else 0.5 for _, dv, _ in _LABEL_TRIES])
 
 
 # -- static layer ---------------------------------------------------------------------------------------------
@@ -332,7 +340,7 @@ class _Painter:
         self.img, self.tf, self.config = img, tf, config
         self.draw = ImageDraw.Draw(img)
         self.font = _font(config.font_size)
-        self.boxes: list[tuple[int, int, int, int]] = []
+        self.boxes = _Boxes()
         self.labels: dict[str, tuple[int, int, int, int]] = {}
 
     def paint(self, snap: WorldSnapshot) -> BEVLayout:
@@ -405,13 +413,11 @@ class _Painter:
         left, top, right, bottom = _text_box(self.font, text)
         w, h = right - left + 4, bottom - top + 2
         placed = None
-        for du, dv, radius in _LABEL_TRIES:  # the first try whose box overlaps no earlier one
-            x0 = int(min(max(u + du * radius - (w if du < 0 else 0 if du > 0 else w / 2), 0), W - w))
-            y0 = int(min(max(v + dv * radius - (h if dv < 0 else 0 if dv > 0 else h / 2), 0), H - h))
-            x1, y1 = x0 + w, y0 + h
-            if not any(x0 < b2 and b0 < x1 and y0 < b3 and b1 < y1 for b0, b1, b2, b3 in self.boxes):
-                placed = (x0, y0, x1, y1)
-                break
+        k = _first_free(self.boxes.array, u, v, w, h, W, H, _TRY_DU, _TRY_DV, _TRY_LEFT, _TRY_UP)
+        if k >= 0:  # the first try whose box overlaps no earlier one
+            x0 = int(min(max(u + _TRY_DU[k] - w * _TRY_LEFT[k], 0), W - w))
+            y0 = int(min(max(v + _TRY_DV[k] - h * _TRY_UP[k], 0), H - h))
+            placed = (x0, y0, x0 + w, y0 + h)
         if placed is None:  # crowded: accept an overlap rather than drop the id
             u0 = int(min(max(u + 10, 0), W - w))
             v0 = int(min(max(v - 10 - h, 0), H - h))
@@ -429,6 +435,53 @@ class _Painter:
         x0, y1 = 6, self.img.size[1] - 6
         self.img.paste(sprite, (x0, y1 - height))
         return (x0, y1 - height, x0 + width, y1)
+
+
+@nb.njit(**JIT)
+def _first_free(boxes, u, v, w, h, W, H, du, dv, left, up):
+    """The first label try (``_LABEL_TRIES``) whose box of ``w x h`` px at anchor ``(u, v)``, kept in the ``W x H``
+    image, overlaps none of ``boxes: (K, 4)``; -1: none. The arithmetic of ``_Painter._label``'s placement."""
+    for k in range(len(du)):
+        x0 = float(int(min(max(u + du[k] - w * left[k], 0.0), W - w)))
+        y0 = float(int(min(max(v + dv[k] - h * up[k], 0.0), H - h)))
+        x1, y1 = x0 + w, y0 + h
+        free = True
+        for b in range(boxes.shape[0]):
+            if x0 < boxes[b, 2] and boxes[b, 0] < x1 and y0 < boxes[b, 3] and boxes[b, 1] < y1:
+                free = False
+                break
+        if free:
+            return k
+    return -1
+
+
+class _Boxes:
+    """The pixel boxes ``(x0, y0, x1, y1)`` a frame's labels keep clear of, in a growing array."""
+
+    def __init__(self) -> None:
+        self._rows = np.zeros((64, 4))
+        self._n = 0
+
+    def append(self, box) -> None:
+        self._room(1)
+        self._rows[self._n] = box
+        self._n += 1
+
+    def extend(self, boxes) -> None:
+        rows = np.asarray(list(boxes), dtype=float).reshape(-1, 4)
+        self._room(len(rows))
+        self._rows[self._n : self._n + len(rows)] = rows
+        self._n += len(rows)
+
+    def _room(self, more: int) -> None:
+        if self._n + more > len(self._rows):
+            grown = np.zeros((max(2 * len(self._rows), self._n + more), 4))
+            grown[: self._n] = self._rows[: self._n]
+            self._rows = grown
+
+    @property
+    def array(self) -> np.ndarray:
+        return self._rows[: self._n]
 
 
 @functools.lru_cache(maxsize=16)
