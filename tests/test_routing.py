@@ -243,3 +243,24 @@ def test_savgol_smooth_is_scipys_interp_mode(n, window, order):
     got = savgol_smooth(y, window, order)
     assert got.shape == want.shape and np.allclose(got, want, rtol=0, atol=1e-10)
     assert not np.allclose(got, y)  # it smooths
+
+
+def test_congestion_sends_a_route_round_a_queue(trips):
+    """A search told that entering a segment costs more takes another way where one is no longer (Dijkstra on the
+    same weights is the reference), and a congestion-free search is the plain shortest route."""
+    router, pairs, routes = trips
+    detoured = 0
+    for (a, b), plain in list(zip(pairs, routes, strict=True))[:60]:
+        path, cost = router.segment_path(a, b)
+        assert router.route(a, b, {}).segments == plain.segments
+        inner = path[1:-1]
+        if not inner:
+            continue
+        jam = {inner[len(inner) // 2]: 500.0}  # 25 cars queued there at routing.congestion_cost 20 m
+        around, around_cost = router.segment_path(a, b, jam)
+        assert around_cost <= cost + 500.0 + 1e-6  # never worse than going through the queue
+        if jam.keys().isdisjoint(around):
+            detoured += 1
+            assert around_cost >= cost - 1e-6  # the detour is no shorter than the shortest route
+        assert router.route(a, b, jam).segments == tuple(around)
+    assert detoured >= 5

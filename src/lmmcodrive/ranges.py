@@ -58,6 +58,8 @@ RANGES: dict[str, Range] = {
     "routing.rejoin_distance": _at_least(0.0),
     "routing.lane_change_length": _positive(),
     "routing.lane_change_cost": _at_least(3.5),
+    "routing.congestion_cost": _at_least(0.0),
+    "routing.congestion_speed": _at_least(0.0),
     "routing.curvature_ratio": _within(0.0, 1.0, lo_open=True),
     "routing.edge_clearance": _at_least(0.0),
     "preview.trips": _within(1, 1000),

@@ -6,7 +6,9 @@ A change keeps the progress along the road (the car arrives on the neighbour abo
 costs ``lane_change_cost`` metres, so routes prefer staying in lane. A trip from point ``a`` (on segment ``A`` at
 ``s_a``) to point ``b`` (on ``B`` at ``s_b``) has length ``d(A -> B) - s_a + s_b``, where ``d`` is the path
 weight; A* uses the straight line from the start of a segment to the start of ``B`` as its heuristic, which never
-overestimates (a change edge costs more than the lane width it crosses).
+overestimates (a change edge costs more than the lane width it crosses). A search may add a ``congestion`` cost to
+entering segments (metres per segment: the world's cars queued there, ``routing.congestion_cost``); it only adds,
+so the heuristic still never overestimates.
 
 A ``Route`` is a polyline at about ``spacing`` metres with heading, curvature, arc length and the lane corridor
 around each point; a lane change is a smoothstep transition over ``lane_change_length`` metres whose corridor is
@@ -228,23 +230,25 @@ class Router:
             self._h_tables[goal] = table
         return lambda u, _goal: table[u]
 
-    def _weight(self, start: LanePoint | None, goal: LanePoint | None):
+    def _weight(self, start: LanePoint | None, goal: LanePoint | None, congestion: dict[int, float] | None = None):
         """Edge weights of a search from ``start`` (to ``goal``): a lane change out of the start segment needs
         room ahead of the start, and one into the goal segment must arrive before the goal; others are hidden.
-        ``start`` None: a search that enters every segment at its beginning (a detour's tail)."""
+        ``start`` None: a search that enters every segment at its beginning (a detour's tail). ``congestion``:
+        metres added to entering a segment."""
         room = self.lane_change_length
         segs = self.network.segments
         here = segs[start.segment].lane_id[:2] if start is not None else None  # lanes of the start's road section
+        extra = congestion or {}
 
         def weight(u: int, v: int, data: dict) -> float | None:
             if data["kind"] != "change":
-                return data["weight"]
+                return data["weight"] + extra.get(v, 0.0)
             ahead = start.s if here is not None and segs[u].lane_id[:2] == here else 0.0
             if ahead + room > segs[v].length:
                 return None
             if goal is not None and v == goal.segment and goal.s < ahead + room:
                 return None
-            return data["weight"]
+            return data["weight"] + extra.get(v, 0.0)
 
         return weight
 
@@ -253,14 +257,17 @@ class Router:
             return nx.dijkstra_path(self.graph, a, b, weight=weight)
         return nx.astar_path(self.graph, a, b, heuristic=self._heuristic(b), weight=weight)
 
-    def segment_path(self, start: LanePoint, goal: LanePoint) -> tuple[list[int], float]:
-        """Segments from ``start`` to ``goal`` and the trip length [m]; ``RouteError`` if unreachable."""
+    def segment_path(
+        self, start: LanePoint, goal: LanePoint, congestion: dict[int, float] | None = None
+    ) -> tuple[list[int], float]:
+        """Segments from ``start`` to ``goal`` and the trip's cost [m] (its length, plus the ``congestion`` it
+        enters); ``RouteError`` if unreachable."""
         a, b = start.segment, goal.segment
         if a not in self.graph or b not in self.graph:
             raise RouteError(f"lane segment {a if a not in self.graph else b} is outside the routable network")
         if a == b and goal.s >= start.s:
             return [a], goal.s - start.s
-        weight = self._weight(start, goal)
+        weight = self._weight(start, goal, congestion)
         if a != b:
             try:
                 path = self._shortest(a, b, weight)
@@ -272,7 +279,7 @@ class Router:
         # through it enters at its beginning, so the tail is searched as from there. A segment that continues
         # into none is left by a lane change it still has room for; that tail keeps the start's progress (a
         # change keeps it: changing back never goes backwards).
-        tail_weight = self._weight(None, goal)
+        tail_weight = self._weight(None, goal, congestion)
         follows = [c for c in self.graph.successors(a) if self.graph[a][c]["kind"] == "follow"]
         firsts = [(c, tail_weight) for c in follows] or [
             (c, weight) for c in self.graph.successors(a) if c != b and weight(a, c, self.graph[a][c]) is not None
@@ -352,11 +359,17 @@ class Router:
         """Route length [m] between two lane points (no polyline is built)."""
         return self.segment_path(start, goal)[1]
 
-    def route(self, start: np.ndarray | LanePoint, goal: np.ndarray | LanePoint) -> Route:
-        """Route between two world points ``(2,)`` or lane points; raises ``RouteError`` if unreachable."""
+    def route(
+        self,
+        start: np.ndarray | LanePoint,
+        goal: np.ndarray | LanePoint,
+        congestion: dict[int, float] | None = None,
+    ) -> Route:
+        """Route between two world points ``(2,)`` or lane points; raises ``RouteError`` if unreachable.
+        ``congestion``: metres added to entering a segment (the search prefers free lanes)."""
         a = start if isinstance(start, LanePoint) else self.project(np.asarray(start, dtype=float))
         b = goal if isinstance(goal, LanePoint) else self.project(np.asarray(goal, dtype=float))
-        path, _ = self.segment_path(a, b)
+        path, _ = self.segment_path(a, b, congestion)
         xy, corridor = trace_path(self.network, path, a, b, self.lane_change_length)
         keep = np.concatenate(([True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6))
         xy, corridor = xy[keep], corridor[keep]

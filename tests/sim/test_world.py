@@ -102,6 +102,24 @@ def test_overlapping_vehicles_are_one_collision_event():
     assert world.collisions.overlap_steps >= 1 and world.collisions.min_distance < 1.0
 
 
+def test_queued_cars_make_their_lanes_cost_more_to_route_through():
+    """``World._congestion``: each other car slower than ``routing.congestion_speed`` adds ``congestion_cost`` to
+    entering its lane segment; the car being routed never counts itself; a cost of 0 routes by length alone."""
+    config = small_config(fleet={"vehicles": 4})
+    scenario, world = _world(config)
+    world.x[:, 3] = [0.0, 0.5, 6.0, 1.0]  # car 2 drives on; the others are queued
+    world.time += 1.0  # a new round: the cars' segments are found again
+    segments = scenario.router.project_segments(world.x[:, :2], world.x[:, 2])
+    extra = world._congestion(0)
+    expected: dict = {}
+    for car in (1, 3):
+        expected[int(segments[car])] = expected.get(int(segments[car]), 0.0) + config.routing.congestion_cost
+    assert extra == expected
+    costless = apply_overrides(config, {"routing": {"congestion_cost": 0.0}})
+    _, plain = _world(costless)
+    assert plain._congestion(0) is None
+
+
 def test_time_cap_ends_an_episode_with_unserved_requests():
     config = apply_overrides(small_config(), {"episode": {"time_cap": 5.0}})
     scenario = build_scenario(config)

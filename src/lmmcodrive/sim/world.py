@@ -108,6 +108,7 @@ class World(BackoffManoeuvres):
         self.changes_of: list[list[tuple[int, int]]] = [[] for _ in range(n)]  # lane-change runs per route
         self.holds: dict[int, float] = {}  # this round: vehicle -> metres ahead at which it holds (sim.junctions)
         self._last_rejoin = np.full(n, -np.inf)
+        self._queued: tuple = (None, np.zeros(0, dtype=int), np.zeros(0, dtype=int))  # (time, cars, their segments)
         self.backoff = BackoffRule() if config.fleet.backoff else None
         self.manoeuvres: dict[int, Manoeuvre] = {}  # car -> its back-off (sim.backoff)
         self.reversing = np.zeros(n, dtype=bool)  # planned in the flipped state (RefWindow.orient = -1)
@@ -124,11 +125,30 @@ class World(BackoffManoeuvres):
         return self.router.project(self.x[i, :2], yaw=float(self.x[i, 2]))
 
     def _set_route(self, i: int, goal: LanePoint, v_max: float) -> float:
-        """Route vehicle ``i`` from where it is to ``goal``; returns the route length [m]."""
-        route = drivable_route(self.router.route(self._lane_point(i), goal), self.config.routing, self.config.vehicle)
+        """Route vehicle ``i`` from where it is to ``goal`` (round the queues of other cars,
+        ``routing.congestion_cost``); returns the route length [m]."""
+        route = self.router.route(self._lane_point(i), goal, self._congestion(i))
+        route = drivable_route(route, self.config.routing, self.config.vehicle)
         p = self.config.planner
         self._assign_route(i, route, speed_profile(route, v_max, p.a_lat, p.a_dec))
         return route.length
+
+    def _congestion(self, i: int) -> dict[int, float] | None:
+        """What entering each lane segment costs car ``i``'s route search on top of its length [m]:
+        ``routing.congestion_cost`` for each other car queued on it (slower than ``routing.congestion_speed``).
+        The cars' segments are found once a round."""
+        cost = self.config.routing.congestion_cost
+        if cost <= 0:
+            return None
+        if self._queued[0] != self.time:
+            slow = np.flatnonzero(np.abs(self.x[:, 3]) < self.config.routing.congestion_speed)
+            self._queued = (self.time, slow, self.router.project_segments(self.x[slow, :2], self.x[slow, 2]))
+        _, slow, segments = self._queued
+        out: dict[int, float] = {}
+        for car, seg in zip(slow.tolist(), segments.tolist(), strict=True):
+            if car != i:
+                out[seg] = out.get(seg, 0.0) + cost
+        return out
 
     def _route_or_none(self, i: int, goal: LanePoint, v_max: float) -> float | None:
         """``_set_route``, or None (counted in ``unroutable``) where the router finds no route: one unroutable
