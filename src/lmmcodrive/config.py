@@ -58,8 +58,9 @@ class RoutingConfig:
         lane_change_cost: what a lane change adds to a route's length when routes are searched [m] (prefers
             staying in lane; at least the lane width).
         congestion_cost: what each other car queued in a lane segment (slower than ``congestion_speed`` [m/s]) adds
-            to entering it when the world routes a car [m]: routes go round queues (0: shortest routes only;
-            the dispatchers' distance tables never count it).
+            to entering it when the world routes a car [m]: routes go round queues (0, the default: shortest
+            routes only; the dispatchers' distance tables never count it). 20 m helped 150-s episodes at 100 CAVs
+            and not the full 600-s ones (docs/architecture.md, "Lane graph and routing").
         curvature_ratio: where a route turns tighter than this fraction of the car's full-lock curvature
             ``tan(vehicle.steer_max) / vehicle.wheelbase``, it is re-fitted inside its lane (``lmmcodrive.pathfit``).
         edge_clearance: a re-fitted path keeps the car's sides at least this far inside the lane edges [m].
@@ -74,7 +75,7 @@ class RoutingConfig:
     lane_changes: bool = True
     lane_change_length: float = 25.0
     lane_change_cost: float = 15.0
-    congestion_cost: float = 20.0
+    congestion_cost: float = 0.0
     congestion_speed: float = 2.0
     curvature_ratio: float = 0.8
     edge_clearance: float = 0.1

@@ -105,7 +105,7 @@ def test_overlapping_vehicles_are_one_collision_event():
 def test_queued_cars_make_their_lanes_cost_more_to_route_through():
     """``World._congestion``: each other car slower than ``routing.congestion_speed`` adds ``congestion_cost`` to
     entering its lane segment; the car being routed never counts itself; a cost of 0 routes by length alone."""
-    config = small_config(fleet={"vehicles": 4})
+    config = small_config(fleet={"vehicles": 4}, routing={"congestion_cost": 20.0})
     scenario, world = _world(config)
     world.x[:, 3] = [0.0, 0.5, 6.0, 1.0]  # car 2 drives on; the others are queued
     world.time += 1.0  # a new round: the cars' segments are found again
