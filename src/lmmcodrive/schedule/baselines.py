@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from lmmcodrive.snapshot import DispatchSnapshot
 
@@ -52,6 +51,8 @@ class Hungarian:
         if d.size == 0 or not np.isfinite(d).any():
             return {}
         big = 10.0 * (np.nanmax(d[np.isfinite(d)]) + 1.0) * max(d.shape)
+        from scipy.optimize import linear_sum_assignment  # 0.1 s of scipy.optimize, paid only where it is used
+
         rows, cols = linear_sum_assignment(np.where(np.isfinite(d), d, big))
         return {
             int(snapshot.request_ids[j]): int(snapshot.vehicle_ids[i])
