@@ -264,3 +264,30 @@ def test_congestion_sends_a_route_round_a_queue(trips):
             assert around_cost >= cost - 1e-6  # the detour is no shorter than the shortest route
         assert router.route(a, b, jam).segments == tuple(around)
     assert detoured >= 5
+
+
+def test_a_route_too_tight_for_its_lane_is_said_once(caplog):
+    """A route the corridor fit cannot bring within full lock is warned about once per process, the rest at debug
+    level: a town with lanes that narrow has hundreds of such turns."""
+    import logging
+
+    from lmmcodrive import pathfit
+    from lmmcodrive.routing import _make_route
+
+    config = ExperimentConfig()
+    s = np.linspace(0.0, 6.0, 61)
+    xy = np.column_stack((2.0 * np.cos(s / 2.0), 2.0 * np.sin(s / 2.0)))  # a 2 m radius: 0.5 > 0.285 1/m
+    corridor = np.tile([-1.15, 1.15], (len(xy), 1))  # a 2 m car keeps 0.1 m to each edge: no room to widen it
+    network = load_map()
+    point = Router(network).project(np.zeros(2))
+    tight = _make_route(xy, [point.segment], point, point, corridor)
+    saved = list(pathfit._TOO_TIGHT)
+    pathfit._TOO_TIGHT.clear()
+    try:
+        with caplog.at_level(logging.DEBUG, logger="lmmcodrive.pathfit"):
+            routes = [pathfit.drivable_route(tight, config.routing, config.vehicle) for _ in range(3)]
+    finally:
+        pathfit._TOO_TIGHT[:] = saved
+    assert np.abs(routes[0].curvature).max() > np.tan(config.vehicle.steer_max) / config.vehicle.wheelbase
+    levels = [r.levelno for r in caplog.records if "tighter than full lock" in r.getMessage()]
+    assert levels == [logging.WARNING, logging.DEBUG, logging.DEBUG]
