@@ -28,7 +28,7 @@ from lmmcodrive.config import RoutingConfig, VehicleConfig
 from lmmcodrive.routing import Route, Router, _make_route, smooth_route
 
 log = logging.getLogger(__name__)
-_TOO_TIGHT: list[float] = []  # the peaks of routes left tighter than full lock in this process
+_TOO_TIGHT: list[float] = []  # the first route left tighter than full lock in this process: its peak [1/m]
 
 #: Metres added on each side of a stretch whose curvature is too high; the path is re-fitted over this span.
 _SPAN = 25.0
@@ -134,7 +134,8 @@ def drivable_route(route: Route, routing: RoutingConfig, vehicle: VehicleConfig)
         # said once per process at warning level: on a town with lanes this narrow it is true of most turns, and a
         # run routes hundreds of them (the towns benchmark printed 390 such lines for its narrow town)
         first = not _TOO_TIGHT
-        _TOO_TIGHT.append(peak)
+        if first:
+            _TOO_TIGHT.append(peak)
         (log.warning if first else log.debug)(
             "a route stays tighter than full lock (%.3f > %.3f 1/m) after the corridor fit: its lane is too narrow%s",
             peak,
