@@ -188,7 +188,8 @@ def test_a_pasted_label_has_the_pixels_of_one_drawn_in_place(text):
 
 
 def _first_free_python(boxes, u, v, w, h, W, H):
-    """The label search ``_Painter._label`` ran before its compiled one: the first try clear of every box."""
+    """The label search ``_Painter._label`` ran before its compiled one: the first try clear of every box and its
+    corner."""
     from lmmcodrive.render.bev import _LABEL_TRIES
 
     for k, (du, dv, radius) in enumerate(_LABEL_TRIES):
@@ -196,8 +197,8 @@ def _first_free_python(boxes, u, v, w, h, W, H):
         y0 = int(min(max(v + dv * radius - (h if dv < 0 else 0 if dv > 0 else h / 2), 0), H - h))
         x1, y1 = x0 + w, y0 + h
         if not any(x0 < b2 and b0 < x1 and y0 < b3 and b1 < y1 for b0, b1, b2, b3 in boxes):
-            return k
-    return -1
+            return k, x0, y0
+    return -1, 0, 0
 
 
 def test_the_label_search_is_the_python_search_on_random_scenes(rng):
@@ -213,5 +214,5 @@ def test_the_label_search_is_the_python_search_on_random_scenes(rng):
         w, h = (int(s) for s in rng.integers(8, 60, size=2))
         got = _first_free(boxes.astype(float), u, v, w, h, W, H, _TRY_DU, _TRY_DV, _TRY_LEFT, _TRY_UP)
         assert got == _first_free_python(boxes.tolist(), u, v, w, h, W, H)
-        found.add(got)
+        found.add(got[0])
     assert -1 in found and 0 in found and len(found) > 5  # crowded, clear and in-between scenes were drawn

@@ -413,10 +413,8 @@ class _Painter:
         left, top, right, bottom = _text_box(self.font, text)
         w, h = right - left + 4, bottom - top + 2
         placed = None
-        k = _first_free(self.boxes.array, u, v, w, h, W, H, _TRY_DU, _TRY_DV, _TRY_LEFT, _TRY_UP)
+        k, x0, y0 = _first_free(self.boxes.array, u, v, w, h, W, H, _TRY_DU, _TRY_DV, _TRY_LEFT, _TRY_UP)
         if k >= 0:  # the first try whose box overlaps no earlier one
-            x0 = int(min(max(u + _TRY_DU[k] - w * _TRY_LEFT[k], 0), W - w))
-            y0 = int(min(max(v + _TRY_DV[k] - h * _TRY_UP[k], 0), H - h))
             placed = (x0, y0, x0 + w, y0 + h)
         if placed is None:  # crowded: accept an overlap rather than drop the id
             u0 = int(min(max(u + 10, 0), W - w))
@@ -440,10 +438,10 @@ class _Painter:
 @nb.njit(**JIT)
 def _first_free(boxes, u, v, w, h, W, H, du, dv, left, up):
     """The first label try (``_LABEL_TRIES``) whose box of ``w x h`` px at anchor ``(u, v)``, kept in the ``W x H``
-    image, overlaps none of ``boxes: (K, 4)``; -1: none. The arithmetic of ``_Painter._label``'s placement."""
+    image, overlaps none of ``boxes: (K, 4)``, and its top-left corner ``(x0, y0)`` [px]; ``(-1, 0, 0)``: none."""
     for k in range(len(du)):
-        x0 = float(int(min(max(u + du[k] - w * left[k], 0.0), W - w)))
-        y0 = float(int(min(max(v + dv[k] - h * up[k], 0.0), H - h)))
+        x0 = int(min(max(u + du[k] - w * left[k], 0.0), W - w))
+        y0 = int(min(max(v + dv[k] - h * up[k], 0.0), H - h))
         x1, y1 = x0 + w, y0 + h
         free = True
         for b in range(boxes.shape[0]):
@@ -451,8 +449,8 @@ def _first_free(boxes, u, v, w, h, W, H, du, dv, left, up):
                 free = False
                 break
         if free:
-            return k
-    return -1
+            return k, x0, y0
+    return -1, 0, 0
 
 
 class _Boxes:
