@@ -215,3 +215,27 @@ def test_episode_ranges_parse_and_bad_ones_are_usage_errors(capsys):
             build_parser().parse_args(["compare", "--episodes", bad])
         assert exit_.value.code == 2
     assert "expected e.g. 1,2,3 or 1-20" in capsys.readouterr().err
+
+
+def test_the_command_freezes_its_loaded_heap_and_main_leaves_a_callers_collector_alone(tmp_path):
+    """``entry`` (the console command) moves what the command's imports made out of the collector's generations;
+    ``main`` called from a program (as these tests do) must not, or that program's cycles would never be freed."""
+    import gc
+
+    from lmmcodrive.cli import main
+
+    before = gc.get_freeze_count()
+    assert main(["maps"]) == 0
+    assert gc.get_freeze_count() == before
+    probe = (
+        "import atexit, gc, sys\n"
+        "atexit.register(lambda: print('frozen', gc.get_freeze_count()))\n"
+        "from lmmcodrive.cli import entry\n"
+        "sys.argv = ['lmmcodrive', 'maps']\n"
+        "entry()\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "gridtown" in out.stdout
+    frozen = int(out.stdout.split("frozen")[-1])
+    assert frozen > 10_000  # the modules of the command and what they import

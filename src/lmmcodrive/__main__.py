@@ -1,7 +1,5 @@
 """``python -m lmmcodrive`` is the ``lmmcodrive`` command."""
 
-import sys
+from lmmcodrive.cli import entry
 
-from lmmcodrive.cli import main
-
-sys.exit(main())
+entry()

@@ -20,11 +20,13 @@ one fell back) exits with status 3; Ctrl-C and SIGTERM exit with 130, keeping th
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import logging
 import signal
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from lmmcodrive import __version__
 from lmmcodrive.cli.common import (
@@ -47,7 +49,10 @@ def _command(module: str, name: str):
     ``--help`` and a bad flag answer without loading the simulator)."""
 
     def run(args: argparse.Namespace) -> int:
-        return getattr(importlib.import_module(f"lmmcodrive.cli.{module}"), name)(args)
+        command = getattr(importlib.import_module(f"lmmcodrive.cli.{module}"), name)
+        if _PROCESS["own"]:
+            gc.freeze()  # see ``entry``
+        return command(args)
 
     run.__name__ = name
     return run
@@ -197,6 +202,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: ``own``: this process runs only the command (``entry``), not a caller's program (a test calling ``main``).
+_PROCESS = {"own": False}
+
+
+def entry() -> NoReturn:
+    """The ``lmmcodrive`` console command and ``python -m lmmcodrive``: ``main`` in a process of its own.
+
+    Once the command's modules are loaded, the objects they made (numba's type system, matplotlib, networkx: a
+    few hundred thousand, alive until the process ends) are moved out of the garbage collector's generations
+    (``gc.freeze``), so that neither its full collections during a run nor the last one at exit walk them again:
+    about 0.3 s each in the README's 20-second taste on a 2-core machine. Only here: a program that calls
+    ``main`` keeps its collector as it was."""
+    _PROCESS["own"] = True
+    sys.exit(main())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
@@ -247,4 +268,4 @@ def _on_sigterm():
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
