@@ -55,8 +55,9 @@ def groups_of(labels: np.ndarray) -> tuple[np.ndarray, ...]:
     if not len(labels):
         return ()
     counts = np.bincount(labels)
-    parts = np.split(np.argsort(labels, kind="stable"), np.cumsum(counts)[:-1])
-    return tuple(parts[k] for k in np.argsort(-counts, kind="stable"))
+    order, ends = np.argsort(labels, kind="stable"), np.cumsum(counts).tolist()
+    starts = [0, *ends[:-1]]  # slices of the sorted vertices (``np.split`` costs ten times as much per group)
+    return tuple(order[starts[k] : ends[k]] for k in np.argsort(-counts, kind="stable").tolist())
 
 
 @functools.lru_cache(maxsize=256)
@@ -134,3 +135,44 @@ def _tarjan(src, dst, labels):
                 u = frames[depth - 1]
                 low[u] = min(low[u], low[v])
     return comp
+
+
+def longest_path_levels(k: int, before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """The level ``(k,)`` of each vertex of a directed acyclic graph with edges ``before[e] -> after[e]``: 0 for a
+    vertex no edge enters, else one more than the highest level before it (Kahn's order; the coupling's levels of
+    groups, ``plan.coupling``). Edges on a cycle leave their vertices' levels unfinished: the caller passes none."""
+    level = np.zeros(k, dtype=np.int64)
+    _kahn_levels(np.asarray(before, dtype=np.int64).reshape(-1), np.asarray(after, dtype=np.int64).reshape(-1), level)
+    return level
+
+
+@nb.njit(**JIT)
+def _kahn_levels(before, after, level):
+    k, m = level.shape[0], before.shape[0]
+    start = np.zeros(k + 1, dtype=np.int64)  # the edges out of each vertex, as compressed rows
+    indegree = np.zeros(k, dtype=np.int64)
+    for e in range(m):
+        start[before[e] + 1] += 1
+        indegree[after[e]] += 1
+    for u in range(k):
+        start[u + 1] += start[u]
+    adj, fill = np.empty(m, dtype=np.int64), start[:-1].copy()
+    for e in range(m):
+        adj[fill[before[e]]] = after[e]
+        fill[before[e]] += 1
+    ready = np.empty(k, dtype=np.int64)
+    top = 0
+    for u in range(k):
+        if indegree[u] == 0:
+            ready[top] = u
+            top += 1
+    while top > 0:
+        top -= 1
+        u = ready[top]
+        for e in range(start[u], start[u + 1]):
+            w = adj[e]
+            level[w] = max(level[w], level[u] + 1)
+            indegree[w] -= 1
+            if indegree[w] == 0:
+                ready[top] = w
+                top += 1

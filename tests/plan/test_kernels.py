@@ -542,3 +542,136 @@ def test_nearest_at_a_step_is_numpys_norm_to_the_bit():
     assert np.array_equal(kernels.nearest_at_a_step(X, E, a, b), want)
     assert np.array_equal(kernels.nearest_at_a_step(X, np.zeros((6, 0, 4)), a, b),
                           np.linalg.norm(X[a, :, :2] - X[b, :, :2], axis=-1).min(axis=1))  # fmt: skip
+
+
+# --- the coupling's path pieces and their contacts (plan.coupling before kernels.paths) ---
+
+
+def path_pieces_numpy(x0, xy, yaw, orient, rule):
+    n, w = yaw.shape
+    seg = np.linalg.norm(np.diff(xy, axis=1), axis=-1)
+    s = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)
+    near = np.argmin(np.sum((xy - x0[:, None, :2]) ** 2, axis=-1), axis=1)
+    s_rel = s - s[np.arange(n), near][:, None]
+    v = np.abs(x0[:, 3])
+    t = rule.horizon
+    reach = v * t + 0.5 * rule.accel * t * t + rule.front
+    if rule.tail_time > 0:
+        v_end = v + rule.accel * t
+        reach += np.minimum(v_end * rule.tail_time, v_end**2 / (2.0 * rule.tail_decel))
+    keep = (s_rel >= -rule.rear) & (s_rel <= reach[:, None])
+    owner = np.broadcast_to(np.arange(n)[:, None], (n, w))[keep]
+    points, ahead, pyaw = xy[keep], s_rel[keep], yaw[keep]
+    heading = x0[:, 2] + np.where(orient < 0, np.pi, 0.0)
+    axis = np.stack((np.cos(heading), np.sin(heading)), axis=-1)
+    offsets = np.array([-rule.rear, 0.5 * (rule.front - rule.rear), rule.front])
+    foot = (x0[:, None, :2] + offsets[None, :, None] * axis[:, None, :]).reshape(-1, 2)
+    return (
+        (
+            np.concatenate([foot, points]),
+            np.concatenate([np.repeat(np.arange(n), 3), owner]),
+            np.concatenate([np.zeros(3 * n), ahead]),
+            np.concatenate([np.repeat(heading, 3), pyaw]),
+            s_rel[:, -1],
+        ),
+        axis,
+        heading,
+    )
+
+
+def path_contacts_numpy(points, owner, ahead, yaw, pos, heading, n, gap, lateral, max_heading):
+    import itertools
+
+    from scipy.spatial import cKDTree
+
+    from lmmcodrive.geometry import wrap_to_pi
+
+    tree = cKDTree(points)
+    close = tree.query_pairs(gap, output_type="ndarray")
+    close = close[owner[close[:, 0]] != owner[close[:, 1]]]
+    a, b = owner[close[:, 0]], owner[close[:, 1]]
+    conflict = np.full((n, n), np.inf)
+    np.minimum.at(conflict, (a, b), ahead[close[:, 0]])
+    np.minimum.at(conflict, (b, a), ahead[close[:, 1]])
+    behind = np.full((n, n), np.inf)
+    found = tree.query_ball_point(pos, lateral)
+    hits = np.fromiter(itertools.chain.from_iterable(found), dtype=int)
+    j = np.repeat(np.arange(n), [len(f) for f in found])
+    keep = (owner[hits] != j) & (ahead[hits] > 0.0)
+    hits, j = hits[keep], j[keep]
+    keep = np.abs(wrap_to_pi(heading[j] - yaw[hits])) < max_heading
+    hits, j = hits[keep], j[keep]
+    np.minimum.at(behind, (owner[hits], j), ahead[hits])
+    return conflict, behind
+
+
+def _lanes_scene(seed: int, n: int, spread: float):
+    """``n`` cars on curved windows of 60 points 1 m apart, in a square of side ``spread`` [m] (some reversing)."""
+    rng = np.random.default_rng(seed)
+    start = rng.uniform(0.0, spread, (n, 2))
+    theta = rng.uniform(-np.pi, np.pi, n)[:, None] + np.cumsum(rng.normal(0.0, 0.05, (n, 60)), axis=1)
+    xy = start[:, None, :] + np.cumsum(np.stack((np.cos(theta), np.sin(theta)), axis=-1), axis=1)
+    yaw = np.arctan2(np.gradient(xy[..., 1], axis=1), np.gradient(xy[..., 0], axis=1))
+    k = rng.integers(0, 20, n)
+    x0 = np.column_stack(
+        (xy[np.arange(n), k] + rng.normal(0.0, 0.3, (n, 2)), yaw[np.arange(n), k] + rng.normal(0.0, 0.2, n))
+    )
+    x0 = np.column_stack((x0, rng.uniform(-1.0, 12.0, n)))
+    orient = np.where(rng.random(n) < 0.1, -1.0, 1.0)
+    return x0, xy, yaw, orient
+
+
+@pytest.mark.parametrize(("n", "spread"), [(2, 10.0), (10, 40.0), (30, 60.0), (60, 400.0), (100, 150.0)])
+def test_path_pieces_and_contacts_are_the_numpy_and_kd_tree_ones_to_the_bit(n, spread):
+    from lmmcodrive.plan import kernels
+    from lmmcodrive.plan.coupling import CouplingRule
+
+    contacts = 0
+    for seed in range(20):
+        x0, xy, yaw, orient = _lanes_scene(seed, n, spread)
+        for rule in (CouplingRule(), CouplingRule(tail_time=0.0)):
+            reference, axis, heading = path_pieces_numpy(x0, xy, yaw, orient, rule)
+            got = kernels.path_pieces(
+                xy, yaw, x0, axis, heading, rule.horizon, rule.accel, rule.tail_time, rule.tail_decel, rule.front,
+                rule.rear,
+            )  # fmt: skip
+            for a, b in zip(got, reference, strict=True):
+                assert a.shape == b.shape and np.array_equal(a, b)
+            points, owner, ahead, pyaw, _ = reference
+            args = (points, owner, ahead, pyaw, np.ascontiguousarray(x0[:, :2]), x0[:, 2].copy(), n)
+            limits = (rule.path_gap, rule.follow_lateral, rule.follow_heading)
+            conflict, behind = kernels.path_contacts(*args, *limits)
+            want_conflict, want_behind = path_contacts_numpy(*args, *limits)
+            assert np.array_equal(conflict, want_conflict) and np.array_equal(behind, want_behind)
+            contacts += int(np.isfinite(conflict).sum() + np.isfinite(behind).sum())
+    assert contacts > 0  # the scenes do meet
+
+
+def test_longest_path_levels_are_kahns_levels():
+    from lmmcodrive.graphs import longest_path_levels
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        k = int(rng.integers(1, 30))
+        rank = rng.permutation(k)  # edges from lower to higher rank: acyclic
+        m = int(rng.integers(0, 3 * k))
+        u, w = rng.integers(0, k, m), rng.integers(0, k, m)
+        keep = rank[u] < rank[w]
+        before, after = u[keep], w[keep]
+        want = np.zeros(k, dtype=int)
+        for v in sorted(range(k), key=lambda v: rank[v]):  # in topological order
+            into = before[after == v]
+            if len(into):
+                want[v] = want[into].max() + 1
+        assert np.array_equal(longest_path_levels(k, before, after), want)
+    assert np.array_equal(longest_path_levels(3, np.zeros(0, int), np.zeros(0, int)), [0, 0, 0])
+
+
+def test_path_contacts_refuse_a_point_that_is_not_finite():
+    from lmmcodrive.plan import kernels
+
+    points = np.array([[0.0, 0.0], [np.nan, 1.0]])
+    with pytest.raises(ValueError, match="not finite"):
+        kernels.path_contacts(
+            points, np.array([0, 1]), np.zeros(2), np.zeros(2), np.zeros((2, 2)), np.zeros(2), 2, 3.0, 1.0, 0.6
+        )

@@ -42,15 +42,12 @@ does.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from lmmcodrive.config import PlannerConfig, VehicleConfig
-from lmmcodrive.geometry import wrap_to_pi
-from lmmcodrive.graphs import all_pairs, components, groups_of, strong_components
+from lmmcodrive.graphs import all_pairs, components, groups_of, longest_path_levels, strong_components
 from lmmcodrive.plan import kernels
 from lmmcodrive.plan.collision import EllipseModel, stand_off
 from lmmcodrive.plan.problem import PlanningProblem
@@ -132,31 +129,12 @@ def _path_pieces(x0: np.ndarray, ref: RefWindow, rule: CouplingRule):
     to its reach ahead. Returns the points ``(K, 2)``, their owner ``(K,)``, their arc position ahead of the car's
     rear axle ``(K,)`` [m] (footprint points: 0), the reference heading there ``(K,)``, and how far ahead of its
     rear axle each car's window ends ``(N,)`` [m] (a held car's: its stop line, ``sim.problem.stop_line``)."""
-    n, w = ref.yaw.shape
-    seg = np.linalg.norm(np.diff(ref.xy, axis=1), axis=-1)
-    s = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)
-    near = np.argmin(np.sum((ref.xy - x0[:, None, :2]) ** 2, axis=-1), axis=1)
-    s_rel = s - s[np.arange(n), near][:, None]
-    v = np.abs(x0[:, 3])
-    t = rule.horizon
-    reach = v * t + 0.5 * rule.accel * t * t + rule.front
-    if rule.tail_time > 0:
-        v_end = v + rule.accel * t
-        reach += np.minimum(v_end * rule.tail_time, v_end**2 / (2.0 * rule.tail_decel))
-    keep = (s_rel >= -rule.rear) & (s_rel <= reach[:, None])
-    owner = np.broadcast_to(np.arange(n)[:, None], (n, w))[keep]
-    points, ahead, yaw = ref.xy[keep], s_rel[keep], ref.yaw[keep]
     heading = x0[:, 2] + np.where(ref.orient < 0, np.pi, 0.0)
-    axis = np.stack((np.cos(heading), np.sin(heading)), axis=-1)
-    offsets = np.array([-rule.rear, 0.5 * (rule.front - rule.rear), rule.front])
-    foot = (x0[:, None, :2] + offsets[None, :, None] * axis[:, None, :]).reshape(-1, 2)
-    return (
-        np.concatenate([foot, points]),
-        np.concatenate([np.repeat(np.arange(n), 3), owner]),
-        np.concatenate([np.zeros(3 * n), ahead]),
-        np.concatenate([np.repeat(heading, 3), yaw]),
-        s_rel[:, -1],
-    )
+    axis = np.stack((np.cos(heading), np.sin(heading)), axis=-1)  # numpy's sine and cosine, as before the kernel
+    return kernels.path_pieces(
+        ref.xy, ref.yaw, np.ascontiguousarray(x0, dtype=float), axis, heading, rule.horizon, rule.accel,
+        rule.tail_time, rule.tail_decel, rule.front, rule.rear,
+    )  # fmt: skip
 
 
 def classify(
@@ -173,28 +151,14 @@ def classify(
     if n == 0 or not len(candidates):
         return Coupling(tuple(np.array([i]) for i in range(n)), np.zeros((0, 2), dtype=int), 0, 0)
     points, owner, ahead, yaw, window_end = _path_pieces(x0, ref, rule)
-    tree = cKDTree(points)
-    close = tree.query_pairs(rule.path_gap, output_type="ndarray")
-    close = close[owner[close[:, 0]] != owner[close[:, 1]]]
-    a, b = owner[close[:, 0]], owner[close[:, 1]]
-    # conflict[i, j]: where on i's path [m ahead of its rear axle] it first comes within path_gap of j's path
-    conflict = np.full((n, n), np.inf)
-    np.minimum.at(conflict, (a, b), ahead[close[:, 0]])
-    np.minimum.at(conflict, (b, a), ahead[close[:, 1]])
+    # conflict[i, j]: where on i's path [m ahead of its rear axle] it first comes within path_gap of j's path;
+    # gap[i, j]: how far ahead on i's path j's rear axle lies, heading along it (inf: not on it)
+    conflict, gap = kernels.path_contacts(
+        points, owner, ahead, yaw, np.ascontiguousarray(x0[:, :2]), np.ascontiguousarray(x0[:, 2]), n,
+        rule.path_gap, rule.follow_lateral, rule.follow_heading,
+    )  # fmt: skip
     near = np.isfinite(conflict)
-    # on_path[i, j]: j's rear axle is on i's path ahead of i, heading along it; gap[i, j]: how far ahead [m]
-    on_path = np.zeros((n, n), dtype=bool)
-    gap = np.full((n, n), np.inf)
-    heading = x0[:, 2]
-    found = tree.query_ball_point(x0[:, :2], rule.follow_lateral)  # per car j, the path points near its axle
-    hits = np.fromiter(itertools.chain.from_iterable(found), dtype=int)
-    j = np.repeat(np.arange(n), [len(f) for f in found])
-    keep = (owner[hits] != j) & (ahead[hits] > 0.0)
-    hits, j = hits[keep], j[keep]
-    keep = np.abs(wrap_to_pi(heading[j] - yaw[hits])) < rule.follow_heading
-    hits, j = hits[keep], j[keep]
-    on_path[owner[hits], j] = True
-    np.minimum.at(gap, (owner[hits], j), ahead[hits])
+    on_path = np.isfinite(gap)
     # a follower must be able to stop behind wherever its leader could stop
     v = np.maximum(x0[:, 3], 0.0)
     room = rule.stand_off + (v[:, None] ** 2 - v[None, :] ** 2) / (2.0 * rule.brake) - rule.gap_slack
@@ -264,28 +228,8 @@ def _ordered_groups(n: int, joint: np.ndarray, behind: np.ndarray, ordered: np.n
     for k, g in enumerate(groups):
         index[g] = k
     order = use & between & ~cycles(use & between)
-    levels = _longest_path_levels(len(groups), index[edges[order, 1]], index[edges[order, 0]])
+    levels = longest_path_levels(len(groups), index[edges[order, 1]], index[edges[order, 0]])
     return tuple(groups), levels, edges[between].reshape(-1, 2), merged
-
-
-def _longest_path_levels(k: int, before: np.ndarray, after: np.ndarray) -> np.ndarray:
-    """The level ``(k,)`` of each node of a directed acyclic graph with edges ``before -> after``: 0 for a node
-    no edge enters, else one more than the highest level before it (Kahn's order)."""
-    level = np.zeros(k, dtype=int)
-    children: dict[int, list[int]] = {}
-    indegree = np.zeros(k, dtype=int)
-    for u, w in zip(before.tolist(), after.tolist(), strict=True):
-        children.setdefault(u, []).append(w)
-        indegree[w] += 1
-    ready = [u for u in range(k) if indegree[u] == 0]
-    while ready:
-        u = ready.pop()
-        for w in children.get(u, []):
-            level[w] = max(level[w], level[u] + 1)
-            indegree[w] -= 1
-            if indegree[w] == 0:
-                ready.append(w)
-    return level
 
 
 def worst_case(x0: np.ndarray, ref: RefWindow, steps: int, dt: float, taus: np.ndarray, decel: float):

@@ -1,6 +1,7 @@
 """Compiled inner loops (numba), one module per concept: ``lqr`` (the LQR matrix and vector recursions, the forward
 pass, iLQR's backward pass), ``model`` (the bicycle model's step, Jacobians and clipped closed-loop rollouts),
-``windows`` (nearest points on reference windows, positions along a route, braking tails), ``ellipse`` (the
+``windows`` (nearest points on reference windows, positions along a route, braking tails), ``paths`` (where the
+cars' path pieces meet: the coupling's neighbour search), ``ellipse`` (the
 collision rows and their penalty) and ``admm`` (the ADMM outer iteration: linearisation, dual iterations, scoring).
 
 These are the per-step loops of the iLQR and ADMM solvers. Written with numpy, each step of each loop is a handful
@@ -14,6 +15,7 @@ from lmmcodrive.plan.kernels.admm import NR, admm_inner, linearize, outer_iterat
 from lmmcodrive.plan.kernels.ellipse import closest_approach, ellipse_rows, nearest_at_a_step, pair_penalty
 from lmmcodrive.plan.kernels.lqr import backward_pass, lqr_forward, riccati_factor, riccati_solve
 from lmmcodrive.plan.kernels.model import feedback_rollout
+from lmmcodrive.plan.kernels.paths import path_contacts, path_pieces
 from lmmcodrive.plan.kernels.windows import (
     brake_back,
     nearest_on_polylines,
@@ -40,6 +42,8 @@ __all__ = [
     "outer_iteration",
     "outer_loop",
     "pair_penalty",
+    "path_contacts",
+    "path_pieces",
     "riccati_factor",
     "riccati_solve",
     "score_candidates",
