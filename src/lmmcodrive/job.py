@@ -23,12 +23,11 @@ from lmmcodrive.experiment.episode import EpisodeResult
 from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import Cell, Experiment, save_experiment
 from lmmcodrive.experiment.rundir import RunFiles, create_run_dir, discard_run_dir, write_run_metadata
-from lmmcodrive.experiment.runner import Aside, Execution, Progress, preflight, start_workers
+from lmmcodrive.experiment.runner import Aside, Execution, Helper, Progress, preflight, start_workers
 from lmmcodrive.experiment.setup import build_scenario, needs_model
 from lmmcodrive.lmm.runtime import LMMRuntime, open_runtime
 from lmmcodrive.lmm.session import model_failed
-from lmmcodrive.render.mapplot import save_network_png
-from lmmcodrive.report import animate_aside, first_cell_follow_up, save_fig4
+from lmmcodrive.report import animate_aside, first_cell_follow_up, save_fig4, warm_plots
 
 
 @dataclass(frozen=True)
@@ -71,6 +70,12 @@ class JobResult:
     failed: list[str]
     animation: Aside | None = None  # the report's animation, rendering in another process (report.animate_aside)
     fig4: Aside | None = None  # the Fig. 4 pair, being drawn in another process (for the report to wait for)
+    helper: Helper | None = None  # the process that draws the report's figures (``close`` it after the report)
+
+    def close(self) -> None:
+        """Stop the helper process, if any (after the report)."""
+        if self.helper is not None:
+            self.helper.close()
 
 
 def calls_line(model_cells: list[Cell], runtime: LMMRuntime) -> str:
@@ -102,7 +107,7 @@ def run_job(
     runtime = None
     if model_cells:  # fail here, in one line, if the model cannot be asked
         runtime = open_runtime(model_cells[0].config.lmm, memory=model_cells[0].config.memory)
-    run_dir, made, picture, workers = None, False, None, None
+    run_dir, made, helper, workers = None, False, None, None
     try:
         maps = sorted({Path(c.config.map.name).stem for c in cells})
         made = spec.out is None or not Path(spec.out).exists()
@@ -118,11 +123,16 @@ def run_job(
             save_experiment(experiment, RunFiles(run_dir).experiment)
         if runtime is not None:
             say(calls_line(model_cells, runtime))
+        picture, args = None, ()
         if spec.map_picture:
             scenario = scenarios.get(scenario_key(cells[0].config)) or build_scenario(cells[0].config)
             title = f"{scenario.network.name}: request points"
-            draw = functools.partial(save_network_png, title=title, points=scenario.points)
-            picture = Aside(draw, (RunFiles(run_dir).map, scenario.network), "the map picture")  # beside the cells
+            picture = functools.partial(_map_picture, title=title, points=scenario.points)
+            args = (RunFiles(run_dir).map, scenario.network)
+        if spec.report:  # the map picture, then matplotlib warmed for the report's figures, beside the cells
+            helper = Helper(warm_plots, (picture, args), "the pictures")
+        elif picture is not None:
+            helper = Helper(picture, args, "the map picture")
         if spec.executor != "serial" and runtime is not None:
             runtime.close()  # the workers open their own
             runtime = None
@@ -142,8 +152,8 @@ def run_job(
             )
             results = run_experiment(experiment, run_dir, how)
     except BaseException:
-        if picture is not None:
-            picture.cancel()
+        if helper is not None:
+            helper.close()
         if run_dir is not None and not spec.resume and discard_run_dir(run_dir, made):
             created(None)  # nothing finished: no run to resume, and nothing left behind
             if base_made:
@@ -156,8 +166,15 @@ def run_job(
         if workers is not None:
             workers.close()  # shut down by the run already, unless it stopped before taking them
     animation = animate_aside(run_dir, [c.name for c in cells]) if spec.report else None  # beside Fig. 4
-    if picture is not None:
-        picture.wait()
+    if helper is not None:
+        try:
+            helper.result(0)  # the map picture (and the warm-up): made when this returns
+        except BaseException:
+            helper.close()
+            raise
+        if not spec.report:
+            helper.close()
+            helper = None
     fig4 = None
     if spec.map_picture and results and not RunFiles(run_dir).bev_initial.is_file():  # not drawn in the pool
         frames = results[0].frames.frames if results[0].frames is not None else None
@@ -167,4 +184,11 @@ def run_job(
         else:
             save_fig4(*args)
     failed = [c.name for c, r in zip(cells, results, strict=True) if model_failed(r.metrics) is not None]
-    return JobResult(run_dir, cells, results, model_cells, failed, animation, fig4)
+    return JobResult(run_dir, cells, results, model_cells, failed, animation, fig4, helper)
+
+
+def _map_picture(path: Path, network, title: str, points) -> None:
+    """``map.png`` (``render.mapplot.save_network_png``; matplotlib is loaded by the process that draws it)."""
+    from lmmcodrive.render.mapplot import save_network_png
+
+    save_network_png(path, network, title=title, points=points)

@@ -16,13 +16,14 @@ import html
 import io
 import json
 import math
+import multiprocessing
 from collections import defaultdict
 from pathlib import Path
 
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.frames import load_frames
 from lmmcodrive.experiment.rundir import RunFiles, read_cell_config, read_run_config
-from lmmcodrive.experiment.runner import Aside, FollowUp
+from lmmcodrive.experiment.runner import Aside, FollowUp, Helper
 from lmmcodrive.experiment.stats import cell_text, number
 from lmmcodrive.experiment.tables import NAMES, method_label
 from lmmcodrive.files import read_json, read_jsonl, read_rows, read_yaml, write_text
@@ -46,8 +47,10 @@ def _e(text) -> str:
 
 
 class _Page:
-    def __init__(self, run_dir: Path) -> None:
+    def __init__(self, run_dir: Path, helper: Helper | None = None) -> None:
         self.run_dir = run_dir
+        self.helper = helper
+        self.pending: list[tuple] = []  # figures not yet in ``parts`` (``plot``, ``settle``)
         self.parts: list[str] = []
         self.plots = RunFiles(run_dir).plots
         self.inlined = 0
@@ -78,23 +81,32 @@ class _Page:
     def raw(self, text: str) -> None:
         self.parts.append(text)
 
-    def figure(self, fig, name: str, caption: str) -> None:
-        """Save ``fig`` as plots/<name>.png and inline it."""
-        import matplotlib.pyplot as plt
-
+    def plot(self, kind: str, data: dict, name: str, caption: str) -> None:
+        """The figure ``kind`` of ``data`` (``draw_plot``) as plots/<name>.png, inlined here: drawn by the helper
+        process when there is one (the page goes on meanwhile; ``settle`` puts the pictures in), else now."""
         self.plots.mkdir(exist_ok=True)
-        fig.tight_layout()
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        data = buf.getvalue()
-        (self.plots / f"{name}.png").write_bytes(data)
-        self.inlined += len(data)
-        uri = "data:image/png;base64," + base64.b64encode(data).decode("ascii")
-        self.parts.append(
-            f'<figure class="plot" data-plot="{_e(name)}"><img alt="{_e(caption)}" src="{uri}">'
-            f"<figcaption>{_e(caption)}</figcaption></figure>"
-        )
+        path = self.plots / f"{name}.png"
+        ticket = None
+        if self.helper is not None:
+            ticket = self.helper.submit(draw_plot, (str(path), kind, data))
+        else:
+            draw_plot(str(path), kind, data)
+        self.pending.append((len(self.parts), path, ticket, name, caption))
+        self.parts.append("")
+
+    def settle(self) -> None:
+        """Put the figures drawn so far into the page, in their places (waiting for the helper's)."""
+        for index, path, ticket, name, caption in self.pending:
+            if ticket is not None:
+                self.helper.result(ticket)
+            data = path.read_bytes()
+            self.inlined += len(data)
+            uri = "data:image/png;base64," + base64.b64encode(data).decode("ascii")
+            self.parts[index] = (
+                f'<figure class="plot" data-plot="{_e(name)}"><img alt="{_e(caption)}" src="{uri}">'
+                f"<figcaption>{_e(caption)}</figcaption></figure>"
+            )
+        self.pending = []
 
     def table(self, head: list[str], rows: list[list[str]], cls: str = "", attrs: list[list[str]] | None = None):
         out = [
@@ -141,19 +153,22 @@ def _setting_label(row: dict) -> str:
 
 
 def write_report(
-    run_dir: str | Path, animation: bool = True, animator: Aside | None = None, fig4: Aside | None = None
+    run_dir: str | Path,
+    animation: bool = True,
+    animator: Aside | None = None,
+    fig4: Aside | None = None,
+    helper: Helper | None = None,
 ) -> Path:
     """Write ``report.html`` (and ``plots/*.png``, ``animation.gif``) into a finished run directory; ``animator``:
-    the animation, already rendering (``animate_aside``); ``fig4``: the Fig. 4 pair, being drawn."""
+    the animation, already rendering (``animate_aside``); ``fig4``: the Fig. 4 pair, being drawn; ``helper``: a
+    process that draws the figures (``experiment.runner.Helper``, warmed by ``warm_plots``) while this one writes
+    the rest."""
     run_dir = Path(run_dir)
     read_run_config(run_dir)  # not a run directory, or a damaged config.yaml, is named here before any work
     rows = read_rows(RunFiles(run_dir).cells_csv, missing_ok=True)
     if not rows:
         raise ConfigError(f"{run_dir}: no cells.csv (not a finished run; finish it with --resume {run_dir})")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    page = _Page(run_dir)
+    page = _Page(run_dir, helper)
     meta = read_json(RunFiles(run_dir).run, "run file") if RunFiles(run_dir).run.is_file() else {}
     experiment = {}
     if RunFiles(run_dir).experiment.is_file():
@@ -184,6 +199,7 @@ def write_report(
     _distributions(page, rows, requests)
     _ablation(page, rows, rounds, lmm_logs)
     _timing(page, rows, rounds)
+    page.settle()
     _bev(page, run_dir, rows, animation, animator, fig4)
     _decisions(page, run_dir, rows, lmm_logs)
     _viewer(page, run_dir, viewer)
@@ -319,8 +335,6 @@ def _statistics(page: _Page, run_dir: Path, rows: list[dict]) -> None:
 
 
 def _distributions(page: _Page, rows: list[dict], requests: dict[str, list[dict]]) -> None:
-    import matplotlib.pyplot as plt
-
     page.h(2, "Wait and completion time distributions", "distributions")
     for n, members in enumerate(_by_setting(rows).values()):
         methods = list(dict.fromkeys(r["method"] for r in members))
@@ -341,21 +355,16 @@ def _distributions(page: _Page, rows: list[dict], requests: dict[str, list[dict]
         if not panels:  # no empty axes: say it
             page.p(f"{_e(_setting_label(members[0]))}: no request was picked up, nothing to draw.")
             continue
-        fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
-        labels = [NAMES.get(m, m) for m in methods]
-        for ax, (data, name) in zip(axes[0], panels, strict=True):
-            ax.boxplot([d if d else [math.nan] for d in data], tick_labels=labels, showfliers=True)
-            ax.set_ylabel(name)
-            ax.grid(axis="y", alpha=0.3)
-        fig.suptitle(_setting_label(members[0]), fontsize=10)
-        page.figure(
-            fig, f"distributions-{n + 1}", f"Wait and completion times over all episodes: {_setting_label(members[0])}"
+        data = {"panels": panels, "labels": [NAMES.get(m, m) for m in methods], "title": _setting_label(members[0])}
+        page.plot(
+            "distributions",
+            data,
+            f"distributions-{n + 1}",
+            f"Wait and completion times over all episodes: {_setting_label(members[0])}",
         )
 
 
 def _ablation(page: _Page, rows: list[dict], rounds: dict, lmm_logs: dict) -> None:
-    import matplotlib.pyplot as plt
-
     page.h(2, "Graph-evolution ablation", "ablation")
     page.p(
         "Planner computation time per MPC round under each grouping method (the paper's box plot); the model's "
@@ -388,32 +397,13 @@ def _ablation(page: _Page, rows: list[dict], rounds: dict, lmm_logs: dict) -> No
         # a panel is drawn only where it has something to show (no empty axes for no collisions, no latency)
         panels = ["time"] + ["latency"] * any(latency) + ["collisions"] * (sum(collisions) > 0)
         panels += ["recall"] * any(not math.isnan(x) for x in recall)
-        fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.8), squeeze=False)
-        for ax, panel in zip(axes[0], panels, strict=True):
-            if panel == "time":
-                ax.boxplot([t if t else [math.nan] for t in times], tick_labels=names, showfliers=False)
-                ax.set_ylabel("planner time per MPC round [ms]")
-                ax.set_title("computation time")
-            elif panel == "latency":
-                ax.boxplot([v if v else [math.nan] for v in latency], tick_labels=names, showfliers=False)
-                ax.set_ylabel("model latency per grouping call [ms]")
-                ax.set_title("LMM latency (apart)")
-            elif panel == "collisions":
-                ax.bar(names, collisions, color="#c44")
-                ax.set_ylabel("collisions (all episodes)")
-                ax.set_title("collisions")
-            else:
-                ax.bar(names, [0 if math.isnan(x) else x for x in recall], color="#48a")
-                ax.set_ylim(0, 1.05)
-                ax.set_ylabel("recall of close pairs in one group")
-                ax.set_title("grouping quality")
-            ax.grid(axis="y", alpha=0.3)
         label = f"{map_}, {vehicles} CAVs, planner {planner}"
-        fig.suptitle(label, fontsize=10)
+        data = {"panels": panels, "names": names, "times": times, "latency": latency, "collisions": collisions}
+        data.update(recall=recall, title=label)
         unshown = [w for w, ok in (("no collisions", sum(collisions) == 0), ("no close pairs", "recall" not in panels))
                    if ok]  # fmt: skip
         note = f" ({' and '.join(unshown)} under any grouping: not drawn)" if unshown else ""
-        page.figure(fig, f"ablation-{shown + 1}", f"Grouping ablation: {label}{note}")
+        page.plot("ablation", data, f"ablation-{shown + 1}", f"Grouping ablation: {label}{note}")
         body = []
         for g, t, c, rc in zip(names, times, collisions, recall, strict=True):
             med = sorted(t)[len(t) // 2] if t else math.nan
@@ -425,20 +415,104 @@ def _ablation(page: _Page, rows: list[dict], rounds: dict, lmm_logs: dict) -> No
 
 
 def _timing(page: _Page, rows: list[dict], rounds: dict) -> None:
-    import matplotlib.pyplot as plt
-
     page.h(2, "Per-round timing over an episode", "timing")
     first = rows[0]["episode"]
     chosen = [r for r in rows if r["episode"] == first]
+    lines = [
+        (
+            r["cell"],
+            [number(x["time"]) for x in rounds[r["cell"]]],
+            [number(x["planner_s"]) * 1000 for x in rounds[r["cell"]]],
+        )
+        for r in chosen[:12]
+    ]
+    page.plot(
+        "timing", {"lines": lines}, "timing", f"Planner time per MPC round, episode {first} of each setting and method"
+    )
+
+
+def _distributions_figure(plt, panels, labels, title):
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
+    for ax, (data, name) in zip(axes[0], panels, strict=True):
+        ax.boxplot([d if d else [math.nan] for d in data], tick_labels=labels, showfliers=True)
+        ax.set_ylabel(name)
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def _ablation_figure(plt, panels, names, times, latency, collisions, recall, title):
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.8), squeeze=False)
+    for ax, panel in zip(axes[0], panels, strict=True):
+        if panel == "time":
+            ax.boxplot([t if t else [math.nan] for t in times], tick_labels=names, showfliers=False)
+            ax.set_ylabel("planner time per MPC round [ms]")
+            ax.set_title("computation time")
+        elif panel == "latency":
+            ax.boxplot([v if v else [math.nan] for v in latency], tick_labels=names, showfliers=False)
+            ax.set_ylabel("model latency per grouping call [ms]")
+            ax.set_title("LMM latency (apart)")
+        elif panel == "collisions":
+            ax.bar(names, collisions, color="#c44")
+            ax.set_ylabel("collisions (all episodes)")
+            ax.set_title("collisions")
+        else:
+            ax.bar(names, [0 if math.isnan(x) else x for x in recall], color="#48a")
+            ax.set_ylim(0, 1.05)
+            ax.set_ylabel("recall of close pairs in one group")
+            ax.set_title("grouping quality")
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def _timing_figure(plt, lines):
     fig, ax = plt.subplots(figsize=(10, 3.6))
-    for r in chosen[:12]:
-        rs = rounds[r["cell"]]
-        ax.plot([number(x["time"]) for x in rs], [number(x["planner_s"]) * 1000 for x in rs], lw=0.8, label=r["cell"])
+    for cell, t, ms in lines:
+        ax.plot(t, ms, lw=0.8, label=cell)
     ax.set_xlabel("simulated time [s]")
     ax.set_ylabel("planner time per round [ms]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=3)
-    page.figure(fig, "timing", f"Planner time per MPC round, episode {first} of each setting and method")
+    return fig
+
+
+_FIGURES = {"distributions": _distributions_figure, "ablation": _ablation_figure, "timing": _timing_figure}
+
+
+def draw_plot(path: str, kind: str, data: dict) -> None:
+    """Draw the report's figure ``kind`` (distributions, ablation, timing) of ``data`` into the PNG ``path``: here
+    or in the helper process (``_Page.plot``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = _FIGURES[kind](plt, **data)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    Path(path).write_bytes(buf.getvalue())
+
+
+def warm_plots(before=None, args: tuple = ()) -> None:
+    """``before(*args)`` if given (the map picture), then load matplotlib and draw a throwaway figure, so that the
+    report's first figure does not pay for them (about a second on a 2-core machine): the helper process's first
+    call (``job.run_job``)."""
+    if before is not None:
+        before(*args)
+    if multiprocessing.parent_process() is None:  # not in a helper process: nothing to warm for anyone
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = _timing_figure(plt, [("warm-up", [0.0, 1.0], [1.0, 2.0])])
+    fig.tight_layout()
+    fig.savefig(io.BytesIO(), format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
 
 
 def animate_aside(run_dir: Path, cells: list[str]) -> Aside | None:

@@ -19,7 +19,7 @@ import yaml
 from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import experiment_from_dict
 from lmmcodrive.experiment.rundir import write_run_metadata
-from lmmcodrive.experiment.runner import Aside, Execution, FollowUp, start_workers
+from lmmcodrive.experiment.runner import HELPER_ANSWER_BYTES, Aside, Execution, FollowUp, Helper, start_workers
 from lmmcodrive.report import first_cell_follow_up, write_report
 
 pytestmark = pytest.mark.slow
@@ -317,3 +317,72 @@ def test_no_fork_while_threads_run(tmp_path):
         release.set()
         busy.join()
     assert out.read_text() == str(os.getpid())
+
+
+def _pid_and(value):  # a helper's call: which process answered, with what
+    return os.getpid(), value
+
+
+def _big_answer(n: int) -> bytes:
+    return b"x" * n
+
+
+def test_a_helper_runs_its_calls_in_order_in_another_process(tmp_path):
+    out = tmp_path / "pid"
+    helper = Helper(_note_pid, (str(out),), "the pictures")
+    try:
+        tickets = [helper.submit(_pid_and, (k,)) for k in range(5)]
+        answers = [helper.result(t) for t in reversed(tickets)]  # asked out of order: answered in order anyway
+        assert [v for _, v in reversed(answers)] == list(range(5))
+        assert {pid for pid, _ in answers} != {os.getpid()}
+        assert helper.result(0) is None and out.read_text() not in ("", str(os.getpid()))
+    finally:
+        helper.close()
+    helper.close()  # idempotent
+
+
+def test_a_helper_call_that_fails_or_answers_too_much_there_runs_here(tmp_path, caplog):
+    out = tmp_path / "pid"
+    helper = Helper(_note_pid, (str(out), os.getpid()), "the pictures")  # fails in the helper only
+    try:
+        with caplog.at_level("WARNING"):
+            assert helper.result(0) is None
+        assert out.read_text() == str(os.getpid()) and "disk full" in caplog.text
+        big = helper.submit(_big_answer, (2 * HELPER_ANSWER_BYTES,))
+        ticket = helper.submit(_pid_and, ("after",))
+        assert helper.result(big) == b"x" * (2 * HELPER_ANSWER_BYTES)  # made here, the pipe kept small
+        assert helper.result(ticket)[0] != os.getpid()  # the helper goes on
+        with pytest.raises(OSError, match="disk full"):
+            helper.result(helper.submit(_note_pid, (str(out), 0)))  # fails everywhere: raised here
+    finally:
+        helper.close()
+
+
+def test_a_helper_that_ends_leaves_the_rest_to_this_process(tmp_path, caplog):
+    helper = Helper(_pid_and, ("first",), "the pictures")
+    try:
+        first = helper.result(0)
+        assert first[1] == "first" and first[0] != os.getpid()
+        helper.proc.kill()  # killed from outside (the out-of-memory killer, say)
+        helper.proc.join()
+        with caplog.at_level("WARNING"):
+            later = [helper.submit(_pid_and, (k,)) for k in range(3)]
+            assert [helper.result(t) for t in later] == [(os.getpid(), k) for k in range(3)]
+        assert "the pictures" in caplog.text
+    finally:
+        helper.close()
+
+
+def test_a_helper_forks_no_process_while_threads_run(tmp_path):
+    out, release = tmp_path / "pid", threading.Event()
+    busy = threading.Thread(target=release.wait)
+    busy.start()
+    try:
+        helper = Helper(_note_pid, (str(out),), "the pictures")
+        assert helper.proc is None and not out.exists()
+        assert helper.result(helper.submit(_pid_and, (1,))) == (os.getpid(), 1)
+        assert out.read_text() == str(os.getpid())  # the first call, made here when its turn came
+    finally:
+        release.set()
+        busy.join()
+        helper.close()

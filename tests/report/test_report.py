@@ -120,3 +120,24 @@ def test_report_of_an_unfinished_run_is_a_clear_error(tmp_path, capsys):
     (tmp_path / "config.yaml").write_text("{}\n", encoding="utf-8")
     assert main(["report", str(tmp_path)]) == 2
     assert f"no cells.csv (not a finished run; finish it with --resume {tmp_path})" in capsys.readouterr().err
+
+
+def test_figures_drawn_by_a_helper_process_make_the_same_page(lmm_run, tmp_path):
+    """``lmmcodrive run`` has the report's figures drawn by a helper process (``experiment.runner.Helper``) while
+    it writes the rest; the page must be the one written with every figure drawn here."""
+    from lmmcodrive.experiment.runner import Helper
+    from lmmcodrive.report import warm_plots, write_report
+
+    pages = []
+    for k, helper in enumerate((None, Helper(warm_plots, (None, ()), "the pictures"))):
+        run = shutil.copytree(lmm_run, tmp_path / str(k) / lmm_run.name)
+        try:
+            pages.append(write_report(run, animation=False, helper=helper).read_text())
+        finally:
+            if helper is not None:
+                assert helper.proc is not None  # it did run in another process
+                helper.close()
+        assert sorted(p.name for p in (run / "plots").glob("*.png")) == sorted(
+            p.name for p in (lmm_run / "plots").glob("*.png")
+        )
+    assert pages[0] == pages[1] and pages[0].count('class="plot"') >= 3

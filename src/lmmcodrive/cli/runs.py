@@ -75,7 +75,10 @@ def _run_grid(args: argparse.Namespace, experiment, label: str, with_map_picture
     job = run_job(experiment, spec, say, created, lambda run_dir, cells: _progress(console, run_dir, cells, spec))
     failed = _print_results(job.cells, job.results, job.run_dir, label, bool(job.model_cells))
     if spec.report:
-        report = write_report(job.run_dir, animator=job.animation, fig4=job.fig4)
+        try:
+            report = write_report(job.run_dir, animator=job.animation, fig4=job.fig4, helper=job.helper)
+        finally:
+            job.close()
         Console(soft_wrap=True).print(f"report: {report}", markup=False, highlight=False)
     if failed:
         console.print(

@@ -32,6 +32,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
+from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
 
 import numpy as np
@@ -199,6 +200,113 @@ class Aside:
             self.proc.terminate()
             self.proc.join()
             self.proc = None
+
+
+class Helper:
+    """A forked process beside this one that runs calls for it, in order: first ``fn(*args)`` (inherited by the
+    fork, so nothing is pickled: a map's network, say), then each ``submit(fn, args)`` sent through a pipe, whose
+    return value comes back by ``result``. The run's pictures use it: it draws the map picture and loads and warms
+    matplotlib while the cells run, and draws the report's figures while this process writes the rest of the report
+    and another draws the animation (``report.write_report``).
+
+    Where no process was forked (``can_fork``), or it ended, or a call raised there, the call runs here instead (as
+    ``Aside.wait`` does): its result is the same, and an error it raises is raised here, with its message."""
+
+    def __init__(self, fn: Callable, args: tuple, label: str) -> None:
+        self.label = label
+        self.calls: list[tuple[Callable, tuple]] = [(fn, args)]
+        self.results: list = []  # of the calls answered so far, in order
+        self.proc, self.conn = None, None
+        if can_fork():
+            ctx = mp.get_context("fork")
+            self.conn, theirs = ctx.Pipe()
+            self.proc = ctx.Process(target=_helper_child, args=(theirs, fn, args), daemon=True)
+            self.proc.start()
+            theirs.close()
+
+    def submit(self, fn: Callable, args: tuple) -> int:
+        """Send ``fn(*args)`` (picklable); returns its ticket for ``result``."""
+        self.calls.append((fn, args))
+        if self.conn is not None:
+            try:
+                self.conn.send((fn, args))
+            except (OSError, ValueError) as exc:  # the process is gone (a broken pipe): the rest runs here
+                self._lost(f"it stopped taking calls ({exc})")
+        return len(self.calls) - 1
+
+    def result(self, ticket: int):
+        """The return value of call ``ticket`` (0: the first), waiting for it."""
+        while len(self.results) <= ticket:
+            k = len(self.results)
+            answer = None
+            if self.conn is not None:
+                try:
+                    answer = self.conn.recv()
+                except (EOFError, OSError) as exc:
+                    self._lost(f"it ended ({exc or 'no answer'})")
+            if answer is not None and answer[0]:
+                self.results.append(answer[1])
+                continue
+            if answer is not None:  # it raised there: run it here, where the error is raised and shown
+                log.warning(
+                    "%s: %s raised in its process (%s); run here instead", self.label, _name(self.calls[k]), answer[1]
+                )
+            fn, args = self.calls[k]
+            self.results.append(fn(*args))
+        return self.results[ticket]
+
+    def close(self) -> None:
+        """Stop the process (idempotent); calls not yet answered are dropped."""
+        if self.conn is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self.conn.send(None)
+            self.conn.close()
+            self.conn = None
+        if self.proc is not None:
+            self.proc.join(timeout=5)
+            if self.proc.is_alive():
+                self.proc.terminate()
+                self.proc.join()
+            self.proc = None
+
+    cancel = close
+
+    def _lost(self, why: str) -> None:
+        log.warning("%s: %s; the rest is done here", self.label, why)
+        if self.conn is not None:
+            self.conn.close()
+            self.conn = None
+
+
+def _name(call: tuple[Callable, tuple]) -> str:
+    return getattr(call[0], "__name__", repr(call[0]))
+
+
+#: The largest answer a helper sends back [bytes]. An answer must fit the pipe's buffer: the parent may be sending
+#: its next call while the helper answers, and two full pipes would wait on each other. Bigger products go to files.
+HELPER_ANSWER_BYTES = 16_384
+
+
+def _helper_child(conn, fn: Callable, args: tuple) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it closes the pipe, and we end
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a forked helper inherits the command's SIGTERM handler
+    call = (fn, args)
+    while call is not None:
+        try:
+            answer = (True, call[0](*call[1]))
+            data = ForkingPickler.dumps(answer)
+            if len(data) > HELPER_ANSWER_BYTES:
+                raise ValueError(
+                    f"an answer of {len(data)} bytes (more than {HELPER_ANSWER_BYTES}; write it to a file)"
+                )
+        except BaseException as exc:  # the parent runs the call again, where the error is raised and shown
+            data = ForkingPickler.dumps((False, f"{type(exc).__name__}: {exc}"))
+        try:
+            conn.send_bytes(data)
+            call = conn.recv()
+        except (EOFError, OSError):  # the parent closed the pipe or is gone
+            break
+    conn.close()
 
 
 def _aside_child(fn: Callable, args: tuple) -> None:
