@@ -8,6 +8,9 @@ apart, and a dense two-lane merge: wall time per MPC solve (median, p90) of ADMM
 tails) and of IPOPT on the same problem (up to ``--ipopt-max`` cars), their ratio, the cost ratio, the worst
 constraint value and the minimum centre distance, that of the uncoordinated iLQR plans; and the ADMM's time
 with the braking-tail rows (``planner.tail_time = 2.4``), which IPOPT's problem does not have.
+Part 1b: where an outer iteration's time goes (linearisation, the multipliers' reset, the dual iterations with their
+Riccati factorisation and LQR vector passes, the rollouts of the line search's step sizes, the scoring with its
+collision penalty): each compiled piece of the outer iteration timed alone on a group's first outer iteration.
 Part 2: fleets of 10, 20, 50, 100 CAVs on Town04 and Town10HD, DF dispatch, Manhattan grouping, ADMM: time per
 MPC round (median, p90), group sizes, the coupled pairs per round (the interactions the ADMM works on), the wall
 time per car plus coupled pair, collisions over ``--rounds`` rounds; a least-squares fit of log(time) against
@@ -199,6 +202,124 @@ def part1(repeat: int, ipopt_max: int, ipopt_runs: int = 3) -> list[dict]:
     return rows
 
 
+def _first_outer_inputs(x0, U0, ref, n):
+    """The arguments of the first ``kernels.outer_loop`` call of ``admm.solve`` on this group (DESIGN's problem)."""
+    from lmmcodrive.plan import kernels
+
+    seen = []
+    original = kernels.outer_loop
+
+    def spy(*args):
+        if not seen:
+            seen.append(tuple(a.copy() if isinstance(a, np.ndarray) else _copy(a) for a in args))
+        return original(*args)
+
+    admm.kernels.outer_loop = spy
+    try:
+        admm.solve(x0, U0, ref, np.zeros(n, int), P, s=SAME)
+    finally:
+        admm.kernels.outer_loop = original
+    return seen[0]
+
+
+def _copy(value):
+    if isinstance(value, tuple):
+        return tuple(_copy(v) for v in value)
+    return value.copy() if isinstance(value, np.ndarray) else value
+
+
+def _us(fn, repeat: int) -> float:
+    """Median microseconds of ``fn()`` over ``repeat`` calls (after one untimed)."""
+    fn()
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return 1e6 * median(times)
+
+
+def outer_stages(repeat: int = 200) -> list[dict]:
+    """Where an ADMM outer iteration's time goes: each compiled piece of ``kernels.outer_iteration`` timed alone on
+    the inputs of a group's first outer iteration (junction groups of 4 and 16, DESIGN's problem)."""
+    chosen = ("junction, 4 cars", "junction, 16 cars", "crowded four-way, 16 cars")
+    return [_stage_row(name, n, build, repeat) for name, n, build in CASES if name in chosen]
+
+
+def _stage_row(name: str, n: int, build, repeat: int) -> dict:
+    """``outer_stages``'s row of one case."""
+    from lmmcodrive.plan import kernels
+    from lmmcodrive.plan.kernels.admm import reset_multipliers
+
+    x0, U0, ref = build()
+    args = _first_outer_inputs(x0, U0, ref, n)
+    X, U, refs, tails, window, pairs, obstacles, dual, model, weights, settings, groups = args[:12]
+    (foot, fyaw, fv), (E, JE) = refs, tails
+    wxy, wyaw, wv, room, steer, orient, knot = window
+    OX, OE, oorient, opairs = obstacles
+    dt, L, limits = model
+    q, r = weights
+    road, ellipse, sigma, rho, mu, iters, slack, alphas, taus, decel, offset, obstacle_offset = settings
+    labels, group_pairs, pair_labels, n_groups = groups
+
+    def lin():
+        return kernels.linearize(
+            X, U, foot, fyaw, fv, wxy, room, steer, orient, knot, pairs, E, JE, OX, OE, oorient, opairs, dt,
+            L, limits, q, r, road, ellipse,
+        )  # fmt: skip
+
+    arrays = lin()
+    A, B, lx, lxx, lu, luu = arrays[:6]
+    fresh = lambda: _copy(dual)  # noqa: E731  (the dual state is updated in place)
+    inner = kernels.admm_inner(arrays, pairs, opairs, fresh(), sigma, rho, mu, iters)
+    K, k = inner[2], inner[3]
+    Xn, Un = kernels.feedback_rollout(X, U, K, k, alphas, dt, L, limits[0], limits[1], limits[2])
+
+    def scoring():
+        return kernels.score_candidates(
+            Xn, Un, wxy, wyaw, wv, steer, q, r, taus, decel, labels, group_pairs, pair_labels, n_groups, orient,
+            ellipse, offset, OX, OE, opairs, oorient, obstacle_offset,
+        )  # fmt: skip
+
+    scored = scoring()
+    factor = kernels.riccati_factor(A, B, lxx, luu, np.full(len(X), mu))
+    row = {
+        "case": name,
+        "N": n,
+        "pairs": len(pairs),
+        "outer_iteration_us": _us(
+            lambda: kernels.outer_iteration(
+                X, U, refs, tails, window, pairs, obstacles, fresh(), model, weights, settings, groups
+            ),
+            repeat,
+        ),
+        "linearize_us": _us(lin, repeat),
+        "reset_us": _us(lambda: reset_multipliers(arrays, fresh(), slack), repeat),
+        "dual_iterations_us": _us(
+            lambda: kernels.admm_inner(arrays, pairs, opairs, fresh(), sigma, rho, mu, iters), repeat
+        ),
+        "dual_iterations": int(iters),
+        "riccati_factor_us": _us(lambda: kernels.riccati_factor(A, B, lxx, luu, np.full(len(X), mu)), repeat),
+        "lqr_vector_pass_us": _us(
+            lambda: kernels.lqr_forward(A, B, factor[0], kernels.riccati_solve(A, B, factor[1], factor[2], lx, lu)),
+            repeat,
+        ),
+        "copy_state_us": _us(fresh, repeat),
+        "rollouts_us": _us(
+            lambda: kernels.feedback_rollout(X, U, K, k, alphas, dt, L, limits[0], limits[1], limits[2]), repeat
+        ),
+        "scoring_us": _us(scoring, repeat),
+        "penalty_us": _us(
+            lambda: kernels.pair_penalty(
+                Xn, scored[6], group_pairs, orient, ellipse, offset, OX, OE, opairs, oorient, obstacle_offset
+            ),
+            repeat,
+        ),
+        "step_sizes": len(alphas),
+    }
+    return row
+
+
 def part2(map_path: str, fleet: int, rounds: int, parallel: str = "batch") -> dict:
     config = apply_overrides(
         ExperimentConfig(),
@@ -315,6 +436,43 @@ def main() -> None:
             for r in p1
         ],
     )
+    print("part 1b: where an outer iteration's time goes")
+    stages = outer_stages()
+    t1b = print_table(
+        "Where an ADMM outer iteration's time goes: each compiled piece alone on a group's first outer iteration "
+        "(us, median of 200; the dual state copy each call needs is timed apart and included in its piece)",
+        [
+            "case",
+            "pairs",
+            "outer iteration",
+            "linearisation",
+            "multipliers' reset",
+            "dual iterations",
+            "of which Riccati factor (once)",
+            "of which LQR vector pass (each)",
+            "rollouts (step sizes)",
+            "scoring",
+            "of which collision penalty",
+            "state copy",
+        ],
+        [
+            [
+                r["case"],
+                r["pairs"],
+                r["outer_iteration_us"],
+                r["linearize_us"],
+                r["reset_us"],
+                f"{r['dual_iterations_us']:.1f} ({r['dual_iterations']})",
+                r["riccati_factor_us"],
+                r["lqr_vector_pass_us"],
+                f"{r['rollouts_us']:.1f} ({r['step_sizes']})",
+                r["scoring_us"],
+                r["penalty_us"],
+                r["copy_state_us"],
+            ]
+            for r in stages
+        ],
+    )
     fleets = args.fleets
     p2, p3 = [], []
     for name in ("Town10HD", "Town04") if fleets else ():
@@ -392,9 +550,11 @@ def main() -> None:
         ["map", "CAVs", "workers", "batch ms median", "pool ms median", "speedup", "same final states"],
         rows3,
     )
-    tables = [t1, t2, t3]
+    tables = [t1, t1b, t2, t3]
     write_json(
-        "planning", {"groups": p1, "fleets": p2, "pool": p3, "scaling_exponent": fits, "tables": tables}, args.out
+        "planning",
+        {"groups": p1, "outer_iteration": stages, "fleets": p2, "pool": p3, "scaling_exponent": fits, "tables": tables},
+        args.out,
     )
 
 
