@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
         (
             "planning.py",
             ["--repeat", "1", "--rounds", "2", "--fleets", "10,20", "--ipopt-max", "2", "--ipopt-runs", "1"],
-            {"groups", "fleets", "pool", "scaling_exponent"},
+            {"groups", "outer_iteration", "fleets", "pool", "scaling_exponent"},
         ),
     ],
 )
