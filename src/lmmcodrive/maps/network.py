@@ -16,9 +16,11 @@ from functools import cached_property
 from typing import NamedTuple
 
 import networkx as nx
+import numba as nb
 import numpy as np
 
 from lmmcodrive.errors import MapError
+from lmmcodrive.jit import JIT
 
 
 class LaneId(NamedTuple):
@@ -227,20 +229,62 @@ def sample_lane_points(
     if not pool:
         raise MapError(f"{network.source}: no lane outside junctions is long enough to place points on")
     usable = np.array([width for _, _, width in pool])
-    points: list[LanePoint] = []
+    # Each try draws a lane (``rng.choice`` by usable length: one uniform against the cumulative shares) and a place
+    # on it (``rng.uniform``: one more), and keeps the point if it is ``min_separation`` from those kept. The tries
+    # are drawn in blocks and judged in one compiled pass (``_kept_apart``): a Python loop took 45 us a try, and a
+    # fleet that does not fit spends all ``max_tries`` at each separation it tries (0.9 s each at 100 CAVs on
+    # Town10HD). The random stream is then left where the loop would have left it: restored and advanced by the
+    # tries used, so everything drawn after is the same.
+    share = usable / usable.sum()
+    cdf = share.cumsum()
+    cdf /= cdf[-1]  # as ``Generator.choice`` makes it
+    lo = np.array([lo for _, lo, _ in pool])
+    state = rng.bit_generator.state
     xy = np.empty((n, 2))
-    for _ in range(max_tries):
-        if len(points) == n:
-            return points
-        seg, lo, width = pool[rng.choice(len(pool), p=usable / usable.sum())]
-        p = seg.point_at(lo + rng.uniform(0.0, width))
-        k = len(points)
-        if (np.hypot(p.x - xy[:k, 0], p.y - xy[:k, 1]) >= min_separation).all():
-            xy[k] = p.x, p.y
-            points.append(p)
-    if partial:
+    kept = np.empty(n, dtype=np.int64)
+    picks, places = np.zeros(0, dtype=np.int64), np.zeros(0)
+    count, tries, block = 0, 0, 64
+    while count < n and tries < max_tries:
+        m = min(block, max_tries - tries)
+        u = rng.random(2 * m)
+        pick = cdf.searchsorted(u[0::2], side="right")
+        place = lo[pick] + (0.0 + usable[pick] * u[1::2])
+        cx, cy = np.empty(m), np.empty(m)
+        for k in np.unique(pick):
+            seg, on = pool[k][0], pick == k
+            at = np.minimum(np.maximum(place[on], 0.0), seg.length)  # ``LaneSegment.point_at``'s clamp
+            cx[on], cy[on] = np.interp(at, seg.s, seg.xy[:, 0]), np.interp(at, seg.s, seg.xy[:, 1])
+        used, count = _kept_apart(cx, cy, float(min_separation), count, xy, kept, tries)
+        picks, places = np.concatenate([picks, pick]), np.concatenate([places, place])
+        tries += used
+        block *= 4
+    rng.bit_generator.state = state
+    rng.random(2 * tries)  # the draws of the tries used, no more
+    points = [pool[int(picks[t])][0].point_at(float(places[t])) for t in kept[:count]]
+    if len(points) == n or partial:
         return points
     raise MapError(
         f"{network.source}: placed only {len(points)} of {n} points {min_separation:g} m apart; "
         "ask for fewer points or a smaller separation"
     )
+
+
+@nb.njit(**JIT)
+def _kept_apart(cx, cy, separation, count, xy, kept, first):
+    """``sample_lane_points``'s test of a block of tries ``(cx, cy)`` in order, numbered from ``first``: a try is
+    kept when ``np.hypot`` to every point kept so far (``xy[:count]``) is at least ``separation``, into ``xy`` and
+    ``kept`` (its number); stops when ``xy`` is full, before the next try. Returns the tries used and the count."""
+    n = xy.shape[0]
+    for t in range(cx.shape[0]):
+        if count == n:
+            return t, count
+        ok = True
+        for m in range(count):
+            if not np.hypot(cx[t] - xy[m, 0], cy[t] - xy[m, 1]) >= separation:
+                ok = False
+                break
+        if ok:
+            xy[count, 0], xy[count, 1] = cx[t], cy[t]
+            kept[count] = first + t
+            count += 1
+    return cx.shape[0], count
