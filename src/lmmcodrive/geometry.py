@@ -6,7 +6,10 @@ Every function is pure and vectorised; shapes are stated in the docstrings.
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
+
+from lmmcodrive.jit import JIT
 
 
 def wrap_to_pi(angle: np.ndarray | float) -> np.ndarray | float:
@@ -84,15 +87,37 @@ def boxes_overlap(
     Returns:
         ``(P,)`` bool; touching counts as overlapping.
     """
-    d = c2 - c1
-    hl, hw = 0.5 * length, 0.5 * width
-    u1 = np.stack((np.cos(yaw1), np.sin(yaw1)), -1)
-    v1 = np.stack((-u1[:, 1], u1[:, 0]), -1)
-    u2 = np.stack((np.cos(yaw2), np.sin(yaw2)), -1)
-    v2 = np.stack((-u2[:, 1], u2[:, 0]), -1)
-    overlap = np.ones(len(d), dtype=bool)
-    for axis in (u1, v1, u2, v2):
-        r1 = hl * np.abs(np.sum(u1 * axis, -1)) + hw * np.abs(np.sum(v1 * axis, -1))
-        r2 = hl * np.abs(np.sum(u2 * axis, -1)) + hw * np.abs(np.sum(v2 * axis, -1))
-        overlap &= np.abs(np.sum(d * axis, -1)) <= r1 + r2
-    return overlap
+    d = np.asarray(c2, dtype=float) - np.asarray(c1, dtype=float)
+    yaw1, yaw2 = np.asarray(yaw1, dtype=float), np.asarray(yaw2, dtype=float)
+    # numpy's sine and cosine (the compiled test's libm ones may differ in the last bit), the test compiled: its
+    # forty numpy calls cost 0.1-0.7 ms a call, and the back-off's sweeps make thousands a round in a jam
+    return _separating_axes(
+        d.reshape(-1, 2), np.cos(yaw1).reshape(-1), np.sin(yaw1).reshape(-1), np.cos(yaw2).reshape(-1),
+        np.sin(yaw2).reshape(-1), 0.5 * length, 0.5 * width,
+    )  # fmt: skip
+
+
+@nb.njit(**JIT)
+def _separating_axes(d, cos1, sin1, cos2, sin2, hl, hw):
+    """``boxes_overlap``'s test, pair by pair: the numpy version's arithmetic in its order (each projection a sum of
+    two products, ``np.sum`` over an axis of two)."""
+    n = d.shape[0]
+    out = np.ones(n, dtype=np.bool_)
+    for p in range(n):
+        u1x, u1y, u2x, u2y = cos1[p], sin1[p], cos2[p], sin2[p]
+        v1x, v1y, v2x, v2y = -u1y, u1x, -u2y, u2x
+        for k in range(4):
+            if k == 0:
+                ax, ay = u1x, u1y
+            elif k == 1:
+                ax, ay = v1x, v1y
+            elif k == 2:
+                ax, ay = u2x, u2y
+            else:
+                ax, ay = v2x, v2y
+            r1 = hl * abs(u1x * ax + u1y * ay) + hw * abs(v1x * ax + v1y * ay)
+            r2 = hl * abs(u2x * ax + u2y * ay) + hw * abs(v2x * ax + v2y * ay)
+            if not abs(d[p, 0] * ax + d[p, 1] * ay) <= r1 + r2:
+                out[p] = False
+                break
+    return out
