@@ -386,3 +386,16 @@ def test_a_helper_forks_no_process_while_threads_run(tmp_path):
         release.set()
         busy.join()
         helper.close()
+
+
+def test_a_helper_ends_when_the_parent_closes_its_end_without_a_word(tmp_path):
+    helper = Helper(_pid_and, ("first",), "the pictures")
+    try:
+        assert helper.result(0)[1] == "first"
+        proc = helper.proc
+        helper.conn.close()  # as a parent killed outright would: no goodbye on the pipe
+        proc.join(timeout=10)
+        assert not proc.is_alive()
+    finally:
+        helper.conn = None
+        helper.close()

@@ -220,7 +220,7 @@ class Helper:
         if can_fork():
             ctx = mp.get_context("fork")
             self.conn, theirs = ctx.Pipe()
-            self.proc = ctx.Process(target=_helper_child, args=(theirs, fn, args), daemon=True)
+            self.proc = ctx.Process(target=_helper_child, args=(theirs, self.conn, fn, args), daemon=True)
             self.proc.start()
             theirs.close()
 
@@ -287,7 +287,8 @@ def _name(call: tuple[Callable, tuple]) -> str:
 HELPER_ANSWER_BYTES = 16_384
 
 
-def _helper_child(conn, fn: Callable, args: tuple) -> None:
+def _helper_child(conn, parents, fn: Callable, args: tuple) -> None:
+    parents.close()  # the fork's copy of the parent's end: without it, the pipe would never tell us it ended
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it closes the pipe, and we end
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a forked helper inherits the command's SIGTERM handler
     call = (fn, args)
