@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -675,3 +677,65 @@ def test_path_contacts_refuse_a_point_that_is_not_finite():
         kernels.path_contacts(
             points, np.array([0, 1]), np.zeros(2), np.zeros(2), np.zeros((2, 2)), np.zeros(2), 2, 3.0, 1.0, 0.6
         )
+
+
+def _reset_arrays(lin, dual, slack):
+    """The compiled reset as it was written before its loops (array expressions), the reference: compiled, since
+    numba's ``np.minimum`` keeps the sign of a zero ``k`` where numpy's does not."""
+    ku, kr, kp, ko = lin[6], lin[9], lin[12], lin[14]
+    yu, zu, su, yr, zr, sr, yp, zp, pp, sp, yo, zo, so = dual
+    pp[:] = 0.0
+    if not slack:
+        su[:] = 0.0
+        sr[:] = 0.0
+        sp[:] = 0.0
+        so[:] = 0.0
+        return
+    su[:] = np.minimum(ku, 0.0) * (zu == 0.0)
+    sr[:] = np.minimum(kr, 0.0) * (zr == 0.0)
+    so[:] = np.minimum(ko, 0.0) * (zo == 0.0)
+    for p in range(kp.shape[0]):
+        for side in range(2):
+            sp[p, side] = 0.5 * np.minimum(kp[p], 0.0) * (zp[p, side] == 0.0)
+    yu[:] = zu
+    yr[:] = zr
+    yp[:] = zp
+    yo[:] = zo
+
+
+def test_reset_multipliers_is_the_array_version_to_the_bit():
+    """The compiled reset (loops over the rows) against the array expressions it replaced, with zero copies,
+    signed zeros and NaN among the rows; and, but for the sign of zeros, ``admm.DualState.reset_multipliers``."""
+    import numba as nb
+
+    from lmmcodrive.plan.kernels.admm import reset_multipliers
+
+    reference = nb.njit(_reset_arrays)
+    rng = np.random.default_rng(4)
+    cars, steps, rows_per_pair, pairs, fixed = 3, 5, 7, 2, 2
+
+    def rows(*shape):
+        a = rng.normal(0.0, 1.0, shape)
+        flat = a.reshape(-1)
+        pick = rng.integers(0, flat.size, 3 * flat.size // 4)
+        flat[pick[::3]], flat[pick[1::3]], flat[pick[2::3]] = 0.0, -0.0, np.nan
+        return a
+
+    lin = [np.zeros(1)] * 15
+    lin[6], lin[9] = rows(cars, steps, 4), rows(cars, steps, 3)
+    lin[12], lin[14] = rows(pairs, rows_per_pair, 4), rows(fixed, rows_per_pair, 4)
+    lin = tuple(lin)
+    for slack in (True, False):
+        state = admm.DualState.zeros(cars, pairs, steps, rows_per_pair, fixed)
+        for a in state.arrays():
+            a[...] = rng.normal(0.0, 1.0, a.shape) * (rng.random(a.shape) < 0.5)  # half the copies zero
+        compiled = [a.copy() for a in state.arrays()]
+        want = [a.copy() for a in state.arrays()]
+        reset_multipliers(lin, tuple(compiled), slack)
+        reference(lin, tuple(want), slack)
+        for got, ref in zip(compiled, want, strict=True):
+            assert np.array_equal(got.view(np.int64), ref.view(np.int64))  # every bit, signed zeros too
+        fields = dict(zip(("ku", "kr", "kp", "ko"), (lin[6], lin[9], lin[12], lin[14]), strict=True))
+        state.reset_multipliers(SimpleNamespace(**fields), slack)
+        for got, ref in zip(compiled, state.arrays(), strict=True):
+            assert np.array_equal(got, ref, equal_nan=True)

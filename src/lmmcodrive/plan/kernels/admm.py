@@ -440,10 +440,21 @@ def score_candidates(
 
 
 @nb.njit(**JIT)
+def _neg_part(k, z, half):
+    """``(0.5 if half else 1) * np.minimum(k, 0.0) * (z == 0.0)`` of one row, numpy's way to the bit (NaN kept,
+    the sign of a zero as numpy leaves it)."""
+    m = k if (k <= 0.0 or k != k) else 0.0  # np.minimum(k, 0.0): k where k <= 0 or NaN
+    if half:
+        m = 0.5 * m
+    return m * (1.0 if z == 0.0 else 0.0)
+
+
+@nb.njit(**JIT)
 def reset_multipliers(lin, dual, slack):
     """Start an outer iteration (``admm.DualState.reset_multipliers``), in place: ``p = 0``; ``s = 0``, or with
     ``slack`` each row's slack ``min(k, 0)`` where its copy ``z`` is zero (halved between the two holders of a pair
-    row) and ``y = z``."""
+    row) and ``y = z``. Written as loops over the rows: the array expressions made a temporary per pair and side,
+    a tenth of an outer iteration for 16 cars."""
     ku, kr, kp, ko = lin[6], lin[9], lin[12], lin[14]
     yu, zu, su, yr, zr, sr, yp, zp, pp, sp, yo, zo, so = dual
     pp[:] = 0.0
@@ -453,16 +464,26 @@ def reset_multipliers(lin, dual, slack):
         sp[:] = 0.0
         so[:] = 0.0
         return
-    su[:] = np.minimum(ku, 0.0) * (zu == 0.0)
-    sr[:] = np.minimum(kr, 0.0) * (zr == 0.0)
-    so[:] = np.minimum(ko, 0.0) * (zo == 0.0)
+    N, T = ku.shape[0], ku.shape[1]
+    for n in range(N):
+        for t in range(T):
+            for i in range(ku.shape[2]):
+                su[n, t, i] = _neg_part(ku[n, t, i], zu[n, t, i], False)
+                yu[n, t, i] = zu[n, t, i]
+            for i in range(kr.shape[2]):
+                sr[n, t, i] = _neg_part(kr[n, t, i], zr[n, t, i], False)
+                yr[n, t, i] = zr[n, t, i]
     for p in range(kp.shape[0]):
         for side in range(2):
-            sp[p, side] = 0.5 * np.minimum(kp[p], 0.0) * (zp[p, side] == 0.0)
-    yu[:] = zu
-    yr[:] = zr
-    yp[:] = zp
-    yo[:] = zo
+            for rr in range(kp.shape[1]):
+                for row in range(kp.shape[2]):
+                    sp[p, side, rr, row] = _neg_part(kp[p, rr, row], zp[p, side, rr, row], True)
+                    yp[p, side, rr, row] = zp[p, side, rr, row]
+    for o in range(ko.shape[0]):
+        for rr in range(ko.shape[1]):
+            for row in range(ko.shape[2]):
+                so[o, rr, row] = _neg_part(ko[o, rr, row], zo[o, rr, row], False)
+                yo[o, rr, row] = zo[o, rr, row]
 
 
 @nb.njit(**JIT)
