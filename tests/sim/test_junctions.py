@@ -206,3 +206,24 @@ def test_the_world_applies_a_hold_the_car_stops_before_the_entry_and_waits(town)
             waited += abs(world.x[1, 3]) < 0.5
         crossed |= here > entry + 10.0
     assert held >= 2 and waited >= 1 and crossed and world.collisions.events == []
+
+
+def test_the_compiled_path_test_is_the_numpy_one():
+    """``_conflict``'s compiled test against the numpy distances it replaced, on 20,000 random pairs of paths."""
+    from lmmcodrive.sim.junctions import _paths_conflict
+
+    def numpy_conflict(a, b, conflict):
+        d = np.linalg.norm(a[:, None] - b[None], axis=-1)
+        if d[0].min() < 1.0 or d[:, 0].min() < 1.0:
+            return False
+        return bool(d.min() < conflict)
+
+    rng = np.random.default_rng(0)
+    answers = []
+    for _ in range(20_000):
+        a = np.cumsum(rng.normal(0.0, 1.0, (rng.integers(1, 30), 2)), axis=0) + rng.normal(0.0, 8.0, 2)
+        b = np.cumsum(rng.normal(0.0, 1.0, (rng.integers(1, 30), 2)), axis=0)
+        want = numpy_conflict(a, b, 3.0)
+        assert _paths_conflict(a, b, 3.0) == want
+        answers.append(want)
+    assert 0 < sum(answers) < len(answers)

@@ -122,10 +122,27 @@ def _conflict(a: Crossing, b: Crossing, rule: GateRule) -> bool:
     """Whether two paths through one junction come within ``conflict`` metres; cars that enter along each other's
     path (from the same lane, or one already further along the other's way) follow each other and do not
     conflict."""
-    d = np.linalg.norm(a.path[:, None] - b.path[None], axis=-1)
-    if d[0].min() < 1.0 or d[:, 0].min() < 1.0:
-        return False
-    return bool(d.min() < rule.conflict)
+    return _paths_conflict(a.path, b.path, float(rule.conflict))
+
+
+@nb.njit(**JIT)
+def _paths_conflict(pa, pb, conflict):
+    """``_conflict`` on the two paths: point distances as ``np.linalg.norm`` takes them (the root of two squares
+    summed), compiled (a jam's gate asks some 18,000 times in 150 rounds at 100 CAVs)."""
+    na, nb_ = pa.shape[0], pb.shape[0]
+    if na == 0 or nb_ == 0:
+        raise ValueError("a crossing's path has no points")
+    for j in range(nb_):  # a's first point on b's path: a follows b, or b follows it
+        if np.sqrt((pa[0, 0] - pb[j, 0]) ** 2 + (pa[0, 1] - pb[j, 1]) ** 2) < 1.0:
+            return False
+    for i in range(na):
+        if np.sqrt((pa[i, 0] - pb[0, 0]) ** 2 + (pa[i, 1] - pb[0, 1]) ** 2) < 1.0:
+            return False
+    for i in range(na):
+        for j in range(nb_):
+            if np.sqrt((pa[i, 0] - pb[j, 0]) ** 2 + (pa[i, 1] - pb[j, 1]) ** 2) < conflict:
+                return True
+    return False
 
 
 def _exit_blocked(c: Crossing, standing_xy: np.ndarray, standing_ids: np.ndarray | None, rule: GateRule) -> bool:
