@@ -165,24 +165,25 @@ def run_job(
             runtime.close()
         if workers is not None:
             workers.close()  # shut down by the run already, unless it stopped before taking them
-    animation = animate_aside(run_dir, [c.name for c in cells]) if spec.report else None  # beside Fig. 4
-    if helper is not None:
-        try:
+    try:
+        animation = animate_aside(run_dir, [c.name for c in cells]) if spec.report else None  # beside Fig. 4
+        if helper is not None:
             helper.result(0)  # the map picture (and the warm-up): made when this returns
-        except BaseException:
+            if not spec.report:
+                helper.close()
+                helper = None
+        fig4 = None
+        if spec.map_picture and results and not RunFiles(run_dir).bev_initial.is_file():  # not drawn in the pool
+            frames = results[0].frames.frames if results[0].frames is not None else None
+            args = (run_dir, cells[0].name, frames, cells[0].config)
+            if spec.report:
+                fig4 = Aside(save_fig4, args, "Fig. 4")  # beside the report's figures, which wait for it
+            else:
+                save_fig4(*args)
+    except BaseException:  # the pictures failed (a full disk, Ctrl-C): no helper is left behind
+        if helper is not None:
             helper.close()
-            raise
-        if not spec.report:
-            helper.close()
-            helper = None
-    fig4 = None
-    if spec.map_picture and results and not RunFiles(run_dir).bev_initial.is_file():  # not drawn in the pool
-        frames = results[0].frames.frames if results[0].frames is not None else None
-        args = (run_dir, cells[0].name, frames, cells[0].config)
-        if spec.report:
-            fig4 = Aside(save_fig4, args, "Fig. 4")  # beside the report's figures, which wait for it
-        else:
-            save_fig4(*args)
+        raise
     failed = [c.name for c, r in zip(cells, results, strict=True) if model_failed(r.metrics) is not None]
     return JobResult(run_dir, cells, results, model_cells, failed, animation, fig4, helper)
 

@@ -301,7 +301,7 @@ def _helper_child(conn, parents, fn: Callable, args: tuple) -> None:
                     f"an answer of {len(data)} bytes (more than {HELPER_ANSWER_BYTES}; write it to a file)"
                 )
         except BaseException as exc:  # the parent runs the call again, where the error is raised and shown
-            data = ForkingPickler.dumps((False, f"{type(exc).__name__}: {exc}"))
+            data = ForkingPickler.dumps((False, f"{type(exc).__name__}: {exc}"[:2000]))
         try:
             conn.send_bytes(data)
             call = conn.recv()
