@@ -285,3 +285,21 @@ def test_a_stop_line_stops_a_car_the_reference_would_drive_on():
     assert X[0, :, 0].max() <= line + 0.1 and X[0, -1, 3] < 3.0  # braking, its tail able to stop behind
     free = planner.plan(PlanningProblem(x0, U0, ref)).X
     assert free[0, -1, 0] > line + 2.0
+
+
+def test_cars_planned_apart_whose_executed_plans_touch_are_parted():
+    """Two cars reaching a crossing together, in groups of their own (a pair the coupling called independent):
+    each planned alone they would touch in the steps the world executes; the planner parts them (the pair solved
+    as a group of two, or one braking), and a round where nothing touches across groups is left as it was."""
+    c = ExperimentConfig()
+    x0, U0, ref = scenario([(-9.0, -1.75), (1.75, -9.0)], [(1, 0), (0, 1)], [8, 8])
+    apart = PlanningProblem(x0, U0, ref, (np.array([0]), np.array([1])))
+    executed = c.planner.execute + 1
+    alone = make_planner(_config(name="independent").planner, c.vehicle).plan(apart)
+    assert len(touching_pairs(alone.X[:, :executed], ref.orient, c.vehicle))  # the case is one
+    result = make_planner(c.planner, c.vehicle).plan(apart)
+    assert not len(touching_pairs(result.X[:, :executed], ref.orient, c.vehicle))
+    assert result.info["parted_across"] + result.info["braked_across"] >= 1
+    assert np.allclose(rollout_applied(x0, result.U, vehicle_params(c.vehicle))[0], result.X, atol=1e-6)
+    far = PlanningProblem(*scenario([(-60.0, -1.75), (1.75, -60.0)], [(1, 0), (0, 1)], [8, 8]), apart.groups)
+    assert "parted_across" not in make_planner(c.planner, c.vehicle).plan(far).info

@@ -107,6 +107,14 @@ def touching_pairs(X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig, st
     return np.column_stack((a[order], b[order])).astype(int)
 
 
+def _among(pairs: np.ndarray, only: np.ndarray | None) -> np.ndarray:
+    """The rows of ``pairs: (P, 2)`` that are in ``only: (Q, 2)`` (None: all of them)."""
+    if only is None or not len(pairs):
+        return pairs
+    keep = {(int(a), int(b)) for a, b in np.asarray(only).tolist()}
+    return pairs[[(int(a), int(b)) in keep for a, b in pairs.tolist()]].reshape(-1, 2)
+
+
 def footprints_touch(X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig) -> bool:
     """Whether the world's footprints of two of the vehicles ``X: (n, T+1, 4)`` overlap at a planned step after
     the first (``touching_pairs``)."""
@@ -294,7 +302,35 @@ class ADMMPlanner(_GroupPlanner):
 
     def plan(self, problem: PlanningProblem) -> PlanResult:
         self._repairs_left = self.REPAIR_PAIRS  # the round's budget of pair repairs (_repair_pairs)
-        return super().plan(problem)
+        result = super().plan(problem)
+        return self._part_across_groups(problem, result)
+
+    def _part_across_groups(self, problem: PlanningProblem, result: PlanResult) -> PlanResult:
+        """Footprints that touch between cars of different groups (planned apart: a pair the coupling called
+        independent or one-way) are parted as a joint group's are after its retry: the pair solved again as a
+        group of two against the plans of the cars near it (``_repair_pairs``, from the round's budget), then one
+        of the two braking at full force (``_yield_by_braking``). Traced on Town02 at 30 CAVs (Hungarian episode
+        2, 242.9 s): a car turning left across the lane of an oncoming car held at the junction was independent of
+        it (their paths 3.9 m apart, lanes side by side), swerved 0.7 rad into that lane to keep clear of its own
+        leaders, and hit it. Only touches in the steps the world executes this round count (a later one is planned
+        again next round). A round whose executed plans touch only inside groups is returned as it was."""
+        n = len(problem.x0)
+        orient = problem.ref.orient
+        pairs = touching_pairs(result.X[:, : self.config.execute + 1], orient, self.vehicle)  # what is executed
+        if not len(pairs) or not problem.groups:
+            return result
+        label = np.full(n, -1)
+        for k, g in enumerate(problem.groups):
+            label[np.asarray(g, dtype=int)] = k
+        across = pairs[label[pairs[:, 0]] != label[pairs[:, 1]]]
+        if not len(across):
+            return result
+        rows = np.arange(n)
+        obstacles = self._obstacles(problem, result.X, np.ones(n, dtype=bool))
+        X, U, repaired = self._repair_pairs(problem, rows, result.X, result.U, obstacles, across)
+        X, U, braked = self._yield_by_braking(problem, rows, X, U, across)
+        info = dict(result.info, parted_across=repaired, braked_across=braked)
+        return dataclasses.replace(result, X=X, U=U, info=info)
 
     def _solved_alone(self, problem: PlanningProblem) -> np.ndarray:
         """Followers and held cars: they keep clear of their leaders' plans or worst case and of their stop lines
@@ -400,7 +436,7 @@ class ADMMPlanner(_GroupPlanner):
     #: touching pairs solved again on their own after the retry, at most, in a round (all groups together)
     REPAIR_PAIRS = 3
 
-    def _repair_pairs(self, problem, g, X, U, obstacles) -> tuple[np.ndarray, np.ndarray, int]:
+    def _repair_pairs(self, problem, g, X, U, obstacles, only=None) -> tuple[np.ndarray, np.ndarray, int]:
         """A group's plan ``X, U`` whose footprints still touch after the retry: each touching pair (in the order
         they touch, while the round has repairs left: ``REPAIR_PAIRS``) is solved again as a group of two, the
         plans of the group's other cars near it fixed (obstacle rows, as a follower keeps clear of its leader's
@@ -413,7 +449,7 @@ class ADMMPlanner(_GroupPlanner):
         call of three two-car solves, and a round at most ``REPAIR_PAIRS`` such calls (8 a group made a jam's p90
         round 1.96 s against 0.47 s without the repair)."""
         orient = problem.ref.orient[g]
-        pairs = touching_pairs(X, orient, self.vehicle)
+        pairs = _among(touching_pairs(X, orient, self.vehicle), only)
         if not len(pairs):
             return X, U, 0
         X, U = X.copy(), U.copy()
@@ -461,7 +497,7 @@ class ADMMPlanner(_GroupPlanner):
                     break
         return X, U, repaired
 
-    def _yield_by_braking(self, problem, g, X, U) -> tuple[np.ndarray, np.ndarray, int]:
+    def _yield_by_braking(self, problem, g, X, U, only=None) -> tuple[np.ndarray, np.ndarray, int]:
         """A group's plan ``X, U`` whose footprints still touch after the retry and the pair repair: one car
         of each touching pair, in the order they touch, brakes at full force along its planned steering instead
         (rolled out through the model), where that leaves it touching no car of the group; the other keeps its
@@ -471,7 +507,7 @@ class ADMMPlanner(_GroupPlanner):
         Executing a touching plan is a collision (at 100 CAVs on Town10HD every collision was a joint group whose
         retry still touched); braking both cars of the pair was tried and stood cars in the jams."""
         orient, x0 = problem.ref.orient[g], problem.x0[g]
-        pairs = touching_pairs(X, orient, self.vehicle)
+        pairs = _among(touching_pairs(X, orient, self.vehicle), only)
         if not len(pairs):
             return X, U, 0
         X, U = X.copy(), U.copy()
@@ -500,6 +536,7 @@ class ADMMPlanner(_GroupPlanner):
                     best = (key, c, Xc, Uc, left)
             if best is not None:
                 _, c, X[c], U[c], pairs = best
+                pairs = _among(pairs, only)
                 braked.add(c)
 
     def _rank(self, X, g, orient) -> tuple[bool, float]:
