@@ -80,9 +80,11 @@ def strong_components(k: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(**JIT)
-def _tarjan(src, dst, labels):
-    k, m = labels.shape[0], src.shape[0]
-    start = np.zeros(k + 1, dtype=np.int64)  # the edges out of each vertex, as compressed rows
+def _out_edges(k, src, dst):
+    """The edges ``src[e] -> dst[e]`` out of each of ``k`` vertices as compressed rows: ``adj[start[u]:start[u +
+    1]]`` are the heads of u's edges, in edge order."""
+    m = src.shape[0]
+    start = np.zeros(k + 1, dtype=np.int64)
     for e in range(m):
         start[src[e] + 1] += 1
     for u in range(k):
@@ -91,6 +93,13 @@ def _tarjan(src, dst, labels):
     for e in range(m):
         adj[fill[src[e]]] = dst[e]
         fill[src[e]] += 1
+    return start, adj
+
+
+@nb.njit(**JIT)
+def _tarjan(src, dst, labels):
+    k = labels.shape[0]
+    start, adj = _out_edges(k, src, dst)
     index, low = np.full(k, -1, dtype=np.int64), np.zeros(k, dtype=np.int64)
     on_stack = np.zeros(k, dtype=np.bool_)
     stack, frames, next_edge = np.empty(k, dtype=np.int64), np.empty(k, dtype=np.int64), np.empty(k, dtype=np.int64)
@@ -148,18 +157,11 @@ def longest_path_levels(k: int, before: np.ndarray, after: np.ndarray) -> np.nda
 
 @nb.njit(**JIT)
 def _kahn_levels(before, after, level):
-    k, m = level.shape[0], before.shape[0]
-    start = np.zeros(k + 1, dtype=np.int64)  # the edges out of each vertex, as compressed rows
+    k = level.shape[0]
+    start, adj = _out_edges(k, before, after)
     indegree = np.zeros(k, dtype=np.int64)
-    for e in range(m):
-        start[before[e] + 1] += 1
+    for e in range(after.shape[0]):
         indegree[after[e]] += 1
-    for u in range(k):
-        start[u + 1] += start[u]
-    adj, fill = np.empty(m, dtype=np.int64), start[:-1].copy()
-    for e in range(m):
-        adj[fill[before[e]]] = after[e]
-        fill[before[e]] += 1
     ready = np.empty(k, dtype=np.int64)
     top = 0
     for u in range(k):
