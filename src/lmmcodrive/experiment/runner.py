@@ -269,8 +269,6 @@ class Helper:
                 self.proc.join()
             self.proc = None
 
-    cancel = close
-
     def _lost(self, why: str) -> None:
         log.warning("%s: %s; the rest is done here", self.label, why)
         if self.conn is not None:

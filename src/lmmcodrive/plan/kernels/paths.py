@@ -52,6 +52,13 @@ def _cells(points, pos, radius):
 
 
 @nb.njit(**JIT)
+def _around(cx, cy, nx, ny):
+    """The column and row ranges ``[x_lo, x_hi), [y_lo, y_hi)`` of cell ``(cx, cy)`` and its eight neighbours,
+    kept inside the ``nx x ny`` grid."""
+    return max(cx - 1, 0), min(cx + 2, nx), max(cy - 1, 0), min(cy + 2, ny)
+
+
+@nb.njit(**JIT)
 def path_contacts(points, owner, ahead, yaw, pos, heading, n, gap, lateral, max_heading):
     """The two tables of ``coupling.classify`` from the path pieces (``coupling._path_pieces``: ``points: (K, 2)``,
     their ``owner`` in ``0..n-1``, arc position ``ahead`` [m] and reference heading ``yaw``) and the cars' rear axles
@@ -68,10 +75,10 @@ def path_contacts(points, owner, ahead, yaw, pos, heading, n, gap, lateral, max_
     cell, start, order, x0, y0, side, nx, ny = _cells(points, pos, max(gap, lateral))
     g2, l2 = gap * gap, lateral * lateral
     for k in range(K):
-        cx, cy = cell[k] // ny, cell[k] % ny
+        x_lo, x_hi, y_lo, y_hi = _around(cell[k] // ny, cell[k] % ny, nx, ny)
         a = owner[k]
-        for ix in range(max(cx - 1, 0), min(cx + 2, nx)):
-            for iy in range(max(cy - 1, 0), min(cy + 2, ny)):
+        for ix in range(x_lo, x_hi):
+            for iy in range(y_lo, y_hi):
                 c = ix * ny + iy
                 for q in range(start[c], start[c + 1]):
                     m = order[q]
@@ -83,9 +90,9 @@ def path_contacts(points, owner, ahead, yaw, pos, heading, n, gap, lateral, max_
                         conflict[a, b] = min(conflict[a, b], ahead[k])
                         conflict[b, a] = min(conflict[b, a], ahead[m])
     for j in range(n):
-        cx, cy = int((pos[j, 0] - x0) / side), int((pos[j, 1] - y0) / side)
-        for ix in range(max(cx - 1, 0), min(cx + 2, nx)):
-            for iy in range(max(cy - 1, 0), min(cy + 2, ny)):
+        x_lo, x_hi, y_lo, y_hi = _around(int((pos[j, 0] - x0) / side), int((pos[j, 1] - y0) / side), nx, ny)
+        for ix in range(x_lo, x_hi):
+            for iy in range(y_lo, y_hi):
                 c = ix * ny + iy
                 for q in range(start[c], start[c + 1]):
                     m = order[q]
