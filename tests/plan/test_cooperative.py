@@ -294,11 +294,11 @@ def test_cars_planned_apart_whose_executed_plans_touch_are_parted():
     c = ExperimentConfig()
     x0, U0, ref = scenario([(-9.0, -1.75), (1.75, -9.0)], [(1, 0), (0, 1)], [8, 8])
     apart = PlanningProblem(x0, U0, ref, (np.array([0]), np.array([1])))
-    executed = c.planner.execute + 1
+    executed = c.planner.execute
     alone = make_planner(_config(name="independent").planner, c.vehicle).plan(apart)
-    assert len(touching_pairs(alone.X[:, :executed], ref.orient, c.vehicle))  # the case is one
+    assert len(touching_pairs(alone.X, ref.orient, c.vehicle, steps=executed))  # the case is one
     result = make_planner(c.planner, c.vehicle).plan(apart)
-    assert not len(touching_pairs(result.X[:, :executed], ref.orient, c.vehicle))
+    assert not len(touching_pairs(result.X, ref.orient, c.vehicle, steps=executed))
     assert result.info["parted_across"] + result.info["braked_across"] >= 1
     assert np.allclose(rollout_applied(x0, result.U, vehicle_params(c.vehicle))[0], result.X, atol=1e-6)
     far = PlanningProblem(*scenario([(-60.0, -1.75), (1.75, -60.0)], [(1, 0), (0, 1)], [8, 8]), apart.groups)

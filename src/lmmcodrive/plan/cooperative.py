@@ -316,7 +316,7 @@ class ADMMPlanner(_GroupPlanner):
         again next round). A round whose executed plans touch only inside groups is returned as it was."""
         n = len(problem.x0)
         orient = problem.ref.orient
-        pairs = touching_pairs(result.X[:, : self.config.execute + 1], orient, self.vehicle)  # what is executed
+        pairs = touching_pairs(result.X, orient, self.vehicle, steps=self.config.execute)  # what is executed
         if not len(pairs) or not problem.groups:
             return result
         label = np.full(n, -1)
