@@ -23,11 +23,11 @@ from lmmcodrive.experiment.episode import EpisodeResult
 from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import Cell, Experiment, save_experiment
 from lmmcodrive.experiment.rundir import RunFiles, create_run_dir, discard_run_dir, write_run_metadata
-from lmmcodrive.experiment.runner import Aside, Execution, Helper, Progress, preflight, start_workers
+from lmmcodrive.experiment.runner import Aside, Execution, Feed, Helper, Progress, preflight, start_workers
 from lmmcodrive.experiment.setup import build_scenario, needs_model
 from lmmcodrive.lmm.runtime import LMMRuntime, open_runtime
 from lmmcodrive.lmm.session import model_failed
-from lmmcodrive.report import animate_aside, first_cell_follow_up, save_fig4, warm_plots
+from lmmcodrive.report import animate_as_recorded, animate_aside, first_cell_follow_up, save_fig4, warm_plots
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ class JobResult:
     results: list[EpisodeResult]
     model_cells: list[Cell]
     failed: list[str]
-    animation: Aside | None = None  # the report's animation, rendering in another process (report.animate_aside)
+    animation: Aside | Feed | None = None  # the report's animation, rendering in another process (report.animate_aside)
     fig4: Aside | None = None  # the Fig. 4 pair, being drawn in another process (for the report to wait for)
     helper: Helper | None = None  # the process that draws the report's figures (``close`` it after the report)
 
@@ -107,7 +107,7 @@ def run_job(
     runtime = None
     if model_cells:  # fail here, in one line, if the model cannot be asked
         runtime = open_runtime(model_cells[0].config.lmm, memory=model_cells[0].config.memory)
-    run_dir, made, helper, workers = None, False, None, None
+    run_dir, made, helper, workers, feed = None, False, None, None, None
     try:
         maps = sorted({Path(c.config.map.name).stem for c in cells})
         made = spec.out is None or not Path(spec.out).exists()
@@ -133,6 +133,10 @@ def run_job(
             helper = Helper(warm_plots, (picture, args), "the pictures")
         elif picture is not None:
             helper = Helper(picture, args, "the map picture")
+        if spec.report and spec.executor == "serial" and cells[0].config.render.record:
+            # the first cell's frames are rendered on the idle core as its episode records them
+            scenario = scenarios.get(scenario_key(cells[0].config)) or build_scenario(cells[0].config)
+            feed = animate_as_recorded(run_dir, cells[0].name, scenario.network)
         if spec.executor != "serial" and runtime is not None:
             runtime.close()  # the workers open their own
             runtime = None
@@ -149,11 +153,14 @@ def run_job(
                 ray_address=spec.ray_address,
                 follow_up=first_cell_follow_up(run_dir, cells, fig4=spec.map_picture, animation=spec.report),
                 workers=workers,
+                feed=(cells[0].name, feed) if feed is not None else None,
             )
             results = run_experiment(experiment, run_dir, how)
     except BaseException:
         if helper is not None:
             helper.close()
+        if feed is not None:
+            feed.close()
         if run_dir is not None and not spec.resume and discard_run_dir(run_dir, made):
             created(None)  # nothing finished: no run to resume, and nothing left behind
             if base_made:
@@ -166,7 +173,10 @@ def run_job(
         if workers is not None:
             workers.close()  # shut down by the run already, unless it stopped before taking them
     try:
-        animation = animate_aside(run_dir, [c.name for c in cells]) if spec.report else None  # beside Fig. 4
+        if feed is not None and feed.fargs is None:  # its cell was finished already (resumed): nothing was sent
+            feed.close()
+            feed = None
+        animation = feed or (animate_aside(run_dir, [c.name for c in cells]) if spec.report else None)  # beside Fig. 4
         if helper is not None:
             helper.result(0)  # the map picture (and the warm-up): made when this returns
             if not spec.report:

@@ -12,6 +12,7 @@ answer, retrieved examples, fallback, tokens and latency.
 from __future__ import annotations
 
 import base64
+import dataclasses
 import html
 import io
 import json
@@ -23,13 +24,13 @@ from pathlib import Path
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.frames import load_frames
 from lmmcodrive.experiment.rundir import RunFiles, read_cell_config, read_run_config
-from lmmcodrive.experiment.runner import Aside, FollowUp, Helper
+from lmmcodrive.experiment.runner import Aside, Feed, FollowUp, Helper
 from lmmcodrive.experiment.stats import cell_text, number
 from lmmcodrive.experiment.tables import NAMES, method_label
 from lmmcodrive.files import read_json, read_jsonl, read_rows, read_yaml, write_text
 from lmmcodrive.lmm.integrator import schedule_prompt
 from lmmcodrive.maps import load_map
-from lmmcodrive.render.animate import write_animation
+from lmmcodrive.render.animate import gif_palette, palette_picks, save_gif, write_animation
 from lmmcodrive.render.bev import BEVConfig, BEVRenderer
 from lmmcodrive.viewer import recorded_cells, viewable, write_viewer
 
@@ -155,7 +156,7 @@ def _setting_label(row: dict) -> str:
 def write_report(
     run_dir: str | Path,
     animation: bool = True,
-    animator: Aside | None = None,
+    animator: Aside | Feed | None = None,
     fig4: Aside | None = None,
     helper: Helper | None = None,
 ) -> Path:
@@ -524,8 +525,70 @@ def animate_aside(run_dir: Path, cells: list[str]) -> Aside | None:
     return Aside(write_animation_of, (str(run_dir), recorded[0]), "the report's animation")
 
 
+def animate_as_recorded(run_dir: Path, cell: str, network) -> Feed | None:
+    """The report's animation of ``cell`` (the first cell of a serial run, on the map ``network``) rendered in
+    another process while the cell runs, from the frames its episode sends (``experiment.runner.Feed``; ``finish``
+    it after the cell, then ``wait``); None when the animation exists already."""
+    if RunFiles(run_dir).animation.is_file():
+        return None
+    return Feed(_LiveAnimation, (network,), write_animation_of, "the report's animation")
+
+
+class _LiveAnimation:
+    """``animate_as_recorded``'s consumer: the same animation as ``write_animation_of`` makes of the frames file,
+    rendered as the frames come. The episode's length, and so the stride (every k-th frame, ``ANIMATION_FRAMES``
+    at most), is known only at its end: a frame is rendered when it comes if the animation would show it were the
+    episode to end then, a frame that a longer episode's stride leaves out is dropped, and the frames its stride
+    shows that were not rendered are rendered at the end (a 557-frame episode renders 428 frames for 279 shown,
+    on a core the episode leaves idle)."""
+
+    def __init__(self, network) -> None:
+        self.network = network
+        self.config = BEVConfig(width=ANIMATION_SIZE, height=ANIMATION_SIZE, font_size=10)
+        self.renderer = BEVRenderer()
+        self.frames: list = []
+        self.images: dict[int, object] = {}  # frame number -> rendered RGB array
+        self.stride = 1
+
+    def add(self, snapshot) -> None:
+        k = len(self.frames)
+        self.frames.append(dataclasses.replace(snapshot, network=self.network))
+        stride = _stride(k + 1)
+        if stride != self.stride:  # a longer episode: the frames its stride leaves out are dropped
+            self.stride = stride
+            self.images = {j: im for j, im in self.images.items() if j % stride == 0}
+        if k % stride == 0:
+            self.images[k] = self._render(k)
+
+    def finish(self, run_dir: str, cell: str) -> None:
+        from PIL import Image
+
+        if not self.frames:
+            raise ConfigError(f"{cell}: no frames came to animate")
+        stride = _stride(len(self.frames))
+        shown = range(0, len(self.frames), stride)
+        rgb = [self.images[k] if k in self.images else self._render(k) for k in shown]
+        palette = gif_palette([rgb[j] for j in palette_picks(len(rgb))])
+        paletted = [Image.fromarray(im).quantize(palette=palette, dither=Image.Dither.NONE) for im in rgb]
+        save_gif(paletted, RunFiles(run_dir).animation, read_cell_config(run_dir, cell).render.fps)
+        _animation_note(Path(run_dir), cell, stride)
+
+    def _render(self, k: int):
+        return self.renderer.render(self.frames[k], self.config)[0]
+
+
+def _stride(n: int) -> int:
+    """Every how many of an episode's ``n`` frames the report's animation shows one."""
+    return max(1, math.ceil(n / ANIMATION_FRAMES))
+
+
+def _animation_note(run_dir: Path, cell: str, stride: int) -> None:
+    RunFiles(run_dir).plots.mkdir(exist_ok=True)
+    RunFiles(run_dir).animation_note.write_text(json.dumps({"cell": cell, "stride": stride}) + "\n")
+
+
 def _bev(
-    page: _Page, run_dir: Path, rows: list[dict], animation: bool, animator: Aside | None, fig4: Aside | None
+    page: _Page, run_dir: Path, rows: list[dict], animation: bool, animator: Aside | Feed | None, fig4: Aside | None
 ) -> None:
     page.h(2, "Bird's-eye views", "bev")
     for aside in (animator, fig4):
@@ -619,11 +682,10 @@ def write_animation_of(run_dir: str, cell: str) -> None:
 def _animate(run_dir: Path, cell: str, out: Path) -> None:
     config = read_cell_config(run_dir, cell)
     frames = load_frames(RunFiles(run_dir).cell(cell).frames, load_map(config.map.name, step=config.map.step))
-    stride = max(1, math.ceil(len(frames) / ANIMATION_FRAMES))
+    stride = _stride(len(frames))
     size = ANIMATION_SIZE
     write_animation(frames[::stride], out, BEVConfig(width=size, height=size, font_size=10), fps=config.render.fps)
-    RunFiles(run_dir).plots.mkdir(exist_ok=True)
-    RunFiles(run_dir).animation_note.write_text(json.dumps({"cell": cell, "stride": stride}) + "\n")
+    _animation_note(run_dir, cell, stride)
 
 
 def _decisions(page: _Page, run_dir: Path, rows: list[dict], logs: dict[str, list[dict]]) -> None:

@@ -19,7 +19,7 @@ import yaml
 from lmmcodrive.experiment.execute import run_experiment
 from lmmcodrive.experiment.grid import experiment_from_dict
 from lmmcodrive.experiment.rundir import write_run_metadata
-from lmmcodrive.experiment.runner import HELPER_ANSWER_BYTES, Aside, Execution, FollowUp, Helper, start_workers
+from lmmcodrive.experiment.runner import HELPER_ANSWER_BYTES, Aside, Execution, Feed, FollowUp, Helper, start_workers
 from lmmcodrive.report import first_cell_follow_up, write_report
 
 pytestmark = pytest.mark.slow
@@ -399,3 +399,110 @@ def test_a_helper_ends_when_the_parent_closes_its_end_without_a_word(tmp_path):
     finally:
         helper.conn = None
         helper.close()
+
+
+class _Collect:
+    """A Feed's consumer: keeps what it is sent (waiting first, while ``gate`` is not a file) and writes it, with
+    the process that did the work, to ``out`` at the end; fails on the object ``bad``."""
+
+    def __init__(self, gate: str = "", bad=None) -> None:
+        while gate and not Path(gate).exists():
+            time.sleep(0.01)
+        self.items, self.bad = [], bad
+
+    def add(self, obj) -> None:
+        if obj == self.bad:
+            raise ValueError("a frame it cannot draw")
+        self.items.append(obj)
+
+    def finish(self, out: str) -> None:
+        Path(out).write_text(json.dumps([os.getpid(), self.items]))
+
+
+def _collected_here(out: str) -> None:  # a Feed's fallback: made in this process, from nothing sent
+    Path(out).write_text(json.dumps([os.getpid(), "fallback"]))
+
+
+def test_a_feed_takes_every_object_without_waiting_for_its_process(tmp_path):
+    gate, out = tmp_path / "go", tmp_path / "out"
+    feed = Feed(_Collect, (str(gate),), _collected_here, "the animation")
+    try:
+        chunk = "x" * 10_000
+        for k in range(50):  # 500 kB, far past what a pipe holds, while the process reads none of it
+            feed.send((k, chunk))
+        assert len(feed.out) > 0  # kept here: send did not wait for the process
+        gate.touch()
+        feed.send((50, chunk))
+        feed.finish(str(out)).wait()
+    finally:
+        feed.close()
+    pid, items = json.loads(out.read_text())
+    assert pid != os.getpid() and [k for k, _ in items] == list(range(51)) and {c for _, c in items} == {chunk}
+
+
+def test_a_feed_whose_process_fails_or_is_killed_makes_its_product_here(tmp_path, caplog):
+    out = tmp_path / "out"
+    feed = Feed(_Collect, ("", 2), _collected_here, "the animation")
+    for k in range(5):
+        feed.send(k)  # fails on 2: the objects after it go nowhere, and finish is done here
+    with caplog.at_level("WARNING"):
+        feed.finish(str(out)).wait()
+    assert json.loads(out.read_text()) == [os.getpid(), "fallback"] and "status 1" in caplog.text
+    killed = Feed(_Collect, (str(tmp_path / "never"),), _collected_here, "the animation")
+    killed.proc.kill()
+    killed.proc.join()
+    with caplog.at_level("WARNING"):
+        for k in range(20_000):
+            killed.send(k)  # a broken pipe: noted once, then sending is a no-op
+        assert not killed.open
+        killed.finish(str(out)).wait()
+    assert json.loads(out.read_text()) == [os.getpid(), "fallback"] and "stopped taking" in caplog.text
+    with pytest.raises(RuntimeError, match="before finish"):
+        Feed(_Collect, (), _collected_here, "x").wait()
+
+
+def test_a_feed_forks_no_process_while_threads_run_and_ends_when_its_parent_goes(tmp_path):
+    out, release = tmp_path / "out", threading.Event()
+    busy = threading.Thread(target=release.wait)
+    busy.start()
+    try:
+        feed = Feed(_Collect, (), _collected_here, "the animation")
+        assert feed.proc is None and not feed.open
+        feed.send(1)
+        feed.finish(str(out)).wait()
+    finally:
+        release.set()
+        busy.join()
+    assert json.loads(out.read_text()) == [os.getpid(), "fallback"]
+    feed = Feed(_Collect, (), _collected_here, "the animation")
+    proc = feed.proc
+    os.close(feed.fd)  # as a parent killed outright would: no finish on the pipe
+    feed.fd = None
+    proc.join(timeout=10)
+    assert not proc.is_alive() and proc.exitcode == 3
+    feed.close()
+
+
+def test_a_serial_run_animates_its_first_cell_as_it_runs_and_the_same_as_from_its_frames(tmp_path, monkeypatch, caplog):
+    import lmmcodrive.report as report
+    from lmmcodrive.experiment.setup import build_scenario
+    from lmmcodrive.report import animate_as_recorded, write_animation_of
+
+    monkeypatch.setattr(report, "ANIMATION_FRAMES", 7)  # 41 frames: the stride grows from 1 to 6 as they come
+    base = {**GRID["base"], "render": {"record": True}, "episode": {"time_cap": 40.0}}
+    experiment = experiment_from_dict({**GRID, "base": base, "grid": {"methods": ["df", "fcfs"]}})
+    write_run_metadata(tmp_path, experiment.base, "lmmcodrive run", {})
+    first = experiment.cells()[0]
+    feed = animate_as_recorded(tmp_path, first.name, build_scenario(first.config).network)
+    with caplog.at_level("WARNING"):
+        run_experiment(experiment, tmp_path, Execution(executor="serial", feed=(first.name, feed)))
+        assert feed.fargs == (str(tmp_path), first.name)  # finished after its cell, while the next one ran
+        feed.wait()
+    assert "made here instead" not in caplog.text  # made in the feed's process
+    streamed = (tmp_path / "animation.gif").read_bytes()
+    note = (tmp_path / "plots" / "animation.json").read_text()
+    assert json.loads(note)["stride"] == 6 and animate_as_recorded(tmp_path, first.name, None) is None  # exists
+    (tmp_path / "animation.gif").unlink()
+    write_animation_of(str(tmp_path), first.name)  # from the frames file, as the report would
+    assert streamed == (tmp_path / "animation.gif").read_bytes()
+    assert note == (tmp_path / "plots" / "animation.json").read_text()

@@ -184,8 +184,10 @@ def run_cell(
     resources: Resources,
     run: str,
     on_round: Callable[[object], None] | None = None,
+    on_frame: Callable[[object], None] | None = None,
 ) -> EpisodeResult:
-    """Run one cell, writing its files into ``work`` (its ``lmm.jsonl`` as it goes)."""
+    """Run one cell, writing its files into ``work`` (its ``lmm.jsonl`` as it goes); ``on_frame`` is told each
+    frame the episode records (``run_episode``)."""
 
     config = cell.config
     resources.warm_up(config)
@@ -209,6 +211,7 @@ def run_cell(
             on_round,
             record=config.render.record,
             lmm=session,
+            on_frame=on_frame,
         )
     finally:
         planner.close()

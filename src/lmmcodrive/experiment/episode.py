@@ -25,6 +25,7 @@ from lmmcodrive.schedule import Dispatcher, validate_assignment
 from lmmcodrive.sim.demand import generate_requests
 from lmmcodrive.sim.metrics import summarize
 from lmmcodrive.sim.world import World
+from lmmcodrive.snapshot import WorldSnapshot
 
 
 @dataclass(frozen=True)
@@ -113,10 +114,11 @@ def run_episode(
     lmm: LMMSession | None = None,
     grouping=None,
     experience=None,
+    on_frame: Callable[[WorldSnapshot], None] | None = None,
 ) -> EpisodeResult:
     """Run episode ``episode`` (its number is its seed) to completion or the time cap; ``record`` keeps a frame
-    per round (``experiment.frames``); ``lmm`` is the episode's session with the model, for a dispatcher or
-    grouping that asks one (its ``lmm_*`` metrics join the episode's)."""
+    per round (``experiment.frames``), each told to ``on_frame`` as it is kept; ``lmm`` is the episode's session
+    with the model, for a dispatcher or grouping that asks one (its ``lmm_*`` metrics join the episode's)."""
     rng = np.random.default_rng(episode)
     requests = generate_requests(scenario.points, scenario.distances, rng, config.demand, config.episode.time_cap)
     world = World(scenario.network, scenario.router, WorldConfig.of(config), requests, rng, scenario.points)
@@ -140,7 +142,7 @@ def run_episode(
     rounds: list[dict] = []
     experience = lmm.experience if lmm is not None else experience
     reflector = Reflector(lmm, config) if lmm is not None and experience is not None and config.memory.reflect else None
-    frames = FrameLog(distance_frames=(0, config.render.fig4_round)) if record else None
+    frames = FrameLog(distance_frames=(0, config.render.fig4_round), on_frame=on_frame) if record else None
     if frames is not None:
         world.release_requests()
         frames.add(world)

@@ -15,6 +15,7 @@ each car's knot (``sim.deadlock``, -1: none). The episode's collisions are store
 from __future__ import annotations
 
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -32,11 +33,15 @@ ROUTE_STRIDE = 4  # a route point every this many (about a metre apart) is kept 
 
 class FrameLog:
     """Collects snapshots of a world, one per call of ``add``; the frames numbered in ``distance_frames`` also
-    keep the route distances from free vehicles to requests (in memory, for the prompts of the Fig. 4 pair)."""
+    keep the route distances from free vehicles to requests (in memory, for the prompts of the Fig. 4 pair);
+    ``on_frame`` is told each frame as it is added."""
 
-    def __init__(self, distance_frames: tuple[int, ...] = ()) -> None:
+    def __init__(
+        self, distance_frames: tuple[int, ...] = (), on_frame: Callable[[WorldSnapshot], None] | None = None
+    ) -> None:
         self.frames: list[WorldSnapshot] = []
         self.distance_frames = distance_frames
+        self.on_frame = on_frame  # told each frame as it is added (a streamed animation, ``report``)
         self.plan: list[np.ndarray] = []  # per round (N, P, 2) float32
         self.group: list[np.ndarray] = []  # per round (N,) int16
         self.flags: list[np.ndarray] = []  # per round (N,) uint8: 1 held by a gate, 2 backing off
@@ -52,6 +57,8 @@ class FrameLog:
     def add(self, world: World) -> None:
         """The scene now (a frame), and the knots in it."""
         self.frames.append(world.snapshot(with_distances=len(self.frames) in self.distance_frames))
+        if self.on_frame is not None:
+            self.on_frame(self.frames[-1])
         knot = np.full(len(world.x), -1, dtype=np.int32)
         for k in world.deadlocks.open:
             knot[list(k.members)] = k.id

@@ -315,6 +315,122 @@ def _aside_child(fn: Callable, args: tuple) -> None:
         sys.exit(1)  # Ctrl-C reaches the parent as well): no second traceback from here
 
 
+class Feed:
+    """A forked process that is handed objects one at a time while this one works, and makes something of them
+    when told: ``make(*args)`` there (inherited by the fork, so nothing of it is pickled: a map's network, say)
+    takes each object of ``send`` by its ``add``, then ``finish(*fargs)`` by its ``finish``, and the process
+    ends. The report's animation uses it: a serial run's first episode sends it each frame it records,
+    and the frames are rendered on the idle core as they come.
+
+    ``send`` never waits for that process: what the pipe cannot take yet is kept here and written by later calls
+    (so a slow consumer never slows the episode down). ``wait`` joins the process; where none was forked
+    (``can_fork``), or it ended early, or it failed, ``fallback(*fargs)`` runs here instead, so that its product
+    is made when ``wait`` returns and an error it raises is raised here, with its message (as ``Aside.wait``)."""
+
+    def __init__(self, make: Callable, args: tuple, fallback: Callable, label: str) -> None:
+        self.fallback, self.label = fallback, label
+        self.fargs: tuple | None = None
+        self.proc, self.fd, self.out = None, None, bytearray()
+        if can_fork():
+            theirs, ours = os.pipe()
+            self.proc = mp.get_context("fork").Process(target=_feed_child, args=(theirs, ours, make, args), daemon=True)
+            self.proc.start()
+            os.close(theirs)
+            os.set_blocking(ours, False)
+            self.fd = ours
+
+    @property
+    def open(self) -> bool:
+        """Whether objects sent still reach the process."""
+        return self.fd is not None
+
+    def send(self, obj) -> None:
+        """Hand ``obj`` (picklable) to the process; a no-op once it is gone."""
+        if self.fd is None:
+            return
+        data = ForkingPickler.dumps(obj)
+        self.out += len(data).to_bytes(8, "little") + data
+        self._flush()
+
+    def finish(self, *fargs) -> Feed:
+        """Tell the process to make its product of what it was sent (its consumer's ``finish(*fargs)``, the arguments
+        ``fallback`` takes too); returns self, for ``wait``."""
+        self.fargs = fargs
+        if self.fd is not None:
+            self.send((_FINISH, fargs))
+            if self.fd is not None:
+                os.set_blocking(self.fd, True)
+                self._flush()
+            if self.fd is not None:
+                os.close(self.fd)
+                self.fd = None
+        return self
+
+    def wait(self) -> None:
+        """Wait for the product (made here if the process did not make it; ``finish`` first)."""
+        if self.fargs is None:
+            raise RuntimeError(f"{self.label}: wait() before finish()")
+        if self.proc is not None:
+            self.proc.join()
+            code, self.proc = self.proc.exitcode, None
+            if code == 0:
+                return
+            log.warning("%s: its process ended with status %s; made here instead", self.label, code)
+        self.fallback(*self.fargs)
+
+    def close(self) -> None:
+        """Stop the process, if one runs (the run it works for failed); idempotent."""
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+        if self.proc is not None:
+            self.proc.terminate()
+            self.proc.join()
+            self.proc = None
+
+    def _flush(self) -> None:
+        while self.out and self.fd is not None:
+            try:
+                n = os.write(self.fd, self.out)
+            except BlockingIOError:  # the pipe is full: the rest goes with a later call
+                return
+            except OSError as exc:  # the process is gone (a broken pipe): wait() makes the product here
+                log.warning("%s: it stopped taking objects (%s); made here at the end instead", self.label, exc)
+                os.close(self.fd)
+                self.fd = None
+                self.out.clear()
+                return
+            del self.out[:n]
+
+
+FEED_NICE = 10
+_FINISH = "lmmcodrive.feed.finish"  # the last object a Feed's process reads: make the product now
+
+
+def _feed_child(theirs: int, ours: int, make: Callable, args: tuple) -> None:
+    os.close(ours)  # the fork's copy of the parent's end: without it, a read would never see the parent gone
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it stops us (Feed.close)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    with contextlib.suppress(OSError):
+        os.nice(FEED_NICE)
+    try:
+        consumer = make(*args)
+        with os.fdopen(theirs, "rb") as pipe:
+            while True:
+                head = pipe.read(8)
+                if len(head) < 8:  # the parent closed its end before finish: nothing to make
+                    sys.exit(3)
+                obj = ForkingPickler.loads(pipe.read(int.from_bytes(head, "little")))
+                if isinstance(obj, tuple) and len(obj) == 2 and obj[0] == _FINISH:
+                    break
+                consumer.add(obj)
+        consumer.finish(*obj[1])
+    except SystemExit:
+        raise
+    except BaseException:  # Feed.wait does the work again in the parent, where an error is raised and shown
+        sys.exit(1)
+
+
 @dataclasses.dataclass(frozen=True)
 class FollowUp:
     """Work that can run in the pool once cell ``cell`` has finished: ``fn(*args)`` (picklable), named ``label``
@@ -340,6 +456,9 @@ class Execution:
         ray_address: the Ray cluster (None: a local Ray instance).
         follow_up: work run in the pool once its cell has finished (``FollowUp``).
         workers: the pool's workers, started already (``start_workers``; None: the pool starts its own).
+        feed: ``(cell, Feed)``: a serial run sends that cell's frames, as its episode records them, to the
+            ``Feed`` (the report's animation, ``report.animate_as_recorded``), and finishes it with ``(run
+            directory, cell)`` once the cell has finished.
     """
 
     executor: str = "serial"
@@ -351,6 +470,7 @@ class Execution:
     ray_address: str | None = None
     follow_up: FollowUp | None = None
     workers: Workers | None = None
+    feed: tuple[str, Feed] | None = None
 
 
 def run_cells(cells: Sequence[Cell], run_dir: Path, how: Execution | None = None) -> list[EpisodeResult]:
@@ -381,7 +501,7 @@ def run_cells(cells: Sequence[Cell], run_dir: Path, how: Execution | None = None
                 progress.cell_done(cell, done)
     RunFiles(run_dir).episodes.mkdir(parents=True, exist_ok=True)
     if todo and how.executor == "serial":
-        _run_serial(todo, run_dir, results, progress, how.runtime, how.scenario)
+        _run_serial(todo, run_dir, results, progress, how.runtime, how.scenario, how.feed)
     elif todo and how.executor == "pool":
         _run_pool(todo, run_dir, results, progress, max(1, how.jobs), how.follow_up, how.workers)
     elif todo:
@@ -389,7 +509,7 @@ def run_cells(cells: Sequence[Cell], run_dir: Path, how: Execution | None = None
     return [results[c.name] for c in cells]
 
 
-def _run_serial(todo, run_dir, results, progress, runtime, scenario) -> None:
+def _run_serial(todo, run_dir, results, progress, runtime, scenario, feed: tuple[str, Feed] | None = None) -> None:
     resources = Resources(runtime=runtime, scenario=scenario)
     try:
         for cell in todo:
@@ -398,13 +518,28 @@ def _run_serial(todo, run_dir, results, progress, runtime, scenario) -> None:
                 if progress.sim_time:
                     progress.sim_time(name, world.time)
 
-            result = run_cell(cell, partial_cell_dir(run_dir, cell.name), resources, run_dir.name, on_round)
+            fed = feed is not None and feed[0] == cell.name
+            on_frame = _frame_sender(feed[1]) if fed else None
+            result = run_cell(cell, partial_cell_dir(run_dir, cell.name), resources, run_dir.name, on_round, on_frame)
             finish_cell(run_dir, cell.name)
+            if fed:
+                feed[1].finish(str(run_dir), cell.name)
             results[cell.name] = result
             if progress.cell_done:
                 progress.cell_done(cell, result)
     finally:
         resources.close()
+
+
+def _frame_sender(feed: Feed) -> Callable:
+    """An episode's ``on_frame`` that sends each frame to ``feed`` without its network (the process has the map)
+    and without the prompts' distance table (no picture shows it)."""
+
+    def send(snapshot) -> None:
+        if feed.open:
+            feed.send(dataclasses.replace(snapshot, network=None, free_distance=None))
+
+    return send
 
 
 def _run_pool(todo, run_dir, results, progress, jobs, follow_up: FollowUp | None = None, workers=None) -> None:

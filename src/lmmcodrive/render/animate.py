@@ -40,17 +40,14 @@ def write_animation(
 
         palette, paletted = None, []
         for k, frame in enumerate(frames):
-            rgb = Image.fromarray(renderer.render(frame, config)[0])
+            rgb = renderer.render(frame, config)[0]
             if palette is None:
-                palette = _gif_palette(renderer, frames, config, rgb)
-            paletted.append(rgb.quantize(palette=palette, dither=Image.Dither.NONE))
+                picks = palette_picks(len(frames)) if isinstance(frames, Sequence) else [0]
+                palette = gif_palette([rgb] + [renderer.render(frames[j], config)[0] for j in picks if j > 0])
+            paletted.append(Image.fromarray(rgb).quantize(palette=palette, dither=Image.Dither.NONE))
             if on_frame is not None:
                 on_frame(k)
-        if not paletted:
-            raise ConfigError(f"{path}: no frames to animate")
-        with atomic_path(path) as tmp:
-            paletted[0].save(tmp, format="GIF", save_all=True, append_images=paletted[1:],
-                             duration=round(1000.0 / fps), loop=0)  # fmt: skip
+        save_gif(paletted, path, fps)
         return path
     with atomic_path(path) as tmp, imageio.get_writer(tmp, fps=fps, macro_block_size=1) as writer:
         for k, frame in enumerate(frames):
@@ -64,18 +61,32 @@ def write_animation(
 _FLAT_APART = 16.0
 
 
-def _gif_palette(renderer: BEVRenderer, frames, config: BEVConfig, first, samples: int = 12):
-    """One palette (a Pillow ``P`` image) for every frame of an animation: the colours the renderer paints flat,
-    exactly (``bev.COLOURS``), then the fast octree's colours of the first frame and, when ``frames`` is a
-    sequence, of up to ``samples`` frames spread over it side by side (what labels and anti-aliased edges
-    blend)."""
+def save_gif(paletted: list, path: Path, fps: int) -> None:
+    """Write Pillow palette images (one palette, ``gif_palette``) as the GIF ``path``, atomically."""
+    if not paletted:
+        raise ConfigError(f"{path}: no frames to animate")
+    with atomic_path(path) as tmp:
+        paletted[0].save(tmp, format="GIF", save_all=True, append_images=paletted[1:],
+                         duration=round(1000.0 / fps), loop=0)  # fmt: skip
+
+
+def palette_picks(n: int, samples: int = 12) -> list[int]:
+    """The frames, of ``n``, whose colours make an animation's palette (``gif_palette``): the first and up to
+    ``samples`` spread over the rest, side by side (what labels and anti-aliased edges blend)."""
+    import numpy as np
+
+    if n <= 1:
+        return [0]
+    return [int(k) for k in np.unique(np.linspace(0, n - 1, min(samples, n)).round().astype(int))]
+
+
+def gif_palette(tiles: list):
+    """One palette (a Pillow ``P`` image) for every frame of an animation, of rendered frames ``tiles``
+    (``palette_picks``, the first one first): the colours the renderer paints flat, exactly (``bev.COLOURS``), then
+    the fast octree's colours of the tiles."""
     import numpy as np
     from PIL import Image
 
-    tiles = [np.asarray(first)]
-    if isinstance(frames, Sequence) and len(frames) > 1:
-        picks = np.unique(np.linspace(0, len(frames) - 1, min(samples, len(frames))).round().astype(int))
-        tiles += [renderer.render(frames[int(k)], config)[0] for k in picks if k > 0]
     flat: list[tuple[int, int, int]] = []
     for c in FLAT_COLOURS:  # the BEV's named colours first; a group's colour that close to one is left to it
         if all(np.linalg.norm(np.subtract(c, f)) >= _FLAT_APART for f in flat):
