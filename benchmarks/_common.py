@@ -12,12 +12,19 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_MAPS = Path(os.environ.get("LMMCODRIVE_TEST_MAPS", REPO.parent / "shared" / "maps"))
+SHARED_SCENARIOS = Path(os.environ.get("LMMCODRIVE_TEST_SCENARIOS", SHARED_MAPS.parent / "scenarios"))
 RESULTS = REPO / "benchmarks" / "results"
 
 
 def shared_map(name: str) -> Path | None:
     """Path of a CARLA map in ../shared/maps, or None (the caller prints why it skips)."""
     path = SHARED_MAPS / f"{name}.xodr"
+    return path if path.is_file() else None
+
+
+def shared_scenario(name: str) -> Path | None:
+    """Path of a scenario file in ../shared/scenarios (the dense fleets' demand), or None."""
+    path = SHARED_SCENARIOS / name
     return path if path.is_file() else None
 
 

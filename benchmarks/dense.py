@@ -3,10 +3,13 @@
 The targets of the dense-fleet work, measured in one run: Town10HD with 100 CAVs, Town01 and Town04 with 50,
 Town02 with 30, and ``bigtown`` (the built-in writer, 8 x 6 junction sites 110 m apart, two-lane rows through the
 middle) with 200; demand in proportion to the paper's 10-CAV scenario (N requests at t = 0, then 0..N/2 every
-10 s; 2N request points). Each town also runs 10 CAVs with the paper's demand, the reference for the round-time
-ratio. Per case: delivered (served / requests), collisions, knots (the longest, open at the end), back-offs,
-planner ms per round (median, p90), the ratio of the median to the 10-CAV median of the same town, the largest
-group (median), the mean speed of the fleet (vehicle-km over CAVs x simulated time), wall seconds.
+10 s). The demand and request points of each CARLA town are those of its scenario file in ../shared/scenarios
+(``dense-100-town10hd.yaml``, ``dense-50.yaml``, ``dense-30.yaml``: 200, 150 and 100 request points); ``bigtown``,
+or a town whose file is missing (said so), has 2N points. Each town also runs 10 CAVs with the paper's demand, the
+reference for the round-time ratio. Per case: delivered (served / requests), collisions, knots (the longest, open
+at the end), back-offs, planner ms per round (median, p90), the ratio of the median to the 10-CAV median of the
+same town, the largest group (median), the mean speed of the fleet (vehicle-km over CAVs x simulated time), wall
+seconds.
 
     python benchmarks/dense.py [--methods df,hungarian] [--episodes 1,2] [--duration S] [--time-cap S]
         [--only Town10HD,bigtown] [--jobs N] [--set planner.coupling=joint] [--out results.json]
@@ -24,7 +27,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import yaml
 
-from _common import median, percentile, print_table, shared_map, write_json
+from _common import median, percentile, print_table, shared_map, shared_scenario, write_json
 from lmmcodrive.config import load_config
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.experiment.episode import run_episode
@@ -35,15 +38,29 @@ from lmmcodrive.schedule import make_dispatcher
 
 #: The big generated town of the 200-CAV case.
 BIGTOWN = TownSpec(columns=8, rows=6, block=110.0, wide_row=3)
-#: (town, CAVs, request point separation [m]): the cases; demand in proportion to the fleet.
-CASES = (("Town10HD", 100, 3.0), ("Town01", 50, 4.0), ("Town04", 50, 4.0), ("Town02", 30, 5.0), ("bigtown", 200, 3.0))
+#: (town, CAVs, request point separation [m], scenario file): the cases; demand in proportion to the fleet.
+CASES = (
+    ("Town10HD", 100, 3.0, "dense-100-town10hd.yaml"),
+    ("Town01", 50, 4.0, "dense-50.yaml"),
+    ("Town04", 50, 4.0, "dense-50.yaml"),
+    ("Town02", 30, 5.0, "dense-30.yaml"),
+    ("bigtown", 200, 3.0, None),
+)
 _SCENARIOS: dict = {}
 
 
-def demand(vehicles: int, separation: float) -> dict:
-    """The paper's 10-CAV demand scaled to ``vehicles`` (``../shared/scenarios``' rule)."""
+def demand(vehicles: int, separation: float, scenario: str | None = None) -> dict:
+    """The demand of ``vehicles`` CAVs: the paper's at 10, else the ``demand`` section of the scenario file
+    ``scenario`` of ../shared/scenarios, else the paper's 10-CAV demand scaled to the fleet with 2N request points
+    ``separation`` apart."""
     if vehicles == 10:
         return {}
+    path = shared_scenario(scenario) if scenario else None
+    if path is not None:
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        if (data.get("fleet") or {}).get("vehicles", vehicles) != vehicles:
+            raise SystemExit(f"{path}: a scenario for {data['fleet']['vehicles']} CAVs, not {vehicles}")
+        return dict(data.get("demand") or {})
     return {
         "request_points": 2 * vehicles,
         "point_separation": separation,
@@ -53,12 +70,12 @@ def demand(vehicles: int, separation: float) -> dict:
 
 
 def cell(args: tuple) -> dict:
-    """One episode: (town label, map, CAVs, point separation, method, episode, duration, cap, settings) -> its
-    row."""
-    label, map_name, vehicles, separation, method, episode, duration, time_cap, settings = args
+    """One episode: (town label, map, CAVs, point separation, scenario file, method, episode, duration, cap,
+    settings) -> its row."""
+    label, map_name, vehicles, separation, scenario, method, episode, duration, time_cap, settings = args
     overrides: dict = {section: dict(values) for section, values in settings.items()}
     overrides |= {"map": {"name": map_name}, "fleet": {**overrides.get("fleet", {}), "vehicles": vehicles}}
-    scaled = demand(vehicles, separation) | ({"duration": duration} if duration is not None else {})
+    scaled = demand(vehicles, separation, scenario) | ({"duration": duration} if duration is not None else {})
     overrides["demand"] = {**overrides.get("demand", {}), **scaled}
     if time_cap is not None:
         overrides["episode"] = {**overrides.get("episode", {}), "time_cap": time_cap}
@@ -124,7 +141,9 @@ def main() -> None:
         parser.error(f"--set: {exc}")
     tmp = tempfile.TemporaryDirectory()
     towns = {}
-    for label, _, _ in CASES:
+    for label, _, _, scenario in CASES:
+        if scenario is not None and shared_scenario(scenario) is None:
+            print(f"{label}: no {scenario} in ../shared/scenarios (set LMMCODRIVE_TEST_SCENARIOS); 2N request points")
         if label == "bigtown":
             path = f"{tmp.name}/bigtown.xodr"
             with open(path, "w", encoding="utf-8") as f:
@@ -137,8 +156,8 @@ def main() -> None:
     keep = {t.lower() for t in args.only.split(",")} if args.only else None
     cases = [c for c in CASES if c[0] in towns and (keep is None or c[0].lower() in keep)]
     cells = [
-        (label, towns[label], n, sep, method, int(e), args.duration, args.time_cap, settings)
-        for label, vehicles, sep in cases
+        (label, towns[label], n, sep, scenario, method, int(e), args.duration, args.time_cap, settings)
+        for label, vehicles, sep, scenario in cases
         for n in (vehicles, 10)
         for method in args.methods.split(",")
         for e in args.episodes.split(",")
