@@ -65,6 +65,47 @@ def test_a_car_whose_exit_is_blocked_waits():
     assert JunctionGate(GateRule()).decide(0.0, [crossing], np.zeros(3), beside, np.array([1, 0])) == {}
 
 
+def test_a_standing_car_whose_body_is_on_the_path_through_the_junction_holds_a_car_that_can_still_stop():
+    """Town02, 30 CAVs, DF episode 7: a car stood at its entry with its nose turned into the junction, in the lane
+    an oncoming left-turner had to leave by; the turner was granted (nothing granted crossed its path, and no car
+    stood past its exit), stopped inside facing that nose, and 30 cars knotted behind the two for 376 s."""
+    footprint = (4.8, 2.0)
+    past = np.column_stack((np.full(9, 1.75), np.arange(6.0, 15.0)))  # the way on past the exit, northwards
+    crossing = Crossing(0, 7, 0, len(NORTH), 10.0, NORTH, past)
+    speed = np.zeros(3)
+    across = np.array([[0.5, 0.0, 0.3]])  # car 1 stands in the junction, its body over NORTH (x = 1.75)
+    gate = JunctionGate(GateRule(), footprint=footprint)
+    assert gate.decide(0.0, [crossing], speed, across[:, :2], np.array([1]), across[:, 2]) == {0: 8.0}
+    beside = np.array([[-1.5, 0.0, np.pi / 2]])  # heading north 3.25 m to the west: 1.25 m clear of the path
+    gate = JunctionGate(GateRule(), footprint=footprint)
+    assert gate.decide(0.0, [crossing], speed, beside[:, :2], np.array([1]), beside[:, 2]) == {}
+    # the car itself, a car that can no longer stop (10 m/s, 4 m before its entry), and a gate that knows no
+    # footprint (bodies not counted) go
+    assert (
+        JunctionGate(GateRule(), footprint=footprint).decide(
+            0.0, [crossing], speed, np.array([[1.75, -4.0]]), np.array([0]), np.array([np.pi / 2])
+        )
+        == {}
+    )
+    fast = np.array([10.0, 0.0, 0.0])
+    gate = JunctionGate(GateRule(), footprint=footprint)
+    near = Crossing(0, 7, 0, len(NORTH), 4.0, NORTH, past)
+    assert gate.decide(0.0, [near], fast, across[:, :2], np.array([1]), across[:, 2]) == {}
+    assert JunctionGate(GateRule()).decide(0.0, [crossing], speed, across[:, :2], np.array([1]), across[:, 2]) == {}
+
+
+def test_the_path_obstruction_kernel_measures_from_the_rotated_box():
+    from lmmcodrive.sim.junctions import _path_obstructed
+
+    path = _line((0.0, -10.0), (0.0, 10.0), 41)  # northwards along x = 0
+    for yaw in (0.0, 0.4, np.pi / 2, 2.0):
+        c, s = np.cos(yaw), np.sin(yaw)
+        half = 0.5 * abs(4.8 * c) + 0.5 * abs(2.0 * s)  # the box's half extent across the path (east-west)
+        for gap, hit in ((0.9, True), (1.1, False)):
+            box = np.array([[half + gap, 0.0, yaw]])
+            assert _path_obstructed(path, box, 4.8, 2.0, 1.0) == hit, (yaw, gap)
+
+
 def test_next_crossing_and_held_speeds():
     s = np.arange(40.0)
     xy = np.column_stack((s, np.zeros(40)))

@@ -14,7 +14,9 @@ arrival. The gate does both, each round, before the planners run:
   (cars that enter from the same lane follow each other and do not conflict), or a car stands still within
   ``exit_room`` metres past its exit, on its path (within ``lateral`` of it: not a car waiting at the
   junction's other entries, which a radius around the exit point had also counted, so that two cars waiting
-  beside each other's exits held each other for good once holds were kept; it could not leave);
+  beside each other's exits held each other for good once holds were kept; it could not leave), or the body of
+  a standing car comes within ``clearance`` of its path through the junction (a car standing at its own entry
+  with its nose turned in, say: the car granted past it would stop inside, facing that nose);
 - a car that is not granted holds ``hold_back`` metres before the entry: its target speed brakes to 0 there. A
   car that can no longer stop there at ``brake`` m/s^2 is granted (it is committed); a car held the round before
   stays held while it can still stop short of the entry at ``hold_brake`` m/s^2. The planners track target speeds
@@ -38,8 +40,8 @@ from lmmcodrive.jit import JIT
 
 @dataclass(frozen=True)
 class GateRule:
-    """approach, conflict, exit_room, hold_back, lateral [m]; brake, hold_brake [m/s^2]; stand: a car slower than
-    this [m/s] stands."""
+    """approach, conflict, exit_room, hold_back, lateral, clearance [m]; brake, hold_brake [m/s^2]; stand: a car
+    slower than this [m/s] stands."""
 
     approach: float = 15.0
     conflict: float = 3.0
@@ -50,6 +52,7 @@ class GateRule:
     lag: float = 0.8
     stand: float = 0.5
     lateral: float = 1.5
+    clearance: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -156,14 +159,45 @@ def _exit_blocked(c: Crossing, standing_xy: np.ndarray, standing_ids: np.ndarray
     return bool((np.linalg.norm(standing_xy[:, None] - path[None], axis=-1).min(axis=1) < reach).any())
 
 
+def _obstructed(c: Crossing, boxes: np.ndarray, ids: np.ndarray, footprint: tuple[float, float], rule) -> bool:
+    """Whether the footprint of a standing car other than ``c.car`` (``boxes: (S, 3)`` centre and heading) comes
+    within ``clearance`` of ``c``'s path through the junction."""
+    keep = ids != c.car
+    if not keep.any():
+        return False
+    return _path_obstructed(c.path, boxes[keep], footprint[0], footprint[1], float(rule.clearance))
+
+
+@nb.njit(**JIT)
+def _path_obstructed(path, boxes, length, width, clearance):
+    """``_obstructed``'s test: the distance from each path point to each box (its own frame, the box's half sides
+    off), compiled."""
+    lo_x, lo_y, hi_x, hi_y = path[:, 0].min(), path[:, 1].min(), path[:, 0].max(), path[:, 1].max()
+    reach = clearance + 0.5 * np.hypot(length, width)
+    for k in range(boxes.shape[0]):
+        cx, cy = boxes[k, 0], boxes[k, 1]
+        if cx < lo_x - reach or cx > hi_x + reach or cy < lo_y - reach or cy > hi_y + reach:
+            continue
+        c, s = np.cos(boxes[k, 2]), np.sin(boxes[k, 2])
+        for i in range(path.shape[0]):
+            dx, dy = path[i, 0] - cx, path[i, 1] - cy
+            along = abs(dx * c + dy * s) - 0.5 * length
+            side = abs(-dx * s + dy * c) - 0.5 * width
+            if max(along, 0.0) ** 2 + max(side, 0.0) ** 2 < clearance * clearance:
+                return True
+    return False
+
+
 @dataclass
 class JunctionGate:
     """Grants junctions each round (see the module docstring); ``arrived[(car, junction)]`` is when a car first
-    took part for that junction [s]."""
+    took part for that junction [s]; ``footprint``: the cars' (length, width) [m], for the standing cars' bodies
+    (None: only their positions count)."""
 
     rule: GateRule = field(default_factory=GateRule)
     arrived: dict[tuple[int, int], float] = field(default_factory=dict)
     held: frozenset[int] = frozenset()  # the cars held by the last decision
+    footprint: tuple[float, float] | None = None
 
     def decide(
         self,
@@ -172,13 +206,15 @@ class JunctionGate:
         speed: np.ndarray,
         standing_xy: np.ndarray,
         standing_ids: np.ndarray | None = None,
+        standing_yaw: np.ndarray | None = None,
     ) -> dict:
         """``{car: hold distance ahead [m]}`` for the cars that must stop before their junction.
 
         Args:
             crossings: each taking-part car's next junction (``next_crossing``).
-            speed: ``(N,)`` [m/s] of every car; standing_xy: ``(S, 2)`` positions of cars standing still [m]
-                and ``standing_ids: (S,)`` which cars they are (a car does not block its own exit).
+            speed: ``(N,)`` [m/s] of every car; standing_xy: ``(S, 2)`` positions (footprint centres) of cars
+                standing still [m], ``standing_ids: (S,)`` which cars they are (a car does not block its own
+                exit) and ``standing_yaw: (S,)`` their headings [rad] (with ``footprint``: their bodies).
         """
         rule = self.rule
         live = {(c.car, c.junction) for c in crossings}
@@ -188,6 +224,10 @@ class JunctionGate:
         order = sorted(crossings, key=lambda c: (c.ahead > 0, self.arrived[(c.car, c.junction)], c.ahead))
         granted: dict[int, list[Crossing]] = {}
         holds: dict[int, float] = {}
+        boxes, ids = None, None
+        if self.footprint is not None and standing_yaw is not None and standing_ids is not None and len(standing_xy):
+            boxes = np.column_stack((standing_xy, standing_yaw))
+            ids = np.asarray(standing_ids)
         for c in order:
             stop_at = c.ahead - rule.hold_back
             if c.car in self.held:  # told to stop: held while it can still stop short of the entry
@@ -196,6 +236,8 @@ class JunctionGate:
                 committed = c.ahead <= 0 or speed[c.car] ** 2 / (2 * rule.brake) > stop_at
             blocked = any(_conflict(c, g, rule) for g in granted.get(c.junction, []))
             blocked = blocked or _exit_blocked(c, standing_xy, standing_ids, rule)
+            if not blocked and boxes is not None and not committed:
+                blocked = _obstructed(c, boxes, ids, self.footprint, rule)
             if blocked and not committed:
                 holds[c.car] = max(stop_at, 0.0)
             else:

@@ -102,7 +102,8 @@ class World(BackoffManoeuvres):
         self._replan: set[int] = set()  # vehicles whose task changed this round; new route next round
         self.rejoins = 0  # connectors or new routes for vehicles that stood off their path (sim.recovery)
         self.deadlocks = DeadlockTracker()
-        self.gate = JunctionGate() if config.fleet.junction_gate else None
+        footprint = (config.vehicle.length, config.vehicle.width)
+        self.gate = JunctionGate(footprint=footprint) if config.fleet.junction_gate else None
         self.junction_of: list[np.ndarray | None] = [None] * n
         self.change_rule = ChangeRule() if config.fleet.lane_change_gate else None
         self.changes_of: list[list[tuple[int, int]]] = [[] for _ in range(n)]  # lane-change runs per route
@@ -345,7 +346,8 @@ class World(BackoffManoeuvres):
             if c is not None:
                 crossings.append(c)
         standing = np.flatnonzero(np.abs(self.x[:, 3]) < rule.stand)
-        held = self.gate.decide(self.time, crossings, self.x[:, 3], self.footprint_centres()[standing], standing)
+        centres = self.footprint_centres()[standing]
+        held = self.gate.decide(self.time, crossings, self.x[:, 3], centres, standing, self.x[standing, 2])
         for i, hold in held.items():
             self.holds[i] = min(hold, self.holds.get(i, np.inf))
 
