@@ -117,3 +117,13 @@ def test_name_lookup_in_maps_dir(monkeypatch):
 def test_non_finite_geometry_is_an_error():
     with pytest.raises(MapError, match="non-finite"):
         network_from_xodr(constant_spiral_road(), "spiral", "spiral.xodr")
+
+
+def test_lanes_keep_their_height_and_a_town_with_a_bridge_is_levelled():
+    """The map engine's elevation profile: Town04's road 39 runs over road 47 (11 m up); the built-in town and
+    Town10HD lie at one level."""
+    town04 = load_map(str(shared_map("Town04")))
+    heights = {seg.lane_id.road: seg.z for seg in town04.segments if seg.lane_id.road in (39, 47)}
+    assert heights[39].max() == pytest.approx(11.0, abs=0.1) and np.abs(heights[47]).max() < 0.1
+    assert all(len(seg.z) == len(seg.xy) for seg in town04.segments) and town04.levelled
+    assert not load_map("gridtown").levelled and not load_map(str(shared_map("Town10HD"))).levelled

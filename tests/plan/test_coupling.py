@@ -171,3 +171,27 @@ def test_a_follower_too_close_behind_a_held_car_is_ordered_after_it():
     x0, _, ref = scenario([(0, 0), (6, 0)], [(1, 0), (1, 0)], [9, 2])
     too_fast = classify(x0, _held(ref, 1, 2.0), _all_pairs(2), RULE, held=np.array([False, True]))
     assert too_fast.joint == 1 and len(too_fast.follow) == 0
+
+
+def test_cars_at_different_levels_are_never_coupled():
+    """A bridge over a road: two cars whose paths cross in x, y (the crossing of the test above, both too close
+    to stop) plan jointly at one level and alone when one is 11 m above the other, whatever the grouping said."""
+    x0, U0, ref = scenario([(-9, -1.75), (1.75, -9)], [(1, 0), (0, 1)], [10, 10])
+    groups = (np.array([0, 1]),)
+    for height, together in ((np.array([0.0, 0.5]), True), (np.array([0.0, 11.0]), False)):
+        problem = PlanningProblem(x0, U0, ref, height=height)
+        typed, kinds = couple(problem, groups, RULE)
+        assert (kinds.joint == 1 and [len(g) for g in typed.groups] == [2]) == together
+        assert len(typed.follow) == 0
+        paper, kinds = couple(problem, groups, None)  # every linked pair joint: the link itself goes
+        assert [len(g) for g in paper.groups] == ([2] if together else [1, 1]) and kinds.joint == int(together)
+
+
+def test_same_level_compares_road_heights():
+    from lmmcodrive.maps.network import LEVEL_APART
+    from lmmcodrive.plan.problem import same_level
+
+    pairs = np.array([[0, 1], [0, 2], [1, 2]])
+    height = np.array([0.0, LEVEL_APART - 0.1, 11.0])
+    assert same_level(height, pairs).tolist() == [True, False, False]
+    assert same_level(None, pairs).tolist() == [True, True, True]

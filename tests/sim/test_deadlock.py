@@ -52,3 +52,15 @@ def test_by_default_a_knot_counts_once_it_has_lasted_10_s():
         frames = [(pos, [0.0, 0.0], [30.0, 30.0])] * (seconds + 1) + [(pos, [4.0, 4.0], [30.0, 30.0])]
         _run(tracker, frames)
         assert tracker.summary(float(seconds + 2))["deadlocks"] == count, seconds
+
+
+def test_stalled_cars_on_a_bridge_and_under_it_are_two_knots():
+    tracker = DeadlockTracker(DeadlockRule(min_duration=1.0))
+    centres = np.array([[0.0, 0.0], [5.0, 0.0], [0.0, 4.0], [5.0, 4.0]])  # all within reach in x, y
+    height = np.array([0.0, 0.0, 11.0, 11.0])
+    for t in range(1, 4):
+        tracker.update(float(t), centres, np.zeros(4), np.full(4, 50.0), height)
+    assert sorted(sorted(k.members) for k in tracker.open) == [[0, 1], [2, 3]]
+    one = DeadlockTracker(DeadlockRule(min_duration=1.0))
+    one.update(1.0, centres, np.zeros(4), np.full(4, 50.0))
+    assert [sorted(k.members) for k in one.open] == [[0, 1, 2, 3]]

@@ -268,3 +268,15 @@ def test_the_compiled_path_test_is_the_numpy_one():
         assert _paths_conflict(a, b, 3.0) == want
         answers.append(want)
     assert 0 < sum(answers) < len(answers)
+
+
+def test_a_car_standing_on_another_level_does_not_block():
+    """A car standing on a bridge over the junction (or on the road under a junction on a bridge) is in the way
+    in x, y only."""
+    past = np.column_stack((np.full(9, 1.75), np.arange(6.0, 15.0)))
+    crossing = Crossing(0, 7, 0, len(NORTH), 10.0, NORTH, past)
+    standing = np.array([[0.5, 0.0], [1.75, 9.0]])  # across the path, and past the exit on it
+    for height, holds in ((np.array([0.0, 0.0, 0.0]), {0: 8.0}), (np.array([0.0, 11.0, 11.0]), {})):
+        gate = JunctionGate(GateRule(), footprint=(4.8, 2.0))
+        ids, yaw = np.array([1, 2]), np.array([0.3, np.pi / 2])
+        assert gate.decide(0.0, [crossing], np.zeros(3), standing, ids, yaw, height) == holds

@@ -338,3 +338,40 @@ def test_a_fleet_that_does_not_fit_20_m_apart_starts_closer(town):
     assert len(points) == n and gaps.min() >= 5.8 - 1e-9
     with pytest.raises(ConfigError, match=r"fleet.vehicles: 5000 vehicles do not fit on .*: \d+ fit 5.8 m apart"):
         spawn_points(town, np.random.default_rng(0), 5000, 20.0, 5.8)
+
+
+def test_a_car_on_a_bridge_and_one_on_the_road_under_it_never_meet():
+    """Town04's road 39 runs 11 m over road 47 (at about x = 16, y = -37): cars there cross in x, y but are not a
+    collision, not a knot and not a close pair; two cars at one level in the same place are."""
+    from tests.support import shared_map
+
+    config = apply_overrides(ExperimentConfig(), {"map": {"name": str(shared_map("Town04"))}, "fleet": {"vehicles": 3}})
+    _, world = _world(config)
+    assert world.network.levelled
+    on = {}
+    for seg in world.network.segments:
+        if seg.lane_id.road in (39, 47) and seg.z is not None:
+            d = np.hypot(seg.xy[:, 0] - 16.0, seg.xy[:, 1] + 37.0)
+            j = int(np.argmin(d))
+            if d[j] < 2.0:
+                on.setdefault(seg.lane_id.road, (seg, j))
+    (bridge, jb), (under, ju) = on[39], on[47]
+    world.x[0] = [*bridge.xy[jb], bridge.yaw[jb], 0.0]
+    world.x[1] = [*under.xy[ju], under.yaw[ju], 0.0]
+    world.x[2] = [500.0, 500.0, 0.0, 0.0]
+    height = world.heights()
+    assert height[0] == pytest.approx(bridge.z[jb]) and height[0] > 9.0 and abs(height[1]) < 1.0
+    assert world.min_gap() > 100.0  # the pair crossing is not a gap
+    world.U[:] = 0.0
+    world.execute(IndependentPlanner(config.planner, config.vehicle).plan(world.planning_problem()))
+    assert world.collisions.events == []
+    world.x[2] = world.x[0]  # now a car at the bridge's level in the same place
+    world.execute(IndependentPlanner(config.planner, config.vehicle).plan(world.planning_problem()))
+    assert [e[1:] for e in world.collisions.events] == [(0, 2)]
+
+
+def test_a_flat_town_has_no_heights_to_tell_apart():
+    config = small_config(fleet={"vehicles": 2})
+    _, world = _world(config)
+    assert not world.network.levelled and world.planning_problem().height is None
+    assert (world.heights() == 0).all()

@@ -20,7 +20,7 @@ from lmmcodrive.lmm.session import LMMSession, empty_metrics
 from lmmcodrive.plan import kernels
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.coupling import CouplingRule, couple
-from lmmcodrive.plan.problem import Planner
+from lmmcodrive.plan.problem import Planner, same_level
 from lmmcodrive.schedule import Dispatcher, validate_assignment
 from lmmcodrive.sim.demand import generate_requests
 from lmmcodrive.sim.metrics import summarize
@@ -72,12 +72,14 @@ def close_pairs(
     margin: float,
     orient: np.ndarray | None = None,
     follow: np.ndarray | None = None,
+    height: np.ndarray | None = None,
 ) -> tuple[int, int]:
     """The pairs of vehicles that come within the collision margin (``l < margin`` for either circle, either
     order) in the ``steps`` executed states of this round's plans, and how many of them were coordinated (in one
     group, or one following the other: ``follow``, ``plan.coupling``): the grouping's recall is their ratio
     (``groups`` None: every vehicle planned alone). ``orient``: the footprint orientations of the plan's states
-    (``RefWindow.orient``; -1 for a car planned flipped while it reverses)."""
+    (``RefWindow.orient``; -1 for a car planned flipped while it reverses); ``height``: each row's road height
+    (a pair at different levels is never close: ``plan.problem.same_level``)."""
     n = len(X)
     if n < 2:
         return 0, 0
@@ -88,6 +90,9 @@ def close_pairs(
     if not near.any():
         return 0, 0
     pairs = np.column_stack((a[near], b[near]))
+    pairs = pairs[same_level(height, pairs)]
+    if not len(pairs):
+        return 0, 0
     low = pair_values(states, pairs, orient=orient).min(axis=(1, 2)) < margin
     pairs = pairs[low]
     if not len(pairs):
@@ -179,6 +184,7 @@ def run_episode(
             config.planner.collision_margin,
             problem.ref.orient,
             problem.follow,
+            problem.height,
         )
         if frames is not None:
             frames.add_round(world, active, problem, result)

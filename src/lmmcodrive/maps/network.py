@@ -22,6 +22,10 @@ import numpy as np
 from lmmcodrive.errors import MapError
 from lmmcodrive.jit import JIT
 
+#: Two cars whose roads lie at least this far apart in height [m] never meet: one crosses a bridge over the other's
+#: road (Town04's road 39 runs 11 m over road 47). Cars on one road, up a 15 % grade, are 1.5 m apart over 10 m.
+LEVEL_APART = 3.0
+
 
 class LaneId(NamedTuple):
     """OpenDRIVE identity of a lane segment: road id, lane-section index, lane id (negative = right of centre)."""
@@ -75,6 +79,8 @@ class LaneSegment:
         left_neighbour, right_neighbour: index of the adjacent same-direction driving lane a vehicle may change
             into (marking crossable and the map permits it), else -1.
         is_rightmost: no same-direction driving lane to the right: the kerb lane, where passengers wait.
+        z: the centreline's height ``(K,)`` [m] (None: 0 all along): a bridge and the road under it cross in
+            ``xy`` but never meet (``LEVEL_APART``).
     """
 
     index: int
@@ -91,6 +97,7 @@ class LaneSegment:
     left_neighbour: int = -1
     right_neighbour: int = -1
     is_rightmost: bool = True
+    z: np.ndarray | None = None
 
     @property
     def length(self) -> float:
@@ -159,6 +166,16 @@ class RoadNetwork:
     def junction_ids(self) -> frozenset[int]:
         """Ids of the junctions that lanes pass through."""
         return frozenset(seg.junction_id for seg in self.segments if seg.is_junction)
+
+    @cached_property
+    def levelled(self) -> bool:
+        """Whether its lanes lie at heights ``LEVEL_APART`` or more apart (a bridge, a ramp onto one): only then do
+        the cars' heights tell pairs apart (``World.heights``)."""
+        zs = [seg.z for seg in self.segments if seg.z is not None and len(seg.z)]
+        if not zs:
+            return False
+        z = np.concatenate(zs)
+        return float(z.max() - z.min()) >= LEVEL_APART
 
     @cached_property
     def bounds(self) -> tuple[float, float, float, float]:

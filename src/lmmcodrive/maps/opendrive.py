@@ -170,6 +170,7 @@ def _segment(index: int, wps: list, successors: tuple[int, ...], keys: dict[Lane
         left_neighbour=left if left_ok else -1,
         right_neighbour=right if right_ok else -1,
         is_rightmost=right < 0,
+        z=np.array([w.transform.location.z for w in wps]),
     )
 
 

@@ -29,7 +29,7 @@ from lmmcodrive.plan import admm, centralized, ilqr
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.coupling import worst_case
 from lmmcodrive.plan.dynamics import rollout_applied
-from lmmcodrive.plan.problem import PlanningProblem, PlanResult, vehicle_params
+from lmmcodrive.plan.problem import PlanningProblem, PlanResult, same_level, vehicle_params
 
 
 def admm_settings(config: PlannerConfig, vehicle: VehicleConfig | None = None) -> admm.ADMMSettings:
@@ -317,6 +317,7 @@ class ADMMPlanner(_GroupPlanner):
         n = len(problem.x0)
         orient = problem.ref.orient
         pairs = touching_pairs(result.X, orient, self.vehicle, steps=self.config.execute)  # what is executed
+        pairs = pairs[same_level(problem.height, pairs)]  # a car on a bridge passes over the road under it
         if not len(pairs) or not problem.groups:
             return result
         label = np.full(n, -1)

@@ -50,7 +50,7 @@ from lmmcodrive.config import PlannerConfig, VehicleConfig
 from lmmcodrive.graphs import all_pairs, components, groups_of, longest_path_levels, strong_components
 from lmmcodrive.plan import kernels
 from lmmcodrive.plan.collision import EllipseModel, stand_off
-from lmmcodrive.plan.problem import PlanningProblem
+from lmmcodrive.plan.problem import PlanningProblem, same_level
 from lmmcodrive.plan.reference import RefWindow
 
 
@@ -245,11 +245,17 @@ def worst_case(x0: np.ndarray, ref: RefWindow, steps: int, dt: float, taus: np.n
 
 def couple(problem: PlanningProblem, groups: tuple[np.ndarray, ...], rule: CouplingRule | None):
     """The round's problem with the groups of a grouping, classified by ``rule`` into joint groups and one-way
-    couplings (None: every linked pair joint, as the paper plans them), and the ``Coupling``."""
+    couplings (None: every linked pair joint, as the paper plans them), and the ``Coupling``. A linked pair at
+    different levels (a bridge and the road under it: ``plan.problem.same_level``) is not coupled at all."""
+    pairs = candidate_pairs(groups)
+    level = same_level(problem.height, pairs)
     if rule is None:
-        joint = len(candidate_pairs(groups))
-        return replace(problem, groups=groups), Coupling(groups, np.zeros((0, 2), dtype=int), joint, 0)
+        if not level.all():  # the groups again, as the components of the pairs that stay linked
+            pairs = pairs[level]
+            _, labels = components(len(problem.x0), pairs)
+            groups = tuple(groups_of(labels))
+        return replace(problem, groups=groups), Coupling(groups, np.zeros((0, 2), dtype=int), len(pairs), 0)
     held = np.zeros(len(problem.x0), dtype=bool)
     held[problem.stops[:, 0].astype(int)] = True
-    coupling = classify(problem.x0, problem.ref, candidate_pairs(groups), rule, held)
+    coupling = classify(problem.x0, problem.ref, pairs[level], rule, held)
     return replace(problem, groups=coupling.groups, follow=coupling.follow, levels=coupling.levels), coupling

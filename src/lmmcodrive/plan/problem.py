@@ -15,6 +15,7 @@ from typing import Protocol
 import numpy as np
 
 from lmmcodrive.config import VehicleConfig
+from lmmcodrive.maps.network import LEVEL_APART
 from lmmcodrive.plan.dynamics import VehicleParams
 from lmmcodrive.plan.reference import RefWindow
 
@@ -28,7 +29,8 @@ class PlanningProblem:
     ``stops: (S, 4)``, stop lines: a row that must not pass a point this round (a junction or lane-change hold)
     and the pose ``(x, y, yaw)`` of a standing car just beyond it, which a planner that takes obstacles keeps the
     row clear of where the row is planned alone (``plan.cooperative``), as a traffic simulator stops a car at a
-    red light behind a virtual standing leader."""
+    red light behind a virtual standing leader; ``height: (N,)``, the height of each row's road [m] (None: one
+    level), which tells a car on a bridge from one on the road under it (``same_level``)."""
 
     x0: np.ndarray
     U0: np.ndarray
@@ -37,6 +39,7 @@ class PlanningProblem:
     follow: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=int))
     levels: np.ndarray | None = None
     stops: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    height: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -73,3 +76,12 @@ def shift_inputs(U: np.ndarray, executed: int) -> np.ndarray:
     if executed >= U.shape[1]:
         return np.repeat(U[:, -1:], U.shape[1], axis=1)
     return np.concatenate([U[:, executed:], np.repeat(U[:, -1:], executed, axis=1)], axis=1)
+
+
+def same_level(height: np.ndarray | None, pairs: np.ndarray) -> np.ndarray:
+    """Whether the cars of each pair ``(P, 2)`` of rows drive at one level: their roads' heights (``height``,
+    None: all at one) less than ``maps.network.LEVEL_APART`` apart; a pair that is not never meets."""
+    pairs = np.asarray(pairs, dtype=int).reshape(-1, 2)
+    if height is None:
+        return np.ones(len(pairs), dtype=bool)
+    return np.abs(height[pairs[:, 0]] - height[pairs[:, 1]]) < LEVEL_APART

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lmmcodrive.graphs import components
+from lmmcodrive.maps.network import LEVEL_APART
 
 
 @dataclass(frozen=True)
@@ -54,12 +55,15 @@ class DeadlockTracker:
     closed: list[Knot] = field(default_factory=list)
     _next_id: int = 0
 
-    def update(self, time: float, centres: np.ndarray, speed: np.ndarray, route_left: np.ndarray) -> None:
-        """One round: ``centres: (N, 2)`` [m], ``speed: (N,)`` [m/s], ``route_left: (N,)`` [m] (NaN: no route)."""
+    def update(self, time: float, centres: np.ndarray, speed: np.ndarray, route_left: np.ndarray, height=None) -> None:
+        """One round: ``centres: (N, 2)`` [m], ``speed: (N,)`` [m/s], ``route_left: (N,)`` [m] (NaN: no route),
+        ``height: (N,)`` of each car's road [m] (None: one level; cars on a bridge and under it are not near)."""
         stalled = np.flatnonzero((speed < self.rule.speed) & (np.nan_to_num(route_left) > self.rule.route_left))
         knots: list[frozenset[int]] = []
         if len(stalled):
             d = np.linalg.norm(centres[stalled, None] - centres[None, stalled], axis=-1)
+            if height is not None:
+                d[np.abs(height[stalled, None] - height[None, stalled]) >= LEVEL_APART] = np.inf
             a, b = np.nonzero(np.triu(d <= self.rule.reach, k=1))
             n, labels = components(len(stalled), np.column_stack((a, b)))
             knots = [frozenset(int(stalled[k]) for k in np.flatnonzero(labels == g)) for g in range(n)]

@@ -36,6 +36,7 @@ import numba as nb
 import numpy as np
 
 from lmmcodrive.jit import JIT
+from lmmcodrive.maps.network import LEVEL_APART
 
 
 @dataclass(frozen=True)
@@ -207,6 +208,7 @@ class JunctionGate:
         standing_xy: np.ndarray,
         standing_ids: np.ndarray | None = None,
         standing_yaw: np.ndarray | None = None,
+        height: np.ndarray | None = None,
     ) -> dict:
         """``{car: hold distance ahead [m]}`` for the cars that must stop before their junction.
 
@@ -214,7 +216,9 @@ class JunctionGate:
             crossings: each taking-part car's next junction (``next_crossing``).
             speed: ``(N,)`` [m/s] of every car; standing_xy: ``(S, 2)`` positions (footprint centres) of cars
                 standing still [m], ``standing_ids: (S,)`` which cars they are (a car does not block its own
-                exit) and ``standing_yaw: (S,)`` their headings [rad] (with ``footprint``: their bodies).
+                exit) and ``standing_yaw: (S,)`` their headings [rad] (with ``footprint``: their bodies);
+                ``height: (N,)`` each car's road height [m] (None: one level): a car standing on a road under a
+                bridge, or on it, does not block the other level.
         """
         rule = self.rule
         live = {(c.car, c.junction) for c in crossings}
@@ -235,9 +239,15 @@ class JunctionGate:
             else:
                 committed = c.ahead <= 0 or speed[c.car] ** 2 / (2 * rule.brake) > stop_at
             blocked = any(_conflict(c, g, rule) for g in granted.get(c.junction, []))
-            blocked = blocked or _exit_blocked(c, standing_xy, standing_ids, rule)
-            if not blocked and boxes is not None and not committed:
-                blocked = _obstructed(c, boxes, ids, self.footprint, rule)
+            sxy, sids, cboxes, cids = standing_xy, standing_ids, boxes, ids
+            if height is not None and standing_ids is not None and len(standing_xy):
+                level = np.abs(height[np.asarray(standing_ids)] - height[c.car]) < LEVEL_APART
+                sxy, sids = standing_xy[level], np.asarray(standing_ids)[level]
+                if boxes is not None:
+                    cboxes, cids = boxes[level], ids[level]
+            blocked = blocked or _exit_blocked(c, sxy, sids, rule)
+            if not blocked and cboxes is not None and not committed:
+                blocked = _obstructed(c, cboxes, cids, self.footprint, rule)
             if blocked and not committed:
                 holds[c.car] = max(stop_at, 0.0)
             else:

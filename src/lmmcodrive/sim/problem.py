@@ -54,6 +54,7 @@ class PlanView:
         holds: vehicle -> metres along its route ahead at which it must stand this round.
         knot: each vehicle's knot id while one of its cars reverses, -1 otherwise ``(N,)`` (``plan.admm``); None
             while no car reverses.
+        height: each vehicle's road height ``(N,)`` [m] (``World.heights``; None: all at one level).
     """
 
     index: np.ndarray
@@ -65,6 +66,7 @@ class PlanView:
     reversing: np.ndarray
     holds: dict[int, float]
     knot: np.ndarray | None = None
+    height: np.ndarray | None = None
 
 
 def target_speeds(view: PlanView, i: int, rule: GateRule) -> np.ndarray:
@@ -169,4 +171,6 @@ def build_problem(view: PlanView, p: PlannerConfig, v: VehicleConfig, rule: Gate
         ref = dataclasses.replace(ref, knot=view.knot[index])
     x = view.x[index]  # a copy
     x = np.where(view.reversing[index, None], flip_states(x), x) if view.reversing.any() else x
-    return PlanningProblem(x, view.U[index].copy(), ref, stops=np.array(stops, dtype=float).reshape(-1, 4))
+    height = view.height[index] if view.height is not None else None
+    stops = np.array(stops, dtype=float).reshape(-1, 4)
+    return PlanningProblem(x, view.U[index].copy(), ref, stops=stops, height=height)

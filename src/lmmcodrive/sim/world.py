@@ -23,7 +23,7 @@ import numpy as np
 from lmmcodrive.config import WorldConfig
 from lmmcodrive.errors import RouteError
 from lmmcodrive.geometry import boxes_overlap
-from lmmcodrive.maps.network import LanePoint, RoadNetwork
+from lmmcodrive.maps.network import LEVEL_APART, LanePoint, RoadNetwork
 from lmmcodrive.pathfit import drivable_route
 from lmmcodrive.plan import kernels
 from lmmcodrive.plan.problem import PlanningProblem, PlanResult, shift_inputs
@@ -98,6 +98,7 @@ class World(BackoffManoeuvres):
         self._pairs = np.triu_indices(n, k=1)
         self._overlap = np.zeros(len(self._pairs[0]), dtype=bool)
         self._lanes_at = (np.full((n, 3), np.nan), np.zeros((n, 3), dtype=int))  # the poses and lanes last seen
+        self._heights_at = (np.full((n, 3), np.nan), np.zeros(n))  # the poses and road heights last seen
         self._window_start = np.zeros(n, dtype=int)
         self._replan: set[int] = set()  # vehicles whose task changed this round; new route next round
         self.rejoins = 0  # connectors or new routes for vehicles that stood off their path (sim.recovery)
@@ -318,6 +319,24 @@ class World(BackoffManoeuvres):
             seen[moved] = self.x[moved, :3]
         return lanes.copy()
 
+    def heights(self) -> np.ndarray:
+        """The height ``(N,)`` [m] of each car's road where it is: of the nearest point of the lane it is on
+        (``Router.project_segments``, by position and heading, for the cars that moved since last asked), so that
+        a car on a bridge and one on the road under it are told apart (``plan.problem.same_level``); zeros on a
+        map whose lanes lie at one level (``RoadNetwork.levelled``)."""
+        seen, height = self._heights_at
+        if not self.network.levelled:
+            return height.copy()
+        moved = np.flatnonzero(~np.all(self.x[:, :3] == seen, axis=1))
+        if len(moved):
+            on = self.router.project_segments(self.x[moved, :2], self.x[moved, 2])
+            for i, k in zip(moved.tolist(), on, strict=True):
+                seg = self.network.segments[int(k)]
+                if seg.z is not None:
+                    height[i] = seg.z[int(np.argmin(np.sum((seg.xy - self.x[i, :2]) ** 2, axis=1)))]
+            seen[moved] = self.x[moved, :3]
+        return height.copy()
+
     # -- planning and execution -----------------------------------------------------------------------------
 
     @property
@@ -347,7 +366,8 @@ class World(BackoffManoeuvres):
                 crossings.append(c)
         standing = np.flatnonzero(np.abs(self.x[:, 3]) < rule.stand)
         centres = self.footprint_centres()[standing]
-        held = self.gate.decide(self.time, crossings, self.x[:, 3], centres, standing, self.x[standing, 2])
+        height = self.heights() if self.network.levelled else None
+        held = self.gate.decide(self.time, crossings, self.x[:, 3], centres, standing, self.x[standing, 2], height)
         for i, hold in held.items():
             self.holds[i] = min(hold, self.holds.get(i, np.inf))
 
@@ -397,7 +417,10 @@ class World(BackoffManoeuvres):
             for i, m in self.manoeuvres.items():
                 if m.reversing:
                     knot[[i, *m.conflicts]] = m.knot
-        return PlanView(idx, self.x, self.U, self.routes, self.speeds, self.progress, self.reversing, self.holds, knot)
+        height = self.heights() if self.network.levelled else None
+        return PlanView(
+            idx, self.x, self.U, self.routes, self.speeds, self.progress, self.reversing, self.holds, knot, height
+        )
 
     def planning_problem(self) -> PlanningProblem:
         """The MPC problem of the active vehicles (rows in the order of ``active``): ``build_problem`` of this
@@ -437,7 +460,8 @@ class World(BackoffManoeuvres):
         self.U[idx] = shift_inputs(plan.U, steps)
         self.time = round(self.time + steps * dt, 9)
         self._update_progress(idx)
-        self.deadlocks.update(self.time, self.footprint_centres(), np.abs(self.x[:, 3]), self.route_left())
+        height = self.heights() if self.network.levelled else None
+        self.deadlocks.update(self.time, self.footprint_centres(), np.abs(self.x[:, 3]), self.route_left(), height)
         for i in sorted(changed):
             self._on_event(i)
         if self.backoff is not None:
@@ -545,11 +569,16 @@ class World(BackoffManoeuvres):
         return out
 
     def min_gap(self) -> float:
-        """The smallest distance between two footprint centres now [m] (inf with fewer than two vehicles)."""
+        """The smallest distance between two footprint centres of cars at one level now [m] (inf with fewer than
+        two vehicles)."""
         if len(self._pairs[0]) == 0:
             return math.inf
         c = self.footprint_centres()
-        return float(np.linalg.norm(c[self._pairs[0]] - c[self._pairs[1]], axis=1).min())
+        gaps = np.linalg.norm(c[self._pairs[0]] - c[self._pairs[1]], axis=1)
+        if self.network.levelled:
+            height = self.heights()
+            gaps[np.abs(height[self._pairs[0]] - height[self._pairs[1]]) >= LEVEL_APART] = np.inf
+        return float(gaps.min())
 
     def footprint_centres(self) -> np.ndarray:
         """Footprint centres ``(N, 2)`` [m] (the state is the rear axle)."""
@@ -565,6 +594,9 @@ class World(BackoffManoeuvres):
         c = states[..., :2] + off * np.stack((np.cos(states[..., 2]), np.sin(states[..., 2])), axis=-1)
         a, b = self._pairs
         distance = np.linalg.norm(c[:, a] - c[:, b], axis=-1)  # (S, P)
+        if self.network.levelled:  # a car on a bridge passes over the road under it
+            height = self.heights()
+            distance[:, np.abs(height[a] - height[b]) >= LEVEL_APART] = np.inf
         # Boxes whose centres are farther apart than their diagonal cannot touch: only the others are tested.
         step, near = np.nonzero(distance <= math.hypot(v.length, v.width) + 1e-6)
         overlap = np.zeros(distance.shape, dtype=bool)
