@@ -186,20 +186,30 @@ class Aside:
             self.proc.start()
 
     def wait(self) -> None:
-        if self.proc is not None:
-            self.proc.join()
-            code, self.proc = self.proc.exitcode, None
-            if code == 0:
-                return
-            log.warning("%s: its process ended with status %s; made here instead", self.label, code)
-        self.fn(*self.args)
+        proc, self.proc = self.proc, None
+        if proc is None or not _ended_well(proc, self.label):
+            self.fn(*self.args)
 
     def cancel(self) -> None:
         """Stop the process, if one runs (the run it works for is being discarded)."""
         if self.proc is not None:
-            self.proc.terminate()
-            self.proc.join()
+            _stop(self.proc)
             self.proc = None
+
+
+def _ended_well(proc, label: str) -> bool:
+    """Join the forked process ``proc``: whether it ended with status 0 (else a warning that its work is made here
+    instead, as ``Aside.wait`` and ``Feed.wait`` then do)."""
+    proc.join()
+    if proc.exitcode == 0:
+        return True
+    log.warning("%s: its process ended with status %s; made here instead", label, proc.exitcode)
+    return False
+
+
+def _stop(proc) -> None:
+    proc.terminate()
+    proc.join()
 
 
 class Helper:
@@ -370,13 +380,9 @@ class Feed:
         """Wait for the product (made here if the process did not make it; ``finish`` first)."""
         if self.fargs is None:
             raise RuntimeError(f"{self.label}: wait() before finish()")
-        if self.proc is not None:
-            self.proc.join()
-            code, self.proc = self.proc.exitcode, None
-            if code == 0:
-                return
-            log.warning("%s: its process ended with status %s; made here instead", self.label, code)
-        self.fallback(*self.fargs)
+        proc, self.proc = self.proc, None
+        if proc is None or not _ended_well(proc, self.label):
+            self.fallback(*self.fargs)
 
     def close(self) -> None:
         """Stop the process, if one runs (the run it works for failed); idempotent."""
@@ -384,8 +390,7 @@ class Feed:
             os.close(self.fd)
             self.fd = None
         if self.proc is not None:
-            self.proc.terminate()
-            self.proc.join()
+            _stop(self.proc)
             self.proc = None
 
     def _flush(self) -> None:
