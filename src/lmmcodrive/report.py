@@ -492,7 +492,7 @@ def draw_plot(path: str, kind: str, data: dict) -> None:
     fig = _FIGURES[kind](plt, **data)
     fig.tight_layout()
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=110)  # tight_layout fits it: a cropping pass costs a second draw
     plt.close(fig)
     Path(path).write_bytes(buf.getvalue())
 
@@ -512,7 +512,7 @@ def warm_plots(before=None, args: tuple = ()) -> None:
 
     fig = _timing_figure(plt, [("warm-up", [0.0, 1.0], [1.0, 2.0])])
     fig.tight_layout()
-    fig.savefig(io.BytesIO(), format="png", dpi=110, bbox_inches="tight")
+    fig.savefig(io.BytesIO(), format="png", dpi=110)
     plt.close(fig)
 
 
