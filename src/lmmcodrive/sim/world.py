@@ -337,6 +337,10 @@ class World(BackoffManoeuvres):
             seen[moved] = self.x[moved, :3]
         return height.copy()
 
+    def _levels(self) -> np.ndarray | None:
+        """``heights`` on a map whose lanes lie at several levels, else None (one level: nothing to tell apart)."""
+        return self.heights() if self.network.levelled else None
+
     # -- planning and execution -----------------------------------------------------------------------------
 
     @property
@@ -366,7 +370,7 @@ class World(BackoffManoeuvres):
                 crossings.append(c)
         standing = np.flatnonzero(np.abs(self.x[:, 3]) < rule.stand)
         centres = self.footprint_centres()[standing]
-        height = self.heights() if self.network.levelled else None
+        height = self._levels()
         held = self.gate.decide(self.time, crossings, self.x[:, 3], centres, standing, self.x[standing, 2], height)
         for i, hold in held.items():
             self.holds[i] = min(hold, self.holds.get(i, np.inf))
@@ -417,7 +421,7 @@ class World(BackoffManoeuvres):
             for i, m in self.manoeuvres.items():
                 if m.reversing:
                     knot[[i, *m.conflicts]] = m.knot
-        height = self.heights() if self.network.levelled else None
+        height = self._levels()
         return PlanView(
             idx, self.x, self.U, self.routes, self.speeds, self.progress, self.reversing, self.holds, knot, height
         )
@@ -460,7 +464,7 @@ class World(BackoffManoeuvres):
         self.U[idx] = shift_inputs(plan.U, steps)
         self.time = round(self.time + steps * dt, 9)
         self._update_progress(idx)
-        height = self.heights() if self.network.levelled else None
+        height = self._levels()
         self.deadlocks.update(self.time, self.footprint_centres(), np.abs(self.x[:, 3]), self.route_left(), height)
         for i in sorted(changed):
             self._on_event(i)
