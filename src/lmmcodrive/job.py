@@ -136,7 +136,7 @@ def run_job(
         if spec.report and spec.executor == "serial" and cells[0].config.render.record:
             # the first cell's frames are rendered on the idle core as its episode records them
             scenario = scenarios.get(scenario_key(cells[0].config)) or build_scenario(cells[0].config)
-            feed = animate_as_recorded(run_dir, cells[0].name, scenario.network)
+            feed = animate_as_recorded(run_dir, cells[0].name, scenario.network, cells[0].config.render.fps)
         if spec.executor != "serial" and runtime is not None:
             runtime.close()  # the workers open their own
             runtime = None

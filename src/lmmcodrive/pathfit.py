@@ -21,7 +21,6 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-import osqp
 from scipy import sparse
 
 from lmmcodrive.config import RoutingConfig, VehicleConfig
@@ -80,6 +79,8 @@ def _stretches(too_tight: np.ndarray, s: np.ndarray, span: float) -> list[tuple[
 def _fit_stretch(xy: np.ndarray, normal: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Offsets ``(K,)`` [m] along ``normal`` of the minimum-curvature path through ``xy: (K, 2)`` within
     ``[lo, hi]`` (end offsets zero)."""
+    import osqp  # 26 ms with the jinja2 it loads, paid only on a map with a turn tighter than the car steers
+
     n = len(xy)
     d = np.zeros(n)
     lo, hi = lo.copy(), hi.copy()

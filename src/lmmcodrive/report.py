@@ -30,7 +30,7 @@ from lmmcodrive.experiment.tables import NAMES, method_label
 from lmmcodrive.files import read_json, read_jsonl, read_rows, read_yaml, write_text
 from lmmcodrive.lmm.integrator import schedule_prompt
 from lmmcodrive.maps import load_map
-from lmmcodrive.render.animate import gif_palette, palette_picks, save_gif, write_animation
+from lmmcodrive.render.animate import GifFrames, gif_palette, write_animation
 from lmmcodrive.render.bev import BEVConfig, BEVRenderer
 from lmmcodrive.viewer import recorded_cells, viewable, write_viewer
 
@@ -525,29 +525,32 @@ def animate_aside(run_dir: Path, cells: list[str]) -> Aside | None:
     return Aside(write_animation_of, (str(run_dir), recorded[0]), "the report's animation")
 
 
-def animate_as_recorded(run_dir: Path, cell: str, network) -> Feed | None:
-    """The report's animation of ``cell`` (the first cell of a serial run, on the map ``network``) rendered in
-    another process while the cell runs, from the frames its episode sends (``experiment.runner.Feed``; ``finish``
-    it after the cell, then ``wait``); None when the animation exists already."""
+def animate_as_recorded(run_dir: Path, cell: str, network, fps: int) -> Feed | None:
+    """The report's animation of ``cell`` (the first cell of a serial run, on the map ``network``, at ``fps``
+    frames a second: its ``render.fps``) made in another process while the cell runs, from the frames its episode
+    sends (``experiment.runner.Feed``; ``finish`` it after the cell, then ``wait``); None when the animation exists
+    already."""
     if RunFiles(run_dir).animation.is_file():
         return None
-    return Feed(_LiveAnimation, (network,), write_animation_of, "the report's animation")
+    return Feed(_LiveAnimation, (network, fps), write_animation_of, "the report's animation")
 
 
 class _LiveAnimation:
     """``animate_as_recorded``'s consumer: the same animation as ``write_animation_of`` makes of the frames file,
-    rendered as the frames come. The episode's length, and so the stride (every k-th frame, ``ANIMATION_FRAMES``
-    at most), is known only at its end: a frame is rendered when it comes if the animation would show it were the
-    episode to end then, a frame that a longer episode's stride leaves out is dropped, and the frames its stride
-    shows that were not rendered are rendered at the end (a 557-frame episode renders 428 frames for 279 shown,
-    on a core the episode leaves idle)."""
+    rendered, mapped onto the palette and encoded as the frames come (``render.animate.GifFrames``). The episode's
+    length, and so the stride (every k-th frame, ``ANIMATION_FRAMES`` at most), is known only at its end: a frame
+    is rendered when it comes if the animation would show it were the episode to end then, a frame that a longer
+    episode's stride leaves out is dropped (and the frames kept are encoded again, each against its new
+    predecessor), and the frames its stride shows that were not rendered are rendered
+    at the end (a 557-frame episode renders 428 frames for 279 shown, on a core the episode leaves idle)."""
 
-    def __init__(self, network) -> None:
+    def __init__(self, network, fps: int) -> None:
         self.network = network
+        self.fps = fps
         self.config = BEVConfig(width=ANIMATION_SIZE, height=ANIMATION_SIZE, font_size=10)
         self.renderer = BEVRenderer()
         self.frames: list = []
-        self.images: dict[int, object] = {}  # frame number -> rendered RGB array
+        self.gif: GifFrames | None = None
         self.stride = 1
 
     def add(self, snapshot) -> None:
@@ -556,25 +559,28 @@ class _LiveAnimation:
         stride = _stride(k + 1)
         if stride != self.stride:  # a longer episode: the frames its stride leaves out are dropped
             self.stride = stride
-            self.images = {j: im for j, im in self.images.items() if j % stride == 0}
+            self.gif.drop(lambda j: j % stride == 0)
+            self.gif.chain(sorted(self.gif.frames))  # each kept frame after its new predecessor
         if k % stride == 0:
-            self.images[k] = self._render(k)
+            self._add(k)
 
     def finish(self, run_dir: str, cell: str) -> None:
-        from PIL import Image
-
         if not self.frames:
             raise ConfigError(f"{cell}: no frames came to animate")
         stride = _stride(len(self.frames))
         shown = range(0, len(self.frames), stride)
-        rgb = [self.images[k] if k in self.images else self._render(k) for k in shown]
-        palette = gif_palette([rgb[j] for j in palette_picks(len(rgb))])
-        paletted = [Image.fromarray(im).quantize(palette=palette, dither=Image.Dither.NONE) for im in rgb]
-        save_gif(paletted, RunFiles(run_dir).animation, read_cell_config(run_dir, cell).render.fps)
+        for k in shown:
+            if k not in self.gif.frames:
+                self._add(k)
+        self.gif.save(RunFiles(run_dir).animation, shown)
         _animation_note(Path(run_dir), cell, stride)
 
-    def _render(self, k: int):
-        return self.renderer.render(self.frames[k], self.config)[0]
+    def _add(self, k: int) -> None:
+        rgb = self.renderer.render(self.frames[k], self.config)[0]
+        if self.gif is None:
+            self.gif = GifFrames(gif_palette(rgb), self.fps)
+        before = max((j for j in self.gif.frames if j < k), default=None)
+        self.gif.add(k, self.gif.indices(rgb), before)
 
 
 def _stride(n: int) -> int:

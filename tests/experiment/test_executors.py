@@ -493,7 +493,7 @@ def test_a_serial_run_animates_its_first_cell_as_it_runs_and_the_same_as_from_it
     experiment = experiment_from_dict({**GRID, "base": base, "grid": {"methods": ["df", "fcfs"]}})
     write_run_metadata(tmp_path, experiment.base, "lmmcodrive run", {})
     first = experiment.cells()[0]
-    feed = animate_as_recorded(tmp_path, first.name, build_scenario(first.config).network)
+    feed = animate_as_recorded(tmp_path, first.name, build_scenario(first.config).network, first.config.render.fps)
     with caplog.at_level("WARNING"):
         run_experiment(experiment, tmp_path, Execution(executor="serial", feed=(first.name, feed)))
         assert feed.fargs == (str(tmp_path), first.name)  # finished after its cell, while the next one ran
@@ -501,7 +501,7 @@ def test_a_serial_run_animates_its_first_cell_as_it_runs_and_the_same_as_from_it
     assert "made here instead" not in caplog.text  # made in the feed's process
     streamed = (tmp_path / "animation.gif").read_bytes()
     note = (tmp_path / "plots" / "animation.json").read_text()
-    assert json.loads(note)["stride"] == 6 and animate_as_recorded(tmp_path, first.name, None) is None  # exists
+    assert json.loads(note)["stride"] == 6 and animate_as_recorded(tmp_path, first.name, None, 10) is None  # exists
     (tmp_path / "animation.gif").unlink()
     write_animation_of(str(tmp_path), first.name)  # from the frames file, as the report would
     assert streamed == (tmp_path / "animation.gif").read_bytes()

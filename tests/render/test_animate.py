@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import imageio.v2 as imageio
 import numpy as np
+import pytest
 
 from lmmcodrive.experiment.episode import run_episode
 from lmmcodrive.experiment.frames import load_frames
@@ -100,3 +101,47 @@ def test_render_command_on_a_run(tmp_path):
     assert bad.returncode == 2 and "not a run directory" in bad.stderr
     missing = lmmcodrive("render", str(tmp_path), "--episode", "fcfs-ep9")
     assert missing.returncode == 2 and "recorded: df-ep1" in missing.stderr
+
+
+def test_gif_frames_stream_drops_and_identical_frames(tmp_path):
+    """Frames encoded as they come, some dropped later (a growing stride), give the file that the kept frames
+    encoded in one go give, and it decodes to every kept frame exactly: a delta frame's unchanged pixels are
+    transparent over the frame before, and a frame equal to the one before is still a frame."""
+    from PIL import Image
+
+    from lmmcodrive.render.animate import TRANSPARENT, GifFrames
+
+    rng = np.random.default_rng(3)
+    colours = rng.integers(0, 256, (40, 3))
+    palette = Image.new("P", (1, 1))
+    palette.putpalette(colours.ravel().tolist())
+    frames = [rng.integers(0, 40, (24, 32), dtype=np.uint8)]
+    for k in range(1, 9):
+        f = frames[-1].copy()
+        if k != 4:  # frame 4 repeats frame 3
+            r, c = rng.integers(0, 20), rng.integers(0, 28)
+            f[r : r + 4, c : c + 4] = rng.integers(0, 40, (4, 4))
+        frames.append(f)
+    frames[6] = frames[4].copy()  # after dropping the odd frames, 6 repeats 4 (and 4 no longer repeats anything)
+
+    streamed = GifFrames(palette, fps=5)
+    for k, f in enumerate(frames):
+        streamed.add(k, f, k - 1 if k else None)
+    streamed.drop(lambda k: k % 2 == 0)
+    streamed.chain(sorted(streamed.frames))
+    streamed.save(tmp_path / "streamed.gif", range(0, len(frames), 2))
+    direct = GifFrames(palette, fps=5)
+    for j, k in enumerate(range(0, len(frames), 2)):
+        direct.add(k, frames[k], k - 2 if j else None)
+    direct.save(tmp_path / "direct.gif", range(0, len(frames), 2))
+    assert (tmp_path / "streamed.gif").read_bytes() == (tmp_path / "direct.gif").read_bytes()
+
+    gif = Image.open(tmp_path / "streamed.gif")
+    assert gif.n_frames == 5 and gif.info["duration"] == 200 and gif.info["loop"] == 0
+    for j, k in enumerate(range(0, len(frames), 2)):
+        gif.seek(j)
+        assert np.array_equal(np.asarray(gif.convert("RGB")), colours[frames[k]])
+    full = Image.new("P", (1, 1))  # a palette that reaches the transparent index, black only there
+    full.putpalette([255, 255, 255] * TRANSPARENT + [0, 0, 0])
+    with pytest.raises(ValueError, match="transparent index"):
+        GifFrames(full, fps=5).indices(np.zeros((1, 1, 3), dtype=np.uint8))
