@@ -120,6 +120,19 @@ def test_next_crossing_and_held_speeds():
     assert v[18] == 0.0 and v[30] == 0.0 and np.all(np.diff(v[5:19]) <= 0) and v[5] == np.sqrt(2 * 3.0 * 13.0)
 
 
+def test_the_room_past_an_exit_holds_the_cars_granted_before_with_the_same_exit():
+    """Two cars leave by one exit where a car stands 14 m past it: the first goes (8 m of room are there), the
+    second is held, as the first will take that room; without ``share_exit`` both go."""
+    past = np.column_stack((np.arange(6.0, 38.0), np.full(32, -1.75)))
+    standing = np.array([[20.0, -1.75]])
+    first = Crossing(0, 7, 0, len(EAST), 4.0, EAST, past)
+    second = Crossing(1, 7, 0, len(EAST), 12.0, EAST, past)
+    speed = np.zeros(3)
+    assert JunctionGate(GateRule()).decide(0.0, [first, second], speed, standing, np.array([2])) == {1: 10.0}
+    alone = GateRule(share_exit=False)
+    assert JunctionGate(alone).decide(0.0, [first, second], speed, standing, np.array([2])) == {}
+
+
 def _next_crossing_numpy(xy, s, junction, progress, look, exit_room):
     """The array search ``next_crossing`` ran before its compiled one: (junction, enter, leave, ahead, path, exit)."""
     first = progress

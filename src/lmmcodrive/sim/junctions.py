@@ -14,9 +14,12 @@ arrival. The gate does both, each round, before the planners run:
   (cars that enter from the same lane follow each other and do not conflict), or a car stands still within
   ``exit_room`` metres past its exit, on its path (within ``lateral`` of it: not a car waiting at the
   junction's other entries, which a radius around the exit point had also counted, so that two cars waiting
-  beside each other's exits held each other for good once holds were kept; it could not leave), or the body of
-  a standing car comes within ``clearance`` of its path through the junction (a car standing at its own entry
-  with its nose turned in, say: the car granted past it would stop inside, facing that nose);
+  beside each other's exits held each other for good once holds were kept; it could not leave), ``exit_room``
+  more for each car granted before it that leaves by the same exit (``share_exit``: those take the room first,
+  and the car that finds none left would stop inside; SUMO does not let a car enter a junction whose way out
+  cannot hold it), or the body of a standing car comes within ``clearance`` of its path through the junction (a
+  car standing at its own entry with its nose turned in, say: the car granted past it would stop inside, facing
+  that nose);
 - a car that is not granted holds ``hold_back`` metres before the entry: its target speed brakes to 0 there. A
   car that can no longer stop there at ``brake`` m/s^2 is granted (it is committed); a car held the round before
   stays held while it can still stop short of the entry at ``hold_brake`` m/s^2. The planners track target speeds
@@ -41,8 +44,9 @@ from lmmcodrive.maps.network import LEVEL_APART
 
 @dataclass(frozen=True)
 class GateRule:
-    """approach, conflict, exit_room, hold_back, lateral, clearance [m]; brake, hold_brake [m/s^2]; stand: a car
-    slower than this [m/s] stands."""
+    """approach, conflict, exit_room, hold_back, lateral, clearance, exit_look [m]; brake, hold_brake
+    [m/s^2]; stand: a car slower than this [m/s] stands; share_exit: the room past a junction's exit must hold
+    the car and each car granted before it that leaves by the same exit (else the car alone)."""
 
     approach: float = 15.0
     conflict: float = 3.0
@@ -54,6 +58,8 @@ class GateRule:
     stand: float = 0.5
     lateral: float = 1.5
     clearance: float = 1.0
+    exit_look: float = 32.0
+    share_exit: bool = True
 
 
 @dataclass(frozen=True)
@@ -149,14 +155,25 @@ def _paths_conflict(pa, pb, conflict):
     return False
 
 
-def _exit_blocked(c: Crossing, standing_xy: np.ndarray, standing_ids: np.ndarray | None, rule: GateRule) -> bool:
-    """Whether a standing car other than ``c.car`` is on ``c``'s path within ``exit_room`` past its exit."""
+def _same_exit(a: Crossing, b: Crossing, within: float) -> bool:
+    """Whether two crossings of one junction leave it at the same place (their last points within ``within``)."""
+    return bool(np.hypot(*(a.path[-1] - b.path[-1])) < within)
+
+
+def _exit_blocked(
+    c: Crossing, standing_xy: np.ndarray, standing_ids: np.ndarray | None, rule: GateRule, room: float | None = None
+) -> bool:
+    """Whether a standing car other than ``c.car`` is on ``c``'s path within ``room`` (default ``exit_room``) past
+    its exit."""
+    room = rule.exit_room if room is None else room
     if standing_ids is not None:
         standing_xy = standing_xy[np.asarray(standing_ids) != c.car]
     if not len(standing_xy):
         return False
-    path = c.exit_path if len(c.exit_path) else c.path[-1:]
-    reach = rule.lateral if len(c.exit_path) else rule.exit_room
+    path, reach = c.path[-1:], rule.exit_room
+    if len(c.exit_path):
+        along = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(c.exit_path, axis=0).T))))
+        path, reach = c.exit_path[along <= room], rule.lateral
     return bool((np.linalg.norm(standing_xy[:, None] - path[None], axis=-1).min(axis=1) < reach).any())
 
 
@@ -238,14 +255,18 @@ class JunctionGate:
                 committed = c.ahead <= 0 or speed[c.car] ** 2 / (2 * rule.hold_brake) > c.ahead
             else:
                 committed = c.ahead <= 0 or speed[c.car] ** 2 / (2 * rule.brake) > stop_at
-            blocked = any(_conflict(c, g, rule) for g in granted.get(c.junction, []))
+            mates = granted.get(c.junction, [])
+            blocked = any(_conflict(c, g, rule) for g in mates)
             sxy, sids, cboxes, cids = standing_xy, standing_ids, boxes, ids
             if height is not None and standing_ids is not None and len(standing_xy):
                 level = np.abs(height[np.asarray(standing_ids)] - height[c.car]) < LEVEL_APART
                 sxy, sids = standing_xy[level], np.asarray(standing_ids)[level]
                 if boxes is not None:
                     cboxes, cids = boxes[level], ids[level]
-            blocked = blocked or _exit_blocked(c, sxy, sids, rule)
+            same = 0
+            if rule.share_exit:  # the cars granted before it that leave by its exit take their room there first
+                same = sum(1 for g in mates if _same_exit(g, c, rule.lateral))
+            blocked = blocked or _exit_blocked(c, sxy, sids, rule, rule.exit_room * (1 + same))
             if not blocked and cboxes is not None and not committed:
                 blocked = _obstructed(c, cboxes, cids, self.footprint, rule)
             if blocked and not committed:

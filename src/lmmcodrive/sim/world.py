@@ -364,7 +364,7 @@ class World(BackoffManoeuvres):
             route = self.routes[i]
             look = rule.approach + self.x[i, 3] ** 2 / (2 * rule.brake)
             c = next_crossing(
-                int(i), route.xy, route.s, self.junction_of[i], int(self.progress[i]), look, rule.exit_room
+                int(i), route.xy, route.s, self.junction_of[i], int(self.progress[i]), look, rule.exit_look
             )
             if c is not None:
                 crossings.append(c)
