@@ -541,8 +541,8 @@ class _LiveAnimation:
     length, and so the stride (every k-th frame, ``ANIMATION_FRAMES`` at most), is known only at its end: a frame
     is rendered when it comes if the animation would show it were the episode to end then, a frame that a longer
     episode's stride leaves out is dropped (and the frames kept are encoded again, each against its new
-    predecessor), and the frames its stride shows that were not rendered are rendered
-    at the end (a 557-frame episode renders 428 frames for 279 shown, on a core the episode leaves idle)."""
+    predecessor), and the frames its stride shows that were not rendered are rendered at the end (a 557-frame
+    episode renders 428 frames for 279 shown, on a core the episode leaves idle)."""
 
     def __init__(self, network, fps: int) -> None:
         self.network = network

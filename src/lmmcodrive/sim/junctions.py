@@ -161,11 +161,9 @@ def _same_exit(a: Crossing, b: Crossing, within: float) -> bool:
 
 
 def _exit_blocked(
-    c: Crossing, standing_xy: np.ndarray, standing_ids: np.ndarray | None, rule: GateRule, room: float | None = None
+    c: Crossing, standing_xy: np.ndarray, standing_ids: np.ndarray | None, rule: GateRule, room: float
 ) -> bool:
-    """Whether a standing car other than ``c.car`` is on ``c``'s path within ``room`` (default ``exit_room``) past
-    its exit."""
-    room = rule.exit_room if room is None else room
+    """Whether a standing car other than ``c.car`` is on ``c``'s path within ``room`` metres past its exit."""
     if standing_ids is not None:
         standing_xy = standing_xy[np.asarray(standing_ids) != c.car]
     if not len(standing_xy):
