@@ -739,3 +739,43 @@ def test_reset_multipliers_is_the_array_version_to_the_bit():
         state.reset_multipliers(SimpleNamespace(**fields), slack)
         for got, ref in zip(compiled, state.arrays(), strict=True):
             assert np.array_equal(got, ref, equal_nan=True)
+
+
+def test_the_dual_iterations_skip_only_rows_that_add_nothing():
+    """``admm_inner`` skips the Jacobian products of row blocks that are all zero (far pairs): against its own
+    Python body with every block taken as acting, on a real linearisation (four cars at a junction, an obstacle
+    each) with nonzero copies and multipliers on the zero rows too, the plans, feedback and every dual array are
+    the same (to the bit but for the sign of zeros); with every block taken as idle they are not."""
+    from lmmcodrive.plan.kernels import admm as kernel
+
+    X, U, ref = _perturbed("four_way", 8)
+    s = admm.ADMMSettings(tail_time=0.0)
+    pairs = admm.coupled_pairs(X, np.zeros(len(X), int), s.couple_distance)
+    fixed = np.roll(X, -1, axis=0) + np.array([6.0, -4.0, 0.0, 0.0])
+    opairs = np.column_stack((np.arange(len(X)), np.arange(len(X))))
+    obstacles = admm.Obstacles(fixed, np.zeros((len(X), 0, 4)), np.ones(len(X)), opairs)
+    lin = admm.linearize(X, U, ref, pairs, P, ilqr.TrackingWeights(), s, obstacles=obstacles).arrays()
+    acting_p, acting_o = kernel._acting(lin[10], lin[11], lin[13])
+    assert acting_p.any() and not acting_p.all() and not acting_o.all()  # both kinds of block are there
+    rng = np.random.default_rng(3)
+    state = admm.DualState.zeros(len(X), len(pairs), U.shape[1], U.shape[1], len(opairs))
+    for a in state.arrays():
+        a[...] = np.abs(rng.normal(0.0, 1.0, a.shape)) * (rng.random(a.shape) < 0.5)
+    compiled, dense = [a.copy() for a in state.arrays()], [a.copy() for a in state.arrays()]
+    args = (pairs.astype(np.int64), opairs.astype(np.int64))
+    got = kernel.admm_inner(lin, *args, tuple(compiled), s.sigma, s.rho, s.mu, 3)
+    every = lambda Ga, Gb, Go: (np.ones((len(Ga), 2, Ga.shape[1]), bool), np.ones(Go.shape[:2], bool))  # noqa: E731
+    original = kernel._acting
+    kernel._acting = every
+    try:
+        want = kernel.admm_inner.py_func(lin, *args, tuple(dense), s.sigma, s.rho, s.mu, 3)
+    finally:
+        kernel._acting = original
+    for g, w in zip((*got, *compiled), (*want, *dense), strict=True):
+        assert np.array_equal(g, w)
+    kernel._acting = lambda Ga, Gb, Go: tuple(~a for a in every(Ga, Gb, Go))  # every block idle: not the same
+    try:
+        idle = kernel.admm_inner.py_func(lin, *args, tuple(a.copy() for a in state.arrays()), s.sigma, s.rho, s.mu, 3)
+    finally:
+        kernel._acting = original
+    assert not np.array_equal(idle[0], got[0])

@@ -192,18 +192,47 @@ def linearize(
 
 
 @nb.njit(**JIT)
+def _acting(Ga, Gb, Go):
+    """Which row blocks have a nonzero Jacobian entry: ``(P, 2, R)`` of the pair rows (side 0: ``Ga``, 1: ``Gb``)
+    and ``(O, R)`` of the obstacle rows."""
+    P, R = Ga.shape[0], Ga.shape[1]
+    act_p = np.zeros((P, 2, R), dtype=np.bool_)
+    act_o = np.zeros((Go.shape[0], R), dtype=np.bool_)
+    for p in range(P):
+        for rr in range(R):
+            for row in range(4):
+                for i in range(4):
+                    if Ga[p, rr, row, i] != 0.0:
+                        act_p[p, 0, rr] = True
+                    if Gb[p, rr, row, i] != 0.0:
+                        act_p[p, 1, rr] = True
+    for o in range(Go.shape[0]):
+        for rr in range(R):
+            for row in range(4):
+                for i in range(4):
+                    if Go[o, rr, row, i] != 0.0:
+                        act_o[o, rr] = True
+    return act_p, act_o
+
+
+@nb.njit(**JIT)
 def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
     """``iters`` ADMM iterations (steps 2-5 of ``plan.admm``) of every vehicle, batched; the copies and multipliers
     ``dual = (yu, zu, su, yr, zr, sr, yp, zp, pp, sp, yo, zo, so)`` are updated in place. Obstacle rows
     (``opairs``, car first) are the car's own, like its input and road rows (``c = 1 / sigma``, no partner). The
     augmented Hessians do not change between iterations, so the Riccati matrix recursion runs once. Returns the
     last primal step ``dX, dU``, its feedback ``K, k`` and, per iteration, the consensus residual ``max |y_a -
-    y_b|`` over pair rows and the dual residual ``sigma max |z - z_prev|``."""
+    y_b|`` over pair rows and the dual residual ``sigma max |z - z_prev|``.
+
+    A row block whose constraint rows are all zero this outer iteration (a pair step where the two cars are far
+    apart: most of a large group's, ``_acting``) adds nothing through its Jacobian, so its products are skipped;
+    its multipliers and copies are updated as before."""
     A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp, Go, ko = lin
     yu, zu, su, yr, zr, sr, yp, zp, pp, sp, yo, zo, so = dual
     N, T = lu.shape[0], lu.shape[1]
     P, R = Ga.shape[0], Ga.shape[1]
     n_obs = Go.shape[0]
+    acts = _acting(Ga, Gb, Go)
     c = 1.0 / sigma
     cp = 1.0 / (sigma + 2.0 * rho)
     lxx_a = lxx.copy()
@@ -218,11 +247,14 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
                     for row in range(NR):
                         s += Gr[n, t, row, i] * Gr[n, t, row, j]
                     lxx_a[n, t + 1, i, j] += c * s
+    act_p, act_o = acts
     for p in range(P):
         for side in range(2):
             G = Ga[p] if side == 0 else Gb[p]
             n = pairs[p, side]
             for rr in range(R):
+                if not act_p[p, side, rr]:
+                    continue
                 st = min(rr + 1, T)
                 for i in range(4):
                     for j in range(4):
@@ -233,6 +265,8 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
     for o in range(n_obs):
         n = opairs[o, 0]
         for rr in range(R):
+            if not act_o[o, rr]:
+                continue
             st = min(rr + 1, T)
             for i in range(4):
                 for j in range(4):
@@ -300,6 +334,10 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
                 n = pairs[p, side]
                 for rr in range(R):
                     st = min(rr + 1, T)
+                    if not act_p[p, side, rr]:
+                        for i in range(4):
+                            lx_a[n, st, i] += 0.0  # what the zero rows add (a zero's sign, to the bit)
+                        continue
                     for i in range(4):
                         s = 0.0
                         for row in range(4):
@@ -309,6 +347,10 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
             n = opairs[o, 0]
             for rr in range(R):
                 st = min(rr + 1, T)
+                if not act_o[o, rr]:
+                    for i in range(4):
+                        lx_a[n, st, i] += 0.0
+                    continue
                 for i in range(4):
                     s = 0.0
                     for row in range(4):
@@ -341,10 +383,14 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
                 n = pairs[p, side]
                 for rr in range(R):
                     st = min(rr + 1, T)
+                    acting = act_p[p, side, rr]
                     for row in range(4):
                         s = rp[p, side, rr, row]
-                        for i in range(4):
-                            s += G[rr, row, i] * dX[n, st, i]
+                        if acting:
+                            for i in range(4):
+                                s += G[rr, row, i] * dX[n, st, i]
+                        else:
+                            s += 0.0
                         yp[p, side, rr, row] = cp * s
                         z = max(0.0, yp[p, side, rr, row] + sp[p, side, rr, row] / sigma)
                         dz = max(dz, abs(z - zp[p, side, rr, row]))
@@ -358,8 +404,11 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
                 st = min(rr + 1, T)
                 for row in range(4):
                     s = ro[o, rr, row]
-                    for i in range(4):
-                        s += Go[o, rr, row, i] * dX[n, st, i]
+                    if act_o[o, rr]:
+                        for i in range(4):
+                            s += Go[o, rr, row, i] * dX[n, st, i]
+                    else:
+                        s += 0.0
                     yo[o, rr, row] = c * s
                     z = max(0.0, yo[o, rr, row] + so[o, rr, row] / sigma)
                     dz = max(dz, abs(z - zo[o, rr, row]))
