@@ -232,7 +232,7 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
     N, T = lu.shape[0], lu.shape[1]
     P, R = Ga.shape[0], Ga.shape[1]
     n_obs = Go.shape[0]
-    acts = _acting(Ga, Gb, Go)
+    act_p, act_o = _acting(Ga, Gb, Go)
     c = 1.0 / sigma
     cp = 1.0 / (sigma + 2.0 * rho)
     lxx_a = lxx.copy()
@@ -247,7 +247,6 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
                     for row in range(NR):
                         s += Gr[n, t, row, i] * Gr[n, t, row, j]
                     lxx_a[n, t + 1, i, j] += c * s
-    act_p, act_o = acts
     for p in range(P):
         for side in range(2):
             G = Ga[p] if side == 0 else Gb[p]
