@@ -71,11 +71,19 @@ def test_orders_that_go_round_are_broken():
     assert {int(g[0]): int(k) for g, k in zip(groups, levels, strict=True)} == {0: 0, 1: 1, 2: 2}
 
 
-def test_a_car_backing_off_plans_jointly_with_its_neighbours():
-    x0, _, ref = scenario([(0, 0), (12, 0)], [(1, 0)] * 2, [5, 5])
-    ref = dataclasses.replace(ref, orient=np.array([1.0, -1.0]))
-    c = classify(x0, ref, _all_pairs(2), RULE)
-    assert c.joint == 1 and len(c.follow) == 0
+def test_a_car_backing_off_plans_jointly_with_the_cars_of_its_knot_only():
+    """A reversing car and the cars of its back-off (``RefWindow.knot``) plan together; its pairs with other cars,
+    and the pairs of the knot's other cars, are classified as any pair is (a queue behind stays a queue)."""
+    x0, _, ref = scenario([(0, 0), (12, 0), (24, 0), (36, 0)], [(1, 0)] * 4, [5, 5, 5, 5])
+    # car 1 backs off out of knot 7 with car 2 (car 0 stands behind it, car 3 ahead of car 2, neither in the knot)
+    ref = dataclasses.replace(ref, orient=np.array([1.0, -1.0, 1.0, 1.0]), knot=np.array([-1, 7, 7, -1]))
+    c = classify(x0, ref, _all_pairs(4), RULE)
+    assert c.joint == 1 and [sorted(g.tolist()) for g in c.groups if len(g) > 1] == [[1, 2]]
+    assert (2, 3) in set(map(tuple, c.follow.tolist()))  # car 2 follows car 3 as before
+    # with the whole queue in the knot, only the reversing car's three pairs are joint (all six were)
+    ref = dataclasses.replace(ref, knot=np.array([7, 7, 7, 7]))
+    c = classify(x0, ref, _all_pairs(4), RULE)
+    assert c.joint == 3 and c.kinds["joint"] == 3
 
 
 def test_only_linked_pairs_are_classified():

@@ -18,8 +18,11 @@ over what they can reach in the horizon and its braking tails (``reach``):
   the conflict later (its distance there over its speed) and can still stop short of it yields, as does the only
   one that can stop. Neither able to stop: joint.
 - **joint**: the rest (two cars both past stopping before their conflict, a follower too close to stop behind its
-  leader, pairs with a car that backs off out of a knot: ``RefWindow.orient``, ``RefWindow.knot``): planned together
-  by consensus ADMM, in the connected components of the joint pairs.
+  leader, a car that backs off out of a knot with the cars of its back-off: ``RefWindow.orient``,
+  ``RefWindow.knot``): planned together by consensus ADMM, in the connected components of the joint pairs. A
+  reversing car's pairs with other cars, and the pairs of its back-off's other cars, are classified as any pair is:
+  every pair of a reversing car joint, and every pair inside its knot, made one group of most of a jammed fleet
+  (Town10HD, 100 CAVs: 71-84 of 100 cars from 45 s on; 9-17 with this rule).
 
 The one-way pairs order the groups (P-DMPC's priorities): a follower's group is solved after its leader's, level by
 level (``levels``), and the follower keeps clear of the leader's plan and that plan's braking tail through the
@@ -172,7 +175,8 @@ def classify(
         behind_held[:] = False
     on_path &= gap >= room
     i, j = candidates[:, 0], candidates[:, 1]
-    special = (ref.orient[i] < 0) | (ref.orient[j] < 0) | ((ref.knot[i] >= 0) & (ref.knot[i] == ref.knot[j]))
+    # a reversing car and a car of its back-off: joint, with the smaller margin of such pairs (kernels.linearize)
+    special = ((ref.orient[i] < 0) | (ref.orient[j] < 0)) & (ref.knot[i] >= 0) & (ref.knot[i] == ref.knot[j])
     i_follows = on_path[i, j] & ~on_path[j, i] & ~special
     j_follows = on_path[j, i] & ~on_path[i, j] & ~special
     i_after_held = behind_held[i, j] & ~special
