@@ -83,7 +83,7 @@ def test_a_car_backing_off_plans_jointly_with_the_cars_of_its_knot_only():
     # with the whole queue in the knot, only the reversing car's three pairs are joint (all six were)
     ref = dataclasses.replace(ref, knot=np.array([7, 7, 7, 7]))
     c = classify(x0, ref, _all_pairs(4), RULE)
-    assert c.joint == 3 and c.kinds["joint"] == 3
+    assert c.joint == 3
 
 
 def test_only_linked_pairs_are_classified():

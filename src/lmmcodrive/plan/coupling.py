@@ -20,9 +20,9 @@ over what they can reach in the horizon and its braking tails (``reach``):
 - **joint**: the rest (two cars both past stopping before their conflict, a follower too close to stop behind its
   leader, a car that backs off out of a knot with the cars of its back-off: ``RefWindow.orient``,
   ``RefWindow.knot``): planned together by consensus ADMM, in the connected components of the joint pairs. A
-  reversing car's pairs with other cars, and the pairs of its back-off's other cars, are classified as any pair is:
-  every pair of a reversing car joint, and every pair inside its knot, made one group of most of a jammed fleet
-  (Town10HD, 100 CAVs: 71-84 of 100 cars from 45 s on; 9-17 with this rule).
+  reversing car's pairs with other cars, and the pairs of its back-off's other cars, are classified as any pair is
+  (with all of them joint, a jammed fleet became one group: Town10HD at 100 CAVs, 71-84 of 100 cars from 45 s on,
+  against 9-17 so).
 
 The one-way pairs order the groups (P-DMPC's priorities): a follower's group is solved after its leader's, level by
 level (``levels``), and the follower keeps clear of the leader's plan and that plan's braking tail through the
