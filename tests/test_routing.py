@@ -291,3 +291,26 @@ def test_a_route_too_tight_for_its_lane_is_said_once(caplog):
     assert np.abs(routes[0].curvature).max() > np.tan(config.vehicle.steer_max) / config.vehicle.wheelbase
     levels = [r.levelno for r in caplog.records if "tighter than full lock" in r.getMessage()]
     assert levels == [logging.WARNING, logging.DEBUG, logging.DEBUG]
+
+
+@pytest.mark.parametrize("n", [7, 12, 40])
+def test_corridor_fit_normal_equations_are_scipys_sparse_products(n, rng):
+    """The corridor fit's banded ``J'J + w I`` (upper triangle, in its CSC pattern) and ``J' r`` are scipy's sparse
+    products of the same Jacobian to the bit (the fit's QPs, and so every route, as they were with those)."""
+    from scipy import sparse
+
+    from lmmcodrive import pathfit
+
+    p = np.cumsum(rng.uniform(0.5, 1.5, (n, 2)), axis=0)
+    normal = rng.normal(size=(n, 2))
+    kappa, band = pathfit._curvature_rows(p, normal)
+    residual = rng.normal(size=n - 2)
+    values, grad = pathfit._normal_equations(band, residual, n, 1e-4)
+    rows, cols = np.repeat(np.arange(n - 2), 3), (np.arange(n - 2)[:, None] + np.arange(3)).ravel()
+    J = sparse.csr_matrix((band.ravel(), (rows, cols)), shape=(n - 2, n))
+    indptr, indices = pathfit._band_pattern(n)
+    mine = sparse.csc_matrix((values, indices, indptr), shape=(n, n)).toarray()
+    reference = sparse.triu(J.T @ J + 1e-4 * sparse.identity(n)).toarray()
+    np.testing.assert_array_equal(mine, reference)
+    np.testing.assert_array_equal(grad, J.T @ residual)
+    assert len(kappa) == n - 2
