@@ -1,5 +1,5 @@
-"""Routing benchmark: map load time, and routes per second with A* against networkx Dijkstra on the same pairs;
-then the corridor fit of the maps whose turns are tighter than the car steers (``pathfit``): ms per fitted
+"""Routing benchmark: map load time, and routes per second with the compiled A* against networkx Dijkstra on the same
+pairs; then the corridor fit of the maps whose turns are tighter than the car steers (``pathfit``): ms per fitted
 stretch as built (the matrices from the Jacobian's band, one OSQP object set up again at each Gauss-Newton step)
 against the fit before (scipy's sparse products and a new OSQP object at every step; kept here as the reference),
 and how far the two fits' offsets differ (they should not).

@@ -314,3 +314,77 @@ def test_corridor_fit_normal_equations_are_scipys_sparse_products(n, rng):
     np.testing.assert_array_equal(mine, reference)
     np.testing.assert_array_equal(grad, J.T @ residual)
     assert len(kappa) == n - 2
+
+
+def test_compiled_searches_are_networkx_step_for_step(rng):
+    """``graphs.astar_path`` and ``graphs.dijkstra_from`` on random directed graphs with small integer weights
+    (many equal-cost ties), hidden edges and heuristics that are not consistent (vertices expanded again): the
+    same path as networkx's ``astar_path``, the same distances and last steps as its ``single_source_dijkstra``."""
+    from lmmcodrive.graphs import astar_path, dijkstra_from
+
+    for _ in range(300):
+        n = int(rng.integers(2, 14))
+        g = nx.gnp_random_graph(n, 0.35, seed=int(rng.integers(1 << 30)), directed=True)
+        weights = {e: float(rng.integers(0, 4)) if rng.random() > 0.15 else None for e in g.edges}
+        h = rng.integers(0, 6, n).astype(float)
+        start, heads, w = [0], [], []
+        for u in g.nodes:
+            for v in g[u]:
+                heads.append(v)
+                w.append(np.nan if weights[u, v] is None else weights[u, v])
+            start.append(len(heads))
+        start, heads, w = np.array(start), np.array(heads, dtype=np.int64), np.array(w)
+        a, b = (int(x) for x in rng.integers(0, n, 2))
+        try:
+            ref = nx.astar_path(g, a, b, heuristic=lambda u, _t, h=h: h[u], weight=lambda u, v, _d, w=weights: w[u, v])
+        except nx.NetworkXNoPath:
+            ref = []
+        assert astar_path(start, heads, w, h, a, b).tolist() == ref
+        reach, paths = nx.single_source_dijkstra(g, a, weight=lambda u, v, _d, w=weights: w[u, v])
+        dist, pred = dijkstra_from(start, heads, w, a)
+        assert {v: float(d) for v, d in reach.items()} == {v: dist[v] for v in range(n) if np.isfinite(dist[v])}
+        assert all(pred[v] == paths[v][-2] for v in reach if v != a)
+
+
+def test_router_searches_are_networkxs_on_the_maps(trips):
+    """The router's compiled A* gives networkx's ``astar_path`` on its graph with the same weights (from a lane
+    point, from a segment's start, with congestion), and ``distances_from`` what networkx's Dijkstra gives."""
+    router = trips[0]
+    network = router.network
+    rng = np.random.default_rng(5)
+    points = sample_lane_points(network, rng, 120, min_separation=1.0, kerb_only=False)
+    segments = list(router.graph.nodes)
+    for k, (a, b) in enumerate(zip(points[::2], points[1::2], strict=True)):
+        congestion = {int(s): float(rng.uniform(0.0, 40.0)) for s in rng.choice(segments, 8)} if k % 2 else None
+        for start in (a, None):
+            weight = router._weight(start, b, congestion)
+            try:
+                ref = nx.astar_path(
+                    router.graph, a.segment, b.segment, heuristic=router._heuristic(b.segment), weight=weight
+                )
+            except nx.NetworkXNoPath:
+                ref = None
+            try:
+                mine = router._shortest(a.segment, b.segment, weight)
+            except nx.NetworkXNoPath:
+                mine = None
+            assert mine == ref
+    start, goals = points[0], points[1:]
+    reach, paths = nx.single_source_dijkstra(router.graph, start.segment, weight=router._weight(start, None))
+    expected = []
+    for g in goals:  # distances_from's rule, on networkx's answers
+        path = paths.get(g.segment)
+        late = (
+            path is not None
+            and len(path) > 1
+            and router.graph[path[-2]][path[-1]]["kind"] == "change"
+            and g.s < (start.s if path[-2] == start.segment else 0.0) + router.lane_change_length
+        )
+        if g.segment == start.segment or late or (path is None and g.segment in router.graph):
+            try:
+                expected.append(router.segment_path(start, g)[1])
+            except RouteError:
+                expected.append(np.inf)
+        else:
+            expected.append(reach.get(g.segment, np.inf) - start.s + g.s)
+    np.testing.assert_array_equal(router.distances_from(start, goals), np.array(expected))

@@ -178,3 +178,163 @@ def _kahn_levels(before, after, level):
             if indegree[w] == 0:
                 ready[top] = w
                 top += 1
+
+
+@nb.njit(**JIT)
+def _heap_push(heap, size, key, rank, item):
+    """Push ``item`` into the binary heap ``heap[:size]`` of items ordered by ``(key[item], rank[item])``."""
+    k = size
+    heap[k] = item
+    while k > 0:
+        parent = (k - 1) // 2
+        a, b = heap[k], heap[parent]
+        if key[a] < key[b] or (key[a] == key[b] and rank[a] < rank[b]):
+            heap[k], heap[parent] = b, a
+            k = parent
+        else:
+            break
+    return size + 1
+
+
+@nb.njit(**JIT)
+def _heap_pop(heap, size, key, rank):
+    """Pop the least item of ``heap[:size]`` (``_heap_push``'s order); returns it and the new size."""
+    top = heap[0]
+    size -= 1
+    heap[0] = heap[size]
+    k = 0
+    while True:
+        left, right, least = 2 * k + 1, 2 * k + 2, k
+        for c in (left, right):
+            if c < size:
+                a, b = heap[c], heap[least]
+                if key[a] < key[b] or (key[a] == key[b] and rank[a] < rank[b]):
+                    least = c
+        if least == k:
+            return top, size
+        heap[k], heap[least] = heap[least], heap[k]
+        k = least
+
+
+@nb.njit(**JIT)
+def _grown(a, size):
+    """``a`` with room for twice ``size`` entries (its first ``size`` kept)."""
+    out = np.empty(2 * size + 16, dtype=a.dtype)
+    out[:size] = a[:size]
+    return out
+
+
+@nb.njit(**JIT)
+def astar_path(start, adj, weight, heuristic, source, target):
+    """A* from vertex ``source`` to ``target`` over the compressed rows ``adj[start[u]:start[u + 1]]`` (the heads of
+    u's edges) with edge weights ``weight`` (NaN: the edge is hidden) and a heuristic per vertex: the path as
+    vertices (empty if there is none). networkx's ``astar_path`` step for step (its queue ordered by estimate,
+    then push order; a vertex pushed again only for a strictly cheaper way; its parent fixed when it is
+    expanded), so equal-cost ties are broken as networkx breaks them and the path is the one it returns."""
+    n = start.shape[0] - 1
+    cap = adj.shape[0] + 16
+    f = np.empty(cap)  # per push: estimate, cost so far, vertex, parent (-1: none)
+    g = np.empty(cap)
+    vertex = np.empty(cap, dtype=np.int64)
+    parent = np.empty(cap, dtype=np.int64)
+    rank = np.arange(cap)
+    heap = np.empty(cap, dtype=np.int64)
+    queued = np.zeros(n, dtype=np.bool_)
+    queued_cost = np.empty(n)
+    queued_h = np.empty(n)
+    explored = np.full(n, -2, dtype=np.int64)  # -2: not expanded; -1: expanded as the source (no parent)
+    pushes, size = 1, 0
+    f[0], g[0], vertex[0], parent[0] = 0.0, 0.0, source, -1
+    size = _heap_push(heap, size, f, rank, 0)
+    while size > 0:
+        r, size = _heap_pop(heap, size, f, rank)
+        cur, dist = vertex[r], g[r]
+        if cur == target:
+            path = [cur]
+            node = parent[r]
+            while node != -1:
+                path.append(node)
+                node = explored[node]
+            out = np.empty(len(path), dtype=np.int64)
+            for k in range(len(path)):
+                out[k] = path[len(path) - 1 - k]
+            return out
+        if explored[cur] != -2:
+            if explored[cur] == -1:
+                continue
+            if queued_cost[cur] < dist:
+                continue
+        explored[cur] = parent[r]
+        for e in range(start[cur], start[cur + 1]):
+            w = weight[e]
+            if w != w:
+                continue
+            nxt = adj[e]
+            cost = dist + w
+            if queued[nxt]:
+                if queued_cost[nxt] <= cost:
+                    continue
+                h = queued_h[nxt]
+            else:
+                h = heuristic[nxt]
+            queued[nxt], queued_cost[nxt], queued_h[nxt] = True, cost, h
+            if pushes == f.shape[0]:
+                f, g, vertex, parent = (
+                    _grown(f, pushes),
+                    _grown(g, pushes),
+                    _grown(vertex, pushes),
+                    _grown(parent, pushes),
+                )
+                heap, rank = _grown(heap, pushes), np.arange(f.shape[0])
+            f[pushes], g[pushes], vertex[pushes], parent[pushes] = cost + h, cost, nxt, cur
+            size = _heap_push(heap, size, f, rank, pushes)
+            pushes += 1
+    return np.zeros(0, dtype=np.int64)
+
+
+@nb.njit(**JIT)
+def dijkstra_from(start, adj, weight, source):
+    """Single-source Dijkstra over ``astar_path``'s compressed rows and weights: the distance ``(n,)`` to every
+    vertex (inf: unreached) and the predecessor on its path (-1: none), networkx's ``single_source_dijkstra``
+    step for step (its queue ordered by distance, then push order; a vertex's path through the vertex that last
+    lowered its distance)."""
+    n = start.shape[0] - 1
+    cap = adj.shape[0] + 16
+    d = np.empty(cap)
+    vertex = np.empty(cap, dtype=np.int64)
+    rank = np.arange(cap)
+    heap = np.empty(cap, dtype=np.int64)
+    dist = np.full(n, np.inf)
+    done = np.zeros(n, dtype=np.bool_)
+    seen = np.full(n, np.inf)
+    was_seen = np.zeros(n, dtype=np.bool_)
+    pred = np.full(n, -1, dtype=np.int64)
+    seen[source], was_seen[source] = 0.0, True
+    d[0], vertex[0] = 0.0, source
+    pushes, size = 1, 0
+    size = _heap_push(heap, size, d, rank, 0)
+    while size > 0:
+        r, size = _heap_pop(heap, size, d, rank)
+        v = vertex[r]
+        if done[v]:
+            continue
+        done[v] = True
+        dist[v] = d[r]
+        for e in range(start[v], start[v + 1]):
+            w = weight[e]
+            if w != w:
+                continue
+            u = adj[e]
+            vu = dist[v] + w
+            if done[u]:
+                continue
+            if not was_seen[u] or vu < seen[u]:
+                seen[u], was_seen[u] = vu, True
+                if pushes == d.shape[0]:
+                    d, vertex, heap = _grown(d, pushes), _grown(vertex, pushes), _grown(heap, pushes)
+                    rank = np.arange(d.shape[0])
+                d[pushes], vertex[pushes] = vu, u
+                size = _heap_push(heap, size, d, rank, pushes)
+                pushes += 1
+                pred[u] = v
+    return dist, pred

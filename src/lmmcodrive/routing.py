@@ -34,6 +34,7 @@ from lmmcodrive.geometry import (
     resample_polyline,
     wrap_to_pi,
 )
+from lmmcodrive.graphs import astar_path, dijkstra_from
 from lmmcodrive.maps.network import LanePoint, RoadNetwork
 
 #: Spacing of the points on which lane projection is done [m].
@@ -129,6 +130,36 @@ def smooth_route(route: Route, window: float = 7.0, polyorder: int = 3) -> Route
     return _make_route(xy, route.segments, route.start, route.goal, route.corridor - shift[:, None])
 
 
+class _Weights:
+    """Edge weights of one search (``Router._weight``): called per edge as networkx asks (``None`` hides the edge),
+    and as an array over the router's compressed rows for the compiled searches (``edges``, made on first use)."""
+
+    def __init__(self, router: Router, start: LanePoint | None, goal: LanePoint | None, congestion) -> None:
+        self.router, self.start, self.goal, self.congestion = router, start, goal, congestion
+        segs = router.network.segments
+        self._segs = segs
+        self._here = segs[start.segment].lane_id[:2] if start is not None else None  # lanes of the start's section
+        self._extra = congestion or {}
+        self._edges: np.ndarray | None = None
+
+    def __call__(self, u: int, v: int, data: dict) -> float | None:
+        if data["kind"] != "change":
+            return data["weight"] + self._extra.get(v, 0.0)
+        room = self.router.lane_change_length
+        ahead = self.start.s if self._here is not None and self._segs[u].lane_id[:2] == self._here else 0.0
+        if ahead + room > self._segs[v].length:
+            return None
+        if self.goal is not None and v == self.goal.segment and self.goal.s < ahead + room:
+            return None
+        return data["weight"] + self._extra.get(v, 0.0)
+
+    @property
+    def edges(self) -> np.ndarray:
+        if self._edges is None:
+            self._edges = self.router._edge_weights(self.start, self.goal, self.congestion)
+        return self._edges
+
+
 class Router:
     """A* routing inside the strongly connected component of a ``RoadNetwork``.
 
@@ -170,6 +201,7 @@ class Router:
         self.graph: nx.DiGraph = graph if len(largest) == len(graph) else graph.subgraph(largest).copy()
         self._start_xy = {i: network.segments[i].xy[0] for i in self.component}
         self._h_tables: dict[int, dict[int, float]] = {}
+        self._index_searches()
         self._intervals: dict[tuple[float, bool], dict[int, tuple[float, float]]] = {}
         seg_ids, s_vals, pts, yaws = [], [], [], []
         for i in sorted(self.component):
@@ -221,6 +253,44 @@ class Router:
 
     # -- search -----------------------------------------------------------------------------------------------
 
+    def _index_searches(self) -> None:
+        """The graph as compressed rows for the compiled searches (``graphs.astar_path``, ``graphs.dijkstra_from``):
+        vertices in the graph's order, each one's edges in its adjacency's order (the order networkx visits them),
+        with what ``_weight`` looks at per edge."""
+        segs = self.network.segments
+        self._vertices = np.array(list(self.graph.nodes), dtype=np.int64)
+        self._vertex = {int(u): k for k, u in enumerate(self._vertices.tolist())}
+        sections: dict[tuple, int] = {}
+        section = np.array([sections.setdefault(tuple(segs[u].lane_id[:2]), len(sections)) for u in self._vertices])
+        start, heads, tails, base, change = [0], [], [], [], []
+        for k, u in enumerate(self._vertices.tolist()):
+            for v, data in self.graph[u].items():
+                heads.append(self._vertex[v])
+                tails.append(k)
+                base.append(data["weight"])
+                change.append(data["kind"] == "change")
+            start.append(len(heads))
+        self._csr = (np.array(start, dtype=np.int64), np.array(heads, dtype=np.int64))
+        heads_, tails_ = self._csr[1], np.array(tails, dtype=np.int64)
+        self._edge_base = np.array(base, dtype=float)
+        self._edge_change = np.array(change, dtype=bool)
+        self._edge_section = section[tails_]  # the road section of the edge's tail (``_weight``'s ``here`` test)
+        self._edge_head = heads_
+        self._edge_head_segment = self._vertices[heads_]
+        self._edge_head_length = np.array([segs[v].length for v in self._vertices[heads_].tolist()])
+        self._sections = sections
+        self._vertex_start = np.array([self._start_xy[int(u)] for u in self._vertices.tolist()]).reshape(-1, 2)
+        self._h_arrays: dict[int, np.ndarray] = {}
+
+    def _heuristic_array(self, goal: int) -> np.ndarray:
+        """``_heuristic``'s table as an array over the vertices (the same numbers)."""
+        table = self._h_arrays.get(goal)
+        if table is None:
+            gx, gy = self._start_xy[goal]
+            table = np.hypot(self._vertex_start[:, 0] - gx, self._vertex_start[:, 1] - gy)
+            self._h_arrays[goal] = table
+        return table
+
     def _heuristic(self, goal: int):
         """Straight-line distance from each segment start to the start of ``goal`` [m], as a lookup table."""
         table = self._h_tables.get(goal)
@@ -235,27 +305,40 @@ class Router:
         room ahead of the start, and one into the goal segment must arrive before the goal; others are hidden.
         ``start`` None: a search that enters every segment at its beginning (a detour's tail). ``congestion``:
         metres added to entering a segment."""
+        return _Weights(self, start, goal, congestion)
+
+    def _edge_weights(self, start: LanePoint | None, goal: LanePoint | None, congestion: dict[int, float] | None):
+        """``_weight``'s weight of every edge of the compressed rows (NaN where it hides the edge), computed as it
+        computes them."""
+        w = self._edge_base
+        if congestion:
+            extra = np.zeros(len(self._vertices))
+            for seg, metres in congestion.items():
+                if (k := self._vertex.get(int(seg))) is not None:
+                    extra[k] = metres
+            w = w + extra[self._edge_head]
+        else:
+            w = w.copy()
         room = self.lane_change_length
-        segs = self.network.segments
-        here = segs[start.segment].lane_id[:2] if start is not None else None  # lanes of the start's road section
-        extra = congestion or {}
+        ahead = 0.0
+        if start is not None:
+            here = self._sections.get(tuple(self.network.segments[start.segment].lane_id[:2]), -1)
+            ahead = np.where(self._edge_section == here, start.s, 0.0)
+        hidden = self._edge_change & (ahead + room > self._edge_head_length)
+        if goal is not None:
+            hidden |= self._edge_change & (self._edge_head_segment == goal.segment) & (goal.s < ahead + room)
+        w[hidden] = np.nan
+        return w
 
-        def weight(u: int, v: int, data: dict) -> float | None:
-            if data["kind"] != "change":
-                return data["weight"] + extra.get(v, 0.0)
-            ahead = start.s if here is not None and segs[u].lane_id[:2] == here else 0.0
-            if ahead + room > segs[v].length:
-                return None
-            if goal is not None and v == goal.segment and goal.s < ahead + room:
-                return None
-            return data["weight"] + extra.get(v, 0.0)
-
-        return weight
-
-    def _shortest(self, a: int, b: int, weight) -> list[int]:
+    def _shortest(self, a: int, b: int, weight: _Weights) -> list[int]:
+        """The segments of the shortest path from ``a`` to ``b`` (``NetworkXNoPath`` if there is none): A*,
+        compiled (``graphs.astar_path``, networkx's ``astar_path`` step for step), or networkx's Dijkstra."""
         if self.search == "dijkstra":
             return nx.dijkstra_path(self.graph, a, b, weight=weight)
-        return nx.astar_path(self.graph, a, b, heuristic=self._heuristic(b), weight=weight)
+        path = astar_path(*self._csr, weight.edges, self._heuristic_array(b), self._vertex[a], self._vertex[b])
+        if not len(path):
+            raise nx.NetworkXNoPath(f"Node {b} not reachable from {a}")
+        return self._vertices[path].tolist()
 
     def segment_path(
         self, start: LanePoint, goal: LanePoint, congestion: dict[int, float] | None = None
@@ -307,23 +390,25 @@ class Router:
         start is too far along to make), is routed on its own (``segment_path`` goes around)."""
         if start.segment not in self.graph:
             return np.full(len(goals), np.inf)
-        reach, paths = nx.single_source_dijkstra(self.graph, start.segment, weight=self._weight(start, None))
+        source = self._vertex[start.segment]
+        reach, pred = dijkstra_from(*self._csr, self._weight(start, None).edges, source)
         out = np.empty(len(goals))
         for k, g in enumerate(goals):
-            path = paths.get(g.segment)
+            v = self._vertex.get(int(g.segment))
+            reached = v is not None and np.isfinite(reach[v])
+            before = int(self._vertices[pred[v]]) if reached and v != source else None  # the path's last step
             late_change = (
-                path is not None
-                and len(path) > 1
-                and self.graph[path[-2]][path[-1]]["kind"] == "change"
-                and g.s < (start.s if path[-2] == start.segment else 0.0) + self.lane_change_length
+                before is not None
+                and self.graph[before][g.segment]["kind"] == "change"
+                and g.s < (start.s if before == start.segment else 0.0) + self.lane_change_length
             )  # the one search hides no change edge for a goal: check its last step
-            if g.segment == start.segment or late_change or (path is None and g.segment in self.graph):
+            if g.segment == start.segment or late_change or (not reached and g.segment in self.graph):
                 try:
                     out[k] = self.segment_path(start, g)[1]
                 except RouteError:
                     out[k] = np.inf
             else:
-                out[k] = reach.get(g.segment, np.inf) - start.s + g.s
+                out[k] = (reach[v] if reached else np.inf) - start.s + g.s
         return out
 
     def routable_intervals(self, margin: float = 5.0, arrive: bool = True) -> dict[int, tuple[float, float]]:
