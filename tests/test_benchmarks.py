@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.parametrize(
     ("script", "args", "keys"),
     [
-        ("routing.py", ["--pairs", "10"], {"results"}),
+        ("routing.py", ["--pairs", "10", "--fit-routes", "10"], {"results", "fits"}),
         ("render.py", ["--frames", "2"], {"results"}),
         ("fleet.py", ["--time-cap", "5"], {"results"}),
         (
