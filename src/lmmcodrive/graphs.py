@@ -181,14 +181,15 @@ def _kahn_levels(before, after, level):
 
 
 @nb.njit(**JIT)
-def _heap_push(heap, size, key, rank, item):
-    """Push ``item`` into the binary heap ``heap[:size]`` of items ordered by ``(key[item], rank[item])``."""
+def _heap_push(heap, size, key, item):
+    """Push ``item`` into the binary heap ``heap[:size]`` of items ordered by ``(key[item], item)`` (items are
+    numbered in push order, so equal keys pop first in, as a counter breaks heapq's ties)."""
     k = size
     heap[k] = item
     while k > 0:
         parent = (k - 1) // 2
         a, b = heap[k], heap[parent]
-        if key[a] < key[b] or (key[a] == key[b] and rank[a] < rank[b]):
+        if key[a] < key[b] or (key[a] == key[b] and a < b):
             heap[k], heap[parent] = b, a
             k = parent
         else:
@@ -197,7 +198,7 @@ def _heap_push(heap, size, key, rank, item):
 
 
 @nb.njit(**JIT)
-def _heap_pop(heap, size, key, rank):
+def _heap_pop(heap, size, key):
     """Pop the least item of ``heap[:size]`` (``_heap_push``'s order); returns it and the new size."""
     top = heap[0]
     size -= 1
@@ -208,7 +209,7 @@ def _heap_pop(heap, size, key, rank):
         for c in (left, right):
             if c < size:
                 a, b = heap[c], heap[least]
-                if key[a] < key[b] or (key[a] == key[b] and rank[a] < rank[b]):
+                if key[a] < key[b] or (key[a] == key[b] and a < b):
                     least = c
         if least == k:
             return top, size
@@ -237,7 +238,6 @@ def astar_path(start, adj, weight, heuristic, source, target):
     g = np.empty(cap)
     vertex = np.empty(cap, dtype=np.int64)
     parent = np.empty(cap, dtype=np.int64)
-    rank = np.arange(cap)
     heap = np.empty(cap, dtype=np.int64)
     queued = np.zeros(n, dtype=np.bool_)
     queued_cost = np.empty(n)
@@ -245,9 +245,9 @@ def astar_path(start, adj, weight, heuristic, source, target):
     explored = np.full(n, -2, dtype=np.int64)  # -2: not expanded; -1: expanded as the source (no parent)
     pushes, size = 1, 0
     f[0], g[0], vertex[0], parent[0] = 0.0, 0.0, source, -1
-    size = _heap_push(heap, size, f, rank, 0)
+    size = _heap_push(heap, size, f, 0)
     while size > 0:
-        r, size = _heap_pop(heap, size, f, rank)
+        r, size = _heap_pop(heap, size, f)
         cur, dist = vertex[r], g[r]
         if cur == target:
             path = [cur]
@@ -278,16 +278,11 @@ def astar_path(start, adj, weight, heuristic, source, target):
             else:
                 h = heuristic[nxt]
             queued[nxt], queued_cost[nxt], queued_h[nxt] = True, cost, h
-            if pushes == f.shape[0]:
-                f, g, vertex, parent = (
-                    _grown(f, pushes),
-                    _grown(g, pushes),
-                    _grown(vertex, pushes),
-                    _grown(parent, pushes),
-                )
-                heap, rank = _grown(heap, pushes), np.arange(f.shape[0])
+            if pushes == f.shape[0]:  # a heuristic that is not consistent expands vertices again
+                f, g, heap = _grown(f, pushes), _grown(g, pushes), _grown(heap, pushes)
+                vertex, parent = _grown(vertex, pushes), _grown(parent, pushes)
             f[pushes], g[pushes], vertex[pushes], parent[pushes] = cost + h, cost, nxt, cur
-            size = _heap_push(heap, size, f, rank, pushes)
+            size = _heap_push(heap, size, f, pushes)
             pushes += 1
     return np.zeros(0, dtype=np.int64)
 
@@ -299,10 +294,9 @@ def dijkstra_from(start, adj, weight, source):
     step for step (its queue ordered by distance, then push order; a vertex's path through the vertex that last
     lowered its distance)."""
     n = start.shape[0] - 1
-    cap = adj.shape[0] + 16
+    cap = adj.shape[0] + 1  # each vertex is settled once, so each edge pushes at most once, after the source
     d = np.empty(cap)
     vertex = np.empty(cap, dtype=np.int64)
-    rank = np.arange(cap)
     heap = np.empty(cap, dtype=np.int64)
     dist = np.full(n, np.inf)
     done = np.zeros(n, dtype=np.bool_)
@@ -312,9 +306,9 @@ def dijkstra_from(start, adj, weight, source):
     seen[source], was_seen[source] = 0.0, True
     d[0], vertex[0] = 0.0, source
     pushes, size = 1, 0
-    size = _heap_push(heap, size, d, rank, 0)
+    size = _heap_push(heap, size, d, 0)
     while size > 0:
-        r, size = _heap_pop(heap, size, d, rank)
+        r, size = _heap_pop(heap, size, d)
         v = vertex[r]
         if done[v]:
             continue
@@ -330,11 +324,8 @@ def dijkstra_from(start, adj, weight, source):
                 continue
             if not was_seen[u] or vu < seen[u]:
                 seen[u], was_seen[u] = vu, True
-                if pushes == d.shape[0]:
-                    d, vertex, heap = _grown(d, pushes), _grown(vertex, pushes), _grown(heap, pushes)
-                    rank = np.arange(d.shape[0])
                 d[pushes], vertex[pushes] = vu, u
-                size = _heap_push(heap, size, d, rank, pushes)
+                size = _heap_push(heap, size, d, pushes)
                 pushes += 1
                 pred[u] = v
     return dist, pred

@@ -131,27 +131,17 @@ def smooth_route(route: Route, window: float = 7.0, polyorder: int = 3) -> Route
 
 
 class _Weights:
-    """Edge weights of one search (``Router._weight``): called per edge as networkx asks (``None`` hides the edge),
-    and as an array over the router's compressed rows for the compiled searches (``edges``, made on first use)."""
+    """Edge weights of one search (``Router._weight``): an array over the router's compressed rows (``edges``,
+    ``Router._edge_weights``; NaN hides an edge) for the compiled searches, and called per edge as networkx and
+    the path lengths ask (``None`` for a hidden edge)."""
 
     def __init__(self, router: Router, start: LanePoint | None, goal: LanePoint | None, congestion) -> None:
         self.router, self.start, self.goal, self.congestion = router, start, goal, congestion
-        segs = router.network.segments
-        self._segs = segs
-        self._here = segs[start.segment].lane_id[:2] if start is not None else None  # lanes of the start's section
-        self._extra = congestion or {}
         self._edges: np.ndarray | None = None
 
-    def __call__(self, u: int, v: int, data: dict) -> float | None:
-        if data["kind"] != "change":
-            return data["weight"] + self._extra.get(v, 0.0)
-        room = self.router.lane_change_length
-        ahead = self.start.s if self._here is not None and self._segs[u].lane_id[:2] == self._here else 0.0
-        if ahead + room > self._segs[v].length:
-            return None
-        if self.goal is not None and v == self.goal.segment and self.goal.s < ahead + room:
-            return None
-        return data["weight"] + self._extra.get(v, 0.0)
+    def __call__(self, u: int, v: int, _data: dict) -> float | None:
+        w = float(self.edges[self.router._edge_of[u, v]])
+        return None if w != w else w
 
     @property
     def edges(self) -> np.ndarray:
@@ -200,7 +190,6 @@ class Router:
         self.component: frozenset[int] = frozenset(largest) if len(largest) < len(graph) else network.component
         self.graph: nx.DiGraph = graph if len(largest) == len(graph) else graph.subgraph(largest).copy()
         self._start_xy = {i: network.segments[i].xy[0] for i in self.component}
-        self._h_tables: dict[int, dict[int, float]] = {}
         self._index_searches()
         self._intervals: dict[tuple[float, bool], dict[int, tuple[float, float]]] = {}
         seg_ids, s_vals, pts, yaws = [], [], [], []
@@ -263,8 +252,10 @@ class Router:
         sections: dict[tuple, int] = {}
         section = np.array([sections.setdefault(tuple(segs[u].lane_id[:2]), len(sections)) for u in self._vertices])
         start, heads, tails, base, change = [0], [], [], [], []
+        self._edge_of: dict[tuple[int, int], int] = {}
         for k, u in enumerate(self._vertices.tolist()):
             for v, data in self.graph[u].items():
+                self._edge_of[u, v] = len(heads)
                 heads.append(self._vertex[v])
                 tails.append(k)
                 base.append(data["weight"])
@@ -283,7 +274,8 @@ class Router:
         self._h_arrays: dict[int, np.ndarray] = {}
 
     def _heuristic_array(self, goal: int) -> np.ndarray:
-        """``_heuristic``'s table as an array over the vertices (the same numbers)."""
+        """Straight-line distance from each vertex's segment start to the start of ``goal`` [m], over the
+        vertices."""
         table = self._h_arrays.get(goal)
         if table is None:
             gx, gy = self._start_xy[goal]
@@ -292,13 +284,9 @@ class Router:
         return table
 
     def _heuristic(self, goal: int):
-        """Straight-line distance from each segment start to the start of ``goal`` [m], as a lookup table."""
-        table = self._h_tables.get(goal)
-        if table is None:
-            gx, gy = self._start_xy[goal]
-            table = {u: float(np.hypot(x - gx, y - gy)) for u, (x, y) in self._start_xy.items()}
-            self._h_tables[goal] = table
-        return lambda u, _goal: table[u]
+        """``_heuristic_array`` as networkx's A* asks for it (the routing benchmark's and the tests' reference)."""
+        table = self._heuristic_array(goal)
+        return lambda u, _goal: float(table[self._vertex[u]])
 
     def _weight(self, start: LanePoint | None, goal: LanePoint | None, congestion: dict[int, float] | None = None):
         """Edge weights of a search from ``start`` (to ``goal``): a lane change out of the start segment needs
@@ -308,8 +296,10 @@ class Router:
         return _Weights(self, start, goal, congestion)
 
     def _edge_weights(self, start: LanePoint | None, goal: LanePoint | None, congestion: dict[int, float] | None):
-        """``_weight``'s weight of every edge of the compressed rows (NaN where it hides the edge), computed as it
-        computes them."""
+        """Every edge's weight in the compressed rows for a search from ``start`` to ``goal`` (``_weight``): its
+        length or a change's cost, plus the ``congestion`` of the segment it enters; NaN where a lane change has
+        no room (``lane_change_length`` ahead of the start on its own section, else from the target's start,
+        must fit on the target, and arrive before the goal on the goal's segment)."""
         w = self._edge_base
         if congestion:
             extra = np.zeros(len(self._vertices))
