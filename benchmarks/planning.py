@@ -203,23 +203,38 @@ def part1(repeat: int, ipopt_max: int, ipopt_runs: int = 3) -> list[dict]:
 
 
 def _first_outer_inputs(x0, U0, ref, n):
-    """The arguments of the first ``kernels.outer_loop`` call of ``admm.solve`` on this group (DESIGN's problem)."""
+    """The arguments of the first ``kernels.outer_loop`` call of ``admm.solve`` on this group (DESIGN's problem):
+    what ``kernels.solve_groups`` hands it, from the arguments ``admm.solve`` gives that kernel."""
     from lmmcodrive.plan import kernels
 
     seen = []
-    original = kernels.outer_loop
+    original = kernels.solve_groups
 
     def spy(*args):
-        if not seen:
-            seen.append(tuple(a.copy() if isinstance(a, np.ndarray) else _copy(a) for a in args))
+        seen.append(_copy(args))
         return original(*args)
 
-    admm.kernels.outer_loop = spy
+    admm.kernels.solve_groups = spy
     try:
         admm.solve(x0, U0, ref, np.zeros(n, int), P, s=SAME)
     finally:
-        admm.kernels.outer_loop = original
-    return seen[0]
+        admm.kernels.solve_groups = original
+    X, U, window, pairs, labels, group_pairs, n_groups, obstacles, model, weights, settings, rule = seen[0]
+    wxy, wyaw, wv, _room, steer, orient, _knot = window
+    OX, OE, oorient, opairs = obstacles
+    (q, r), taus = weights, settings[8]
+    pair_labels = labels[group_pairs[:, 0]]
+    scored = kernels.score_candidates(
+        X[None], U[None], wxy, wyaw, wv, steer, q, r, taus, settings[9], labels, group_pairs, pair_labels, n_groups,
+        orient, settings[1], settings[10], OX, OE, opairs, oorient, settings[11],
+    )  # fmt: skip
+    refs = tuple(a[0].copy() for a in scored[3:6])
+    tails = tuple(a[0].copy() for a in scored[6:8])
+    dual = admm.DualState.zeros(len(X), len(pairs), U.shape[1], U.shape[1] + len(taus), len(opairs)).arrays()
+    state = (scored[1][0].copy(), scored[2][0].copy(), np.ones(n_groups, bool), np.zeros(n_groups, bool),
+             np.zeros(n_groups, np.int64))  # fmt: skip
+    groups = (labels, group_pairs, pair_labels, n_groups)
+    return X, U, refs, tails, window, pairs, obstacles, dual, model, weights, settings, groups, state, rule
 
 
 def _copy(value):

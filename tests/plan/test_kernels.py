@@ -546,6 +546,42 @@ def test_nearest_at_a_step_is_numpys_norm_to_the_bit():
                           np.linalg.norm(X[a, :, :2] - X[b, :, :2], axis=-1).min(axis=1))  # fmt: skip
 
 
+def test_close_at_a_step_is_the_einsum_mask_to_the_bit():
+    """``touching_pairs``'s prefilter: the (pair, step) entries of the numpy mask it replaced, in its order, with
+    distances exactly at the reach kept."""
+    from lmmcodrive.plan import kernels
+
+    rng = np.random.default_rng(11)
+    centre = rng.normal(0, 6, (9, 12, 2))
+    centre[4, 3] = centre[2, 3] + (3.0, 4.0)  # exactly 5 m apart: on the boundary
+    a, b = np.triu_indices(9, 1)
+    for reach2 in (0.0, 25.0, 30.0, 1e9):
+        d = centre[a] - centre[b]
+        want = np.nonzero(np.einsum("ptk,ptk->pt", d, d) <= reach2)
+        got = kernels.close_at_a_step(centre, a, b, reach2)
+        assert all(np.array_equal(g, w) for g, w in zip(got, want, strict=True))
+    assert len(kernels.close_at_a_step(centre, a[:0], b[:0], 25.0)[0]) == 0
+
+
+def test_near_at_steps_is_numpys_norm_mask_and_min_to_the_bit():
+    """``World``'s collision prefilter: the (step, pair) entries and the least distance of the numpy code it
+    replaced, pairs at different levels counted as infinitely far."""
+    from lmmcodrive.plan import kernels
+
+    rng = np.random.default_rng(12)
+    c = rng.normal(0, 8, (10, 11, 2))
+    c[6, 7] = c[6, 1] + (3.0, 4.0)  # on the boundary
+    a, b = np.triu_indices(11, 1)
+    for apart in (np.zeros(len(a), dtype=bool), rng.random(len(a)) < 0.4, np.ones(len(a), dtype=bool)):
+        distance = np.linalg.norm(c[:, a] - c[:, b], axis=-1)
+        distance[:, apart] = np.inf
+        for reach in (5.0, 7.5):
+            step, near, least = kernels.near_at_steps(c, a, b, apart, reach)
+            want = np.nonzero(distance <= reach)
+            assert np.array_equal(step, want[0]) and np.array_equal(near, want[1])
+            assert least == distance.min()
+
+
 # --- the coupling's path pieces and their contacts (plan.coupling before kernels.paths) ---
 
 

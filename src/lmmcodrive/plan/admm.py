@@ -258,13 +258,6 @@ class DualState:
     def arrays(self) -> tuple[np.ndarray, ...]:
         return tuple(getattr(self, f.name) for f in fields(self))
 
-    def take(self, vehicles: np.ndarray, pairs: np.ndarray, obstacle_pairs: np.ndarray) -> DualState:
-        """The state of a subset: boolean masks over vehicles, pairs and obstacle pairs."""
-        own = (self.yu, self.zu, self.su, self.yr, self.zr, self.sr)
-        shared = (self.yp, self.zp, self.pp, self.sp)
-        fixed = (self.yo, self.zo, self.so)
-        return DualState(*(a[vehicles] for a in own), *(a[pairs] for a in shared), *(a[obstacle_pairs] for a in fixed))
-
     def reset_multipliers(self, lin: Linearization, slack: bool = True) -> None:
         """Start an outer iteration: ``p = 0``; ``s = 0`` (DESIGN) or, with ``slack``, ``s`` at its fixed-point
         value for a zero step: the row's slack ``min(k, 0)`` where its copy ``z`` is zero (split equally between
@@ -525,47 +518,18 @@ def solve(
     group_of[labels] = groups
     i, j = all_pairs(len(x0))
     group_pairs = np.column_stack((i, j))[labels[i] == labels[j]].astype(int)
-    st = DualState.zeros(len(x0), len(pairs), U.shape[1], U.shape[1] + len(s.tail_taus), len(obstacles.pairs))
-    sc = score(X[None], U[None], ref, labels, group_pairs, n_groups, w, s, obstacles)
-    Jg, penalty_g = sc.group_cost[0].copy(), sc.group_penalty[0].copy()  # per group, updated in place
-    refs, tails = sc.pick(np.zeros(len(x0), dtype=int))
-    active = np.ones(n_groups, dtype=bool)
-    converged = np.zeros(n_groups, dtype=bool)
-    outer = np.zeros(n_groups, dtype=np.int64)
-    cons_hist, dual_hist = [], []
-    inner = 0
-    # The working set: the vehicles of groups still iterating (a group that stops is retired from it, so the
-    # others' iterations cost what they would alone). ``work`` maps working rows to the caller's vehicles.
-    X_out, U_out, full_ref, work = X.copy(), U.copy(), ref, np.arange(len(x0))
+    # The rest is one compiled call (``kernels.solve_groups``): the dual state at zero, the start's scoring, the
+    # outer iterations with the line search and the stopping rule, and the working set: a component that stops
+    # is retired from it (its rows, pairs and dual rows), so the others' iterations cost what they would alone.
     model, weights, settings = _kernel_parameters(p, w, s)
-    window, obstacle_arrays = _window(ref, U.shape[1]), obstacles.arrays()
     rule = (int(s.min_outer), int(s.max_outer), float(s.tol), float(s.penalty_per_vehicle))
-    state = (Jg, penalty_g, active, converged, outer)
     c = np.ascontiguousarray
-    while active.any():
-        groups_k = (c(labels, np.int64), c(group_pairs, np.int64), c(labels[group_pairs[:, 0]], np.int64), n_groups)
-        X, U, refs, tails, cons, dual, runs = kernels.outer_loop(
-            X, U, refs, tails, window, c(pairs, np.int64), obstacle_arrays, st.arrays(), model, weights, settings,
-            groups_k, state, rule,
-        )  # fmt: skip
-        inner += runs * s.admm_iters
-        cons_hist.extend(cons)
-        dual_hist.extend(dual)
-        keep = active[labels]
-        if not keep.all():  # retire the groups that stopped
-            X_out[work[~keep]], U_out[work[~keep]] = X[~keep], U[~keep]
-            if not keep.any():  # all stopped: nothing left to carry on with
-                break
-            remap = np.cumsum(keep) - 1
-            pair_keep = keep[pairs[:, 0]]
-            st = st.take(keep, pair_keep, keep[obstacles.pairs[:, 0]])
-            obstacles = obstacles.take(np.flatnonzero(keep))
-            pairs = remap[pairs[pair_keep]].reshape(-1, 2)
-            group_pairs = remap[group_pairs[keep[group_pairs[:, 0]]]].reshape(-1, 2)
-            X, U, labels, work = X[keep], U[keep], labels[keep], work[keep]
-            refs, tails = tuple(a[keep] for a in refs), tuple(a[keep] for a in tails)
-            ref = ref.take(np.flatnonzero(keep))
-            window, obstacle_arrays = _window(ref, U.shape[1]), obstacles.arrays()
+    X_out, U_out, cons_hist, dual_hist, runs, _, penalty_g, converged, outer = kernels.solve_groups(
+        c(X, dtype=float), c(U, dtype=float), _window(ref, U.shape[1]), c(pairs, dtype=np.int64).reshape(-1, 2),
+        c(labels, dtype=np.int64), c(group_pairs, dtype=np.int64).reshape(-1, 2), n_groups, obstacles.arrays(),
+        model, weights, settings, rule,
+    )  # fmt: skip
+    inner = int(runs) * s.admm_iters
     done = np.ones(n_in, dtype=bool)
     np.logical_and.at(done, group_of, converged)
     outer_in = np.zeros(n_in, dtype=int)
@@ -576,11 +540,11 @@ def solve(
         tuple("converged" if c else "max_outer" for c in done),
         tuple(int(o) for o in outer_in),
         inner,
-        np.asarray(cons_hist),
-        np.asarray(dual_hist),
+        cons_hist,
+        dual_hist,
         _group_sums(penalty_g, group_of, n_in),
         coupled,
         time.perf_counter() - t_start,
-        full_ref,
+        ref,
         w,
     )

@@ -25,7 +25,7 @@ from lmmcodrive.config import PlannerConfig, VehicleConfig
 from lmmcodrive.errors import ConfigError
 from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.graphs import all_pairs
-from lmmcodrive.plan import admm, centralized, ilqr
+from lmmcodrive.plan import admm, centralized, ilqr, kernels
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.coupling import worst_case
 from lmmcodrive.plan.dynamics import rollout_applied
@@ -94,11 +94,9 @@ def touching_pairs(X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig, st
     off = vehicle.center_offset * np.asarray(orient, dtype=float)[:, None]
     centre = X[..., :2] + off[..., None] * np.stack((np.cos(yaw), np.sin(yaw)), -1)
     a, b = all_pairs(n)
-    d = centre[a] - centre[b]
-    near = np.einsum("ptk,ptk->pt", d, d) <= vehicle.length**2 + vehicle.width**2  # within the boxes' diagonal
-    if not near.any():
+    p, t = kernels.close_at_a_step(centre, a, b, vehicle.length**2 + vehicle.width**2)  # within the diagonal
+    if not len(p):
         return np.zeros((0, 2), dtype=int)
-    p, t = np.nonzero(near)
     hit = boxes_overlap(centre[a[p], t], yaw[a[p], t], centre[b[p], t], yaw[b[p], t], vehicle.length, vehicle.width)
     if not hit.any():
         return np.zeros((0, 2), dtype=int)

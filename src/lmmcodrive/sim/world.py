@@ -597,13 +597,14 @@ class World(BackoffManoeuvres):
         off, v = self.config.vehicle.center_offset, self.config.vehicle
         c = states[..., :2] + off * np.stack((np.cos(states[..., 2]), np.sin(states[..., 2])), axis=-1)
         a, b = self._pairs
-        distance = np.linalg.norm(c[:, a] - c[:, b], axis=-1)  # (S, P)
         if self.network.levelled:  # a car on a bridge passes over the road under it
             height = self.heights()
-            distance[:, np.abs(height[a] - height[b]) >= LEVEL_APART] = np.inf
+            apart = np.abs(height[a] - height[b]) >= LEVEL_APART
+        else:
+            apart = np.zeros(len(a), dtype=bool)
         # Boxes whose centres are farther apart than their diagonal cannot touch: only the others are tested.
-        step, near = np.nonzero(distance <= math.hypot(v.length, v.width) + 1e-6)
-        overlap = np.zeros(distance.shape, dtype=bool)
+        step, near, least = kernels.near_at_steps(c, a, b, apart, math.hypot(v.length, v.width) + 1e-6)
+        overlap = np.zeros((len(c), len(a)), dtype=bool)
         if len(near):
             an, bn = a[near], b[near]
             overlap[step, near] = boxes_overlap(
@@ -614,7 +615,7 @@ class World(BackoffManoeuvres):
             self.collisions.events.append(Collision(times[k], int(a[p]), int(b[p])))
         self._overlap = overlap[-1].copy()
         self.collisions.overlap_steps += int(overlap.sum())
-        self.collisions.min_distance = min(self.collisions.min_distance, float(distance.min()))
+        self.collisions.min_distance = min(self.collisions.min_distance, float(least))
 
     # -- paths --------------------------------------------------------------------------------------------
 

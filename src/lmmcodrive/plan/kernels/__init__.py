@@ -11,8 +11,23 @@ versions kept in ``tests/plan/test_kernels.py`` (and, for the dual iterations, `
 first use and cached on disk (``JIT``).
 """
 
-from lmmcodrive.plan.kernels.admm import NR, admm_inner, linearize, outer_iteration, outer_loop, score_candidates
-from lmmcodrive.plan.kernels.ellipse import closest_approach, ellipse_rows, nearest_at_a_step, pair_penalty
+from lmmcodrive.plan.kernels.admm import (
+    NR,
+    admm_inner,
+    linearize,
+    outer_iteration,
+    outer_loop,
+    score_candidates,
+    solve_groups,
+)
+from lmmcodrive.plan.kernels.ellipse import (
+    close_at_a_step,
+    closest_approach,
+    ellipse_rows,
+    near_at_steps,
+    nearest_at_a_step,
+    pair_penalty,
+)
 from lmmcodrive.plan.kernels.lqr import backward_pass, lqr_forward, riccati_factor, riccati_solve
 from lmmcodrive.plan.kernels.model import feedback_rollout
 from lmmcodrive.plan.kernels.paths import path_contacts, path_pieces
@@ -31,11 +46,13 @@ __all__ = [
     "admm_inner",
     "backward_pass",
     "brake_back",
+    "close_at_a_step",
     "closest_approach",
     "ellipse_rows",
     "feedback_rollout",
     "linearize",
     "lqr_forward",
+    "near_at_steps",
     "nearest_at_a_step",
     "nearest_on_polylines",
     "nearest_vertex",
@@ -47,6 +64,7 @@ __all__ = [
     "riccati_factor",
     "riccati_solve",
     "score_candidates",
+    "solve_groups",
     "steer_into",
     "steer_positions",
     "tail_states",

@@ -649,3 +649,142 @@ def outer_loop(X, U, refs, tails, window, pairs, obstacles, dual, model, weights
                 break
         if stopped:
             return X, U, refs, tails, cons_all, dres_all, runs
+
+
+@nb.njit(**JIT)
+def _rows_of(a, keep):
+    """``a[keep]`` along the first axis (a C-contiguous copy)."""
+    return a[keep].copy()
+
+
+@nb.njit(**JIT)
+def _renumbered(pairs, keep, remap):
+    """The rows of ``pairs: (P, 2)`` whose first vehicle is kept, renumbered by ``remap`` (``plan.admm.solve``'s
+    retirement: ``remap[pairs[keep[pairs[:, 0]]]]``)."""
+    count = 0
+    for p in range(pairs.shape[0]):
+        if keep[pairs[p, 0]]:
+            count += 1
+    out = np.empty((count, 2), dtype=np.int64)
+    k = 0
+    for p in range(pairs.shape[0]):
+        if keep[pairs[p, 0]]:
+            out[k, 0], out[k, 1] = remap[pairs[p, 0]], remap[pairs[p, 1]]
+            k += 1
+    return out
+
+
+@nb.njit(**JIT)
+def _obstacle_rows(opairs, rows):
+    """``admm.Obstacles.take(rows)``'s pairs: for each of ``rows`` in order, its obstacle pairs in their order,
+    the vehicle renumbered as its position in ``rows``."""
+    count = 0
+    for r in range(rows.shape[0]):
+        for k in range(opairs.shape[0]):
+            if opairs[k, 0] == rows[r]:
+                count += 1
+    out = np.empty((count, 2), dtype=np.int64)
+    m = 0
+    for r in range(rows.shape[0]):
+        for k in range(opairs.shape[0]):
+            if opairs[k, 0] == rows[r]:
+                out[m, 0], out[m, 1] = r, opairs[k, 1]
+                m += 1
+    return out
+
+
+@nb.njit(**JIT)
+def solve_groups(X, U, window, pairs, labels, group_pairs, n_groups, obstacles, model, weights, settings, rule):
+    """``plan.admm.solve`` from the rolled-out start ``X, U`` of the working set, its coupled ``pairs``, component
+    ``labels`` (0..n_groups-1) and ``group_pairs`` (every pair of one component), in one call: the dual state at
+    zero, the start's scoring (``score_candidates``), then ``outer_loop`` until every component has stopped,
+    retiring each that stops from the working set (its rows, pairs, obstacle pairs, dual rows and windows), so
+    the others' iterations cost what they would alone. ``window, obstacles, model, weights, settings`` as in
+    ``outer_iteration`` (C-contiguous arrays), ``rule`` as in ``outer_loop``.
+
+    Returns the plans ``X, U`` of every vehicle, the residuals of every dual iteration, the outer iterations run
+    and, per component, the tracking cost, the collision penalty, whether it converged and its outer
+    iterations."""
+    OX, OE, oorient, opairs = obstacles
+    q, r = weights
+    ellipse, taus, decel, offset, obstacle_offset = settings[1], settings[8], settings[9], settings[10], settings[11]
+    wxy, wyaw, wv, room, steer, orient, knot = window
+    N, T = U.shape[0], U.shape[1]
+    R, P, n_obs = T + taus.shape[0], pairs.shape[0], opairs.shape[0]
+    dual = (
+        np.zeros((N, T, 4)), np.zeros((N, T, 4)), np.zeros((N, T, 4)),
+        np.zeros((N, T, NR)), np.zeros((N, T, NR)), np.zeros((N, T, NR)),
+        np.zeros((P, 2, R, 4)), np.zeros((P, 2, R, 4)), np.zeros((P, 2, R, 4)), np.zeros((P, 2, R, 4)),
+        np.zeros((n_obs, R, 4)), np.zeros((n_obs, R, 4)), np.zeros((n_obs, R, 4)),
+    )  # fmt: skip
+    pair_labels = np.empty(group_pairs.shape[0], dtype=np.int64)
+    for p in range(group_pairs.shape[0]):
+        pair_labels[p] = labels[group_pairs[p, 0]]
+    scored = score_candidates(
+        X.reshape((1, N, T + 1, 4)), U.reshape((1, N, T, 2)), wxy, wyaw, wv, steer, q, r, taus, decel, labels,
+        group_pairs, pair_labels, n_groups, orient, ellipse, offset, OX, OE, opairs, oorient, obstacle_offset,
+    )  # fmt: skip
+    Jg, penalty_g = scored[1][0].copy(), scored[2][0].copy()
+    refs = (scored[3][0].copy(), scored[4][0].copy(), scored[5][0].copy())
+    tails = (scored[6][0].copy(), scored[7][0].copy())
+    active = np.ones(n_groups, dtype=np.bool_)
+    converged = np.zeros(n_groups, dtype=np.bool_)
+    outer = np.zeros(n_groups, dtype=np.int64)
+    state = (Jg, penalty_g, active, converged, outer)
+    X_out, U_out = X.copy(), U.copy()
+    work = np.arange(N)
+    cons_all = np.zeros(0)
+    dres_all = np.zeros(0)
+    runs = 0
+    while active.any():
+        pair_labels = np.empty(group_pairs.shape[0], dtype=np.int64)
+        for p in range(group_pairs.shape[0]):
+            pair_labels[p] = labels[group_pairs[p, 0]]
+        groups = (labels, group_pairs, pair_labels, n_groups)
+        X, U, refs, tails, cons, dres, ran = outer_loop(
+            X, U, refs, tails, window, pairs, obstacles, dual, model, weights, settings, groups, state, rule
+        )
+        runs += ran
+        cons_all = np.concatenate((cons_all, cons))
+        dres_all = np.concatenate((dres_all, dres))
+        n = labels.shape[0]
+        keep = np.empty(n, dtype=np.bool_)
+        for i in range(n):
+            keep[i] = active[labels[i]]
+        if keep.all():
+            continue
+        for i in range(n):  # retire the components that stopped
+            if not keep[i]:
+                X_out[work[i]], U_out[work[i]] = X[i], U[i]
+        if not keep.any():  # all stopped: nothing left to carry on with
+            break
+        remap = np.empty(n, dtype=np.int64)
+        count = 0
+        for i in range(n):
+            remap[i] = count - 1 + (1 if keep[i] else 0)
+            count += 1 if keep[i] else 0
+        pair_keep = np.empty(pairs.shape[0], dtype=np.bool_)
+        for p in range(pairs.shape[0]):
+            pair_keep[p] = keep[pairs[p, 0]]
+        obstacle_keep = np.empty(opairs.shape[0], dtype=np.bool_)
+        for o in range(opairs.shape[0]):
+            obstacle_keep[o] = keep[opairs[o, 0]]
+        dual = (
+            _rows_of(dual[0], keep), _rows_of(dual[1], keep), _rows_of(dual[2], keep),
+            _rows_of(dual[3], keep), _rows_of(dual[4], keep), _rows_of(dual[5], keep),
+            _rows_of(dual[6], pair_keep), _rows_of(dual[7], pair_keep), _rows_of(dual[8], pair_keep),
+            _rows_of(dual[9], pair_keep),
+            _rows_of(dual[10], obstacle_keep), _rows_of(dual[11], obstacle_keep), _rows_of(dual[12], obstacle_keep),
+        )  # fmt: skip
+        opairs = _obstacle_rows(opairs, np.flatnonzero(keep))
+        obstacles = (OX, OE, oorient, opairs)
+        pairs = _renumbered(pairs, keep, remap)
+        group_pairs = _renumbered(group_pairs, keep, remap)
+        X, U, labels, work = _rows_of(X, keep), _rows_of(U, keep), _rows_of(labels, keep), _rows_of(work, keep)
+        refs = (_rows_of(refs[0], keep), _rows_of(refs[1], keep), _rows_of(refs[2], keep))
+        tails = (_rows_of(tails[0], keep), _rows_of(tails[1], keep))
+        wxy, wyaw, wv = _rows_of(wxy, keep), _rows_of(wyaw, keep), _rows_of(wv, keep)
+        room, steer = _rows_of(room, keep), _rows_of(steer, keep)
+        orient, knot = _rows_of(orient, keep), _rows_of(knot, keep)
+        window = (wxy, wyaw, wv, room, steer, orient, knot)
+    return X_out, U_out, cons_all, dres_all, runs, Jg, penalty_g, converged, outer

@@ -160,3 +160,50 @@ def nearest_at_a_step(X, E, a, b):
             best = min(best, np.sqrt(dx * dx + dy * dy))
         out[p] = best
     return out
+
+
+@nb.njit(**JIT)
+def close_at_a_step(centre, a, b, reach2):
+    """The (pair, step) indices, pair by pair and steps upwards within a pair (``np.nonzero`` of a ``(P, T)``
+    mask), at which the points ``centre: (N, T, 2)`` of cars ``a[p]`` and ``b[p]`` are at most ``sqrt(reach2)``
+    apart (the squared distance as ``np.einsum`` sums it: ``dx * dx + dy * dy``). ``plan.cooperative.touching_pairs``'s
+    prefilter: its gathered ``(P, T, 2)`` differences cost more than the box tests in a fleet of a hundred."""
+    P, T = a.shape[0], centre.shape[1]
+    pp = np.empty(P * T, dtype=np.int64)
+    tt = np.empty(P * T, dtype=np.int64)
+    k = 0
+    for p in range(P):
+        for t in range(T):
+            dx = centre[a[p], t, 0] - centre[b[p], t, 0]
+            dy = centre[a[p], t, 1] - centre[b[p], t, 1]
+            if dx * dx + dy * dy <= reach2:
+                pp[k], tt[k] = p, t
+                k += 1
+    return pp[:k].copy(), tt[:k].copy()
+
+
+@nb.njit(**JIT)
+def near_at_steps(centre, a, b, apart, reach):
+    """The (step, pair) indices, step by step and pairs upwards within a step (``np.nonzero`` of an ``(S, P)``
+    mask), at which the points ``centre: (S, N, 2)`` of cars ``a[p]`` and ``b[p]`` are at most ``reach`` apart,
+    and the least distance of any pair at any step (inf if none); pairs with ``apart[p]`` (at different levels)
+    count as infinitely far. Distances as ``np.linalg.norm`` takes them (the root of two squares summed):
+    ``World``'s collision test, whose ``(S, P)`` arrays were most of its time at a hundred cars."""
+    S, P = centre.shape[0], a.shape[0]
+    ss = np.empty(S * P, dtype=np.int64)
+    pp = np.empty(S * P, dtype=np.int64)
+    least = np.inf
+    k = 0
+    for s in range(S):
+        for p in range(P):
+            if apart[p]:
+                continue
+            dx = centre[s, a[p], 0] - centre[s, b[p], 0]
+            dy = centre[s, a[p], 1] - centre[s, b[p], 1]
+            d = np.sqrt(dx * dx + dy * dy)
+            if d < least:
+                least = d
+            if d <= reach:
+                ss[k], pp[k] = s, p
+                k += 1
+    return ss[:k].copy(), pp[:k].copy(), least
