@@ -224,6 +224,38 @@ def test_a_batch_of_groups_equals_solving_each_alone():
     assert both.outer_iterations == (alone_a.outer_iterations[0], alone_b.outer_iterations[0])
 
 
+def test_a_batch_with_obstacle_pairs_out_of_row_order_equals_each_group_alone():
+    """Obstacle pairs need not be listed by vehicle (a pair repair appends the nearby plans' pairs after the
+    followers'): when one group stops first, the others keep each obstacle row's dual state with its pair. Each
+    car keeps clear of a car standing 12 m ahead; the crossing pair stops after 16 outer iterations, the
+    following pair runs on to the cap."""
+    from lmmcodrive.plan.reference import RefWindow
+
+    xa, Ua, ra = SCENARIOS["crossing"]
+    xb, Ub, rb = SCENARIOS["following"]
+    xb = xb + np.array([500.0, 0, 0, 0])
+    rb = RefWindow(rb.xy + np.array([500.0, 0.0]), rb.yaw, rb.v)
+    none = admm.Obstacles.none(Ua.shape[1], len(admm.ADMMSettings().tail_taus))
+
+    def standing_ahead(x):  # the obstacles of rows 1, 0: out of row order
+        ahead = x[::-1, :2] + 12.0 * np.column_stack((np.cos(x[::-1, 2]), np.sin(x[::-1, 2])))
+        return none.with_standing(np.column_stack((ahead, x[::-1, 2], np.zeros(2))), np.array([1, 0]))
+
+    oa, ob = standing_ahead(xa), standing_ahead(xb)
+    both = admm.Obstacles(
+        np.concatenate([oa.X, ob.X]), np.concatenate([oa.E, ob.E]), np.concatenate([oa.orient, ob.orient]),
+        np.concatenate([ob.pairs + np.array([2, len(oa.X)]), oa.pairs]),
+    )  # fmt: skip
+    ref = RefWindow(np.concatenate([ra.xy, rb.xy]), np.concatenate([ra.yaw, rb.yaw]), np.concatenate([ra.v, rb.v]))
+    batch = admm.solve(np.concatenate([xa, xb]), np.concatenate([Ua, Ub]), ref, np.array([0, 0, 1, 1]), P,
+                       obstacles=both)  # fmt: skip
+    alone_a = admm.solve(xa, Ua, ra, np.zeros(2, int), P, obstacles=oa)
+    alone_b = admm.solve(xb, Ub, rb, np.zeros(2, int), P, obstacles=ob)
+    assert batch.outer_iterations == (alone_a.outer_iterations[0], alone_b.outer_iterations[0])
+    assert batch.outer_iterations[0] < batch.outer_iterations[1]  # the crossing pair stops first
+    assert np.array_equal(batch.X[:2], alone_a.X) and np.array_equal(batch.X[2:], alone_b.X)
+
+
 def test_uncoupled_parts_of_one_group_are_solved_as_separate_problems():
     """Two pairs far apart in one group share no row: the group's plan is each pair's plan alone, and its record
     gathers both (converged when both are, the larger iteration count)."""

@@ -675,21 +675,19 @@ def _renumbered(pairs, keep, remap):
 
 
 @nb.njit(**JIT)
-def _obstacle_rows(opairs, rows):
-    """``admm.Obstacles.take(rows)``'s pairs: for each of ``rows`` in order, its obstacle pairs in their order,
-    the vehicle renumbered as its position in ``rows``."""
+def _obstacle_rows(opairs, keep, remap):
+    """The obstacle pairs ``(O, 2)`` (vehicle, obstacle) whose vehicle is kept, in their order, the vehicle
+    renumbered by ``remap`` (the dual state's obstacle rows are taken in the same order)."""
     count = 0
-    for r in range(rows.shape[0]):
-        for k in range(opairs.shape[0]):
-            if opairs[k, 0] == rows[r]:
-                count += 1
+    for o in range(opairs.shape[0]):
+        if keep[opairs[o, 0]]:
+            count += 1
     out = np.empty((count, 2), dtype=np.int64)
     m = 0
-    for r in range(rows.shape[0]):
-        for k in range(opairs.shape[0]):
-            if opairs[k, 0] == rows[r]:
-                out[m, 0], out[m, 1] = r, opairs[k, 1]
-                m += 1
+    for o in range(opairs.shape[0]):
+        if keep[opairs[o, 0]]:
+            out[m, 0], out[m, 1] = remap[opairs[o, 0]], opairs[o, 1]
+            m += 1
     return out
 
 
@@ -776,7 +774,7 @@ def solve_groups(X, U, window, pairs, labels, group_pairs, n_groups, obstacles, 
             _rows_of(dual[9], pair_keep),
             _rows_of(dual[10], obstacle_keep), _rows_of(dual[11], obstacle_keep), _rows_of(dual[12], obstacle_keep),
         )  # fmt: skip
-        opairs = _obstacle_rows(opairs, np.flatnonzero(keep))
+        opairs = _obstacle_rows(opairs, keep, remap)
         obstacles = (OX, OE, oorient, opairs)
         pairs = _renumbered(pairs, keep, remap)
         group_pairs = _renumbered(group_pairs, keep, remap)
