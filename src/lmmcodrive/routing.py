@@ -249,6 +249,8 @@ class Router:
         segs = self.network.segments
         self._vertices = np.array(list(self.graph.nodes), dtype=np.int64)
         self._vertex = {int(u): k for k, u in enumerate(self._vertices.tolist())}
+        self._segment_vertex = np.full(len(self.network.segments), -1, dtype=np.int64)
+        self._segment_vertex[self._vertices] = np.arange(len(self._vertices))
         sections: dict[tuple, int] = {}
         section = np.array([sections.setdefault(tuple(segs[u].lane_id[:2]), len(sections)) for u in self._vertices])
         start, heads, tails, base, change = [0], [], [], [], []
@@ -265,6 +267,9 @@ class Router:
         heads_, tails_ = self._csr[1], np.array(tails, dtype=np.int64)
         self._edge_base = np.array(base, dtype=float)
         self._edge_change = np.array(change, dtype=bool)
+        keys = tails_ * len(self._vertices) + heads_  # each edge as tail * V + head, sorted: the kind of a step
+        by_key = np.argsort(keys, kind="stable")
+        self._edge_keys, self._edge_key_change = keys[by_key], self._edge_change[by_key]
         self._edge_section = section[tails_]  # the road section of the edge's tail (``_weight``'s ``here`` test)
         self._edge_head = heads_
         self._edge_head_segment = self._vertices[heads_]
@@ -382,23 +387,30 @@ class Router:
             return np.full(len(goals), np.inf)
         source = self._vertex[start.segment]
         reach, pred = dijkstra_from(*self._csr, self._weight(start, None).edges, source)
-        out = np.empty(len(goals))
-        for k, g in enumerate(goals):
-            v = self._vertex.get(int(g.segment))
-            reached = v is not None and np.isfinite(reach[v])
-            before = int(self._vertices[pred[v]]) if reached and v != source else None  # the path's last step
-            late_change = (
-                before is not None
-                and self.graph[before][g.segment]["kind"] == "change"
-                and g.s < (start.s if before == start.segment else 0.0) + self.lane_change_length
-            )  # the one search hides no change edge for a goal: check its last step
-            if g.segment == start.segment or late_change or (not reached and g.segment in self.graph):
-                try:
-                    out[k] = self.segment_path(start, g)[1]
-                except RouteError:
-                    out[k] = np.inf
-            else:
-                out[k] = (reach[v] if reached else np.inf) - start.s + g.s
+        seg = np.fromiter((int(g.segment) for g in goals), dtype=np.int64, count=len(goals))
+        goal_s = np.fromiter((float(g.s) for g in goals), dtype=float, count=len(goals))
+        v = np.full(len(goals), -1, dtype=np.int64)  # each goal's vertex, -1 for a segment not in the graph
+        known = (seg >= 0) & (seg < len(self._segment_vertex))
+        v[known] = self._segment_vertex[seg[known]]
+        has = v >= 0
+        reached = np.zeros(len(goals), dtype=bool)
+        reached[has] = np.isfinite(reach[v[has]])
+        # The one search hides no change edge for a goal: a goal whose last step is a change arriving behind it
+        # is routed on its own (as is one on the start's segment, or one the search did not reach).
+        late = np.zeros(len(goals), dtype=bool)
+        last = np.flatnonzero(reached & (v != source))
+        if len(last):
+            before = pred[v[last]]
+            kind = np.searchsorted(self._edge_keys, before * len(self._vertices) + v[last])
+            behind = np.where(self._vertices[before] == start.segment, start.s, 0.0) + self.lane_change_length
+            late[last] = self._edge_key_change[kind] & (goal_s[last] < behind)
+        alone = (seg == start.segment) | late | (~reached & has)
+        out = np.where(reached, reach[np.maximum(v, 0)], np.inf) - start.s + goal_s
+        for k in np.flatnonzero(alone).tolist():
+            try:
+                out[k] = self.segment_path(start, goals[k])[1]
+            except RouteError:
+                out[k] = np.inf
         return out
 
     def routable_intervals(self, margin: float = 5.0, arrive: bool = True) -> dict[int, tuple[float, float]]:
