@@ -51,11 +51,13 @@ warm-start. Why rows are active near their bounds only, and why ``s`` starts at 
 ("Why grouped cars stopped"). A group stops after at least ``min_outer`` outer iterations when its relative
 cost change is below ``tol`` and its collision penalty ``sum min(l, 0)^2`` is below ``penalty_per_vehicle * n``.
 
-Each outer iteration is three compiled calls (``plan.kernels``: ``linearize``, ``admm_inner`` for the
-``admm_iters`` iterations, ``score_candidates`` for the line search: the candidates' tracking cost, collision
-penalty, and the references and braking tails the next linearisation reuses) plus the rollouts;
-``plan.admm_agents`` keeps the same iteration written per vehicle in numpy, with explicit messages, and a test
-checks that both agree.
+After the start's rollout and its coupled pairs, a solve is one compiled call (``plan.kernels.solve_groups``):
+each outer iteration linearises (``linearize``), runs the ``admm_iters`` dual iterations (``admm_inner``), rolls
+the feedback out for every step size and scores the candidates (``score_candidates``: tracking cost, collision
+penalty, and the references and braking tails the next linearisation reuses), in ``outer_iteration``; the line
+search and the stopping rule run in ``outer_loop``, and the retirement of stopped components in
+``solve_groups``. ``plan.admm_agents`` keeps the same iteration written per vehicle in numpy, with explicit
+messages, and a test checks that both agree.
 
 Several independent groups can be solved in one batch: pairs only join vehicles of the same group, and a group that
 has stopped leaves the batch while the others continue, so the answer per group is the same as solving it alone
