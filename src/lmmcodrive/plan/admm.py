@@ -389,11 +389,6 @@ class Scores:
     refs: tuple[np.ndarray, np.ndarray, np.ndarray]
     tails: tuple[np.ndarray, np.ndarray]
 
-    def pick(self, choice: np.ndarray) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
-        """The references and tails of candidate ``choice[i]`` for each vehicle ``i``."""
-        rows = np.arange(len(choice))
-        return tuple(a[choice, rows] for a in self.refs), tuple(a[choice, rows] for a in self.tails)
-
 
 def score(
     X,
