@@ -534,7 +534,7 @@ def reset_multipliers(lin, dual, slack):
                 yo[o, rr, row] = zo[o, rr, row]
 
 
-@nb.njit(**JIT)
+@nb.njit(inline="always", **JIT)
 def outer_iteration(X, U, refs, tails, window, pairs, obstacles, dual, model, weights, settings, groups):
     """One ADMM outer iteration of every vehicle (``plan.admm.solve``), in one call: linearise around ``(X, U)``
     (``linearize``), reset the multipliers (``reset_multipliers``), run the dual iterations (``admm_inner``; ``dual``
@@ -578,7 +578,7 @@ def _before(pa, ca, pb, cb):
     return ca < cb or (cb != cb and ca == ca)
 
 
-@nb.njit(**JIT)
+@nb.njit(inline="always", **JIT)
 def outer_loop(X, U, refs, tails, window, pairs, obstacles, dual, model, weights, settings, groups, state, rule):
     """Outer iterations (``outer_iteration``) with the line search's choice and the stopping rule of
     ``plan.admm.solve``, until every group has stopped or one of the working set's groups stops (the caller then
