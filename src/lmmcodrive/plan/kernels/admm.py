@@ -658,36 +658,14 @@ def _rows_of(a, keep):
 
 
 @nb.njit(**JIT)
-def _renumbered(pairs, keep, remap):
-    """The rows of ``pairs: (P, 2)`` whose first vehicle is kept, renumbered by ``remap`` (``plan.admm.solve``'s
-    retirement: ``remap[pairs[keep[pairs[:, 0]]]]``)."""
-    count = 0
-    for p in range(pairs.shape[0]):
-        if keep[pairs[p, 0]]:
-            count += 1
-    out = np.empty((count, 2), dtype=np.int64)
-    k = 0
-    for p in range(pairs.shape[0]):
-        if keep[pairs[p, 0]]:
-            out[k, 0], out[k, 1] = remap[pairs[p, 0]], remap[pairs[p, 1]]
-            k += 1
-    return out
-
-
-@nb.njit(**JIT)
-def _obstacle_rows(opairs, keep, remap):
-    """The obstacle pairs ``(O, 2)`` (vehicle, obstacle) whose vehicle is kept, in their order, the vehicle
-    renumbered by ``remap`` (the dual state's obstacle rows are taken in the same order)."""
-    count = 0
-    for o in range(opairs.shape[0]):
-        if keep[opairs[o, 0]]:
-            count += 1
-    out = np.empty((count, 2), dtype=np.int64)
-    m = 0
-    for o in range(opairs.shape[0]):
-        if keep[opairs[o, 0]]:
-            out[m, 0], out[m, 1] = remap[opairs[o, 0]], opairs[o, 1]
-            m += 1
+def _kept_pairs(pairs, keep, remap, both):
+    """The rows of ``pairs: (P, 2)`` whose first vehicle is kept, in their order, that vehicle renumbered by
+    ``remap`` and, with ``both``, the second too (a pair of two vehicles; else the second is an obstacle's index).
+    The dual state's pair and obstacle rows are taken in the same order."""
+    out = pairs[keep[pairs[:, 0]]].copy()
+    out[:, 0] = remap[out[:, 0]]
+    if both:
+        out[:, 1] = remap[out[:, 1]]
     return out
 
 
@@ -715,12 +693,10 @@ def solve_groups(X, U, window, pairs, labels, group_pairs, n_groups, obstacles, 
         np.zeros((P, 2, R, 4)), np.zeros((P, 2, R, 4)), np.zeros((P, 2, R, 4)), np.zeros((P, 2, R, 4)),
         np.zeros((n_obs, R, 4)), np.zeros((n_obs, R, 4)), np.zeros((n_obs, R, 4)),
     )  # fmt: skip
-    pair_labels = np.empty(group_pairs.shape[0], dtype=np.int64)
-    for p in range(group_pairs.shape[0]):
-        pair_labels[p] = labels[group_pairs[p, 0]]
     scored = score_candidates(
         X.reshape((1, N, T + 1, 4)), U.reshape((1, N, T, 2)), wxy, wyaw, wv, steer, q, r, taus, decel, labels,
-        group_pairs, pair_labels, n_groups, orient, ellipse, offset, OX, OE, opairs, oorient, obstacle_offset,
+        group_pairs, labels[group_pairs[:, 0]], n_groups, orient, ellipse, offset, OX, OE, opairs, oorient,
+        obstacle_offset,
     )  # fmt: skip
     Jg, penalty_g = scored[1][0].copy(), scored[2][0].copy()
     refs = (scored[3][0].copy(), scored[4][0].copy(), scored[5][0].copy())
@@ -735,38 +711,22 @@ def solve_groups(X, U, window, pairs, labels, group_pairs, n_groups, obstacles, 
     dres_all = np.zeros(0)
     runs = 0
     while active.any():
-        pair_labels = np.empty(group_pairs.shape[0], dtype=np.int64)
-        for p in range(group_pairs.shape[0]):
-            pair_labels[p] = labels[group_pairs[p, 0]]
-        groups = (labels, group_pairs, pair_labels, n_groups)
+        groups = (labels, group_pairs, labels[group_pairs[:, 0]], n_groups)
         X, U, refs, tails, cons, dres, ran = outer_loop(
             X, U, refs, tails, window, pairs, obstacles, dual, model, weights, settings, groups, state, rule
         )
         runs += ran
         cons_all = np.concatenate((cons_all, cons))
         dres_all = np.concatenate((dres_all, dres))
-        n = labels.shape[0]
-        keep = np.empty(n, dtype=np.bool_)
-        for i in range(n):
-            keep[i] = active[labels[i]]
+        keep = active[labels]
         if keep.all():
             continue
-        for i in range(n):  # retire the components that stopped
-            if not keep[i]:
-                X_out[work[i]], U_out[work[i]] = X[i], U[i]
+        for i in np.flatnonzero(~keep):  # retire the components that stopped
+            X_out[work[i]], U_out[work[i]] = X[i], U[i]
         if not keep.any():  # all stopped: nothing left to carry on with
             break
-        remap = np.empty(n, dtype=np.int64)
-        count = 0
-        for i in range(n):
-            remap[i] = count - 1 + (1 if keep[i] else 0)
-            count += 1 if keep[i] else 0
-        pair_keep = np.empty(pairs.shape[0], dtype=np.bool_)
-        for p in range(pairs.shape[0]):
-            pair_keep[p] = keep[pairs[p, 0]]
-        obstacle_keep = np.empty(opairs.shape[0], dtype=np.bool_)
-        for o in range(opairs.shape[0]):
-            obstacle_keep[o] = keep[opairs[o, 0]]
+        remap = np.cumsum(keep.astype(np.int64)) - 1
+        pair_keep, obstacle_keep = keep[pairs[:, 0]], keep[opairs[:, 0]]
         dual = (
             _rows_of(dual[0], keep), _rows_of(dual[1], keep), _rows_of(dual[2], keep),
             _rows_of(dual[3], keep), _rows_of(dual[4], keep), _rows_of(dual[5], keep),
@@ -774,10 +734,10 @@ def solve_groups(X, U, window, pairs, labels, group_pairs, n_groups, obstacles, 
             _rows_of(dual[9], pair_keep),
             _rows_of(dual[10], obstacle_keep), _rows_of(dual[11], obstacle_keep), _rows_of(dual[12], obstacle_keep),
         )  # fmt: skip
-        opairs = _obstacle_rows(opairs, keep, remap)
+        opairs = _kept_pairs(opairs, keep, remap, False)
         obstacles = (OX, OE, oorient, opairs)
-        pairs = _renumbered(pairs, keep, remap)
-        group_pairs = _renumbered(group_pairs, keep, remap)
+        pairs = _kept_pairs(pairs, keep, remap, True)
+        group_pairs = _kept_pairs(group_pairs, keep, remap, True)
         X, U, labels, work = _rows_of(X, keep), _rows_of(U, keep), _rows_of(labels, keep), _rows_of(work, keep)
         refs = (_rows_of(refs[0], keep), _rows_of(refs[1], keep), _rows_of(refs[2], keep))
         tails = (_rows_of(tails[0], keep), _rows_of(tails[1], keep))
