@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from lmmcodrive.cli import main
-from tests.browser import headless_chromium
+from tests.browser import headless_chromium, save_screenshot
 from tests.report.scripted import run_with_scripted_model
 from tests.support import REPO
 
@@ -57,7 +57,7 @@ def test_the_report_loads_offline_and_shows_what_the_run_measured(lmm_run):
     try:
         browser.get((alone / "report.html").as_uri())
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
-        browser.save_screenshot(str(ARTIFACTS / "report.png"))
+        save_screenshot(browser, ARTIFACTS / "report.png")
         errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
         assert not errors, errors
         cells = browser.execute_script(

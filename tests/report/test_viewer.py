@@ -13,7 +13,7 @@ import time
 import pytest
 
 from lmmcodrive.cli import main
-from tests.browser import headless_chromium
+from tests.browser import headless_chromium, save_screenshot
 from tests.report.scripted import run_with_scripted_model
 from tests.report.test_report import ARTIFACTS
 
@@ -104,7 +104,7 @@ def test_the_viewer_shows_an_episode_and_answers_the_user(run):
         assert browser.execute_script("return LMMV.state().t") == pytest.approx(last["time"], abs=0.051)
         assert browser.find_element("id", "clock").text == f"t = {last['time']:.1f} s"
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
-        browser.save_screenshot(str(ARTIFACTS / "viewer.png"))
+        save_screenshot(browser, ARTIFACTS / "viewer.png")
         # nothing went over the network: every request the page made was for a file beside it
         urls = []
         for entry in browser.get_log("performance"):
