@@ -30,6 +30,13 @@ def test_a_change_is_the_run_of_route_points_whose_corridor_spans_two_lanes():
     (run,) = transitions(route.corridor, RULE.wide)
     assert route.xy[run[0], 0] == 20.0 and route.xy[run[1] - 1, 0] == 45.0
     assert transitions(np.tile([-1.75, 1.75], (50, 1)), RULE.wide) == []
+    # a short route that spends most of its points in its change (a stop just before the next task's lane
+    # change): the change is still found (the median corridor there is two lanes wide)
+    short = _changing_route(0.0, 3.5, start=2.0)
+    corridor = short.corridor[:30]
+    assert np.median(corridor[:, 1] - corridor[:, 0]) > 5.0
+    (run,) = transitions(corridor, RULE.wide)
+    assert short.xy[run[0], 0] == 2.0 and short.xy[run[1] - 1, 0] == 27.0
 
 
 def _scene(others):

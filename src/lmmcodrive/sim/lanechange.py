@@ -7,7 +7,8 @@ queues before junctions and beside pick-ups). SUMO's and real drivers' rule is g
 lanes yields to the traffic in the target lane. So each round, before the planners run:
 
 - a car's next transition on its route is found: the run of route points whose corridor is wider than
-  ``wide`` times the route's median corridor (a change spans two lanes);
+  ``wide`` times one lane's (the route's median corridor, or its last point's where narrower: a change spans two
+  lanes);
 - a car that has not yet started it (it is at most ``started`` metres into it) and is within ``approach`` metres of
   it (plus its braking distance) asks for the gap: the part of its path in the target lane, from the
   transition's middle to ``after`` metres past its end;
@@ -72,7 +73,9 @@ def transitions(corridor: np.ndarray, wide: float) -> list[tuple[int, int]]:
     """The lane-change transitions of a route as point runs ``[start, end)`` (corridor ``(M, 2)``: right and left
     edge offsets)."""
     width = corridor[:, 1] - corridor[:, 0]
-    is_wide = width > wide * float(np.median(width))
+    # one lane's width: the route's median, or its last point's where that is narrower (a route ends in a lane;
+    # a short route can spend most of its points in its change, and the median is then two lanes wide)
+    is_wide = width > wide * min(float(np.median(width)), float(width[-1]))
     edges = np.flatnonzero(np.diff(np.concatenate([[0], is_wide.astype(int), [0]])))
     return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
 
