@@ -308,6 +308,34 @@ def test_riccati_factor_and_solve(lq):
     assert np.allclose(ilqr.riccati_solve(f, lx, lu), riccati_solve_numpy(f0, lx, lu), atol=1e-10)
 
 
+def test_the_arc_recursions_are_the_generic_ones_to_the_bit(lq):
+    """``kernels.lqr``'s ``*_arc`` recursions (the ADMM's and iLQR's) leave out the products by the exact-arc
+    model's exact zeros and ones and keep every other sum in its order: the generic recursions' numbers to the bit,
+    on the model's Jacobians (cars standing and driving straight among them)."""
+    from lmmcodrive.plan.kernels import lqr
+
+    X, U, A, B, lx, lxx, lu, luu, rng = lq
+    X, U = X.copy(), U.copy()
+    X[0, :, 3], U[1, :, 0] = 0.0, 0.0  # a car standing, one driving straight
+    A, B = jacobians(X[:, :-1], U, P)
+    a_free, b_free = np.zeros((4, 4), bool), np.zeros((4, 2), bool)
+    a_free[[0, 1, 0, 1, 2], [2, 2, 3, 3, 3]] = True
+    b_free[[0, 1, 2, 3], [0, 0, 0, 1]] = True
+    assert (A[..., ~a_free] == np.eye(4)[~a_free]).all() and (B[..., ~b_free] == 0.0).all()  # the structure
+    mu = rng.uniform(0, 1, len(X))
+    generic = lqr.riccati_factor(A, B, lxx, luu, mu)
+    arc = lqr.riccati_factor_arc(A, B, lxx, luu, mu)
+    assert all(np.array_equal(g, a) for g, a in zip(generic, arc, strict=True))
+    k = lqr.riccati_solve(A, B, generic[1], generic[2], lx, lu)
+    assert np.array_equal(lqr.riccati_solve_arc(A, B, generic[1], generic[2], lx, lu), k)
+    for g, a in zip(lqr.lqr_forward(A, B, generic[0], k), lqr.lqr_forward_arc(A, B, generic[0], k), strict=True):
+        assert np.array_equal(g, a)
+    for g, a in zip(
+        lqr.backward_pass(A, B, lx, lxx, lu, luu, mu), lqr.backward_pass_arc(A, B, lx, lxx, lu, luu, mu), strict=True
+    ):
+        assert np.array_equal(g, a)
+
+
 def test_feedback_rollout(lq):
     X, U, A, B, lx, lxx, lu, luu, _ = lq
     K, k = ilqr.backward_pass(A, B, lx, lxx, lu, luu, np.ones(len(X)))

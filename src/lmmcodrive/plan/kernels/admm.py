@@ -8,7 +8,7 @@ import numpy as np
 
 from lmmcodrive.plan.kernels.common import JIT, wrap
 from lmmcodrive.plan.kernels.ellipse import clear_distance, ellipse_into, pair_penalty
-from lmmcodrive.plan.kernels.lqr import lqr_forward, riccati_factor, riccati_solve
+from lmmcodrive.plan.kernels.lqr import lqr_forward_arc, riccati_factor_arc, riccati_solve_arc
 from lmmcodrive.plan.kernels.model import feedback_rollout, jacobian_into
 from lmmcodrive.plan.kernels.windows import nearest_on_polylines, nearest_piece, tail_states
 
@@ -273,7 +273,7 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
                     for row in range(4):
                         s += Go[o, rr, row, i] * Go[o, rr, row, j]
                     lxx_a[n, st, i, j] += c * s
-    K, inv_quu, qxu = riccati_factor(A, B, lxx_a, luu_a, np.full(N, mu))
+    K, inv_quu, qxu = riccati_factor_arc(A, B, lxx_a, luu_a, np.full(N, mu))
     lx_a = np.empty_like(lx)
     lu_a = np.empty_like(lu)
     ru = np.empty_like(ku)
@@ -355,8 +355,8 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
                     for row in range(4):
                         s += Go[o, rr, row, i] * ro[o, rr, row]
                     lx_a[n, st, i] += c * s
-        k = riccati_solve(A, B, inv_quu, qxu, lx_a, lu_a)
-        dX, dU = lqr_forward(A, B, K, k)
+        k = riccati_solve_arc(A, B, inv_quu, qxu, lx_a, lu_a)
+        dX, dU = lqr_forward_arc(A, B, K, k)
         # 5. copies and their projections
         dz = 0.0
         for n in range(N):

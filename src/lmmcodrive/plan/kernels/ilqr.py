@@ -11,7 +11,7 @@ import numba as nb
 import numpy as np
 
 from lmmcodrive.plan.kernels.common import JIT, wrap
-from lmmcodrive.plan.kernels.lqr import backward_pass
+from lmmcodrive.plan.kernels.lqr import backward_pass_arc
 from lmmcodrive.plan.kernels.model import feedback_rollout, jacobian_into, rollout_applied
 from lmmcodrive.plan.kernels.windows import nearest_on_polylines
 
@@ -84,7 +84,7 @@ def ilqr_solve(x0, U0, xy, yaw, v, steer, q, r, dt, L, limits, max_iter, tol, al
                 lxx[n, t, 0, 0], lxx[n, t, 0, 1] = 2.0 * q[0] * nx * nx, 2.0 * q[0] * nx * ny
                 lxx[n, t, 1, 0], lxx[n, t, 1, 1] = 2.0 * q[0] * ny * nx, 2.0 * q[0] * ny * ny
                 lxx[n, t, 2, 2], lxx[n, t, 3, 3] = 2.0 * q[2], 2.0 * q[3]
-        K, k = backward_pass(A, B, lx, lxx, lu, luu, mu)
+        K, k = backward_pass_arc(A, B, lx, lxx, lu, luu, mu)
         Xn, Un = feedback_rollout(X, U, K, k, alphas, dt, L, steer_max, accel_min, accel_max)
         Jn, footn, fyawn, fveln = tracking_costs(Xn, Un, xy, yaw, v, steer, q, r)
         done = True
