@@ -46,6 +46,30 @@ def _q_terms(V, At, Bt, lxx_t, luu_t, VA, VB, Qxx, Qux):
     return q00, q01, q10, q11
 
 
+@nb.njit(inline="always", **JIT)
+def _gains_into(q00, q01, q10, q11, Qxx, Qux, K, inv_quu, qxu, V):
+    """One step's end of the matrix recursion (``riccati_factor``): from the regularised ``Q_uu`` entries, ``Q_xx``
+    and ``Q_ux``, the gains ``K: (2, 4)``, ``Q_uu^-1: (2, 2)``, ``Q_xu: (4, 2)`` and the next ``V`` (symmetrised),
+    in place."""
+    det = q00 * q11 - q01 * q10
+    i00, i01, i10, i11 = q11 / det, -q01 / det, -q10 / det, q00 / det
+    inv_quu[0, 0], inv_quu[0, 1] = i00, i01
+    inv_quu[1, 0], inv_quu[1, 1] = i10, i11
+    for j in range(4):
+        K[0, j] = -(i00 * Qux[0, j] + i01 * Qux[1, j])
+        K[1, j] = -(i10 * Qux[0, j] + i11 * Qux[1, j])
+        qxu[j, 0] = Qux[0, j]
+        qxu[j, 1] = Qux[1, j]
+    for i in range(4):
+        for j in range(4):
+            V[i, j] = Qxx[i, j] + Qux[0, i] * K[0, j] + Qux[1, i] * K[1, j]
+    for i in range(4):
+        for j in range(i + 1, 4):
+            s = 0.5 * (V[i, j] + V[j, i])
+            V[i, j] = s
+            V[j, i] = s
+
+
 @nb.njit(**JIT)
 def riccati_factor(A, B, lxx, luu, mu):
     """Matrix recursion for ``A: (N, T, 4, 4)``, ``B: (N, T, 4, 2)``, ``lxx: (N, T+1, 4, 4)``, ``luu: (N, T, 2, 2)``,
@@ -65,25 +89,7 @@ def riccati_factor(A, B, lxx, luu, mu):
         for t in range(T - 1, -1, -1):
             At, Bt = A[n, t], B[n, t]
             q00, q01, q10, q11 = _q_terms(V, At, Bt, lxx[n, t], luu[n, t], VA, VB, Qxx, Qux)
-            q00 += mu[n]
-            q11 += mu[n]
-            det = q00 * q11 - q01 * q10
-            i00, i01, i10, i11 = q11 / det, -q01 / det, -q10 / det, q00 / det
-            inv_quu[n, t, 0, 0], inv_quu[n, t, 0, 1] = i00, i01
-            inv_quu[n, t, 1, 0], inv_quu[n, t, 1, 1] = i10, i11
-            for j in range(4):
-                K[n, t, 0, j] = -(i00 * Qux[0, j] + i01 * Qux[1, j])
-                K[n, t, 1, j] = -(i10 * Qux[0, j] + i11 * Qux[1, j])
-                qxu[n, t, j, 0] = Qux[0, j]
-                qxu[n, t, j, 1] = Qux[1, j]
-            for i in range(4):
-                for j in range(4):
-                    V[i, j] = Qxx[i, j] + Qux[0, i] * K[n, t, 0, j] + Qux[1, i] * K[n, t, 1, j]
-            for i in range(4):
-                for j in range(i + 1, 4):
-                    s = 0.5 * (V[i, j] + V[j, i])
-                    V[i, j] = s
-                    V[j, i] = s
+            _gains_into(q00 + mu[n], q01, q10, q11 + mu[n], Qxx, Qux, K[n, t], inv_quu[n, t], qxu[n, t], V)
     return K, inv_quu, qxu
 
 
@@ -137,6 +143,39 @@ def lqr_forward(A, B, K, k):
     return dX, dU
 
 
+@nb.njit(inline="always", **JIT)
+def _value_step_into(q00, q01, q10, q11, mu, qu0, qu1, Qx, Qxx, Qux, K, k, Vx, Vxx, nV):
+    """One step's end of iLQR's backward pass (``backward_pass``): the gains ``K: (2, 4)`` and ``k: (2,)`` from
+    ``Q_uu + mu I`` and the value function ``Vx``, ``Vxx`` of the step before (with the unregularised ``Q_uu``),
+    in place; ``nV`` is scratch."""
+    r00, r11 = q00 + mu, q11 + mu
+    det = r00 * r11 - q01 * q10
+    i00, i01, i10, i11 = r11 / det, -q01 / det, -q10 / det, r00 / det
+    for j in range(4):
+        K[0, j] = -(i00 * Qux[0, j] + i01 * Qux[1, j])
+        K[1, j] = -(i10 * Qux[0, j] + i11 * Qux[1, j])
+    k0 = -(i00 * qu0 + i01 * qu1)
+    k1 = -(i10 * qu0 + i11 * qu1)
+    k[0], k[1] = k0, k1
+    # V_x = Q_x + K' (Q_uu k + Q_u) + Q_ux' k
+    w0 = q00 * k0 + q01 * k1 + qu0
+    w1 = q10 * k0 + q11 * k1 + qu1
+    for i in range(4):
+        Vx[i] = Qx[i] + K[0, i] * w0 + K[1, i] * w1 + Qux[0, i] * k0 + Qux[1, i] * k1
+    # V_xx = Q_xx + K' Q_uu K + K' Q_ux + Q_ux' K, symmetrised
+    for i in range(4):
+        for j in range(4):
+            a0 = q00 * K[0, j] + q01 * K[1, j]
+            a1 = q10 * K[0, j] + q11 * K[1, j]
+            s = Qxx[i, j] + K[0, i] * a0 + K[1, i] * a1
+            s += K[0, i] * Qux[0, j] + K[1, i] * Qux[1, j]
+            s += Qux[0, i] * K[0, j] + Qux[1, i] * K[1, j]
+            nV[i, j] = s
+    for i in range(4):
+        for j in range(4):
+            Vxx[i, j] = 0.5 * (nV[i, j] + nV[j, i])
+
+
 @nb.njit(**JIT)
 def backward_pass(A, B, lx, lxx, lu, luu, mu):
     """The full Riccati recursion of iLQR (``ilqr.backward_pass``): ``K: (N, T, 2, 4)``, ``k: (N, T, 2)``;
@@ -167,32 +206,7 @@ def backward_pass(A, B, lx, lxx, lu, luu, mu):
                 qu0 += Bt[m, 0] * Vx[m]
                 qu1 += Bt[m, 1] * Vx[m]
             q00, q01, q10, q11 = _q_terms(Vxx, At, Bt, lxx[n, t], luu[n, t], VA, VB, Qxx, Qux)
-            r00, r11 = q00 + mu[n], q11 + mu[n]
-            det = r00 * r11 - q01 * q10
-            i00, i01, i10, i11 = r11 / det, -q01 / det, -q10 / det, r00 / det
-            for j in range(4):
-                K[n, t, 0, j] = -(i00 * Qux[0, j] + i01 * Qux[1, j])
-                K[n, t, 1, j] = -(i10 * Qux[0, j] + i11 * Qux[1, j])
-            k0 = -(i00 * qu0 + i01 * qu1)
-            k1 = -(i10 * qu0 + i11 * qu1)
-            k[n, t, 0], k[n, t, 1] = k0, k1
-            # V_x = Q_x + K' (Q_uu k + Q_u) + Q_ux' k
-            w0 = q00 * k0 + q01 * k1 + qu0
-            w1 = q10 * k0 + q11 * k1 + qu1
-            for i in range(4):
-                Vx[i] = Qx[i] + K[n, t, 0, i] * w0 + K[n, t, 1, i] * w1 + Qux[0, i] * k0 + Qux[1, i] * k1
-            # V_xx = Q_xx + K' Q_uu K + K' Q_ux + Q_ux' K, symmetrised
-            for i in range(4):
-                for j in range(4):
-                    a0 = q00 * K[n, t, 0, j] + q01 * K[n, t, 1, j]
-                    a1 = q10 * K[n, t, 0, j] + q11 * K[n, t, 1, j]
-                    s = Qxx[i, j] + K[n, t, 0, i] * a0 + K[n, t, 1, i] * a1
-                    s += K[n, t, 0, i] * Qux[0, j] + K[n, t, 1, i] * Qux[1, j]
-                    s += Qux[0, i] * K[n, t, 0, j] + Qux[1, i] * K[n, t, 1, j]
-                    nV[i, j] = s
-            for i in range(4):
-                for j in range(4):
-                    Vxx[i, j] = 0.5 * (nV[i, j] + nV[j, i])
+            _value_step_into(q00, q01, q10, q11, mu[n], qu0, qu1, Qx, Qxx, Qux, K[n, t], k[n, t], Vx, Vxx, nV)
     return K, k
 
 
@@ -242,25 +256,7 @@ def riccati_factor_arc(A, B, lxx, luu, mu):
         V[:, :] = lxx[n, T]
         for t in range(T - 1, -1, -1):
             q00, q01, q10, q11 = _q_terms_arc(V, A[n, t], B[n, t], lxx[n, t], luu[n, t], VA, VB, Qxx, Qux)
-            q00 += mu[n]
-            q11 += mu[n]
-            det = q00 * q11 - q01 * q10
-            i00, i01, i10, i11 = q11 / det, -q01 / det, -q10 / det, q00 / det
-            inv_quu[n, t, 0, 0], inv_quu[n, t, 0, 1] = i00, i01
-            inv_quu[n, t, 1, 0], inv_quu[n, t, 1, 1] = i10, i11
-            for j in range(4):
-                K[n, t, 0, j] = -(i00 * Qux[0, j] + i01 * Qux[1, j])
-                K[n, t, 1, j] = -(i10 * Qux[0, j] + i11 * Qux[1, j])
-                qxu[n, t, j, 0] = Qux[0, j]
-                qxu[n, t, j, 1] = Qux[1, j]
-            for i in range(4):
-                for j in range(4):
-                    V[i, j] = Qxx[i, j] + Qux[0, i] * K[n, t, 0, j] + Qux[1, i] * K[n, t, 1, j]
-            for i in range(4):
-                for j in range(i + 1, 4):
-                    s = 0.5 * (V[i, j] + V[j, i])
-                    V[i, j] = s
-                    V[j, i] = s
+            _gains_into(q00 + mu[n], q01, q10, q11 + mu[n], Qxx, Qux, K[n, t], inv_quu[n, t], qxu[n, t], V)
     return K, inv_quu, qxu
 
 
@@ -339,28 +335,5 @@ def backward_pass_arc(A, B, lx, lxx, lu, luu, mu):
             qu0 = ((lu[n, t, 0] + Bt[0, 0] * Vx[0]) + Bt[1, 0] * Vx[1]) + Bt[2, 0] * Vx[2]
             qu1 = lu[n, t, 1] + Bt[3, 1] * Vx[3]
             q00, q01, q10, q11 = _q_terms_arc(Vxx, At, Bt, lxx[n, t], luu[n, t], VA, VB, Qxx, Qux)
-            r00, r11 = q00 + mu[n], q11 + mu[n]
-            det = r00 * r11 - q01 * q10
-            i00, i01, i10, i11 = r11 / det, -q01 / det, -q10 / det, r00 / det
-            for j in range(4):
-                K[n, t, 0, j] = -(i00 * Qux[0, j] + i01 * Qux[1, j])
-                K[n, t, 1, j] = -(i10 * Qux[0, j] + i11 * Qux[1, j])
-            k0 = -(i00 * qu0 + i01 * qu1)
-            k1 = -(i10 * qu0 + i11 * qu1)
-            k[n, t, 0], k[n, t, 1] = k0, k1
-            w0 = q00 * k0 + q01 * k1 + qu0
-            w1 = q10 * k0 + q11 * k1 + qu1
-            for i in range(4):
-                Vx[i] = Qx[i] + K[n, t, 0, i] * w0 + K[n, t, 1, i] * w1 + Qux[0, i] * k0 + Qux[1, i] * k1
-            for i in range(4):
-                for j in range(4):
-                    a0 = q00 * K[n, t, 0, j] + q01 * K[n, t, 1, j]
-                    a1 = q10 * K[n, t, 0, j] + q11 * K[n, t, 1, j]
-                    s = Qxx[i, j] + K[n, t, 0, i] * a0 + K[n, t, 1, i] * a1
-                    s += K[n, t, 0, i] * Qux[0, j] + K[n, t, 1, i] * Qux[1, j]
-                    s += Qux[0, i] * K[n, t, 0, j] + Qux[1, i] * K[n, t, 1, j]
-                    nV[i, j] = s
-            for i in range(4):
-                for j in range(4):
-                    Vxx[i, j] = 0.5 * (nV[i, j] + nV[j, i])
+            _value_step_into(q00, q01, q10, q11, mu[n], qu0, qu1, Qx, Qxx, Qux, K[n, t], k[n, t], Vx, Vxx, nV)
     return K, k
