@@ -101,6 +101,7 @@ def cell(args: tuple) -> dict:
         "deadlock_max_s": m["deadlock_max_s"],
         "deadlocks_open": m["deadlocks_open"],
         "backoffs": m["backoffs"],
+        "changes_given_up": m["changes_given_up"],
         "planner_ms_median": median(ms),
         "planner_ms_p90": percentile(ms, 90),
         "max_group_median": median([r["max_group"] for r in rounds]),

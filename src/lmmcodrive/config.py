@@ -213,6 +213,9 @@ class FleetConfig:
             inside or arrived before it, or whose exit is blocked (``lmmcodrive.sim.junctions``); false: no gate.
         lane_change_gate: a vehicle starts a lane change only into a gap in the target lane, else it waits in its
             own lane at the change's start (``lmmcodrive.sim.lanechange``); false: changes start where routed.
+        lane_change_give_up: a vehicle that has waited so long [s] before the same lane change, standing, is routed
+            again another way if one is not much longer (``World._give_up_changes``); 0 (the default): it waits.
+            20 s delivered more at 100 CAVs on Town10HD with more collisions (docs/architecture.md, "Dense fleets").
         backoff: once a knot of stalled cars has lasted 10 s, one of its cars that stands in another's way and
             has room behind it reverses a few metres and yields (``lmmcodrive.sim.backoff``); false: knots stay.
     """
@@ -222,6 +225,7 @@ class FleetConfig:
     spawn_separation: float = 20.0
     junction_gate: bool = True
     lane_change_gate: bool = True
+    lane_change_give_up: float = 0.0
     backoff: bool = True
 
 

@@ -7,8 +7,9 @@ costs ``lane_change_cost`` metres, so routes prefer staying in lane. A trip from
 ``s_a``) to point ``b`` (on ``B`` at ``s_b``) has length ``d(A -> B) - s_a + s_b``, where ``d`` is the path
 weight; A* uses the straight line from the start of a segment to the start of ``B`` as its heuristic, which never
 overestimates (a change edge costs more than the lane width it crosses). A search may add a ``congestion`` cost to
-entering segments (metres per segment: the world's cars queued there, ``routing.congestion_cost``); it only adds,
-so the heuristic still never overestimates.
+entering segments (metres per segment: the world's cars queued there, ``routing.congestion_cost``) or to taking
+single edges (a lane change a car waited too long for, ``sim.lanechange.ChangeRule.give_up``); it only adds, so the
+heuristic still never overestimates.
 
 A ``Route`` is a polyline at about ``spacing`` metres with heading, curvature, arc length and the lane corridor
 around each point; a lane change is a smoothstep transition over ``lane_change_length`` metres whose corridor is
@@ -293,25 +294,30 @@ class Router:
         table = self._heuristic_array(goal)
         return lambda u, _goal: float(table[self._vertex[u]])
 
-    def _weight(self, start: LanePoint | None, goal: LanePoint | None, congestion: dict[int, float] | None = None):
+    def _weight(self, start: LanePoint | None, goal: LanePoint | None, congestion: dict | None = None):
         """Edge weights of a search from ``start`` (to ``goal``): a lane change out of the start segment needs
         room ahead of the start, and one into the goal segment must arrive before the goal; others are hidden.
         ``start`` None: a search that enters every segment at its beginning (a detour's tail). ``congestion``:
         metres added to entering a segment."""
         return _Weights(self, start, goal, congestion)
 
-    def _edge_weights(self, start: LanePoint | None, goal: LanePoint | None, congestion: dict[int, float] | None):
+    def _edge_weights(self, start: LanePoint | None, goal: LanePoint | None, congestion: dict | None):
         """Every edge's weight in the compressed rows for a search from ``start`` to ``goal`` (``_weight``): its
-        length or a change's cost, plus the ``congestion`` of the segment it enters; NaN where a lane change has
+        length or a change's cost, plus the ``congestion`` of the segment it enters (keys that are segments) and of
+        the edge itself (keys ``(u, v)``); NaN where a lane change has
         no room (``lane_change_length`` ahead of the start on its own section, else from the target's start,
         must fit on the target, and arrive before the goal on the goal's segment)."""
         w = self._edge_base
         if congestion:
             extra = np.zeros(len(self._vertices))
-            for seg, metres in congestion.items():
-                if (k := self._vertex.get(int(seg))) is not None:
+            on_edge = np.zeros(len(w))
+            for key, metres in congestion.items():
+                if isinstance(key, tuple):  # one edge (u, v) of the lane graph
+                    if (e := self._edge_of.get((int(key[0]), int(key[1])))) is not None:
+                        on_edge[e] += metres
+                elif (k := self._vertex.get(int(key))) is not None:
                     extra[k] = metres
-            w = w + extra[self._edge_head]
+            w = w + extra[self._edge_head] + on_edge
         else:
             w = w.copy()
         room = self.lane_change_length
@@ -336,7 +342,7 @@ class Router:
         return self._vertices[path].tolist()
 
     def segment_path(
-        self, start: LanePoint, goal: LanePoint, congestion: dict[int, float] | None = None
+        self, start: LanePoint, goal: LanePoint, congestion: dict | None = None
     ) -> tuple[list[int], float]:
         """Segments from ``start`` to ``goal`` and the trip's cost [m] (its length, plus the ``congestion`` it
         enters); ``RouteError`` if unreachable."""
@@ -450,10 +456,11 @@ class Router:
         self,
         start: np.ndarray | LanePoint,
         goal: np.ndarray | LanePoint,
-        congestion: dict[int, float] | None = None,
+        congestion: dict | None = None,
     ) -> Route:
         """Route between two world points ``(2,)`` or lane points; raises ``RouteError`` if unreachable.
-        ``congestion``: metres added to entering a segment (the search prefers free lanes)."""
+        ``congestion``: metres added to entering a segment (keys: segments; the search prefers free lanes) or to
+        taking one edge of the lane graph (keys ``(u, v)``: a lane change to stay out of)."""
         a = start if isinstance(start, LanePoint) else self.project(np.asarray(start, dtype=float))
         b = goal if isinstance(goal, LanePoint) else self.project(np.asarray(goal, dtype=float))
         path, _ = self.segment_path(a, b, congestion)

@@ -3,6 +3,8 @@ target lane makes it wait in its own lane; two cars swapping lanes do not both w
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from lmmcodrive.maps.network import LanePoint
@@ -91,3 +93,44 @@ def test_two_cars_swapping_lanes_do_not_both_wait():
     ca = next_change(0, a, transitions(a.corridor, rule.wide), 12, 5.0, rule)
     cb = next_change(1, b, transitions(b.corridor, rule.wide), 14, 5.0, rule)
     assert decide([ca, cb], xy, yaw, speed, _straight_on(xy), rule) == {0: 8.0}
+
+
+def test_a_car_held_before_its_change_too_long_is_routed_another_way():
+    """``fleet.lane_change_give_up`` (``ChangeRule.give_up``): a car standing before its lane change while a car
+    stands in the target lane's gap waits that long, then is routed again to the same goal with that change costing
+    ``give_up_cost`` more (here: round the block, since the blocker never moves); a car waiting less is left as it
+    is, and by default it waits on."""
+    from lmmcodrive.config import WorldConfig
+    from lmmcodrive.experiment.setup import build_scenario
+    from lmmcodrive.sim.world import World
+    from tests.support import small_config
+
+    config = small_config(fleet={"vehicles": 2, "lane_change_give_up": 20.0})
+    scenario = build_scenario(config)
+    router, segs = scenario.router, scenario.network.segments
+    pairs = [(u, v) for u, v, d in router.graph.edges(data=True)
+             if d["kind"] == "change" and min(segs[u].length, segs[v].length) > 80.0]  # fmt: skip
+    assert pairs, "the built-in town has lane changes on long roads"
+    source, target = pairs[0]
+    world = World(scenario.network, router, WorldConfig.of(config), [], np.random.default_rng(1), scenario.points)
+    start, goal = segs[source].point_at(10.0), segs[target].point_at(75.0)
+    world.x[0] = [start.x, start.y, start.yaw, 0.0]
+    world._set_route(0, goal, config.planner.v_ref)
+    before = world.routes[0]
+    ((_, b),) = world.changes_of[0]
+    block = segs[target].point_at(10.0 + before.s[b - 1])  # where the change ends, standing
+    world.x[1] = [block.x, block.y, block.yaw, 0.0]
+    rule = world.change_rule
+    waited = 0.0
+    while world.routes[0] is before and waited < rule.give_up + 5.0:
+        world._gate_lane_changes(world.active)
+        assert world.routes[0] is not before or 0 in world.holds  # held until it gives up
+        world.time += 1.0
+        waited += 1.0
+    assert world.changes_given_up == 1 and rule.give_up <= waited <= rule.give_up + 1.0
+    after = world.routes[0]
+    assert after.goal == goal and after.length > before.length + 50.0  # round the block
+    assert (source, target) not in list(itertools.pairwise(after.segments))
+    default = World(scenario.network, router, WorldConfig.of(small_config(fleet={"vehicles": 2})), [],
+                    np.random.default_rng(1), scenario.points)  # fmt: skip
+    assert default.change_rule.give_up == 0.0

@@ -175,6 +175,7 @@ def _print_results(cells, results, run_dir, label, asked_model) -> list[str]:
             + (f", back-offs {m['backoffs']}" if m.get("backoffs") else "")
             + (f", plans retried {m['retries']}" if m.get("retries") else "")
             + (f", routes rejoined {m['rejoins']}" if m.get("rejoins") else "")
+            + (f", lane changes given up {m['changes_given_up']}" if m.get("changes_given_up") else "")
             + (f", unroutable {m['unroutable']}" if m.get("unroutable") else "")
             + (f", requests given up {m['unreachable']}" if m.get("unreachable") else "")
             + (

@@ -235,6 +235,7 @@ def run_episode(
     metrics["retries"] = sum(r["retries"] for r in rounds)  # groups solved again: footprints touched (retry_offset)
     metrics.update(world.deadlocks.summary(world.time))
     metrics["backoffs"] = world.backoffs  # cars that reversed out of a knot (sim.backoff)
+    metrics["changes_given_up"] = world.changes_given_up  # cars routed again after waiting for a lane change
     metrics.update(lmm.metrics() if lmm is not None else empty_metrics())
     metrics["lmm_lessons"] = len(reflector.lessons) if reflector is not None else 0
     if experience is not None:

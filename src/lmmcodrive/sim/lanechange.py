@@ -37,9 +37,10 @@ from lmmcodrive.geometry import wrap_to_pi
 @dataclass(frozen=True)
 class ChangeRule:
     """approach, started, after, lateral, margin [m]; closing [s]; accel, brake [m/s^2]; wide: a corridor this many
-    times
-    the route's median width is a lane change; heading [rad]: cars within this of the path's heading are in its
-    lane's direction."""
+    times one lane's is a lane change (``transitions``); heading [rad]: cars within this of the path's heading are in
+    its lane's direction; give_up [s], give_up_cost [m]: a car held before its change this long, standing, is routed
+    again from where it is with that change costing that much more (``World._give_up_changes``; 0: never, the
+    default: ``fleet.lane_change_give_up``)."""
 
     approach: float = 15.0
     started: float = 2.0
@@ -51,6 +52,8 @@ class ChangeRule:
     brake: float = 4.0
     wide: float = 1.6
     heading: float = 0.6
+    give_up: float = 0.0
+    give_up_cost: float = 500.0
 
 
 @dataclass(frozen=True)

@@ -106,7 +106,10 @@ class World(BackoffManoeuvres):
         footprint = (config.vehicle.length, config.vehicle.width)
         self.gate = JunctionGate(footprint=footprint) if config.fleet.junction_gate else None
         self.junction_of: list[np.ndarray | None] = [None] * n
-        self.change_rule = ChangeRule() if config.fleet.lane_change_gate else None
+        fleet = config.fleet
+        self.change_rule = ChangeRule(give_up=fleet.lane_change_give_up) if fleet.lane_change_gate else None
+        self._change_waits: dict[int, tuple[tuple[int, int], float]] = {}  # car -> (its route and change, held since)
+        self.changes_given_up = 0  # cars routed again after waiting too long for a lane change (_give_up_changes)
         self.changes_of: list[list[tuple[int, int]]] = [[] for _ in range(n)]  # lane-change runs per route
         self.holds: dict[int, float] = {}  # this round: vehicle -> metres ahead at which it holds (sim.junctions)
         self._last_rejoin = np.full(n, -np.inf)
@@ -126,10 +129,16 @@ class World(BackoffManoeuvres):
     def _lane_point(self, i: int) -> LanePoint:
         return self.router.project(self.x[i, :2], yaw=float(self.x[i, 2]))
 
-    def _set_route(self, i: int, goal: LanePoint, v_max: float) -> float:
+    def _set_route(self, i: int, goal: LanePoint, v_max: float, avoid: dict | None = None) -> float:
         """Route vehicle ``i`` from where it is to ``goal`` (round the queues of other cars,
-        ``routing.congestion_cost``); returns the route length [m]."""
-        route = self.router.route(self._lane_point(i), goal, self._congestion(i))
+        ``routing.congestion_cost``, and with ``avoid``'s metres added to entering its segments or taking its
+        edges ``(u, v)``, ``Router.route``); returns the route length [m]."""
+        cost = self._congestion(i)
+        if avoid:
+            cost = dict(cost or {})
+            for seg, metres in avoid.items():
+                cost[seg] = cost.get(seg, 0.0) + metres
+        route = self.router.route(self._lane_point(i), goal, cost)
         route = drivable_route(route, self.config.routing, self.config.vehicle)
         p = self.config.planner
         self._assign_route(i, route, speed_profile(route, v_max, p.a_lat, p.a_dec))
@@ -385,9 +394,47 @@ class World(BackoffManoeuvres):
             c = next_change(int(i), self.routes[i], self.changes_of[i], int(self.progress[i]), self.x[i, 3], rule)
             if c is not None:
                 changes.append(c)
+        held = {}
         if changes:
             paths = lambda j, reach: self.path_ahead(j, reach, 1.0)[0] if self.routes[j] is not None else []  # noqa: E731
-            self.holds.update(lane_change_holds(changes, self.x[:, :2], self.x[:, 2], self.x[:, 3], paths, rule))
+            held = lane_change_holds(changes, self.x[:, :2], self.x[:, 2], self.x[:, 3], paths, rule)
+            self.holds.update(held)
+        self._give_up_changes(changes, held)
+
+    def _give_up_changes(self, changes, held) -> None:
+        """A car held before the same lane change for ``ChangeRule.give_up`` seconds and standing is routed again
+        from where it is to the same goal, with that change (the lane graph's change edge, else entering its
+        target lane) costing ``give_up_cost`` more: a way that needs no change there wins if it is not much
+        longer. Traced on Town10HD at 100 CAVs (DF episode 1, 100 s): before a T-junction, cars in one lane
+        waited 12-32 s for gaps in the other, whose queue crawled behind cars stopping at their kerb points, and
+        stood in their own lane's way meanwhile."""
+        rule = self.change_rule
+        if rule.give_up <= 0:
+            return
+        waits: dict[int, tuple[tuple[int, int], float]] = {}
+        for c in changes:
+            i = c.car
+            if i not in held:
+                continue
+            key = (id(self.routes[i]), c.start)
+            was = self._change_waits.get(i)
+            since = was[1] if was is not None and was[0] == key else self.time
+            if self.time - since < rule.give_up - 1e-9 or abs(self.x[i, 3]) >= 0.5:
+                waits[i] = (key, since)
+                continue
+            route = self.routes[i]
+            ends = np.array([route.xy[c.start], c.arrive])
+            source, target = self.router.project_segments(ends, np.array([route.yaw[c.start], c.target_yaw[-1]]))
+            edge = (int(source), int(target))
+            avoid = {edge if self.router.graph.has_edge(*edge) else int(target): rule.give_up_cost}
+            v_max = self.config.planner.v_cruise if self.status[i] == Status.FREE else self.config.planner.v_ref
+            try:
+                self._set_route(i, route.goal, v_max, avoid)
+            except RouteError:
+                waits[i] = (key, self.time)  # no way at all from here: wait on, and look again after give_up
+                continue
+            self.changes_given_up += 1
+        self._change_waits = waits
 
     def grouping_snapshot(self) -> GroupingSnapshot:
         """What a grouping sees: the active vehicles (rows in the order of ``active``, as in ``planning_problem``)
