@@ -298,7 +298,7 @@ class Router:
         """Edge weights of a search from ``start`` (to ``goal``): a lane change out of the start segment needs
         room ahead of the start, and one into the goal segment must arrive before the goal; others are hidden.
         ``start`` None: a search that enters every segment at its beginning (a detour's tail). ``congestion``:
-        metres added to entering a segment."""
+        metres added to entering a segment, or to taking an edge ``(u, v)`` (``_edge_weights``)."""
         return _Weights(self, start, goal, congestion)
 
     def _edge_weights(self, start: LanePoint | None, goal: LanePoint | None, congestion: dict | None):
