@@ -87,6 +87,9 @@ def test_a_car_outside_its_room_heading_out_gets_room_to_turn_back_and_drives_of
     boxed = _off_view(-1.1, -0.27)
     boxed.x[1] = [16.0, 1.0, 0.0, 0.0]  # a car standing on its way, 6 m ahead
     assert np.array_equal(build_problem(boxed, c.planner, c.vehicle, GateRule()).ref.room[0], lane)
+    beside = _off_view(-1.1, -0.27)
+    beside.x[1] = [10.5, 4.1, 0.0, 0.0]  # standing beside it, its box 0.1 m from the way back into the lane
+    assert np.array_equal(build_problem(beside, c.planner, c.vehicle, GateRule()).ref.room[0], room)
     # planned as the follower of the car ahead (ADMM with road rows): with the lane's room alone any move
     # forwards breaks its road rows further, and the plan barely moves
     problem = dataclasses.replace(

@@ -33,8 +33,11 @@ from lmmcodrive.sim.records import flip_states
 START_ROOM_SPEED = 0.3
 START_ROOM_TURN = 0.8
 #: ... and only where the car's box, moved along its path for ``START_ROOM_FREE`` metres, meets no other car's box
-#: grown by ``START_ROOM_MARGIN`` [m]: the traced heads had nothing on their path; a car boxed in by others, given
-#: room, squeezed into them (the full 600-s scenario, Hungarian episode 1: 195 collisions against 24 before).
+#: grown by ``START_ROOM_MARGIN`` [m] but those beside it: the traced heads had nothing on their path; a car boxed in
+#: by others, given room, squeezed into them (the full 600-s scenario, Hungarian episode 1: 195 collisions against
+#: 24 before). A car beside it does not count (its box centre no more than half a car's length ahead of the car's):
+#: two cars standing side by side closer than their lanes, each outside its room, each stopped the other's room
+#: and stood for good (docs/architecture.md, "Dense fleets").
 START_ROOM_FREE = 8.0
 START_ROOM_MARGIN = 0.2
 
@@ -132,7 +135,12 @@ def _start_rooms(view: PlanView, v: VehicleConfig, xy: np.ndarray, yaw: np.ndarr
         near = int(np.argmin(np.sum((xy[row] - view.x[i, :2]) ** 2, axis=1)))
         s = arc_length(xy[row, near:])
         ahead = slice(near + 1, near + int(np.searchsorted(s, START_ROOM_FREE, side="right")))
-        if not blocked_by(i, xy[row, ahead], yaw[row, ahead], boxes, v.center_offset, START_ROOM_MARGIN).any():
+        hit = blocked_by(i, xy[row, ahead], yaw[row, ahead], boxes, v.center_offset, START_ROOM_MARGIN)
+        if hit.any():  # a car beside it (its box centre not ahead of the car's front half) is not in its way
+            c, h = boxes.centres[i], boxes.yaw[i]
+            along = (boxes.centres[:, 0] - c[0]) * np.cos(h) + (boxes.centres[:, 1] - c[1]) * np.sin(h)
+            hit &= along > 0.5 * v.length
+        if not hit.any():
             room[row] = wide[k]
 
 
