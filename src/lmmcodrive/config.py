@@ -158,6 +158,10 @@ class PlannerConfig:
         retry_work: a round's retry runs at most this many vehicle-iterations (outer iterations times the cars it
             solves, three warm starts each), and never fewer iterations than the first solve took: a group of
             four gets all 200, a group of a hundred 8, so a retry cannot make a round of a large group explode.
+        start_room_beside: a standing car outside its lane's room gets room to drive back into it where its way
+            ahead is free (``sim.problem.START_ROOM_FREE``); with this, a car beside it (its box centre at most half a
+            car's length ahead of the car's) does not count. Off by default: at 100 CAVs more is delivered and
+            there are more collisions (docs/architecture.md, "Dense fleets").
         parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool: for ADMM one batched
             solve per worker over a share of the groups, for IPOPT one task per group; same plans either way);
             workers: pool size (0: the number of cores).
@@ -194,6 +198,7 @@ class PlannerConfig:
     penalty_offset: float = 0.0
     retry_offset: float = 0.16
     retry_work: int = 2400
+    start_room_beside: bool = False
     parallel: str = "batch"
     workers: int = 0
 

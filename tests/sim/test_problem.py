@@ -89,7 +89,10 @@ def test_a_car_outside_its_room_heading_out_gets_room_to_turn_back_and_drives_of
     assert np.array_equal(build_problem(boxed, c.planner, c.vehicle, GateRule()).ref.room[0], lane)
     beside = _off_view(-1.1, -0.27)
     beside.x[1] = [10.5, 4.1, 0.0, 0.0]  # standing beside it, its box 0.1 m from the way back into the lane
-    assert np.array_equal(build_problem(beside, c.planner, c.vehicle, GateRule()).ref.room[0], room)
+    assert np.array_equal(build_problem(beside, c.planner, c.vehicle, GateRule()).ref.room[0], lane)
+    counted = dataclasses.replace(c.planner, start_room_beside=True)  # planner.start_room_beside: not in its way
+    assert np.array_equal(build_problem(beside, counted, c.vehicle, GateRule()).ref.room[0], room)
+    assert np.array_equal(build_problem(boxed, counted, c.vehicle, GateRule()).ref.room[0], lane)
     # planned as the follower of the car ahead (ADMM with road rows): with the lane's room alone any move
     # forwards breaks its road rows further, and the plan barely moves
     problem = dataclasses.replace(

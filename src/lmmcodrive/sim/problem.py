@@ -33,11 +33,11 @@ from lmmcodrive.sim.records import flip_states
 START_ROOM_SPEED = 0.3
 START_ROOM_TURN = 0.8
 #: ... and only where the car's box, moved along its path for ``START_ROOM_FREE`` metres, meets no other car's box
-#: grown by ``START_ROOM_MARGIN`` [m] but those beside it: the traced heads had nothing on their path; a car boxed in
-#: by others, given room, squeezed into them (the full 600-s scenario, Hungarian episode 1: 195 collisions against
-#: 24 before). A car beside it does not count (its box centre no more than half a car's length ahead of the car's):
-#: two cars standing side by side closer than their lanes, each outside its room, each stopped the other's room
-#: and stood for good (docs/architecture.md, "Dense fleets").
+#: grown by ``START_ROOM_MARGIN`` [m]: the traced heads had nothing on their path; a car boxed in by others, given
+#: room, squeezed into them (the full 600-s scenario, Hungarian episode 1: 195 collisions against 24 before). With
+#: ``planner.start_room_beside`` a car beside it (its box centre no more than half a car's length ahead of the
+#: car's) does not count: two cars standing side by side closer than their lanes, each outside its room, each
+#: stopped the other's room and stood for good (docs/architecture.md, "Dense fleets").
 START_ROOM_FREE = 8.0
 START_ROOM_MARGIN = 0.2
 
@@ -108,9 +108,12 @@ def stop_pose(route: Route, progress: int, hold: float, gap: float) -> tuple[flo
     return float(x + beyond * np.cos(h)), float(y + beyond * np.sin(h)), h
 
 
-def _start_rooms(view: PlanView, v: VehicleConfig, xy: np.ndarray, yaw: np.ndarray, room: np.ndarray) -> None:
+def _start_rooms(
+    view: PlanView, v: VehicleConfig, xy: np.ndarray, yaw: np.ndarray, room: np.ndarray, beside: bool = False
+) -> None:
     """Widen ``room`` (rows of ``view.index``) in place for the standing cars outside their room whose way ahead
-    is free (``plan.reference.start_room``, ``START_ROOM_SPEED``, ``START_ROOM_FREE``)."""
+    is free (``plan.reference.start_room``, ``START_ROOM_SPEED``, ``START_ROOM_FREE``; with ``beside``, of the cars
+    ahead of them: ``planner.start_room_beside``)."""
     index = view.index
     forward = np.flatnonzero(~view.reversing[index] & (np.abs(view.x[index, 3]) <= START_ROOM_SPEED))
     if not len(forward):
@@ -136,7 +139,7 @@ def _start_rooms(view: PlanView, v: VehicleConfig, xy: np.ndarray, yaw: np.ndarr
         s = arc_length(xy[row, near:])
         ahead = slice(near + 1, near + int(np.searchsorted(s, START_ROOM_FREE, side="right")))
         hit = blocked_by(i, xy[row, ahead], yaw[row, ahead], boxes, v.center_offset, START_ROOM_MARGIN)
-        if hit.any():  # a car beside it (its box centre not ahead of the car's front half) is not in its way
+        if beside and hit.any():  # a car beside it (its box centre not ahead of the car's front half) does not count
             c, h = boxes.centres[i], boxes.yaw[i]
             along = (boxes.centres[:, 0] - c[0]) * np.cos(h) + (boxes.centres[:, 1] - c[1]) * np.sin(h)
             hit &= along > 0.5 * v.length
@@ -172,7 +175,7 @@ def build_problem(view: PlanView, p: PlannerConfig, v: VehicleConfig, rule: Gate
                 v.steer_max,
                 v.accel_max,
             )
-    _start_rooms(view, v, xy, yaw, room)
+    _start_rooms(view, v, xy, yaw, room, p.start_room_beside)
     orient = np.where(view.reversing[index], -1.0, 1.0)
     ref = RefWindow(xy, yaw, speed, room, steer, orient)
     if view.knot is not None:
