@@ -278,7 +278,9 @@ class EpisodeConfig:
 
     Attributes:
         episodes: episode numbers; episode k uses seed k for demand and spawn positions.
-        time_cap: an episode stops here even if requests are undelivered [s].
+        time_cap: an episode stops here even if requests are undelivered [s]; one shorter than
+            ``DemandConfig.duration`` generates no demand past it, and is then another episode than the uncapped
+            one of the same seed, not its first part (``sim.demand.generate_requests``).
     """
 
     episodes: tuple[int, ...] = (1, 2, 3, 4)

@@ -48,8 +48,11 @@ def generate_requests(
 ) -> list[Request]:
     """All requests of an episode: ``initial_requests`` at t = 0, then 0..``wave_max`` every ``wave_interval``
     seconds up to ``duration`` or ``until`` (the episode's time cap), whichever comes first: demand past the cap is
-    never generated, and the requests before it are the same either way. Origin and destination are distinct
-    request points at least ``min_trip`` apart."""
+    never generated (a huge duration with a short cap finishes). The waves' sizes are drawn first, then every
+    request's origin and destination, and the world draws from the same generator after them: a cap shorter than
+    ``duration`` draws fewer waves, so its requests' points and the world's draws differ from the uncapped
+    episode's (the same seed with a shorter cap is another episode, not its first part). Origin and destination
+    are distinct request points at least ``min_trip`` apart."""
     ok = np.isfinite(distances) & (distances >= config.min_trip)
     np.fill_diagonal(ok, False)
     origins = np.flatnonzero(ok.any(axis=1))
