@@ -303,3 +303,70 @@ def test_cars_planned_apart_whose_executed_plans_touch_are_parted():
     assert np.allclose(rollout_applied(x0, result.U, vehicle_params(c.vehicle))[0], result.X, atol=1e-6)
     far = PlanningProblem(*scenario([(-60.0, -1.75), (1.75, -60.0)], [(1, 0), (0, 1)], [8, 8]), apart.groups)
     assert "parted_across" not in make_planner(c.planner, c.vehicle).plan(far).info
+
+
+def _line(xs, vs, accel, T=15):
+    """Cars on the x axis heading +x at ``xs`` with speeds ``vs``, planned at constant ``accel`` each."""
+    from lmmcodrive.plan.dynamics import VehicleParams, rollout_applied
+
+    p = VehicleParams()
+    x0 = np.array([[x, 0.0, 0.0, v] for x, v in zip(xs, vs, strict=True)])
+    U = np.zeros((len(xs), T, 2))
+    U[:, :, 1] = np.asarray(accel, dtype=float)[:, None]
+    X, U = rollout_applied(x0, U, p)
+    return p, x0, X, U
+
+
+def _short(X, inline, execute, room, p):
+    from lmmcodrive.plan.cooperative import _stopping_shortfall, _travelled
+
+    return _stopping_shortfall(X, inline, _travelled(X, execute), execute, -p.accel_min, room)
+
+
+def test_a_follower_is_capped_to_keep_its_stopping_room_and_no_more():
+    from lmmcodrive.plan.cooperative import keep_stopping_room
+
+    # the follower accelerates 20 m behind a leader braking hard: at the next round it could not stop behind it
+    p, x0, X, U = _line([0.0, 20.0], [10.0, 8.0], [1.0, -4.0])
+    inline = np.array([[0.0, 1.0, 20.0]])
+    assert _short(X, inline, 10, 6.11, p)[0] > 0.5
+    Xc, Uc, capped = keep_stopping_room(x0, X, U, inline, p, 10, 6.11)
+    assert capped == 1 and _short(Xc, inline, 10, 6.11, p)[0] <= 1e-6
+    assert np.array_equal(Xc[1], X[1]) and np.array_equal(Uc[:, :, 0], U[:, :, 0])  # the leader and steering kept
+    assert Uc[0, :, 1].max() < 1.0 and Uc[0, :, 1].min() > p.accel_min  # capped, not made to brake at full force
+    assert _short(Xc, inline, 10, 6.11, p)[0] > -0.2  # the largest cap that holds (to the grid's refinement)
+    # with room to spare nothing changes
+    p, x0, X, U = _line([0.0, 40.0], [10.0, 10.0], [0.0, 0.0])
+    Xs, Us, capped = keep_stopping_room(x0, X, U, np.array([[0.0, 1.0, 40.0]]), p, 10, 6.11)
+    assert capped == 0 and Xs is X and Us is U
+
+
+def test_a_capped_car_gets_its_own_follower_capped_and_where_no_cap_is_enough_a_car_brakes_at_full_force():
+    from lmmcodrive.plan.cooperative import keep_stopping_room
+
+    # car 1 accelerates towards a standing car 2 20 m ahead; car 0 follows car 1 at 8 m, as fast and as keen
+    p, x0, X, U = _line([-8.0, 0.0, 20.0], [10.0, 10.0, 0.0], [2.0, 2.0, 0.0])
+    inline = np.array([[0.0, 1.0, 8.0], [1.0, 2.0, 20.0]])
+    assert _short(X, inline, 10, 6.11, p)[0] <= 0.0 < _short(X, inline, 10, 6.11, p)[1]  # car 0 fine, as planned
+    Xc, _, capped = keep_stopping_room(x0, X, U, inline, p, 10, 6.11)
+    assert capped == 2 and np.all(_short(Xc, inline, 10, 6.11, p) <= 1e-6)  # car 0 held to what car 1 now does
+    # car 1 8 m behind the standing car at 10 m/s: short already, no cap is enough; it brakes at full force
+    p, x0, X, U = _line([-20.0, 0.0, 8.0], [10.0, 10.0, 0.0], [0.0, 0.0, 0.0])
+    Xb, Ub, capped = keep_stopping_room(x0, X, U, np.array([[1.0, 2.0, 8.0]]), p, 10, 6.11)
+    assert capped == 1 and Ub[1, 0, 1] == p.accel_min and np.all(Xb[1, 1:, 3] < X[1, 1:, 3])
+
+
+def test_planner_stopping_room_caps_a_follower_planned_alone_that_would_be_left_short():
+    # a car at 10 m/s planned alone (no one-way coupling), 22 m behind a car standing in its lane
+    x0, U0, ref = scenario([(0, 0), (22, 0)], [(1, 0)] * 2, [10, 0], v_ref=[10.0, 0.0])
+    problem = PlanningProblem(x0, U0, ref, groups=(np.array([0]), np.array([1])), inline=np.array([[0.0, 1.0, 22.0]]))
+    short = {}
+    for on in (False, True):
+        c = _config(name="admm", stopping_room=on)
+        planner = make_planner(c.planner, c.vehicle)
+        res = planner.plan(problem)
+        X = res.X
+        way = np.linalg.norm(np.diff(X[0, :11, :2], axis=0), axis=1).sum()
+        short[on] = planner.stopping_room + X[0, 10, 3] ** 2 / (2.0 * -c.vehicle.accel_min) - (22.0 - way)
+        assert ("stopping_room_capped" in res.info) is on
+    assert short[False] > 0.5 and short[True] <= 1e-6  # planned alone it keeps its speed; capped, it can stop

@@ -203,3 +203,24 @@ def test_same_level_compares_road_heights():
     height = np.array([0.0, LEVEL_APART - 0.1, 11.0])
     assert same_level(height, pairs).tolist() == [True, False, False]
     assert same_level(None, pairs).tolist() == [True, True, True]
+
+
+def test_inline_pairs_are_the_cars_in_a_way_ahead_whatever_their_kind():
+    # a queue (followers), a car close behind another (joint), one 1.5 m off the lane ahead (in the way, off the
+    # path), and one in the next lane 4 m over (in nobody's way)
+    x0, _, ref = scenario([(0, 0), (12, 0), (18, 0), (30, 1.5), (20, 4.0)], [(1, 0)] * 5, [8, 8, 8, 2, 8])
+    c = classify(x0, ref, _all_pairs(5), RULE)
+    inline = {(int(f), int(lead)): gap for f, lead, gap in c.inline}
+    assert set(inline) == {(0, 1), (0, 2), (1, 2), (0, 3), (1, 3), (2, 3)}
+    assert abs(inline[(0, 1)] - 12.0) <= 0.5 and abs(inline[(1, 2)] - 6.0) <= 0.5  # rear axle to rear axle
+    assert (1, 2) not in {tuple(p) for p in c.follow.tolist()}  # too close to follow: joint, still in line
+    # side by side less than a width apart, each in the other's way: neither is behind
+    x0, _, ref = scenario([(0, 0), (0.5, 1.5)], [(1, 0)] * 2, [5, 5])
+    assert len(classify(x0, ref, _all_pairs(2), RULE).inline) == 0
+
+
+def test_couple_hands_the_inline_pairs_to_the_problem():
+    x0, U0, ref = scenario([(0, 0), (12, 0)], [(1, 0)] * 2, [8, 8])
+    problem, coupling = couple(PlanningProblem(x0, U0, ref), (np.array([0, 1]),), RULE)
+    assert problem.inline.shape == (1, 3) and problem.inline[0, :2].tolist() == [0, 1]
+    assert np.array_equal(problem.inline, coupling.inline)

@@ -645,7 +645,7 @@ def path_pieces_numpy(x0, xy, yaw, orient, rule):
     )
 
 
-def path_contacts_numpy(points, owner, ahead, yaw, pos, heading, n, gap, lateral, max_heading):
+def path_contacts_numpy(points, owner, ahead, yaw, pos, heading, n, gap, lateral, max_heading, block_lateral):
     import itertools
 
     from scipy.spatial import cKDTree
@@ -668,7 +668,19 @@ def path_contacts_numpy(points, owner, ahead, yaw, pos, heading, n, gap, lateral
     keep = np.abs(wrap_to_pi(heading[j] - yaw[hits])) < max_heading
     hits, j = hits[keep], j[keep]
     np.minimum.at(behind, (owner[hits], j), ahead[hits])
-    return conflict, behind
+    blocking = np.full((n, n), np.inf)
+    for jj, found_j in enumerate(tree.query_ball_point(pos, block_lateral)):
+        best = {}
+        for m in found_j:
+            i = owner[m]
+            if i == jj or not ahead[m] > 0.0 or not abs(wrap_to_pi(heading[jj] - yaw[m])) < max_heading:
+                continue
+            d2 = (points[m, 0] - pos[jj, 0]) ** 2 + (points[m, 1] - pos[jj, 1]) ** 2
+            if i not in best or (d2, ahead[m]) < best[i]:
+                best[i] = (d2, ahead[m])
+        for i, (_, arc) in best.items():
+            blocking[i, jj] = arc
+    return conflict, behind, blocking
 
 
 def _lanes_scene(seed: int, n: int, spread: float):
@@ -692,7 +704,7 @@ def test_path_pieces_and_contacts_are_the_numpy_and_kd_tree_ones_to_the_bit(n, s
     from lmmcodrive.plan import kernels
     from lmmcodrive.plan.coupling import CouplingRule
 
-    contacts = 0
+    contacts = wider = 0
     for seed in range(20):
         x0, xy, yaw, orient = _lanes_scene(seed, n, spread)
         for rule in (CouplingRule(), CouplingRule(tail_time=0.0)):
@@ -705,12 +717,15 @@ def test_path_pieces_and_contacts_are_the_numpy_and_kd_tree_ones_to_the_bit(n, s
                 assert a.shape == b.shape and np.array_equal(a, b)
             points, owner, ahead, pyaw, _ = reference
             args = (points, owner, ahead, pyaw, np.ascontiguousarray(x0[:, :2]), x0[:, 2].copy(), n)
-            limits = (rule.path_gap, rule.follow_lateral, rule.follow_heading)
-            conflict, behind = kernels.path_contacts(*args, *limits)
-            want_conflict, want_behind = path_contacts_numpy(*args, *limits)
-            assert np.array_equal(conflict, want_conflict) and np.array_equal(behind, want_behind)
+            limits = (rule.path_gap, rule.follow_lateral, rule.follow_heading, rule.block_lateral)
+            got = kernels.path_contacts(*args, *limits)
+            want = path_contacts_numpy(*args, *limits)
+            for a, b in zip(got, want, strict=True):
+                assert np.array_equal(a, b)
+            conflict, behind, blocking = got
             contacts += int(np.isfinite(conflict).sum() + np.isfinite(behind).sum())
-    assert contacts > 0  # the scenes do meet
+            wider += int(np.sum(np.isfinite(blocking) & ~np.isfinite(behind)))
+    assert contacts > 0 and wider > 0  # the scenes do meet, and some cars are in a way but off its path
 
 
 def test_longest_path_levels_are_kahns_levels():
@@ -739,7 +754,7 @@ def test_path_contacts_refuse_a_point_that_is_not_finite():
     points = np.array([[0.0, 0.0], [np.nan, 1.0]])
     with pytest.raises(ValueError, match="not finite"):
         kernels.path_contacts(
-            points, np.array([0, 1]), np.zeros(2), np.zeros(2), np.zeros((2, 2)), np.zeros(2), 2, 3.0, 1.0, 0.6
+            points, np.array([0, 1]), np.zeros(2), np.zeros(2), np.zeros((2, 2)), np.zeros(2), 2, 3.0, 1.0, 0.6, 2.2
         )
 
 

@@ -27,7 +27,7 @@ from lmmcodrive.geometry import boxes_overlap
 from lmmcodrive.graphs import all_pairs
 from lmmcodrive.plan import admm, centralized, ilqr, kernels
 from lmmcodrive.plan.collision import EllipseModel, pair_values
-from lmmcodrive.plan.coupling import worst_case
+from lmmcodrive.plan.coupling import CouplingRule, worst_case
 from lmmcodrive.plan.dynamics import rollout_applied
 from lmmcodrive.plan.problem import PlanningProblem, PlanResult, same_level, vehicle_params
 
@@ -68,6 +68,101 @@ def _solve_admm_batch(args):
         n_pairs = int(np.sum(pair_group == k))
         out.append((res.X[rows], res.U[rows], res.outer_iterations[k], res.status[k], n_pairs, res.wall_time))
     return out
+
+
+def _stopping_shortfall(X, inline, travelled, execute, brake, room):
+    """Per pair of ``inline: (K, 3)`` (follower, leader, gap now [m]) how far [m] the follower's plan ``X`` leaves
+    it short, at step ``execute`` (where the next round starts), of stopping ``room`` behind where its leader stops
+    braking at ``brake`` from there (``keep_stopping_room``); ``travelled: (n,)``, each car's planned way to that
+    step along its path [m]."""
+    f, lead = inline[:, 0].astype(int), inline[:, 1].astype(int)
+    gap = inline[:, 2] + travelled[lead] - travelled[f]
+    vf, vl = np.maximum(X[f, execute, 3], 0.0), np.maximum(X[lead, execute, 3], 0.0)
+    return room + (vf**2 - vl**2) / (2.0 * brake) - gap
+
+
+def _travelled(X: np.ndarray, execute: int) -> np.ndarray:
+    """The planned way ``(n,)`` [m] of each car of ``X: (n, T+1, 4)`` to step ``execute``."""
+    return np.linalg.norm(np.diff(X[:, : execute + 1, :2], axis=1), axis=-1).sum(axis=1)
+
+
+def keep_stopping_room(
+    x0: np.ndarray,
+    X: np.ndarray,
+    U: np.ndarray,
+    inline: np.ndarray,
+    p,
+    execute: int,
+    room: float,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Cap the acceleration of each car behind another on its path (``inline: (K, 3)``: follower, leader, the gap
+    between their rear axles along the follower's path [m], ``PlanningProblem.inline``) so that where the next
+    round starts (step ``execute`` of its plan, which the world executes as planned) it can still stop ``room``
+    behind wherever its leader could stop, braking at full force from there: the safe speed of Gipps'
+    car-following, with the MPC round as the reaction time. The coupling calls such a pair one-way while this
+    holds; a follower whose plan keeps clear only of its leader's current plan and braking tail can be left too
+    close when the leader plans again and brakes earlier (traced on Town02 at 30 CAVs, Hungarian episode 3, 170-172
+    s: a car accelerating behind one braking for a car stopping at its drop-off; a round later the pair was too
+    close for an order, the joint solve swerved both out of their lane to pass, and the next round they touched).
+
+    The cap is the largest of a grid of accelerations (refined once) that leaves the pair not short, applied to
+    every step of the plan with its steering kept and rolled out through the model; where none does, the follower
+    brakes at full force. Leaders are taken first in repeated passes (a capped car may leave its own follower
+    short). ``p``: the vehicle parameters. Returns the plans and how many cars were capped."""
+    inline = np.asarray(inline, dtype=float).reshape(-1, 3)
+    if not len(inline):
+        return X, U, 0
+    brake = -p.accel_min
+    travelled = _travelled(X, execute)
+    short = _stopping_shortfall(X, inline, travelled, execute, brake, room)
+    if not np.any(short > 1e-6):
+        return X, U, 0
+    X, U = X.copy(), U.copy()
+    capped: set[int] = set()
+    braking: set[int] = set()  # at full force already: nothing more to ask of them
+    for _ in range(len(inline) + 1):
+        short = _stopping_shortfall(X, inline, travelled, execute, brake, room)
+        bad = np.flatnonzero(short > 1e-6)
+        if not len(bad):
+            break
+        changed = False
+        for k in bad:
+            f, lead = int(inline[k, 0]), int(inline[k, 1])
+            top = float(U[f, :, 1].max())
+            if f in braking or top <= p.accel_min:
+                continue
+            lo, hi = p.accel_min, top
+            best = None
+            # the pair's shortfall for the follower's candidate plans: its way and speed at the step vary
+            lead_v = max(float(X[lead, execute, 3]), 0.0)
+            reach = inline[k, 2] + travelled[lead] - room + lead_v**2 / (2.0 * brake)
+            for _refine in range(2):
+                caps = np.linspace(lo, hi, 17)
+                Uc = np.repeat(U[f][None], len(caps), axis=0)
+                Uc[:, :, 1] = np.minimum(Uc[:, :, 1], caps[:, None])
+                Xc, Uc = rollout_applied(x0[f], Uc, p)
+                short_c = _travelled(Xc, execute) + np.maximum(Xc[:, execute, 3], 0.0) ** 2 / (2.0 * brake) - reach
+                good = np.flatnonzero(short_c <= 1e-6)
+                if not len(good):
+                    break
+                c = int(good.max())
+                best = (Xc[c], Uc[c])
+                if c == len(caps) - 1:
+                    break
+                lo, hi = caps[c], caps[c + 1]
+            if best is None:  # no cap leaves it its room: the most it can have, braking at full force
+                Ub = U[f].copy()
+                Ub[:, 1] = p.accel_min
+                Xb, Ub = rollout_applied(x0[f], Ub, p)
+                best = (Xb, Ub)
+                braking.add(f)
+            X[f], U[f] = best
+            travelled[f] = _travelled(X[f : f + 1], execute)[0]
+            capped.add(f)
+            changed = True
+        if not changed:
+            break
+    return X, U, len(capped)
 
 
 def _alone(problem: PlanningProblem, rows: np.ndarray) -> np.ndarray:
@@ -297,11 +392,20 @@ class ADMMPlanner(_GroupPlanner):
         )
         self.model = EllipseModel(eps=planner.collision_margin)
         self._repairs_left = self.REPAIR_PAIRS
+        rule = CouplingRule.of(planner, vehicle)
+        self.stopping_room = rule.stand_off - rule.gap_slack  # what the coupling asks of a one-way follower
 
     def plan(self, problem: PlanningProblem) -> PlanResult:
         self._repairs_left = self.REPAIR_PAIRS  # the round's budget of pair repairs (_repair_pairs)
         result = super().plan(problem)
-        return self._part_across_groups(problem, result)
+        result = self._part_across_groups(problem, result)
+        if not self.config.stopping_room or not len(problem.inline):
+            return result
+        execute = min(self.config.execute, problem.U0.shape[1])
+        X, U, capped = keep_stopping_room(
+            problem.x0, result.X, result.U, problem.inline, self.params, execute, self.stopping_room
+        )
+        return dataclasses.replace(result, X=X, U=U, info=dict(result.info, stopping_room_capped=capped))
 
     def _part_across_groups(self, problem: PlanningProblem, result: PlanResult) -> PlanResult:
         """Footprints that touch between cars of different groups (planned apart: a pair the coupling called

@@ -45,7 +45,7 @@ does.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -60,7 +60,9 @@ from lmmcodrive.plan.reference import RefWindow
 @dataclass(frozen=True)
 class CouplingRule:
     """Thresholds of the classification (module docstring): ``path_gap``, ``follow_lateral`` [m],
-    ``follow_heading`` [rad]; ``brake`` [m/s^2], the hardest braking, ``stand_off`` [m], the rear-axle gap of two
+    ``follow_heading`` [rad]; ``block_lateral`` [m], how far off a car's path another's rear axle is still in its
+    way (``Coupling.inline``: a car's width and 0.2 m; two cars side by side less than a width apart overlap);
+    ``brake`` [m/s^2], the hardest braking, ``stand_off`` [m], the rear-axle gap of two
     cars in line at the collision margin (``collision.stand_off``), ``gap_slack`` [m]; the reach of a car over the
     horizon: ``horizon`` [s], ``accel`` [m/s^2] from its speed, then its braking tail, ``tail_time`` [s] at
     ``tail_decel`` [m/s^2]; ``front`` and ``rear`` [m], its footprint ahead of and behind its rear axle."""
@@ -68,6 +70,7 @@ class CouplingRule:
     path_gap: float = 3.0
     follow_lateral: float = 1.0
     follow_heading: float = 0.6
+    block_lateral: float = 2.2
     brake: float = 5.0
     stand_off: float = stand_off()
     gap_slack: float = 0.5
@@ -90,14 +93,18 @@ class CouplingRule:
             tail_decel=planner.tail_decel,
             front=vehicle.center_offset + 0.5 * vehicle.length,
             rear=0.5 * vehicle.length - vehicle.center_offset,
+            block_lateral=vehicle.width + 0.2,
         )
 
 
 @dataclass(frozen=True)
 class Coupling:
     """The classified links of a round: ``groups`` (row-index arrays, largest first, every vehicle in one: the
-    components of the joint pairs), ``follow: (F, 2)`` (follower row, leader row) and the number of linked pairs
-    of each kind."""
+    components of the joint pairs), ``follow: (F, 2)`` (follower row, leader row), the number of linked pairs
+    of each kind, and ``inline: (K, 3)``: every linked pair of which one car is in the other's way ahead (its rear
+    axle within ``CouplingRule.block_lateral`` of the other's path, heading along it, and not the other way round),
+    however close and whatever its kind (follower row, leader row, the leader's rear axle ahead of the follower's
+    along the follower's path [m]; ``PlanningProblem.inline``)."""
 
     groups: tuple[np.ndarray, ...]
     follow: np.ndarray
@@ -105,6 +112,7 @@ class Coupling:
     independent: int
     ordered: int = 0
     levels: np.ndarray | None = None
+    inline: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     @property
     def kinds(self) -> dict[str, int]:
@@ -156,12 +164,14 @@ def classify(
     points, owner, ahead, yaw, window_end = _path_pieces(x0, ref, rule)
     # conflict[i, j]: where on i's path [m ahead of its rear axle] it first comes within path_gap of j's path;
     # gap[i, j]: how far ahead on i's path j's rear axle lies, heading along it (inf: not on it)
-    conflict, gap = kernels.path_contacts(
+    conflict, gap, way = kernels.path_contacts(
         points, owner, ahead, yaw, np.ascontiguousarray(x0[:, :2]), np.ascontiguousarray(x0[:, 2]), n,
-        rule.path_gap, rule.follow_lateral, rule.follow_heading,
+        rule.path_gap, rule.follow_lateral, rule.follow_heading, rule.block_lateral,
     )  # fmt: skip
     near = np.isfinite(conflict)
     on_path = np.isfinite(gap)
+    in_way = np.isfinite(way)
+    in_way &= ~in_way.T  # side by side, each in the other's way: neither is behind
     # a follower must be able to stop behind wherever its leader could stop
     v = np.maximum(x0[:, 3], 0.0)
     room = rule.stand_off + (v[:, None] ** 2 - v[None, :] ** 2) / (2.0 * rule.brake) - rule.gap_slack
@@ -195,7 +205,15 @@ def classify(
     joint = ~one_way & (near[i, j] | special)
     groups, levels, edges, merged = _ordered_groups(n, candidates[joint], follow.astype(int), ordered.astype(int))
     n_joint = int(joint.sum()) + merged
-    return Coupling(groups, edges, n_joint, int((~one_way & ~joint).sum()), len(ordered) - merged, levels)
+    forward = (ref.orient[i] > 0) & (ref.orient[j] > 0)
+    i_behind, j_behind = in_way[i, j] & forward, in_way[j, i] & forward
+    inline = np.concatenate(
+        [
+            np.column_stack((i, j, way[i, j]))[i_behind],
+            np.column_stack((j, i, way[j, i]))[j_behind],
+        ]
+    ).reshape(-1, 3)
+    return Coupling(groups, edges, n_joint, int((~one_way & ~joint).sum()), len(ordered) - merged, levels, inline)
 
 
 def _ordered_groups(n: int, joint: np.ndarray, behind: np.ndarray, ordered: np.ndarray):
@@ -262,4 +280,11 @@ def couple(problem: PlanningProblem, groups: tuple[np.ndarray, ...], rule: Coupl
     held = np.zeros(len(problem.x0), dtype=bool)
     held[problem.stops[:, 0].astype(int)] = True
     coupling = classify(problem.x0, problem.ref, pairs[level], rule, held)
-    return replace(problem, groups=coupling.groups, follow=coupling.follow, levels=coupling.levels), coupling
+    coupled = replace(
+        problem,
+        groups=coupling.groups,
+        follow=coupling.follow,
+        levels=coupling.levels,
+        inline=coupling.inline,
+    )
+    return coupled, coupling

@@ -30,7 +30,10 @@ class PlanningProblem:
     and the pose ``(x, y, yaw)`` of a standing car just beyond it, which a planner that takes obstacles keeps the
     row clear of where the row is planned alone (``plan.cooperative``), as a traffic simulator stops a car at a
     red light behind a virtual standing leader; ``height: (N,)``, the height of each row's road [m] (None: one
-    level), which tells a car on a bridge from one on the road under it (``same_level``)."""
+    level), which tells a car on a bridge from one on the road under it (``same_level``); ``inline: (K, 3)``, the
+    linked pairs of which one car is on the other's path ahead (follower row, leader row, the gap between their
+    rear axles along the follower's path [m]; ``plan.coupling``), whose stopping room a planner may keep
+    (``plan.cooperative.keep_stopping_room``)."""
 
     x0: np.ndarray
     U0: np.ndarray
@@ -40,6 +43,7 @@ class PlanningProblem:
     levels: np.ndarray | None = None
     stops: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     height: np.ndarray | None = None
+    inline: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 @dataclass(frozen=True)

@@ -59,21 +59,26 @@ def _around(cx, cy, nx, ny):
 
 
 @nb.njit(**JIT)
-def path_contacts(points, owner, ahead, yaw, pos, heading, n, gap, lateral, max_heading):
-    """The two tables of ``coupling.classify`` from the path pieces (``coupling._path_pieces``: ``points: (K, 2)``,
+def path_contacts(points, owner, ahead, yaw, pos, heading, n, gap, lateral, max_heading, block_lateral):
+    """The tables of ``coupling.classify`` from the path pieces (``coupling._path_pieces``: ``points: (K, 2)``,
     their ``owner`` in ``0..n-1``, arc position ``ahead`` [m] and reference heading ``yaw``) and the cars' rear axles
     ``pos: (n, 2)`` with headings ``heading: (n,)``:
 
     - ``conflict[i, j]``: the smallest ``ahead`` of i's points within ``gap`` of a point of j's (inf: none);
     - ``behind[i, j]``: the smallest ``ahead > 0`` of i's points within ``lateral`` of j's rear axle whose heading is
-      within ``max_heading`` of j's (j on i's path ahead of it, heading along it; inf: not)."""
+      within ``max_heading`` of j's (j on i's path ahead of it, heading along it; inf: not);
+    - ``blocking[i, j]``: the ``ahead > 0`` of i's point nearest to j's rear axle among those within
+      ``block_lateral`` of it whose heading is within ``max_heading`` of j's (j in i's way ahead, heading along its
+      path, though off it by up to ``block_lateral``; inf: not)."""
     conflict = np.full((n, n), np.inf)
     behind = np.full((n, n), np.inf)
+    blocking = np.full((n, n), np.inf)
     K = points.shape[0]
     if K == 0:
-        return conflict, behind
-    cell, start, order, x0, y0, side, nx, ny = _cells(points, pos, max(gap, lateral))
-    g2, l2 = gap * gap, lateral * lateral
+        return conflict, behind, blocking
+    cell, start, order, x0, y0, side, nx, ny = _cells(points, pos, max(gap, lateral, block_lateral))
+    g2, l2, b2 = gap * gap, lateral * lateral, block_lateral * block_lateral
+    nearest = np.full((n, n), np.inf)
     for k in range(K):
         x_lo, x_hi, y_lo, y_hi = _around(cell[k] // ny, cell[k] % ny, nx, ny)
         a = owner[k]
@@ -100,9 +105,14 @@ def path_contacts(points, owner, ahead, yaw, pos, heading, n, gap, lateral, max_
                     if i == j or not ahead[m] > 0.0:
                         continue
                     dx, dy = points[m, 0] - pos[j, 0], points[m, 1] - pos[j, 1]
-                    if dx * dx + dy * dy <= l2 and abs(wrap(heading[j] - yaw[m])) < max_heading:
+                    d2 = dx * dx + dy * dy
+                    if (d2 > b2 and d2 > l2) or not abs(wrap(heading[j] - yaw[m])) < max_heading:
+                        continue
+                    if d2 <= l2:
                         behind[i, j] = min(behind[i, j], ahead[m])
-    return conflict, behind
+                    if d2 <= b2 and (d2 < nearest[i, j] or (d2 == nearest[i, j] and ahead[m] < blocking[i, j])):
+                        nearest[i, j], blocking[i, j] = d2, ahead[m]
+    return conflict, behind, blocking
 
 
 @nb.njit(**JIT)
