@@ -370,3 +370,15 @@ def test_planner_stopping_room_caps_a_follower_planned_alone_that_would_be_left_
         short[on] = planner.stopping_room + X[0, 10, 3] ** 2 / (2.0 * -c.vehicle.accel_min) - (22.0 - way)
         assert ("stopping_room_capped" in res.info) is on
     assert short[False] > 0.5 and short[True] <= 1e-6  # planned alone it keeps its speed; capped, it can stop
+
+
+def test_planner_stopping_room_leaves_a_joint_groups_plan_as_it_is():
+    x0, U0, ref = scenario([(0, 0), (22, 0)], [(1, 0)] * 2, [10, 0], v_ref=[10.0, 0.0])
+    problem = PlanningProblem(x0, U0, ref, groups=(np.array([0, 1]),), inline=np.array([[0.0, 1.0, 22.0]]))
+    plans = {}
+    for on in (False, True):
+        c = _config(name="admm", stopping_room=on)
+        res = make_planner(c.planner, c.vehicle).plan(problem)
+        plans[on] = res.X
+        assert res.info.get("stopping_room_capped", 0) == 0
+    assert np.array_equal(plans[False], plans[True])  # the pair was planned together: its partner counts on it

@@ -402,8 +402,16 @@ class ADMMPlanner(_GroupPlanner):
         if not self.config.stopping_room or not len(problem.inline):
             return result
         execute = min(self.config.execute, problem.U0.shape[1])
+        # a car of a joint group keeps its group's plan: its partners were planned against it, and held back
+        # where they expected it to move on it is in their way (at 100 CAVs on Town10HD, 5x the collisions)
+        joint = np.zeros(len(problem.x0), dtype=bool)
+        for g in problem.groups:
+            if len(g) > 1:
+                joint[np.asarray(g, dtype=int)] = True
+        inline = np.asarray(problem.inline).reshape(-1, 3)
+        inline = inline[~joint[inline[:, 0].astype(int)]]
         X, U, capped = keep_stopping_room(
-            problem.x0, result.X, result.U, problem.inline, self.params, execute, self.stopping_room
+            problem.x0, result.X, result.U, inline, self.params, execute, self.stopping_room
         )
         return dataclasses.replace(result, X=X, U=U, info=dict(result.info, stopping_room_capped=capped))
 
