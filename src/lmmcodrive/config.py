@@ -165,8 +165,8 @@ class PlannerConfig:
         stopping_room: a car behind another on its path has its acceleration capped where its plan would leave it,
             at the next round's start, unable to stop behind wherever the car ahead could stop braking at full force
             (``plan.cooperative.keep_stopping_room``: Gipps' safe speed, the round as the reaction time; ``admm``
-            only; a car in a joint group keeps its group's plan). Fewer collisions at 30-100 CAVs; false: as before
-            (docs/architecture.md, "Dense fleets").
+            only; a car in a joint group keeps its group's plan). Fewer collisions in most dense runs measured;
+            false: as before (docs/architecture.md, "Dense fleets").
         parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool: for ADMM one batched
             solve per worker over a share of the groups, for IPOPT one task per group; same plans either way);
             workers: pool size (0: the number of cores).
