@@ -320,7 +320,9 @@ def _line(xs, vs, accel, T=15):
 def _short(X, inline, execute, room, p):
     from lmmcodrive.plan.cooperative import _stopping_shortfall, _travelled
 
-    return _stopping_shortfall(X, inline, _travelled(X, execute), execute, -p.accel_min, room)
+    way, f, lead = _travelled(X, execute), inline[:, 0].astype(int), inline[:, 1].astype(int)
+    v = X[:, execute, 3]
+    return _stopping_shortfall(inline[:, 2], way[f], v[f], way[lead], v[lead], -p.accel_min, room)
 
 
 def test_a_follower_is_capped_to_keep_its_stopping_room_and_no_more():

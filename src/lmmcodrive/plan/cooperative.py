@@ -70,15 +70,13 @@ def _solve_admm_batch(args):
     return out
 
 
-def _stopping_shortfall(X, inline, travelled, execute, brake, room):
-    """Per pair of ``inline: (K, 3)`` (follower, leader, gap now [m]) how far [m] the follower's plan ``X`` leaves
-    it short, at step ``execute`` (where the next round starts), of stopping ``room`` behind where its leader stops
-    braking at ``brake`` from there (``keep_stopping_room``); ``travelled: (n,)``, each car's planned way to that
-    step along its path [m]."""
-    f, lead = inline[:, 0].astype(int), inline[:, 1].astype(int)
-    gap = inline[:, 2] + travelled[lead] - travelled[f]
-    vf, vl = np.maximum(X[f, execute, 3], 0.0), np.maximum(X[lead, execute, 3], 0.0)
-    return room + (vf**2 - vl**2) / (2.0 * brake) - gap
+def _stopping_shortfall(gap, way_f, v_f, way_l, v_l, brake, room):
+    """How far [m] a follower is short, at the step where the next round starts, of stopping ``room`` behind where
+    its leader stops braking at ``brake`` from there (``keep_stopping_room``): ``gap`` between their rear axles
+    now along the follower's path [m], each one's planned way to that step ``way_f, way_l`` [m] and its speed there
+    ``v_f, v_l`` [m/s] (negative: standing). Arrays broadcast."""
+    v_f, v_l = np.maximum(v_f, 0.0), np.maximum(v_l, 0.0)
+    return room + (v_f**2 - v_l**2) / (2.0 * brake) - (gap + way_l - way_f)
 
 
 def _travelled(X: np.ndarray, execute: int) -> np.ndarray:
@@ -113,16 +111,20 @@ def keep_stopping_room(
     if not len(inline):
         return X, U, 0
     brake = -p.accel_min
+    f_all, lead_all = inline[:, 0].astype(int), inline[:, 1].astype(int)
+
+    def shortfall(travelled):
+        way_f, way_l, v_f, v_l = travelled[f_all], travelled[lead_all], X[f_all, execute, 3], X[lead_all, execute, 3]
+        return _stopping_shortfall(inline[:, 2], way_f, v_f, way_l, v_l, brake, room)
+
     travelled = _travelled(X, execute)
-    short = _stopping_shortfall(X, inline, travelled, execute, brake, room)
-    if not np.any(short > 1e-6):
+    if not np.any(shortfall(travelled) > 1e-6):
         return X, U, 0
     X, U = X.copy(), U.copy()
     capped: set[int] = set()
     braking: set[int] = set()  # at full force already: nothing more to ask of them
     for _ in range(len(inline) + 1):
-        short = _stopping_shortfall(X, inline, travelled, execute, brake, room)
-        bad = np.flatnonzero(short > 1e-6)
+        bad = np.flatnonzero(shortfall(travelled) > 1e-6)
         if not len(bad):
             break
         changed = False
@@ -133,16 +135,16 @@ def keep_stopping_room(
                 continue
             lo, hi = p.accel_min, top
             best = None
-            # the pair's shortfall for the follower's candidate plans: its way and speed at the step vary
-            lead_v = max(float(X[lead, execute, 3]), 0.0)
-            reach = inline[k, 2] + travelled[lead] - room + lead_v**2 / (2.0 * brake)
             for _refine in range(2):
                 caps = np.linspace(lo, hi, 17)
                 Uc = np.repeat(U[f][None], len(caps), axis=0)
                 Uc[:, :, 1] = np.minimum(Uc[:, :, 1], caps[:, None])
                 Xc, Uc = rollout_applied(x0[f], Uc, p)
-                short_c = _travelled(Xc, execute) + np.maximum(Xc[:, execute, 3], 0.0) ** 2 / (2.0 * brake) - reach
-                good = np.flatnonzero(short_c <= 1e-6)
+                short = _stopping_shortfall(
+                    inline[k, 2], _travelled(Xc, execute), Xc[:, execute, 3], travelled[lead], X[lead, execute, 3],
+                    brake, room,
+                )  # fmt: skip
+                good = np.flatnonzero(short <= 1e-6)
                 if not len(good):
                     break
                 c = int(good.max())
@@ -404,12 +406,8 @@ class ADMMPlanner(_GroupPlanner):
         execute = min(self.config.execute, problem.U0.shape[1])
         # a car of a joint group keeps its group's plan: its partners were planned against it, and held back
         # where they expected it to move on it is in their way (at 100 CAVs on Town10HD, 5x the collisions)
-        joint = np.zeros(len(problem.x0), dtype=bool)
-        for g in problem.groups:
-            if len(g) > 1:
-                joint[np.asarray(g, dtype=int)] = True
         inline = np.asarray(problem.inline).reshape(-1, 3)
-        inline = inline[~joint[inline[:, 0].astype(int)]]
+        inline = inline[_alone(problem, inline[:, 0].astype(int))]
         X, U, capped = keep_stopping_room(
             problem.x0, result.X, result.U, inline, self.params, execute, self.stopping_room
         )
