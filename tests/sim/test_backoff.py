@@ -185,3 +185,29 @@ def test_a_lone_car_astray_of_its_path_backs_off_for_a_run_up():
     wall = np.array([[-(LENGTH + 0.5) * np.cos(1.0), -(LENGTH + 0.5) * np.sin(1.0), 1.0, 0.0]])  # 0.5 m behind
     both = np.concatenate([x, wall])
     assert choose([0], both, _paths(both, rule), _boxes(both), OFFSET, rule, lambda xy: True, frozenset({0})) is None
+
+
+def test_hits_tests_only_the_pairs_within_reach_and_answers_as_every_pair_does():
+    """``Footprints.hits`` sends only pose-car pairs within two half-diagonals to the box test: the same answer as
+    the box test of every pose against every car, on random fleets, sweeps and margins (touching boxes
+    included)."""
+    from lmmcodrive.geometry import boxes_overlap
+
+    rng = np.random.default_rng(2)
+    answers = []
+    for _ in range(2000):
+        n, m = int(rng.integers(1, 30)), int(rng.integers(0, 12))
+        boxes = Footprints(rng.normal(0.0, 8.0, (n, 2)), rng.uniform(-np.pi, np.pi, n), LENGTH, WIDTH)
+        centres, yaw = rng.normal(0.0, 8.0, (m, 2)), rng.uniform(-np.pi, np.pi, m)
+        if m and rng.random() < 0.3:  # a pose whose box just touches a car's, side to side
+            centres[0] = boxes.centres[0] + WIDTH * np.array([-np.sin(boxes.yaw[0]), np.cos(boxes.yaw[0])])
+            yaw[0] = boxes.yaw[0]
+        margin, skip = float(rng.choice([0.0, 0.3])), int(rng.integers(0, n))
+        a, b = np.repeat(np.arange(m), n), np.tile(np.arange(n), m)
+        want = boxes_overlap(centres[a], yaw[a], boxes.centres[b], boxes.yaw[b], LENGTH + margin, WIDTH + margin)
+        want = want.reshape(m, n).any(axis=0)
+        want[skip] = False
+        got = boxes.hits(centres, yaw, skip, margin)
+        assert np.array_equal(got, want)
+        answers.append(want.any())
+    assert 0 < sum(answers) < len(answers)

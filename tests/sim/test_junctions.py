@@ -283,6 +283,26 @@ def test_the_compiled_path_test_is_the_numpy_one():
     assert 0 < sum(answers) < len(answers)
 
 
+def test_the_compiled_exit_test_is_the_numpy_one():
+    """``_exit_blocked``'s compiled distance test against the numpy expression it replaced, on random points and
+    paths, distances at the threshold included."""
+    from lmmcodrive.sim.junctions import _any_within
+
+    rng = np.random.default_rng(1)
+    answers = []
+    for _ in range(20_000):
+        points = rng.normal(0.0, 6.0, (rng.integers(0, 12), 2))
+        path = np.cumsum(rng.normal(0.0, 1.0, (rng.integers(1, 20), 2)), axis=0)
+        reach = float(rng.choice([1.5, 8.0]))
+        if len(points) and rng.random() < 0.2:  # a point exactly ``reach`` from a path point: not within
+            points[0] = path[0] + [reach, 0.0]
+        dist = np.linalg.norm(points[:, None] - path[None], axis=-1)
+        want = bool(len(points)) and bool((dist.min(axis=1) < reach).any())
+        assert _any_within(points, path, reach) == want
+        answers.append(want)
+    assert 0 < sum(answers) < len(answers)
+
+
 def test_a_car_standing_on_another_level_does_not_block():
     """A car standing on a bridge over the junction (or on the road under a junction on a bridge) is in the way
     in x, y only."""

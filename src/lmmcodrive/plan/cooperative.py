@@ -296,11 +296,10 @@ class _GroupPlanner:
     def _pooled(self, n_tasks: int) -> bool:
         """Whether ``n_tasks`` go to the process pool (``parallel: process``, more than one task and worker);
         starts the pool on first use."""
-        workers = self.workers
-        if self.config.parallel != "process" or n_tasks <= 1 or workers <= 1:
+        if self.config.parallel != "process" or n_tasks <= 1 or self.workers <= 1:  # workers: os.cpu_count, 50 us
             return False
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(max_workers=workers)
+            self._pool = ProcessPoolExecutor(max_workers=self.workers)
         return True
 
     @property

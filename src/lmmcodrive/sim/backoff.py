@@ -34,9 +34,11 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from lmmcodrive.geometry import boxes_overlap
+from lmmcodrive.jit import JIT
 from lmmcodrive.plan.reference import MIN_ROOM, speed_profile
 from lmmcodrive.routing import Route, _make_route
 from lmmcodrive.sim.records import Status
@@ -77,16 +79,39 @@ class Footprints:
         """Which cars ``(N,)`` a box of the car's size at any of the poses ``centres: (M, 2)``, ``yaw: (M,)`` meets,
         both boxes grown by ``margin / 2`` on every side (car ``skip`` itself never)."""
         n, m = len(self.centres), len(centres)
+        out = np.zeros(n, dtype=bool)
         if m == 0:
-            return np.zeros(n, dtype=bool)
-        a = np.repeat(np.arange(m), n)
-        b = np.tile(np.arange(n), m)
-        touch = boxes_overlap(
-            centres[a], yaw[a], self.centres[b], self.yaw[b], self.length + margin, self.width + margin
-        ).reshape(m, n)
-        out = touch.any(axis=0)
+            return out
+        # Two such boxes whose centres are farther apart than two half-diagonals cannot meet: only the pose-car
+        # pairs within that reach go to the exact test (the same answer as testing all m * n, in a jam a few
+        # dozen pairs instead of thousands). The reach is padded by a millimetre against rounding.
+        length, width = self.length + margin, self.width + margin
+        a, b = _within(
+            np.ascontiguousarray(centres, dtype=float), np.ascontiguousarray(self.centres, dtype=float),
+            float(np.hypot(length, width)) + 1e-3,
+        )  # fmt: skip
+        if len(a):
+            touch = boxes_overlap(centres[a], yaw[a], self.centres[b], self.yaw[b], length, width)
+            out[b[touch]] = True
         out[skip] = False
         return out
+
+
+@nb.njit(**JIT)
+def _within(poses, cars, reach):
+    """The pairs ``(a, b)`` of pose ``a`` and car ``b`` whose centres are at most ``reach`` apart, pose by pose."""
+    m, n = poses.shape[0], cars.shape[0]
+    a = np.empty(m * n, dtype=np.int64)
+    b = np.empty(m * n, dtype=np.int64)
+    k = 0
+    r2 = reach * reach
+    for i in range(m):
+        for j in range(n):
+            dx, dy = poses[i, 0] - cars[j, 0], poses[i, 1] - cars[j, 1]
+            if dx * dx + dy * dy <= r2:
+                a[k], b[k] = i, j
+                k += 1
+    return a[:k], b[:k]
 
 
 def sweep_ahead(path_xy: np.ndarray, path_yaw: np.ndarray, offset: float) -> tuple[np.ndarray, np.ndarray]:

@@ -172,7 +172,19 @@ def _exit_blocked(
     if len(c.exit_path):
         along = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(c.exit_path, axis=0).T))))
         path, reach = c.exit_path[along <= room], rule.lateral
-    return bool((np.linalg.norm(standing_xy[:, None] - path[None], axis=-1).min(axis=1) < reach).any())
+    return _any_within(np.ascontiguousarray(standing_xy, dtype=float), np.ascontiguousarray(path), float(reach))
+
+
+@nb.njit(**JIT)
+def _any_within(points, path, reach):
+    """Whether any of ``points: (S, 2)`` is within ``reach`` (strictly) of a point of ``path: (K, 2)``: numpy's
+    ``norm(points[:, None] - path[None], axis=-1).min(axis=1) < reach``, its arithmetic, stopping at the first."""
+    for i in range(points.shape[0]):
+        for j in range(path.shape[0]):
+            dx, dy = points[i, 0] - path[j, 0], points[i, 1] - path[j, 1]
+            if np.sqrt(dx * dx + dy * dy) < reach:
+                return True
+    return False
 
 
 def _obstructed(c: Crossing, boxes: np.ndarray, ids: np.ndarray, footprint: tuple[float, float], rule) -> bool:

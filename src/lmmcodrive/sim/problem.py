@@ -97,7 +97,7 @@ def stop_pose(route: Route, progress: int, hold: float, gap: float) -> tuple[flo
     """The pose ``(x, y, yaw)`` of a car standing ``gap`` metres beyond the hold point, ``hold`` metres ahead of
     route point ``progress`` (along the route, then straight on past its end)."""
     s = float(route.s[progress]) + hold + gap
-    yaw = np.unwrap(route.yaw)
+    yaw = route.yaw  # unwrapped already (``Route``)
     if s <= route.length:
         return (
             float(np.interp(s, route.s, route.xy[:, 0])),

@@ -673,7 +673,7 @@ class World(BackoffManoeuvres):
         s0 = float(route.s[min(int(self.progress[i]), len(route.s) - 1)])
         s = np.minimum(s0 + np.arange(step, look + 1e-9, step), route.length)
         xy = np.column_stack((np.interp(s, route.s, route.xy[:, 0]), np.interp(s, route.s, route.xy[:, 1])))
-        return xy, np.interp(s, route.s, np.unwrap(route.yaw))
+        return xy, np.interp(s, route.s, route.yaw)  # unwrapped already (``Route``)
 
     # -- end ------------------------------------------------------------------------------------------------
 
