@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
         (
             "dense.py",
             ["--only", "bigtown", "--episodes", "1", "--methods", "df", "--time-cap", "3", "--duration", "0"],
-            {"rows", "table"},
+            {"rows", "table", "summary", "free_flow"},
         ),
         ("lmm_overhead.py", ["--time-cap", "12"], {"schedule_ms", "group_ms", "episode_manhattan", "episode_lmm"}),
         (
