@@ -384,3 +384,27 @@ def test_planner_stopping_room_leaves_a_joint_groups_plan_as_it_is():
         plans[on] = res.X
         assert res.info.get("stopping_room_capped", 0) == 0
     assert np.array_equal(plans[False], plans[True])  # the pair was planned together: its partner counts on it
+
+
+def test_planner_stopping_room_joint_caps_a_joint_groups_follower_and_plans_its_partner_again():
+    # car 0 at 10 m/s, 22 m behind car 1 standing in its lane (another group); car 2 follows car 0 12 m behind,
+    # as fast, jointly with it: capped alone, car 0 would leave car 2 planned as if it drove on
+    x0, U0, ref = scenario([(0, 0), (22, 0), (-12, 0)], [(1, 0)] * 3, [10, 0, 10], v_ref=[10.0, 0.0, 10.0])
+    inline = np.array([[0.0, 1.0, 22.0], [2.0, 0.0, 12.0]])
+    problem = PlanningProblem(x0, U0, ref, groups=(np.array([0, 2]), np.array([1])), inline=inline)
+    runs = {}
+    for on in (False, True):
+        c = _config(name="admm", stopping_room_joint=on)
+        planner = make_planner(c.planner, c.vehicle)
+        res = planner.plan(problem)
+        way = np.linalg.norm(np.diff(res.X[:, :11, :2], axis=1), axis=-1).sum(axis=1)
+        brake = -c.vehicle.accel_min
+        short = planner.stopping_room + res.X[0, 10, 3] ** 2 / (2.0 * brake) - (22.0 - way[0])
+        runs[on] = (res, short)
+    (plain, short_plain), (joint, short_joint) = runs[False], runs[True]
+    assert short_plain > 0.5 and short_joint <= 1e-6  # in its group it kept its speed; now it can stop
+    assert joint.info["stopping_room_joint"] == 1  # and its partner was planned again, behind the capped car
+    assert not np.array_equal(joint.U[2], plain.U[2]) and joint.X[2, 10, 3] < plain.X[2, 10, 3]
+    assert not footprints_touch(joint.X, np.ones(3), _config().vehicle)
+    # off (the default), the joint group keeps its plan, as planner.stopping_room alone does
+    assert "stopping_room_joint" not in plain.info

@@ -167,6 +167,14 @@ def keep_stopping_room(
     return X, U, len(capped)
 
 
+def _group_labels(problem: PlanningProblem) -> np.ndarray:
+    """The group of each row ``(N,)`` (its index in ``problem.groups``; -1: in none)."""
+    label = np.full(len(problem.x0), -1)
+    for k, g in enumerate(problem.groups):
+        label[np.asarray(g, dtype=int)] = k
+    return label
+
+
 def _alone(problem: PlanningProblem, rows: np.ndarray) -> np.ndarray:
     """Which of ``rows`` are in no joint group of ``problem`` (a mask): only these keep clear of their stop line
     through a standing car. In a joint group the window's end holds a car (``sim.problem.stop_line``): a wall
@@ -406,11 +414,83 @@ class ADMMPlanner(_GroupPlanner):
         # a car of a joint group keeps its group's plan: its partners were planned against it, and held back
         # where they expected it to move on it is in their way (at 100 CAVs on Town10HD, 5x the collisions)
         inline = np.asarray(problem.inline).reshape(-1, 3)
-        inline = inline[_alone(problem, inline[:, 0].astype(int))]
-        X, U, capped = keep_stopping_room(
-            problem.x0, result.X, result.U, inline, self.params, execute, self.stopping_room
-        )
-        return dataclasses.replace(result, X=X, U=U, info=dict(result.info, stopping_room_capped=capped))
+        use = _alone(problem, inline[:, 0].astype(int))
+        if self.config.stopping_room_joint:  # and the followers of joint groups whose leaders are not in them
+            label = _group_labels(problem)
+            use |= label[inline[:, 0].astype(int)] != label[inline[:, 1].astype(int)]
+        if not self.config.stopping_room_joint:
+            X, U, capped = keep_stopping_room(
+                problem.x0, result.X, result.U, inline[use], self.params, execute, self.stopping_room
+            )
+            return dataclasses.replace(result, X=X, U=U, info=dict(result.info, stopping_room_capped=capped))
+        # a capped car's partners planned again may leave their own followers short: cap and plan again, a few
+        # passes, all from the round's planner.retry_work
+        self._replan_work, self._pinned, total = self.config.retry_work, np.zeros(len(problem.x0), dtype=bool), 0
+        for _ in range(self.REPLAN_PASSES):
+            X, U, capped = keep_stopping_room(
+                problem.x0, result.X, result.U, inline[use], self.params, execute, self.stopping_room
+            )
+            if not capped:
+                break
+            total += capped
+            capped_result = dataclasses.replace(result, X=X, U=U)
+            result = self._replan_partners(problem, result, capped_result, execute)
+        return dataclasses.replace(result, info=dict(result.info, stopping_room_capped=total))
+
+    #: passes of capping and planning partners again (``planner.stopping_room_joint``), at most, in a round
+    REPLAN_PASSES = 3
+
+    def _replan_partners(self, problem: PlanningProblem, before: PlanResult, capped: PlanResult, execute: int):
+        """``planner.stopping_room_joint``: a joint group whose follower had its acceleration capped for a leader
+        outside the group (``keep_stopping_room``) is planned again, its other cars against the capped plans
+        (obstacle rows, P-DMPC's priority inside the group), so that no partner keeps a plan that expected the
+        capped car to move on. Where that cannot be done (the round's ``planner.retry_work`` spent) or its plans
+        touch in the executed steps more than the group's first plans did, the group keeps its first plans."""
+        label = _group_labels(problem)
+        X, U = capped.X, capped.U
+        changed = np.flatnonzero(np.any(U != before.U, axis=(1, 2)))
+        self._pinned[changed] = True  # capped: kept as capped in the passes after this one
+        orient = problem.ref.orient
+        kept = 0
+        X_out, U_out = X.copy(), U.copy()
+        for k in np.unique(label[changed]).tolist():
+            g = np.asarray(problem.groups[k], dtype=int)
+            moved = self._pinned[g]
+            fixed_rows, rest = g[moved], g[~moved]
+            if not len(rest):
+                continue  # a car alone in its group: capped as any such car
+            if self._replan_work <= 0:
+                X_out[g], U_out[g] = before.X[g], before.U[g]
+                continue
+            Xg, Ug = X[g].copy(), U[g].copy()
+            settings = self.retry_settings or self.settings
+            cap = max(settings.min_outer, min(self._replan_work // len(rest), settings.max_outer))
+            settings = dataclasses.replace(settings, max_outer=cap)
+            obstacles = self._obstacles(problem, X, np.ones(len(problem.x0), dtype=bool)).take(rest)
+            tails = admm.braking_tails(X[fixed_rows, -1], problem.ref.take(fixed_rows), settings)[0]
+            extra = np.array([(pos, len(obstacles.X) + m) for pos in range(len(rest)) for m in range(len(fixed_rows))])
+            obstacles = admm.Obstacles(
+                np.concatenate((obstacles.X, X[fixed_rows])),
+                np.concatenate((obstacles.E, tails)),
+                np.concatenate((obstacles.orient, orient[fixed_rows])),
+                np.concatenate((obstacles.pairs.reshape(-1, 2), extra)).astype(np.int64),
+            )
+            args = (
+                problem.x0[rest], U[rest], problem.ref.take(rest), np.zeros(len(rest), dtype=int), self.params,
+                self.weights, settings, obstacles,
+            )  # fmt: skip
+            ((Xr, Ur, it, *_),) = _solve_admm_batch(args)
+            self._replan_work -= len(rest) * int(it)
+            Xg[~moved], Ug[~moved] = Xr, Ur
+            if len(touching_pairs(Xg, orient[g], self.vehicle, steps=execute)) > len(
+                touching_pairs(before.X[g], orient[g], self.vehicle, steps=execute)
+            ):
+                X_out[g], U_out[g] = before.X[g], before.U[g]  # worse than the group's first plans: those
+                continue
+            X_out[g], U_out[g] = Xg, Ug
+            kept += 1
+        joint = before.info.get("stopping_room_joint", 0) + kept
+        return dataclasses.replace(capped, X=X_out, U=U_out, info=dict(capped.info, stopping_room_joint=joint))
 
     def _part_across_groups(self, problem: PlanningProblem, result: PlanResult) -> PlanResult:
         """Footprints that touch between cars of different groups (planned apart: a pair the coupling called
