@@ -167,11 +167,12 @@ class PlannerConfig:
             (``plan.cooperative.keep_stopping_room``: Gipps' safe speed, the round as the reaction time; ``admm``
             only; a car in a joint group keeps its group's plan). Fewer collisions in most dense runs measured;
             false: as before (docs/architecture.md, "Dense fleets").
-        stopping_room_joint: with ``stopping_room``, a car of a joint group whose leader is not in its group is
-            capped too, and the rest of its group is planned again against its capped plan (obstacle rows), from
-            the round's ``retry_work``; a group whose new plans touch more keeps its first plans. Off by default:
-            on the 200-CAV generated town more delivered and fewer collisions, on Town10HD at 100 CAVs fewer
-            delivered and more collisions (docs/architecture.md, "Dense fleets").
+        stopping_room_joint, stopping_room_joint_speed: with ``stopping_room``, a car of a joint group whose
+            leader is not in its group, moving at least that fast [m/s] at the round's start, is capped too, and
+            the rest of its group is planned again against its capped plan (obstacle rows), from the round's
+            ``retry_work``; a group whose new plans touch more keeps its first plans. Off by default: on the
+            200-CAV generated town far more delivered and fewer collisions, on Town10HD at 100 CAVs about the same,
+            on Town02 at 30 a collision and a knot where there were none (docs/architecture.md, "Dense fleets").
         parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool: for ADMM one batched
             solve per worker over a share of the groups, for IPOPT one task per group; same plans either way);
             workers: pool size (0: the number of cores).
@@ -211,6 +212,7 @@ class PlannerConfig:
     start_room_beside: bool = False
     stopping_room: bool = True
     stopping_room_joint: bool = False
+    stopping_room_joint_speed: float = 3.0
     parallel: str = "batch"
     workers: int = 0
 

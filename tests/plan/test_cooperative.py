@@ -408,3 +408,7 @@ def test_planner_stopping_room_joint_caps_a_joint_groups_follower_and_plans_its_
     assert not footprints_touch(joint.X, np.ones(3), _config().vehicle)
     # off (the default), the joint group keeps its plan, as planner.stopping_room alone does
     assert "stopping_room_joint" not in plain.info
+    # a follower slower than planner.stopping_room_joint_speed keeps its group's plan as well
+    c = _config(name="admm", stopping_room_joint=True, stopping_room_joint_speed=12.0)
+    slow = make_planner(c.planner, c.vehicle).plan(problem)
+    assert np.array_equal(slow.X, plain.X) and slow.info["stopping_room_capped"] == 0

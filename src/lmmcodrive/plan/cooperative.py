@@ -417,7 +417,9 @@ class ADMMPlanner(_GroupPlanner):
         use = _alone(problem, inline[:, 0].astype(int))
         if self.config.stopping_room_joint:  # and the followers of joint groups whose leaders are not in them
             label = _group_labels(problem)
-            use |= label[inline[:, 0].astype(int)] != label[inline[:, 1].astype(int)]
+            f = inline[:, 0].astype(int)
+            fast = problem.x0[f, 3] >= self.config.stopping_room_joint_speed  # a jam's creeping cars are left be
+            use |= (label[f] != label[inline[:, 1].astype(int)]) & fast
         if not self.config.stopping_room_joint:
             X, U, capped = keep_stopping_room(
                 problem.x0, result.X, result.U, inline[use], self.params, execute, self.stopping_room
