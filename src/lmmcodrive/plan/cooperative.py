@@ -439,6 +439,17 @@ class ADMMPlanner(_GroupPlanner):
             result = self._replan_partners(problem, result, capped_result, execute)
         return dataclasses.replace(result, info=dict(result.info, stopping_room_capped=total))
 
+    def _touching_with(self, problem: PlanningProblem, X: np.ndarray, g: np.ndarray, Xg: np.ndarray, execute: int):
+        """How many pairs with a car of ``g`` touch in the executed steps when ``g`` drives ``Xg`` and every other
+        car its plan in ``X`` (cars at different levels never touch)."""
+        trial = X.copy()
+        trial[g] = Xg
+        pairs = touching_pairs(trial, problem.ref.orient, self.vehicle, steps=execute)
+        pairs = pairs[same_level(problem.height, pairs)]
+        mine = np.zeros(len(X), dtype=bool)
+        mine[g] = True
+        return int(np.sum(mine[pairs[:, 0]] | mine[pairs[:, 1]]))
+
     #: passes of capping and planning partners again (``planner.stopping_room_joint``), at most, in a round
     REPLAN_PASSES = 3
 
@@ -447,7 +458,8 @@ class ADMMPlanner(_GroupPlanner):
         outside the group (``keep_stopping_room``) is planned again, its other cars against the capped plans
         (obstacle rows, P-DMPC's priority inside the group), so that no partner keeps a plan that expected the
         capped car to move on. Where that cannot be done (the round's ``planner.retry_work`` spent) or its plans
-        touch in the executed steps more than the group's first plans did, the group keeps its first plans."""
+        touch any car in the executed steps more often than the group's first plans did, the group keeps its first
+        plans."""
         label = _group_labels(problem)
         X, U = capped.X, capped.U
         changed = np.flatnonzero(np.any(U != before.U, axis=(1, 2)))
@@ -484,8 +496,8 @@ class ADMMPlanner(_GroupPlanner):
             ((Xr, Ur, it, *_),) = _solve_admm_batch(args)
             self._replan_work -= len(rest) * int(it)
             Xg[~moved], Ug[~moved] = Xr, Ur
-            if len(touching_pairs(Xg, orient[g], self.vehicle, steps=execute)) > len(
-                touching_pairs(before.X[g], orient[g], self.vehicle, steps=execute)
+            if self._touching_with(problem, X_out, g, Xg, execute) > self._touching_with(
+                problem, X_out, g, before.X[g], execute
             ):
                 X_out[g], U_out[g] = before.X[g], before.U[g]  # worse than the group's first plans: those
                 continue
