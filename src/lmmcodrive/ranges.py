@@ -99,6 +99,7 @@ RANGES: dict[str, Range] = {
     "planner.penalty_offset": _at_least(0.0),
     "planner.retry_offset": _at_least(0.0),
     "planner.retry_work": _at_least(1),
+    "planner.stopping_room_joint_speed": _at_least(0.0),
     "planner.workers": _at_least(0),
     "fleet.vehicles": _at_least(1),
     "fleet.spawn_separation": _positive(),
