@@ -415,18 +415,18 @@ class ADMMPlanner(_GroupPlanner):
         # where they expected it to move on it is in their way (at 100 CAVs on Town10HD, 5x the collisions)
         inline = np.asarray(problem.inline).reshape(-1, 3)
         use = _alone(problem, inline[:, 0].astype(int))
-        if self.config.stopping_room_joint:  # and the followers of joint groups whose leaders are not in them
-            label = _group_labels(problem)
-            f = inline[:, 0].astype(int)
-            fast = problem.x0[f, 3] >= self.config.stopping_room_joint_speed  # a jam's creeping cars are left be
-            use |= (label[f] != label[inline[:, 1].astype(int)]) & fast
         if not self.config.stopping_room_joint:
             X, U, capped = keep_stopping_room(
                 problem.x0, result.X, result.U, inline[use], self.params, execute, self.stopping_room
             )
             return dataclasses.replace(result, X=X, U=U, info=dict(result.info, stopping_room_capped=capped))
-        # a capped car's partners planned again may leave their own followers short: cap and plan again, a few
-        # passes, all from the round's planner.retry_work
+        # planner.stopping_room_joint: the followers of joint groups whose leaders are not in them too (a jam's
+        # creeping cars left be), their groups planned again around them (_replan_partners); a capped car's
+        # partners planned again may leave their own followers short: cap and plan again, a few passes, all from
+        # the round's planner.retry_work
+        label, f = _group_labels(problem), inline[:, 0].astype(int)
+        fast = problem.x0[f, 3] >= self.config.stopping_room_joint_speed
+        use |= (label[f] != label[inline[:, 1].astype(int)]) & fast
         self._replan_work, self._pinned, total = self.config.retry_work, np.zeros(len(problem.x0), dtype=bool), 0
         for _ in range(self.REPLAN_PASSES):
             X, U, capped = keep_stopping_room(
