@@ -172,7 +172,7 @@ class PlannerConfig:
             the rest of its group is planned again against its capped plan (obstacle rows), from the round's
             ``retry_work``; a group whose new plans touch more keeps its first plans. Off by default: on the
             200-CAV generated town far more delivered and fewer collisions, on Town10HD at 100 CAVs about the same,
-            on Town02 at 30 a collision and a knot where there were none (docs/architecture.md, "Dense fleets").
+            on Town02 at 30 a 47-s knot where none lasted 30 s (docs/architecture.md, "Dense fleets").
         parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool: for ADMM one batched
             solve per worker over a share of the groups, for IPOPT one task per group; same plans either way);
             workers: pool size (0: the number of cores).

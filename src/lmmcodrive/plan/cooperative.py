@@ -30,6 +30,7 @@ from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.coupling import CouplingRule, worst_case
 from lmmcodrive.plan.dynamics import rollout_applied
 from lmmcodrive.plan.problem import PlanningProblem, PlanResult, same_level, vehicle_params
+from lmmcodrive.plan.reference import RefWindow
 
 
 def admm_settings(config: PlannerConfig, vehicle: VehicleConfig | None = None) -> admm.ADMMSettings:
@@ -173,6 +174,23 @@ def _group_labels(problem: PlanningProblem) -> np.ndarray:
     for k, g in enumerate(problem.groups):
         label[np.asarray(g, dtype=int)] = k
     return label
+
+
+def _with_plans(
+    obstacles: admm.Obstacles, holders: int, X: np.ndarray, ref: RefWindow, orient: np.ndarray, s
+) -> admm.Obstacles:
+    """``obstacles`` of a batch of ``holders`` rows, and the fixed plans ``X: (M, T+1, 4)`` of cars on windows
+    ``ref`` (with their braking tails under the settings ``s``) kept clear of by every row of the batch (obstacle
+    rows: P-DMPC's priority inside a group)."""
+    tails = admm.braking_tails(X[:, -1], ref, s)[0]
+    row, m = np.meshgrid(np.arange(holders), np.arange(len(X)), indexing="ij")  # row by row, as the kernels take them
+    extra = np.column_stack((row.ravel(), len(obstacles.X) + m.ravel()))
+    return admm.Obstacles(
+        np.concatenate((obstacles.X, X)),
+        np.concatenate((obstacles.E, tails)),
+        np.concatenate((obstacles.orient, orient)),
+        np.concatenate((obstacles.pairs.reshape(-1, 2), extra)).astype(np.int64),
+    )
 
 
 def _alone(problem: PlanningProblem, rows: np.ndarray) -> np.ndarray:
@@ -436,7 +454,7 @@ class ADMMPlanner(_GroupPlanner):
                 break
             total += capped
             capped_result = dataclasses.replace(result, X=X, U=U)
-            result = self._replan_partners(problem, result, capped_result, execute)
+            result = self._replan_partners(problem, label, result, capped_result, execute)
         return dataclasses.replace(result, info=dict(result.info, stopping_room_capped=total))
 
     def _touching_with(self, problem: PlanningProblem, X: np.ndarray, g: np.ndarray, Xg: np.ndarray, execute: int):
@@ -453,14 +471,13 @@ class ADMMPlanner(_GroupPlanner):
     #: passes of capping and planning partners again (``planner.stopping_room_joint``), at most, in a round
     REPLAN_PASSES = 3
 
-    def _replan_partners(self, problem: PlanningProblem, before: PlanResult, capped: PlanResult, execute: int):
+    def _replan_partners(self, problem, label: np.ndarray, before: PlanResult, capped: PlanResult, execute: int):
         """``planner.stopping_room_joint``: a joint group whose follower had its acceleration capped for a leader
         outside the group (``keep_stopping_room``) is planned again, its other cars against the capped plans
         (obstacle rows, P-DMPC's priority inside the group), so that no partner keeps a plan that expected the
         capped car to move on. Where that cannot be done (the round's ``planner.retry_work`` spent) or its plans
         touch any car in the executed steps more often than the group's first plans did, the group keeps its first
-        plans."""
-        label = _group_labels(problem)
+        plans. ``label``: each row's group (``_group_labels``)."""
         X, U = capped.X, capped.U
         changed = np.flatnonzero(np.any(U != before.U, axis=(1, 2)))
         self._pinned[changed] = True  # capped: kept as capped in the passes after this one
@@ -481,13 +498,8 @@ class ADMMPlanner(_GroupPlanner):
             cap = max(settings.min_outer, min(self._replan_work // len(rest), settings.max_outer))
             settings = dataclasses.replace(settings, max_outer=cap)
             obstacles = self._obstacles(problem, X, np.ones(len(problem.x0), dtype=bool)).take(rest)
-            tails = admm.braking_tails(X[fixed_rows, -1], problem.ref.take(fixed_rows), settings)[0]
-            extra = np.array([(pos, len(obstacles.X) + m) for pos in range(len(rest)) for m in range(len(fixed_rows))])
-            obstacles = admm.Obstacles(
-                np.concatenate((obstacles.X, X[fixed_rows])),
-                np.concatenate((obstacles.E, tails)),
-                np.concatenate((obstacles.orient, orient[fixed_rows])),
-                np.concatenate((obstacles.pairs.reshape(-1, 2), extra)).astype(np.int64),
+            obstacles = _with_plans(
+                obstacles, len(rest), X[fixed_rows], problem.ref.take(fixed_rows), orient[fixed_rows], settings
             )
             args = (
                 problem.x0[rest], U[rest], problem.ref.take(rest), np.zeros(len(rest), dtype=int), self.params,
@@ -675,13 +687,8 @@ class ADMMPlanner(_GroupPlanner):
             copies = np.tile(rows, len(starts))
             fixed = obstacles.take(copies)
             if len(others):
-                tails = admm.braking_tails(X[others, -1], problem.ref.take(g[others]), settings)[0]
-                extra = np.array([(pos, len(fixed.X) + m) for pos in range(len(copies)) for m in range(len(others))])
-                fixed = admm.Obstacles(
-                    np.concatenate((fixed.X, X[others])),
-                    np.concatenate((fixed.E, tails)),
-                    np.concatenate((fixed.orient, orient[others])),
-                    np.concatenate((fixed.pairs, extra)).astype(np.int64),
+                fixed = _with_plans(
+                    fixed, len(copies), X[others], problem.ref.take(g[others]), orient[others], settings
                 )
             self._repairs_left -= 1
             labels = np.repeat(np.arange(len(starts)), 2)
