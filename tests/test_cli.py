@@ -180,9 +180,10 @@ def test_compare_with_the_admm_planner_and_grouping(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "planner: admm, grouping: manhattan" in out.stdout
     rounds = (tmp_path / "episodes" / "df-ep1" / "rounds.csv").read_text().splitlines()
-    assert rounds[0].split(",")[-13:] == [
+    assert rounds[0].split(",")[-14:] == [
         "groups", "max_group", "collisions", "failed_solves", "retries", "min_gap", "close_pairs",
-        "close_pairs_grouped", "joint_pairs", "follow_pairs", "ordered_pairs", "levels", "round_s",
+        "close_pairs_grouped", "joint_pairs", "follow_pairs", "ordered_pairs", "levels", "safe_stop_braked",
+        "round_s",
     ]  # fmt: skip
 
 

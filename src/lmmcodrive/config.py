@@ -173,6 +173,9 @@ class PlannerConfig:
             ``retry_work``; a group whose new plans touch more keeps its first plans. Off by default: on the
             200-CAV generated town far more delivered and fewer collisions, on Town10HD at 100 CAVs about the same,
             on Town02 at 30 a 47-s knot where none lasted 30 s (docs/architecture.md, "Dense fleets").
+        safe_stop: after every other repair, the fleet's plans are checked over the steps the world executes and a
+            stop at full force from there; of two cars whose footprints would overlap, one brakes at full force
+            now, or both, where that parts them (``plan.cooperative.ADMMPlanner._safe_stop``; ``admm``).
         parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool: for ADMM one batched
             solve per worker over a share of the groups, for IPOPT one task per group; same plans either way);
             workers: pool size (0: the number of cores).
@@ -212,6 +215,7 @@ class PlannerConfig:
     start_room_beside: bool = False
     stopping_room: bool = True
     stopping_room_joint: bool = False
+    safe_stop: bool = False
     stopping_room_joint_speed: float = 3.0
     parallel: str = "batch"
     workers: int = 0

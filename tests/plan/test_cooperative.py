@@ -266,6 +266,58 @@ def test_a_plan_still_touching_after_the_retry_brakes_the_car_that_runs_into_the
     assert braked == 0 and np.array_equal(Xk, Xc)
 
 
+def test_planner_safe_stop_brakes_the_car_that_runs_into_another_and_the_one_it_then_meets():
+    """``planner.safe_stop``: a car at 8 m/s planned on at its speed into a car standing 12 m ahead, and a car at
+    8 m/s 7 m behind it planned on too. Executed as planned the first two collide; braking the one that runs into
+    the standing car parts them but hands the third a collision, so that one brakes as well, and nothing touches in
+    the executed steps or in a stop after them. The standing car keeps its plan; a round whose plans touch nowhere
+    and leave every car room to stop is left as it was."""
+    from lmmcodrive.plan.problem import PlanResult
+
+    c = _config(name="admm", safe_stop=True)
+    x0, U0, ref = scenario([(24.0, 0.0), (12.0, 0.0), (5.0, 0.0)], [(1, 0)] * 3, [0.0, 8.0, 8.0])
+    problem = PlanningProblem(x0, U0, ref, (np.array([0]), np.array([1]), np.array([2])))
+    planner = ADMMPlanner(c.planner, c.vehicle)
+    params = vehicle_params(c.vehicle)
+    X, U = rollout_applied(x0, U0, params)
+    executed = c.planner.execute
+    assert touching_pairs(X, ref.orient, c.vehicle, steps=executed).tolist() == [[0, 1]]  # the case is one
+    planned = PlanResult(X, U, 0, 0.0, (1, 1, 1))
+    got = planner._safe_stop(problem, planned)
+    assert got.info["safe_stop_braked"] == 2 and not len(touching_pairs(got.X, ref.orient, c.vehicle, steps=executed))
+    assert np.array_equal(got.U[0], U[0]) and np.all(got.U[1:, :, 1] < 0.0)
+    assert np.allclose(rollout_applied(x0, got.U, params)[0], got.X)  # plans the cars can drive
+    assert np.all(got.X[1:, -1, 3] < 1.0) and got.X[0, -1, 0] - got.X[1, -1, 0] > c.vehicle.length
+    U_first = U.copy()
+    U_first[1] = got.U[1]
+    X_first = rollout_applied(x0, U_first, params)[0]
+    assert touching_pairs(X_first, ref.orient, c.vehicle, steps=executed).tolist() == [[1, 2]]  # the handed-on one
+    apart = np.array([30.0, 0.0, -30.0])[:, None, None] * np.array([1.0, 0.0, 0.0, 0.0])  # first ahead, last back
+    far = dataclasses.replace(planned, X=X + apart)
+    assert planner._safe_stop(problem, far) is far  # nothing touches: the round as it was
+
+
+def test_planner_safe_stop_brakes_a_car_that_the_round_would_leave_unable_to_stop_behind_a_standing_one():
+    """A car at 8 m/s planned on at its speed, 18 m behind a standing car: the round leaves it 10 m behind at 8
+    m/s, too close to stop (6.4 m at 5 m/s^2 and a car's length), though nothing touches in the executed steps;
+    with ``planner.safe_stop`` it brakes now and stops behind; without, its plan is kept (through the planner)."""
+    from lmmcodrive.plan.problem import PlanResult
+
+    x0, U0, ref = scenario([(30.0, 0.0), (12.0, 0.0)], [(1, 0)] * 2, [0.0, 8.0])
+    problem = PlanningProblem(x0, U0, ref, (np.array([0]), np.array([1])))
+    c = _config(name="admm", safe_stop=True)
+    X, U = rollout_applied(x0, U0, vehicle_params(c.vehicle))
+    assert not len(touching_pairs(X, ref.orient, c.vehicle, steps=c.planner.execute))
+    got = ADMMPlanner(c.planner, c.vehicle)._safe_stop(problem, PlanResult(X, U, 0, 0.0, (1, 1)))
+    assert got.info["safe_stop_braked"] == 1 and np.all(got.U[1, :, 1] < 0.0) and np.array_equal(got.U[0], U[0])
+    assert got.X[0, -1, 0] - got.X[1, -1, 0] > c.vehicle.length
+    # through the planner: each car planned alone (no coupling links them), then the check
+    plain = make_planner(_config(name="admm").planner, c.vehicle).plan(problem)
+    checked = make_planner(c.planner, c.vehicle).plan(problem)
+    assert "safe_stop_braked" not in plain.info and plain.X[1, -1, 3] > 5.0
+    assert checked.info["safe_stop_braked"] == 1 and checked.X[1, -1, 3] < 1.0
+
+
 def test_a_stop_line_stops_a_car_the_reference_would_drive_on():
     """``PlanningProblem.stops``: a car held 6 m ahead at 6 m/s (room to stop at 3 m/s^2) keeps its rear axle
     behind the line although its reference asks for 6 m/s throughout; without the stop it drives on. A standing

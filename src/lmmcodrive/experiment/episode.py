@@ -212,6 +212,7 @@ def run_episode(
                 "follow_pairs": kinds["follow"],
                 "ordered_pairs": kinds["ordered"],
                 "levels": int(result.info.get("levels", 1 if len(result.X) else 0)),
+                "safe_stop_braked": int(result.info.get("safe_stop_braked", 0)),
             }
         )
         if frames is not None:

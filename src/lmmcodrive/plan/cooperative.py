@@ -29,7 +29,7 @@ from lmmcodrive.plan import admm, centralized, ilqr, kernels
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.coupling import CouplingRule, worst_case
 from lmmcodrive.plan.dynamics import rollout_applied
-from lmmcodrive.plan.problem import PlanningProblem, PlanResult, same_level, vehicle_params
+from lmmcodrive.plan.problem import PlanningProblem, PlanResult, same_level, shift_inputs, vehicle_params
 from lmmcodrive.plan.reference import RefWindow
 
 
@@ -204,11 +204,13 @@ def _alone(problem: PlanningProblem, rows: np.ndarray) -> np.ndarray:
     return ~joint[rows]
 
 
-def touching_pairs(X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig, steps: int | None = None) -> np.ndarray:
+def touching_pairs(
+    X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig, steps: int | None = None, of: np.ndarray | None = None
+) -> np.ndarray:
     """The pairs ``(P, 2)`` (rows of ``X: (n, T+1, 4)``, by their first such step) whose world footprints
     (``vehicle``'s boxes) overlap at a planned step after the first, up to step ``steps`` (None: all);
     ``orient: (n,)``, ``RefWindow.orient``: -1 for a car reversing in a flipped state, whose box centre lies
-    behind its reference point."""
+    behind its reference point. ``of``: only the pairs with a car of these rows (None: every pair)."""
     n = len(X)
     if n < 2:
         return np.zeros((0, 2), dtype=int)
@@ -217,6 +219,11 @@ def touching_pairs(X: np.ndarray, orient: np.ndarray, vehicle: VehicleConfig, st
     off = vehicle.center_offset * np.asarray(orient, dtype=float)[:, None]
     centre = X[..., :2] + off[..., None] * np.stack((np.cos(yaw), np.sin(yaw)), -1)
     a, b = all_pairs(n)
+    if of is not None:
+        mine = np.zeros(n, dtype=bool)
+        mine[np.asarray(of, dtype=int)] = True
+        keep = mine[a] | mine[b]
+        a, b = a[keep], b[keep]
     p, t = kernels.close_at_a_step(centre, a, b, vehicle.length**2 + vehicle.width**2)  # within the diagonal
     if not len(p):
         return np.zeros((0, 2), dtype=int)
@@ -423,6 +430,12 @@ class ADMMPlanner(_GroupPlanner):
         self.stopping_room = rule.stand_off - rule.gap_slack  # what the coupling asks of a one-way follower
 
     def plan(self, problem: PlanningProblem) -> PlanResult:
+        result = self._plan(problem)
+        if self.config.safe_stop:
+            result = self._safe_stop(problem, result)
+        return result
+
+    def _plan(self, problem: PlanningProblem) -> PlanResult:
         self._repairs_left = self.REPAIR_PAIRS  # the round's budget of pair repairs (_repair_pairs)
         result = super().plan(problem)
         result = self._part_across_groups(problem, result)
@@ -456,6 +469,72 @@ class ADMMPlanner(_GroupPlanner):
             capped_result = dataclasses.replace(result, X=X, U=U)
             result = self._replan_partners(problem, label, result, capped_result, execute)
         return dataclasses.replace(result, info=dict(result.info, stopping_room_capped=total))
+
+    #: how long a stop may take in ``planner.safe_stop``'s check [s]: 10 m/s at 5 m/s^2 takes 2 s
+    STOP_TIME = 2.5
+
+    def _safe_stop(self, problem: PlanningProblem, result: PlanResult) -> PlanResult:
+        """``planner.safe_stop``: the fleet's plans checked once more after every other repair, as the world will
+        execute them (``planner.execute`` steps) and then as if every car braked at full force from where they
+        leave it, each steering as its plan goes on to (its last planned steering held; ``STOP_TIME``): where two
+        cars' footprints would overlap, now or in that stop, one of them brakes at full force from now, or both,
+        where that parts the two: of those, what leaves the fewest such pairs in the fleet, then fewer braked, then
+        the slower car. A car brakes as the last round's check had it stop (the steering of its warm start, the
+        last round's plan shifted), so two cars that passed that check part when both brake; a braked car's new
+        pairs (the car behind it, planned against its plan) are taken in turn. A round thus leaves the fleet where
+        everyone can still stop without a touch wherever braking gives that (RSS's and P-DMPC's fallback: a plan
+        is kept only with a safe stop after it); a pair already too close to part is left to its plans. A round
+        where no pair fails the check is returned as it was."""
+        execute = min(self.config.execute, problem.U0.shape[1])
+        orient, x0, n = problem.ref.orient, problem.x0, len(problem.x0)
+        steps = round(self.STOP_TIME / self.params.dt)
+
+        def braking(U, length):  # U's steering (its last held), at full braking, for ``length`` steps
+            out = np.zeros((len(U), length, 2))
+            k = min(length, U.shape[1])
+            out[:, :k, 0], out[:, k:, 0], out[:, :, 1] = U[:, :k, 0], U[:, -1:, 0], self.params.accel_min
+            return out
+
+        def failing(X, U, of=None):  # the pairs that touch as executed, or in everyone's stop after it
+            stop = rollout_applied(X[:, execute], braking(shift_inputs(U, execute), steps), self.params)[0]
+            stopped = np.concatenate((X[:, : execute + 1], stop[:, 1:]), axis=1)
+            pairs = touching_pairs(stopped, orient, self.vehicle, of=of)
+            return pairs[same_level(problem.height, pairs)]
+
+        pairs = failing(result.X, result.U)
+        if not len(pairs):
+            return result
+        X, U = result.X.copy(), result.U.copy()
+        braked = np.zeros(n, dtype=bool)
+        tried: set[tuple[int, int]] = set()
+        while True:
+            pending = [(int(a), int(b)) for a, b in pairs if (int(a), int(b)) not in tried]
+            if not pending:
+                break
+            a, b = pending[0]
+            tried.add((a, b))
+            best = None
+            for choice in ((a,), (b,), (a, b)):
+                if any(braked[c] for c in choice):
+                    continue
+                trial, Ut = X.copy(), U.copy()
+                for c in choice:  # the stop the last round's check had for it: the steering of its warm start
+                    Uc = braking(problem.U0[c : c + 1], U.shape[1])[0]
+                    trial[c], Ut[c] = rollout_applied(x0[c], Uc, self.params)
+                mine = failing(trial, Ut, of=list(choice))  # only the braked cars' pairs change
+                if np.any((mine[:, 0] == a) & (mine[:, 1] == b)):
+                    continue  # the two still meet
+                others = int(np.sum(~np.isin(pairs, list(choice)).any(axis=1)))
+                key = (others + len(mine), len(choice), float(np.abs(x0[list(choice), 3]).sum()))
+                if best is None or key < best[0]:
+                    best = (key, choice, trial, Ut)
+            if best is None:
+                continue  # no braking parts them: no car is stood for nothing
+            _, choice, X, U = best
+            braked[list(choice)] = True
+            pairs = failing(X, U)
+        info = dict(result.info, safe_stop_braked=int(braked.sum()))
+        return dataclasses.replace(result, X=X, U=U, info=info)
 
     def _touching_with(self, problem: PlanningProblem, X: np.ndarray, g: np.ndarray, Xg: np.ndarray, execute: int):
         """How many pairs with a car of ``g`` touch in the executed steps when ``g`` drives ``Xg`` and every other
