@@ -479,12 +479,13 @@ class ADMMPlanner(_GroupPlanner):
         leave it, each steering as its plan goes on to (its last planned steering held; ``STOP_TIME``): where two
         cars' footprints would overlap, now or in that stop, one of them brakes at full force from now, or both,
         where that parts the two: of those, what leaves the fewest such pairs in the fleet, then fewer braked, then
-        the slower car. A car brakes as the last round's check had it stop (the steering of its warm start, the
-        last round's plan shifted), so two cars that passed that check part when both brake; a braked car's new
-        pairs (the car behind it, planned against its plan) are taken in turn. A round thus leaves the fleet where
-        everyone can still stop without a touch wherever braking gives that (RSS's and P-DMPC's fallback: a plan
-        is kept only with a safe stop after it); a pair already too close to part is left to its plans. A round
-        where no pair fails the check is returned as it was."""
+        the car the other is further ahead of (the one behind yields), then the slower car. A car brakes as the
+        last round's check had it stop (the steering of its warm start, the last round's plan shifted), so two cars
+        that passed that check part when both brake; a braked car's new pairs (the car behind it, planned against
+        its plan) are taken in turn. A round thus leaves the fleet where everyone can still stop without a touch
+        wherever braking gives that (RSS's and P-DMPC's fallback: a plan is kept only with a safe stop after it);
+        a pair already too close to part is left to its plans. A round where no pair fails the check is returned
+        as it was."""
         execute = min(self.config.execute, problem.U0.shape[1])
         orient, x0, n = problem.ref.orient, problem.x0, len(problem.x0)
         steps = round(self.STOP_TIME / self.params.dt)
@@ -525,7 +526,12 @@ class ADMMPlanner(_GroupPlanner):
                 if np.any((mine[:, 0] == a) & (mine[:, 1] == b)):
                     continue  # the two still meet
                 others = int(np.sum(~np.isin(pairs, list(choice)).any(axis=1)))
-                key = (others + len(mine), len(choice), float(np.abs(x0[list(choice), 3]).sum()))
+                behind = 0.0
+                if len(choice) == 1:  # how far the other car is ahead of this one, along its heading
+                    c, o = choice[0], b if choice[0] == a else a
+                    heading = x0[c, 2] if orient[c] > 0 else x0[c, 2] + np.pi
+                    behind = -float(np.dot(x0[o, :2] - x0[c, :2], (np.cos(heading), np.sin(heading))))
+                key = (others + len(mine), len(choice), behind, float(np.abs(x0[list(choice), 3]).sum()))
                 if best is None or key < best[0]:
                     best = (key, choice, trial, Ut)
             if best is None:
