@@ -215,8 +215,8 @@ class PlannerConfig:
     start_room_beside: bool = False
     stopping_room: bool = True
     stopping_room_joint: bool = False
-    safe_stop: bool = False
     stopping_room_joint_speed: float = 3.0
+    safe_stop: bool = False
     parallel: str = "batch"
     workers: int = 0
 

@@ -547,11 +547,8 @@ class ADMMPlanner(_GroupPlanner):
         car its plan in ``X`` (cars at different levels never touch)."""
         trial = X.copy()
         trial[g] = Xg
-        pairs = touching_pairs(trial, problem.ref.orient, self.vehicle, steps=execute)
-        pairs = pairs[same_level(problem.height, pairs)]
-        mine = np.zeros(len(X), dtype=bool)
-        mine[g] = True
-        return int(np.sum(mine[pairs[:, 0]] | mine[pairs[:, 1]]))
+        pairs = touching_pairs(trial, problem.ref.orient, self.vehicle, steps=execute, of=g)
+        return int(np.sum(same_level(problem.height, pairs)))
 
     #: passes of capping and planning partners again (``planner.stopping_room_joint``), at most, in a round
     REPLAN_PASSES = 3
@@ -618,9 +615,7 @@ class ADMMPlanner(_GroupPlanner):
         pairs = pairs[same_level(problem.height, pairs)]  # a car on a bridge passes over the road under it
         if not len(pairs) or not problem.groups:
             return result
-        label = np.full(n, -1)
-        for k, g in enumerate(problem.groups):
-            label[np.asarray(g, dtype=int)] = k
+        label = _group_labels(problem)
         across = pairs[label[pairs[:, 0]] != label[pairs[:, 1]]]
         if not len(across):
             return result
