@@ -234,6 +234,9 @@ class FleetConfig:
             that), and past that one line says how many fit.
         junction_gate: a vehicle does not enter a junction where its path would cross that of a vehicle that is
             inside or arrived before it, or whose exit is blocked (``lmmcodrive.sim.junctions``); false: no gate.
+        junction_pass: with the junction gate, a vehicle may cross the path of one granted before it where it would
+            get to their conflict only 1.5 s after that one (at its speed now) has left it: a reservation of the
+            conflict in time, not of the whole path through the junction (``lmmcodrive.sim.junctions``).
         lane_change_gate: a vehicle starts a lane change only into a gap in the target lane, else it waits in its
             own lane at the change's start (``lmmcodrive.sim.lanechange``); false: changes start where routed.
         lane_change_give_up: a vehicle that has waited so long [s] before the same lane change, standing, is routed
@@ -247,6 +250,7 @@ class FleetConfig:
     idle_policy: str = "cruise"
     spawn_separation: float = 20.0
     junction_gate: bool = True
+    junction_pass: bool = False
     lane_change_gate: bool = True
     lane_change_give_up: float = 0.0
     backoff: bool = True

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from lmmcodrive.sim.junctions import Crossing, GateRule, JunctionGate, held_speeds, next_crossing
+from lmmcodrive.sim.junctions import Crossing, GateRule, JunctionGate, arrival_time, held_speeds, next_crossing
 
 
 def _line(a, b, n=12):
@@ -49,6 +50,34 @@ def test_followers_from_the_same_lane_and_committed_cars_are_not_held():
     # a crossing car too fast to stop before the entry (10 m/s, 6 m to go at 3 m/s^2) is let through
     fast = np.array([0.0, 0.0, 10.0])
     assert gate.decide(2.0, [_crossing(0, EAST, 1.0), _crossing(2, NORTH, 6.0)], fast, np.zeros((0, 2))) == {}
+
+
+def test_with_pass_behind_a_car_that_gets_to_the_conflict_after_the_other_has_left_it_goes():
+    """Car 0 crosses at 8 m/s: its rear leaves the last point within 3 m of NORTH 11.0 m on (1.38 s, 2.88 s with
+    the margin). Car 1, at 8 m/s 40 m before the entry, could have its front at NORTH's first point within 3 m of
+    EAST (2.2 m into the junction) after 3.4 s at the soonest: it goes; 30 m before (2.6 s) it waits, as it does
+    without the rule, and so it does behind a car that crosses at 1 m/s."""
+    moving = np.array([8.0, 8.0])
+    inside = _crossing(0, EAST, 0.0)
+    for pass_behind, far_holds in ((False, {1: 38.0}), (True, {})):
+        gate = JunctionGate(GateRule(pass_behind=pass_behind))
+        assert gate.decide(0.0, [inside, _crossing(1, NORTH, 40.0)], moving, np.zeros((0, 2))) == far_holds
+    gate = JunctionGate(GateRule(pass_behind=True))
+    assert gate.decide(0.0, [inside, _crossing(1, NORTH, 30.0)], moving, np.zeros((0, 2))) == {1: 28.0}
+    slow = np.array([1.0, 8.0])
+    gate = JunctionGate(GateRule(pass_behind=True))
+    assert gate.decide(0.0, [inside, _crossing(1, NORTH, 40.0)], slow, np.zeros((0, 2))) == {1: 38.0}
+    # paths that never come within 3 m conflict with nothing, whatever the rule
+    gate = JunctionGate(GateRule(pass_behind=True))
+    assert gate.decide(0.0, [inside, _crossing(1, WEST, 5.0)], slow, np.zeros((0, 2))) == {}
+
+
+def test_arrival_time_accelerates_then_cruises():
+    assert arrival_time(0.0, 5.0, 3.0, 12.0) == 0.0
+    assert arrival_time(6.0, 0.0, 3.0, 12.0) == pytest.approx(2.0)  # 6 = 3 t^2 / 2
+    # 8 -> 12 m/s over 13.33 m in 1.33 s, then 10 m at 12 m/s
+    assert arrival_time(80.0 / 6.0 + 10.0, 8.0, 3.0, 12.0) == pytest.approx(4.0 / 3.0 + 10.0 / 12.0)
+    assert arrival_time(24.0, 15.0, 3.0, 12.0) == pytest.approx(2.0)  # faster than the top: the top speed
 
 
 def test_a_car_whose_exit_is_blocked_waits():
@@ -174,10 +203,11 @@ def test_next_crossing_is_the_array_search_on_random_routes():
         assert np.array_equal(got.path, want[4]) and np.array_equal(got.exit_path, want[5])
 
 
-def test_four_cars_crossing_one_junction_all_get_through(town):
+@pytest.mark.parametrize("junction_pass", [False, True])
+def test_four_cars_crossing_one_junction_all_get_through(town, junction_pass):
     """Four cars reach a four-way junction of the built-in town at the same time, each going straight across (every
     path crosses two others): with the gate they go one after another (paths that do not cross together), none
-    collides, none is held for good, and no knot forms."""
+    collides, none is held for good, and no knot forms; with ``fleet.junction_pass`` too."""
     from lmmcodrive.config import WorldConfig
     from lmmcodrive.experiment.groupings import make_grouping
     from lmmcodrive.experiment.setup import build_scenario
@@ -185,7 +215,7 @@ def test_four_cars_crossing_one_junction_all_get_through(town):
     from lmmcodrive.sim.world import World
     from tests.support import four_way_approaches, small_config
 
-    config = small_config(fleet={"vehicles": 4})
+    config = small_config(fleet={"vehicles": 4, "junction_pass": junction_pass})
     scenario = build_scenario(config)
     world = World(
         scenario.network, scenario.router, WorldConfig.of(config), [], np.random.default_rng(0), scenario.points

@@ -20,6 +20,14 @@ arrival. The gate does both, each round, before the planners run:
   cannot hold it), or the body of a standing car comes within ``clearance`` of its path through the junction (a
   car standing at its own entry with its nose turned in, say: the car granted past it would stop inside, facing
   that nose);
+- with ``pass_behind`` (``fleet.junction_pass``), a conflict with a car granted before it does not hold a car that
+  would reach the first point where their paths come within ``conflict`` metres only after the other car has left
+  the last such point of its own path, by ``pass_margin`` seconds: the other car at its speed now (at least
+  ``pass_speed``: a slow or standing car may stay where it is), this one as early as it could be there
+  (accelerating at ``pass_accel`` up to ``pass_vmax``), fronts and rears counted (``front``, ``rear`` from the rear
+  axle). A reservation of the conflict zone in time (AIM's, without the server), where the plain rule reserves
+  the whole path through the junction until the car has left: Town10HD's double junctions are 40 m long, and a
+  car held at one entry waited for a car that had long crossed its way;
 - a car that is not granted holds ``hold_back`` metres before the entry: its target speed brakes to 0 there. A
   car that can no longer stop there at ``brake`` m/s^2 is granted (it is committed); a car held the round before
   stays held while it can still stop short of the entry at ``hold_brake`` m/s^2. The planners track target speeds
@@ -46,7 +54,10 @@ from lmmcodrive.maps.network import LEVEL_APART
 class GateRule:
     """approach, conflict, exit_room, hold_back, lateral, clearance, exit_look [m]; brake, hold_brake
     [m/s^2]; stand: a car slower than this [m/s] stands; share_exit: the room past a junction's exit must hold
-    the car and each car granted before it that leaves by the same exit (else the car alone)."""
+    the car and each car granted before it that leaves by the same exit (else the car alone); pass_behind: a car
+    may cross the path of a car granted before it where it gets there after that car has left (the module
+    docstring; ``pass_margin`` [s], ``pass_speed``, ``pass_vmax`` [m/s], ``pass_accel`` [m/s^2], ``front``,
+    ``rear`` [m])."""
 
     approach: float = 15.0
     conflict: float = 3.0
@@ -60,6 +71,13 @@ class GateRule:
     clearance: float = 1.0
     exit_look: float = 32.0
     share_exit: bool = True
+    pass_behind: bool = False
+    pass_margin: float = 1.5
+    pass_speed: float = 2.0
+    pass_accel: float = 3.0
+    pass_vmax: float = 12.0
+    front: float = 3.6
+    rear: float = 1.2
 
 
 @dataclass(frozen=True)
@@ -153,6 +171,38 @@ def _paths_conflict(pa, pb, conflict):
             if np.sqrt((pa[i, 0] - pb[j, 0]) ** 2 + (pa[i, 1] - pb[j, 1]) ** 2) < conflict:
                 return True
     return False
+
+
+def _arc(path: np.ndarray) -> np.ndarray:
+    """Distance along ``path: (K, 2)`` from its first point to each point [m]."""
+    return np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))))
+
+
+def arrival_time(distance: float, v0: float, accel: float, vmax: float) -> float:
+    """The least time [s] to drive ``distance`` [m] from ``v0`` [m/s], accelerating at ``accel`` [m/s^2] up to
+    ``vmax`` [m/s]."""
+    v0 = min(max(v0, 0.0), vmax)
+    to_top = (vmax * vmax - v0 * v0) / (2.0 * accel)
+    if distance <= to_top:
+        return float((np.sqrt(v0 * v0 + 2.0 * accel * distance) - v0) / accel)
+    return float((vmax - v0) / accel + (distance - to_top) / vmax)
+
+
+def _passes_behind(c: Crossing, g: Crossing, speed: np.ndarray, rule: GateRule) -> bool:
+    """Whether ``c`` reaches the first point where its path comes within ``conflict`` metres of ``g``'s only once
+    ``g`` has left the last such point of its own path, ``pass_margin`` seconds before (the module docstring)."""
+    vg = float(speed[g.car])
+    if vg < rule.pass_speed:
+        return False
+    gap = np.hypot(c.path[:, None, 0] - g.path[None, :, 0], c.path[:, None, 1] - g.path[None, :, 1])
+    near = gap < rule.conflict
+    first = np.flatnonzero(near.any(axis=1))
+    if not len(first):
+        return True
+    last = np.flatnonzero(near.any(axis=0))[-1]
+    reach = max(c.ahead + _arc(c.path)[first[0]] - rule.front, 0.0)  # c's front at the first conflict point
+    clear = g.ahead + _arc(g.path)[last] + rule.rear  # g's rear past the last one
+    return arrival_time(reach, float(speed[c.car]), rule.pass_accel, rule.pass_vmax) > clear / vg + rule.pass_margin
 
 
 def _same_exit(a: Crossing, b: Crossing, within: float) -> bool:
@@ -266,7 +316,9 @@ class JunctionGate:
             else:
                 committed = c.ahead <= 0 or speed[c.car] ** 2 / (2 * rule.brake) > stop_at
             mates = granted.get(c.junction, [])
-            blocked = any(_conflict(c, g, rule) for g in mates)
+            blocked = any(
+                _conflict(c, g, rule) and not (rule.pass_behind and _passes_behind(c, g, speed, rule)) for g in mates
+            )
             sxy, sids, cboxes, cids = standing_xy, standing_ids, boxes, ids
             if height is not None and standing_ids is not None and len(standing_xy):
                 level = np.abs(height[np.asarray(standing_ids)] - height[c.car]) < LEVEL_APART

@@ -104,9 +104,10 @@ class World(BackoffManoeuvres):
         self.rejoins = 0  # connectors or new routes for vehicles that stood off their path (sim.recovery)
         self.deadlocks = DeadlockTracker()
         footprint = (config.vehicle.length, config.vehicle.width)
-        self.gate = JunctionGate(footprint=footprint) if config.fleet.junction_gate else None
-        self.junction_of: list[np.ndarray | None] = [None] * n
         fleet = config.fleet
+        rule = GateRule(pass_behind=fleet.junction_pass)
+        self.gate = JunctionGate(rule=rule, footprint=footprint) if fleet.junction_gate else None
+        self.junction_of: list[np.ndarray | None] = [None] * n
         self.change_rule = ChangeRule(give_up=fleet.lane_change_give_up) if fleet.lane_change_gate else None
         self._change_waits: dict[int, tuple[tuple[int, int], float]] = {}  # car -> (its route and change, held since)
         self.changes_given_up = 0  # cars routed again after waiting too long for a lane change (_give_up_changes)
