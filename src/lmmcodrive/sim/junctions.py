@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 import numba as nb
 import numpy as np
 
+from lmmcodrive.geometry import arc_length
 from lmmcodrive.jit import JIT
 from lmmcodrive.maps.network import LEVEL_APART
 
@@ -173,11 +174,6 @@ def _paths_conflict(pa, pb, conflict):
     return False
 
 
-def _arc(path: np.ndarray) -> np.ndarray:
-    """Distance along ``path: (K, 2)`` from its first point to each point [m]."""
-    return np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))))
-
-
 def arrival_time(distance: float, v0: float, accel: float, vmax: float) -> float:
     """The least time [s] to drive ``distance`` [m] from ``v0`` [m/s], accelerating at ``accel`` [m/s^2] up to
     ``vmax`` [m/s]."""
@@ -190,18 +186,17 @@ def arrival_time(distance: float, v0: float, accel: float, vmax: float) -> float
 
 def _passes_behind(c: Crossing, g: Crossing, speed: np.ndarray, rule: GateRule) -> bool:
     """Whether ``c`` reaches the first point where its path comes within ``conflict`` metres of ``g``'s only once
-    ``g`` has left the last such point of its own path, ``pass_margin`` seconds before (the module docstring)."""
+    ``g`` has left the last such point of its own path, ``pass_margin`` seconds before (the module docstring); for
+    two crossings that conflict (``_conflict``), so that such points exist."""
     vg = float(speed[g.car])
     if vg < rule.pass_speed:
         return False
     gap = np.hypot(c.path[:, None, 0] - g.path[None, :, 0], c.path[:, None, 1] - g.path[None, :, 1])
     near = gap < rule.conflict
-    first = np.flatnonzero(near.any(axis=1))
-    if not len(first):
-        return True
+    first = np.flatnonzero(near.any(axis=1))[0]
     last = np.flatnonzero(near.any(axis=0))[-1]
-    reach = max(c.ahead + _arc(c.path)[first[0]] - rule.front, 0.0)  # c's front at the first conflict point
-    clear = g.ahead + _arc(g.path)[last] + rule.rear  # g's rear past the last one
+    reach = max(c.ahead + arc_length(c.path)[first] - rule.front, 0.0)  # c's front at the first conflict point
+    clear = g.ahead + arc_length(g.path)[last] + rule.rear  # g's rear past the last one
     return arrival_time(reach, float(speed[c.car]), rule.pass_accel, rule.pass_vmax) > clear / vg + rule.pass_margin
 
 
