@@ -43,6 +43,7 @@ def place(tmp_path, monkeypatch, good_run):
     (tmp_path / "inf.yaml").write_text("demand:\n  duration: .inf\n")
     (tmp_path / "nan.yaml").write_text("planner:\n  q: [1, 1, .nan, 0.1]\n")
     (tmp_path / "list.yaml").write_text("- a\n- b\n")
+    (tmp_path / "url.yaml").write_text("lmm:\n  base_url: 8080\n")
     return tmp_path
 
 
@@ -83,6 +84,8 @@ CASES = {
     "horizon 0": (["compare", "--config", "horizon.yaml"], "planner.horizon: must be at least 1, got 0"),
     "vehicles 0": (["compare", "--vehicles", "0"], "fleet.vehicles: must be at least 1, got 0 (--vehicles)"),
     "nan in a list": (["compare", "--config", "nan.yaml"], "nan.yaml: planner.q[2]: must be a finite number, got nan"),
+    # a setting that may be off (None) takes None or its type, nothing else
+    "number for a text or none": (["compare", "--config", "url.yaml"], "lmm.base_url: 8080 is not of type"),
     "trips": (["map", "--trips", "100000000"], "preview.trips: must be in [1, 1000], got 100000000 (--trips)"),
     # files that are not text, or not what they should be
     "png config": (["compare", "--config", "pic.png"], "pic.png: not a text file (a config file is UTF-8 text)"),

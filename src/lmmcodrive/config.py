@@ -505,8 +505,10 @@ def _check_value(value: Any, annotation: Any, path: str) -> Any:
     origin = typing.get_origin(annotation)
     if origin in (typing.Union, types.UnionType):
         for option in typing.get_args(annotation):
-            if option is type(None) and value is None:
-                return None
+            if option is type(None):  # None where None is allowed; any other value must be one of the others
+                if value is None:
+                    return None
+                continue
             try:
                 return _check_value(value, option, path)
             except ConfigError:
