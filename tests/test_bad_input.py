@@ -43,6 +43,7 @@ def place(tmp_path, monkeypatch, good_run):
     (tmp_path / "inf.yaml").write_text("demand:\n  duration: .inf\n")
     (tmp_path / "nan.yaml").write_text("planner:\n  q: [1, 1, .nan, 0.1]\n")
     (tmp_path / "list.yaml").write_text("- a\n- b\n")
+    (tmp_path / "close.yaml").write_text("fleet:\n  junction_close: near\n")
     (tmp_path / "url.yaml").write_text("lmm:\n  base_url: 8080\n")
     return tmp_path
 
@@ -85,6 +86,7 @@ CASES = {
     "vehicles 0": (["compare", "--vehicles", "0"], "fleet.vehicles: must be at least 1, got 0 (--vehicles)"),
     "nan in a list": (["compare", "--config", "nan.yaml"], "nan.yaml: planner.q[2]: must be a finite number, got nan"),
     # a setting that may be off (None) takes None or its type, nothing else
+    "word for a number or none": (["compare", "--config", "close.yaml"], "fleet.junction_close: 'near' is not of type"),
     "number for a text or none": (["compare", "--config", "url.yaml"], "lmm.base_url: 8080 is not of type"),
     "trips": (["map", "--trips", "100000000"], "preview.trips: must be in [1, 1000], got 100000000 (--trips)"),
     # files that are not text, or not what they should be
@@ -242,7 +244,12 @@ def test_every_numeric_setting_has_a_range_and_the_defaults_lie_in_it():
         for f in dataclasses.fields(part):
             hint = hints[f.name]
             args = typing.get_args(hint)
-            if hint in (int, float) or (typing.get_origin(hint) is tuple and args and args[0] in (int, float)):
+            optional = set(args) - {type(None)} if type(None) in args else set()  # float | None: a number or off
+            if (
+                hint in (int, float)
+                or (typing.get_origin(hint) is tuple and args and args[0] in (int, float))
+                or (optional and optional <= {int, float})
+            ):
                 numeric.append(f"{section.name}.{f.name}")
     assert sorted(numeric) == sorted(RANGES)
     check_ranges(config)

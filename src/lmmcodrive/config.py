@@ -237,6 +237,10 @@ class FleetConfig:
         junction_pass: with the junction gate, a vehicle may cross the path of one granted before it where it would
             get to their conflict only 1.5 s after that one (at its speed now) has left it: a reservation of the
             conflict in time, not of the whole path through the junction (``lmmcodrive.sim.junctions``).
+        junction_close: with the junction gate, two paths through a junction also conflict where two cars on them,
+            heading along them, would be at a collision value ``l`` (the planner's, ``plan.collision``) below this
+            anywhere: 0.4 is closer than two cars side by side in adjacent 3.5-m lanes (``l`` 0.47). None (the
+            default): paths conflict only where they come within 3 m (docs/architecture.md, "Dense fleets").
         lane_change_gate: a vehicle starts a lane change only into a gap in the target lane, else it waits in its
             own lane at the change's start (``lmmcodrive.sim.lanechange``); false: changes start where routed.
         lane_change_give_up: a vehicle that has waited so long [s] before the same lane change, standing, is routed
@@ -251,6 +255,7 @@ class FleetConfig:
     spawn_separation: float = 20.0
     junction_gate: bool = True
     junction_pass: bool = False
+    junction_close: float | None = None
     lane_change_gate: bool = True
     lane_change_give_up: float = 0.0
     backoff: bool = True

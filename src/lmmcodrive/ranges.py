@@ -104,6 +104,7 @@ RANGES: dict[str, Range] = {
     "fleet.vehicles": _at_least(1),
     "fleet.spawn_separation": _positive(),
     "fleet.lane_change_give_up": _at_least(0.0),
+    "fleet.junction_close": _at_least(0.0),
     "demand.request_points": _at_least(2),
     "demand.points_seed": _at_least(0),
     "demand.initial_requests": _at_least(0),

@@ -203,11 +203,12 @@ def test_next_crossing_is_the_array_search_on_random_routes():
         assert np.array_equal(got.path, want[4]) and np.array_equal(got.exit_path, want[5])
 
 
-@pytest.mark.parametrize("junction_pass", [False, True])
-def test_four_cars_crossing_one_junction_all_get_through(town, junction_pass):
+@pytest.mark.parametrize("junction_pass, junction_close", [(False, None), (True, None), (False, 0.4)])
+def test_four_cars_crossing_one_junction_all_get_through(town, junction_pass, junction_close):
     """Four cars reach a four-way junction of the built-in town at the same time, each going straight across (every
     path crosses two others): with the gate they go one after another (paths that do not cross together), none
-    collides, none is held for good, and no knot forms; with ``fleet.junction_pass`` too."""
+    collides, none is held for good, and no knot forms; with ``fleet.junction_pass`` or ``fleet.junction_close``
+    too."""
     from lmmcodrive.config import WorldConfig
     from lmmcodrive.experiment.groupings import make_grouping
     from lmmcodrive.experiment.setup import build_scenario
@@ -215,7 +216,7 @@ def test_four_cars_crossing_one_junction_all_get_through(town, junction_pass):
     from lmmcodrive.sim.world import World
     from tests.support import four_way_approaches, small_config
 
-    config = small_config(fleet={"vehicles": 4, "junction_pass": junction_pass})
+    config = small_config(fleet={"vehicles": 4, "junction_pass": junction_pass, "junction_close": junction_close})
     scenario = build_scenario(config)
     world = World(
         scenario.network, scenario.router, WorldConfig.of(config), [], np.random.default_rng(0), scenario.points
@@ -224,6 +225,7 @@ def test_four_cars_crossing_one_junction_all_get_through(town, junction_pass):
     for i, (start, goal) in enumerate(trips):
         world.x[i] = [start.x, start.y, start.yaw, 6.0]
         world._set_route(i, goal, 8.0)
+    assert world.gate.rule.close == junction_close
     planner = make_planner(config.planner, config.vehicle)
     grouping = make_grouping("manhattan", config.vehicle.dt, config.planner.horizon, config.planner.grouping_margin)
     goals = np.array([[g.x, g.y] for _, g in trips])
@@ -343,3 +345,59 @@ def test_a_car_standing_on_another_level_does_not_block():
         gate = JunctionGate(GateRule(), footprint=(4.8, 2.0))
         ids, yaw = np.array([1, 2]), np.array([0.3, np.pi / 2])
         assert gate.decide(0.0, [crossing], np.zeros(3), standing, ids, yaw, height) == holds
+
+
+# A T-junction on Town02 (30 CAVs, the full scenario's DF episode 1 with fleet.junction_pass and planner.safe_stop,
+# 274 s): a right turn from the west arm into the south arm and a left turn out of the south arm into the west
+# arm's other lane, the cars' paths as the gate had them (rounded to 0.1 m). The rear axles' paths stay 3.8 m
+# apart; the gate let both cars in, they stood nose to side inside and 30 cars stood in the knot for 322 s.
+RIGHT_TURN = np.array(
+    [[0.0, 0.0], [1.0, -0.1], [1.9, -0.2], [2.9, -0.5], [3.8, -1.0], [4.5, -1.6], [5.1, -2.4], [5.6, -3.3],
+     [5.9, -4.2], [6.0, -5.2], [6.1, -6.2], [6.1, -7.2]]
+)  # fmt: skip
+LEFT_TURN = np.array(
+    [[10.1, -6.9], [10.0, -5.9], [9.9, -4.9], [9.8, -3.9], [9.5, -2.9], [9.2, -2.0], [8.7, -1.1], [8.2, -0.2],
+     [7.6, 0.6], [7.0, 1.3], [6.2, 2.0], [5.4, 2.6], [4.5, 3.0], [3.6, 3.4], [2.7, 3.7], [1.7, 3.9], [0.7, 3.9],
+     [-0.3, 3.9]]
+)  # fmt: skip
+
+
+def test_paths_that_bring_two_cars_closer_than_adjacent_lanes_conflict():
+    """The rear axles' paths of the two turns stay 3.8 m apart (more than ``conflict``), but cars on them would
+    come closer than two cars in adjacent 3.5-m lanes by the planner's collision value: with ``close`` they
+    conflict; two straight lanes 3.5 m apart, either way, do not."""
+    from lmmcodrive.sim.junctions import _paths_conflict
+
+    rule = GateRule(close=0.4)  # fleet.junction_close: 0.4
+    assert GateRule().close is None and rule.conflict < 3.8
+    assert not _paths_conflict(RIGHT_TURN, LEFT_TURN, rule.conflict)
+    assert _paths_conflict(RIGHT_TURN, LEFT_TURN, rule.conflict, rule.close)
+    assert not _paths_conflict(EAST, WEST, rule.conflict, rule.close)
+    assert not _paths_conflict(EAST, EAST + np.array([0.0, 3.5]), rule.conflict, rule.close)
+    gate = JunctionGate(rule)
+    gate.decide(0.0, [_crossing(0, LEFT_TURN, 8.0)], np.zeros(2), np.zeros((0, 2)))
+    holds = gate.decide(
+        1.0, [_crossing(0, LEFT_TURN, 6.0), _crossing(1, RIGHT_TURN, 12.0)], np.zeros(2), np.zeros((0, 2))
+    )
+    assert holds == {1: 12.0 - rule.hold_back}
+    assert (
+        JunctionGate(GateRule()).decide(
+            1.0, [_crossing(0, LEFT_TURN, 6.0), _crossing(1, RIGHT_TURN, 12.0)], np.zeros(2), np.zeros((0, 2))
+        )
+        == {}
+    )
+
+
+def test_the_gate_measures_closeness_as_the_planner_does():
+    """``_value``, the gate's collision value of two cars on two paths, is ``plan.collision.ellipse_value``'s
+    smaller circle, on random poses."""
+    from lmmcodrive.plan.collision import ellipse_value
+    from lmmcodrive.sim.junctions import _value
+
+    rng = np.random.default_rng(3)
+    a = np.column_stack((rng.normal(0.0, 4.0, (500, 2)), rng.uniform(-np.pi, np.pi, 500), np.zeros(500)))
+    b = np.column_stack((rng.normal(0.0, 4.0, (500, 2)), rng.uniform(-np.pi, np.pi, 500), np.zeros(500)))
+    want = ellipse_value(a, b).min(axis=1)
+    got = np.array([_value(*a[k, :3], *b[k, :3]) for k in range(500)])
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert (want < 0.4).any() and (want > 0.4).any()

@@ -28,6 +28,11 @@ arrival. The gate does both, each round, before the planners run:
   axle). A reservation of the conflict zone in time (AIM's, without the server), where the plain rule reserves
   the whole path through the junction until the car has left: Town10HD's double junctions are 40 m long, and a
   car held at one entry waited for a car that had long crossed its way;
+- with ``close`` (``fleet.junction_close``), two paths also conflict where two cars on them, heading along them,
+  would be at the planner's collision value ``l`` (``plan.collision``: its two circles against its ellipse, either
+  order) below ``close`` anywhere. Two turns about one corner of a T-junction whose paths stay 3.8 m apart pass
+  the 3-m test, but bring two cars to ``l`` 0.36 (side by side in adjacent 3.5-m lanes: 0.47), where the planner
+  stops both (traced on Town02: two such cars let in together stood nose to side inside for good);
 - a car that is not granted holds ``hold_back`` metres before the entry: its target speed brakes to 0 there. A
   car that can no longer stop there at ``brake`` m/s^2 is granted (it is committed); a car held the round before
   stays held while it can still stop short of the entry at ``hold_brake`` m/s^2. The planners track target speeds
@@ -49,6 +54,13 @@ import numpy as np
 from lmmcodrive.geometry import arc_length
 from lmmcodrive.jit import JIT
 from lmmcodrive.maps.network import LEVEL_APART
+from lmmcodrive.plan.collision import EllipseModel
+
+_MODEL = EllipseModel()
+_CIRCLES = np.array(_MODEL.circle_offsets)
+_INV = 1.0 / np.array(_MODEL.semi_axes)
+_CENTRE = float(_MODEL.center_offset)
+_AXLES = float(max(abs(d) for d in _MODEL.circle_offsets) + _MODEL.center_offset)  # circle to axle, axle to centre
 
 
 @dataclass(frozen=True)
@@ -58,7 +70,8 @@ class GateRule:
     the car and each car granted before it that leaves by the same exit (else the car alone); pass_behind: a car
     may cross the path of a car granted before it where it gets there after that car has left (the module
     docstring; ``pass_margin`` [s], ``pass_speed``, ``pass_vmax`` [m/s], ``pass_accel`` [m/s^2], ``front``,
-    ``rear`` [m])."""
+    ``rear`` [m]); close: with it, paths also conflict where cars on them would be at a collision value ``l``
+    below it (the module docstring; None: the 3-m test alone)."""
 
     approach: float = 15.0
     conflict: float = 3.0
@@ -73,6 +86,7 @@ class GateRule:
     exit_look: float = 32.0
     share_exit: bool = True
     pass_behind: bool = False
+    close: float | None = None
     pass_margin: float = 1.5
     pass_speed: float = 2.0
     pass_accel: float = 3.0
@@ -148,16 +162,73 @@ def _junction_run(s, junction, progress, look):
 
 
 def _conflict(a: Crossing, b: Crossing, rule: GateRule) -> bool:
-    """Whether two paths through one junction come within ``conflict`` metres; cars that enter along each other's
-    path (from the same lane, or one already further along the other's way) follow each other and do not
-    conflict."""
-    return _paths_conflict(a.path, b.path, float(rule.conflict))
+    """Whether two paths through one junction come within ``conflict`` metres, or (with ``close``) bring two cars
+    on them closer than the planner's collision value ``close`` anywhere; cars that enter along each other's path
+    (from the same lane, or one already further along the other's way) follow each other and do not conflict."""
+    return _paths_conflict(a.path, b.path, float(rule.conflict), _close_of(rule))
+
+
+def _close_of(rule: GateRule) -> float:
+    return -np.inf if rule.close is None else float(rule.close)
 
 
 @nb.njit(**JIT)
-def _paths_conflict(pa, pb, conflict):
+def _headings(p):
+    """The heading [rad] of a path ``(K, 2)`` at each point: towards the next point (the last: from the one
+    before; a single point: 0)."""
+    k = p.shape[0]
+    out = np.zeros(k)
+    for i in range(k - 1):
+        out[i] = np.arctan2(p[i + 1, 1] - p[i, 1], p[i + 1, 0] - p[i, 0])
+    if k > 1:
+        out[k - 1] = out[k - 2]
+    return out
+
+
+@nb.njit(**JIT)
+def _value(xa, ya, ta, xb, yb, tb):
+    """The smaller ``l`` of a's two circles against b's ellipse (``plan.collision``, ``EllipseModel``'s default
+    geometry) for cars at rear axles ``(xa, ya)``, ``(xb, yb)`` heading ``ta``, ``tb``."""
+    cb, sb = np.cos(tb), np.sin(tb)
+    mx, my = xb + _CENTRE * cb, yb + _CENTRE * sb
+    best = np.inf
+    for d in _CIRCLES:
+        dx, dy = xa + d * np.cos(ta) - mx, ya + d * np.sin(ta) - my
+        u, w = (cb * dx + sb * dy) * _INV[0], (-sb * dx + cb * dy) * _INV[1]
+        best = min(best, np.sqrt(u * u + w * w) - 1.0)
+    return best
+
+
+@nb.njit(**JIT)
+def _near_points(pa, pb, conflict, close):
+    """``(K_a, K_b)`` bool: the point pairs of two paths within ``conflict`` metres of each other, or where two
+    cars on them, heading along them, would be at a collision value ``l`` below ``close`` (either order)."""
+    na, nb_ = pa.shape[0], pb.shape[0]
+    near = np.zeros((na, nb_), dtype=np.bool_)
+    ha, hb = _headings(pa), _headings(pb)
+    reach = (1.0 + max(close, 0.0)) / _INV[0] + _AXLES  # rear axles farther apart than this are at l >= close
+    for i in range(na):
+        for j in range(nb_):
+            d = np.sqrt((pa[i, 0] - pb[j, 0]) ** 2 + (pa[i, 1] - pb[j, 1]) ** 2)
+            if d < conflict:
+                near[i, j] = True
+            elif (
+                close > -np.inf
+                and d < reach
+                and (
+                    _value(pa[i, 0], pa[i, 1], ha[i], pb[j, 0], pb[j, 1], hb[j]) < close
+                    or _value(pb[j, 0], pb[j, 1], hb[j], pa[i, 0], pa[i, 1], ha[i]) < close
+                )
+            ):
+                near[i, j] = True
+    return near
+
+
+@nb.njit(**JIT)
+def _paths_conflict(pa, pb, conflict, close=-np.inf):
     """``_conflict`` on the two paths: point distances as ``np.linalg.norm`` takes them (the root of two squares
-    summed), compiled (a jam's gate asks some 18,000 times in 150 rounds at 100 CAVs)."""
+    summed), compiled (a jam's gate asks some 18,000 times in 150 rounds at 100 CAVs); ``close`` as in
+    ``_near_points`` (-inf: distances alone)."""
     na, nb_ = pa.shape[0], pb.shape[0]
     if na == 0 or nb_ == 0:
         raise ValueError("a crossing's path has no points")
@@ -170,6 +241,17 @@ def _paths_conflict(pa, pb, conflict):
     for i in range(na):
         for j in range(nb_):
             if np.sqrt((pa[i, 0] - pb[j, 0]) ** 2 + (pa[i, 1] - pb[j, 1]) ** 2) < conflict:
+                return True
+    if close == -np.inf:
+        return False
+    ha, hb = _headings(pa), _headings(pb)
+    reach = (1.0 + max(close, 0.0)) / _INV[0] + _AXLES
+    for i in range(na):
+        for j in range(nb_):
+            if np.sqrt((pa[i, 0] - pb[j, 0]) ** 2 + (pa[i, 1] - pb[j, 1]) ** 2) < reach and (
+                _value(pa[i, 0], pa[i, 1], ha[i], pb[j, 0], pb[j, 1], hb[j]) < close
+                or _value(pb[j, 0], pb[j, 1], hb[j], pa[i, 0], pa[i, 1], ha[i]) < close
+            ):
                 return True
     return False
 
@@ -191,8 +273,7 @@ def _passes_behind(c: Crossing, g: Crossing, speed: np.ndarray, rule: GateRule) 
     vg = float(speed[g.car])
     if vg < rule.pass_speed:
         return False
-    gap = np.hypot(c.path[:, None, 0] - g.path[None, :, 0], c.path[:, None, 1] - g.path[None, :, 1])
-    near = gap < rule.conflict
+    near = _near_points(c.path, g.path, float(rule.conflict), _close_of(rule))
     first = np.flatnonzero(near.any(axis=1))[0]
     last = np.flatnonzero(near.any(axis=0))[-1]
     reach = max(c.ahead + arc_length(c.path)[first] - rule.front, 0.0)  # c's front at the first conflict point

@@ -105,7 +105,7 @@ class World(BackoffManoeuvres):
         self.deadlocks = DeadlockTracker()
         footprint = (config.vehicle.length, config.vehicle.width)
         fleet = config.fleet
-        rule = GateRule(pass_behind=fleet.junction_pass)
+        rule = GateRule(pass_behind=fleet.junction_pass, close=fleet.junction_close)
         self.gate = JunctionGate(rule=rule, footprint=footprint) if fleet.junction_gate else None
         self.junction_of: list[np.ndarray | None] = [None] * n
         self.change_rule = ChangeRule(give_up=fleet.lane_change_give_up) if fleet.lane_change_gate else None
