@@ -389,15 +389,17 @@ def test_paths_that_bring_two_cars_closer_than_adjacent_lanes_conflict():
 
 
 def test_the_gate_measures_closeness_as_the_planner_does():
-    """``_value``, the gate's collision value of two cars on two paths, is ``plan.collision.ellipse_value``'s
-    smaller circle, on random poses."""
+    """``_too_close``, the gate's test of two cars on two paths, is ``plan.collision.ellipse_value``'s smaller
+    circle below the threshold in either order, on random poses."""
     from lmmcodrive.plan.collision import ellipse_value
-    from lmmcodrive.sim.junctions import _value
+    from lmmcodrive.sim.junctions import _too_close
 
     rng = np.random.default_rng(3)
     a = np.column_stack((rng.normal(0.0, 4.0, (500, 2)), rng.uniform(-np.pi, np.pi, 500), np.zeros(500)))
     b = np.column_stack((rng.normal(0.0, 4.0, (500, 2)), rng.uniform(-np.pi, np.pi, 500), np.zeros(500)))
-    want = ellipse_value(a, b).min(axis=1)
-    got = np.array([_value(*a[k, :3], *b[k, :3]) for k in range(500)])
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
-    assert (want < 0.4).any() and (want > 0.4).any()
+    value = np.minimum(ellipse_value(a, b).min(axis=1), ellipse_value(b, a).min(axis=1))
+    for close in (0.0, 0.4):
+        want = value < close
+        got = np.array([_too_close(a[k], b[k], close, np.empty(2), np.empty((2, 4))) for k in range(500)])
+        assert np.array_equal(got, want)
+        assert want.any() and not want.all()

@@ -55,12 +55,12 @@ from lmmcodrive.geometry import arc_length
 from lmmcodrive.jit import JIT
 from lmmcodrive.maps.network import LEVEL_APART
 from lmmcodrive.plan.collision import EllipseModel
+from lmmcodrive.plan.kernels.ellipse import clear_distance, ellipse_into
 
-_MODEL = EllipseModel()
+_MODEL = EllipseModel()  # the planner's collision geometry, for ``GateRule.close``
 _CIRCLES = np.array(_MODEL.circle_offsets)
 _INV = 1.0 / np.array(_MODEL.semi_axes)
 _CENTRE = float(_MODEL.center_offset)
-_AXLES = float(max(abs(d) for d in _MODEL.circle_offsets) + _MODEL.center_offset)  # circle to axle, axle to centre
 
 
 @dataclass(frozen=True)
@@ -173,54 +173,43 @@ def _close_of(rule: GateRule) -> float:
 
 
 @nb.njit(**JIT)
-def _headings(p):
-    """The heading [rad] of a path ``(K, 2)`` at each point: towards the next point (the last: from the one
-    before; a single point: 0)."""
+def _poses(p):
+    """States ``(K, 4)`` of a car on a path ``(K, 2)``: each point with the heading towards the next (the last:
+    from the one before; a single point: 0), speed 0."""
     k = p.shape[0]
-    out = np.zeros(k)
+    out = np.zeros((k, 4))
+    out[:, :2] = p
     for i in range(k - 1):
-        out[i] = np.arctan2(p[i + 1, 1] - p[i, 1], p[i + 1, 0] - p[i, 0])
+        out[i, 2] = np.arctan2(p[i + 1, 1] - p[i, 1], p[i + 1, 0] - p[i, 0])
     if k > 1:
-        out[k - 1] = out[k - 2]
+        out[k - 1, 2] = out[k - 2, 2]
     return out
 
 
 @nb.njit(**JIT)
-def _value(xa, ya, ta, xb, yb, tb):
-    """The smaller ``l`` of a's two circles against b's ellipse (``plan.collision``, ``EllipseModel``'s default
-    geometry) for cars at rear axles ``(xa, ya)``, ``(xb, yb)`` heading ``ta``, ``tb``."""
-    cb, sb = np.cos(tb), np.sin(tb)
-    mx, my = xb + _CENTRE * cb, yb + _CENTRE * sb
-    best = np.inf
-    for d in _CIRCLES:
-        dx, dy = xa + d * np.cos(ta) - mx, ya + d * np.sin(ta) - my
-        u, w = (cb * dx + sb * dy) * _INV[0], (-sb * dx + cb * dy) * _INV[1]
-        best = min(best, np.sqrt(u * u + w * w) - 1.0)
-    return best
+def _too_close(xa, xb, close, value, scratch):
+    """Whether two cars at states ``xa, xb: (4,)`` are at the planner's collision value ``l`` below ``close`` in
+    either order (``plan.kernels.ellipse_into``; ``value: (2,)``, ``scratch: (2, 4)`` work arrays)."""
+    ellipse_into(xa, xb, _CIRCLES, _INV, _CENTRE, 1.0, 1.0, False, value, scratch, scratch)
+    if min(value[0], value[1]) < close:
+        return True
+    ellipse_into(xb, xa, _CIRCLES, _INV, _CENTRE, 1.0, 1.0, False, value, scratch, scratch)
+    return min(value[0], value[1]) < close
 
 
 @nb.njit(**JIT)
 def _near_points(pa, pb, conflict, close):
     """``(K_a, K_b)`` bool: the point pairs of two paths within ``conflict`` metres of each other, or where two
-    cars on them, heading along them, would be at a collision value ``l`` below ``close`` (either order)."""
+    cars on them, heading along them, would be at a collision value ``l`` below ``close`` (``_too_close``)."""
     na, nb_ = pa.shape[0], pb.shape[0]
     near = np.zeros((na, nb_), dtype=np.bool_)
-    ha, hb = _headings(pa), _headings(pb)
-    reach = (1.0 + max(close, 0.0)) / _INV[0] + _AXLES  # rear axles farther apart than this are at l >= close
+    xa, xb = _poses(pa), _poses(pb)
+    reach = clear_distance(_CIRCLES, _INV, _CENTRE, close)  # rear axles farther apart are at l >= close
+    value, scratch = np.empty(2), np.empty((2, 4))
     for i in range(na):
         for j in range(nb_):
             d = np.sqrt((pa[i, 0] - pb[j, 0]) ** 2 + (pa[i, 1] - pb[j, 1]) ** 2)
-            if d < conflict:
-                near[i, j] = True
-            elif (
-                close > -np.inf
-                and d < reach
-                and (
-                    _value(pa[i, 0], pa[i, 1], ha[i], pb[j, 0], pb[j, 1], hb[j]) < close
-                    or _value(pb[j, 0], pb[j, 1], hb[j], pa[i, 0], pa[i, 1], ha[i]) < close
-                )
-            ):
-                near[i, j] = True
+            near[i, j] = d < conflict or (d < reach and _too_close(xa[i], xb[j], close, value, scratch))
     return near
 
 
@@ -244,14 +233,13 @@ def _paths_conflict(pa, pb, conflict, close=-np.inf):
                 return True
     if close == -np.inf:
         return False
-    ha, hb = _headings(pa), _headings(pb)
-    reach = (1.0 + max(close, 0.0)) / _INV[0] + _AXLES
+    xa, xb = _poses(pa), _poses(pb)
+    reach = clear_distance(_CIRCLES, _INV, _CENTRE, close)
+    value, scratch = np.empty(2), np.empty((2, 4))
     for i in range(na):
         for j in range(nb_):
-            if np.sqrt((pa[i, 0] - pb[j, 0]) ** 2 + (pa[i, 1] - pb[j, 1]) ** 2) < reach and (
-                _value(pa[i, 0], pa[i, 1], ha[i], pb[j, 0], pb[j, 1], hb[j]) < close
-                or _value(pb[j, 0], pb[j, 1], hb[j], pa[i, 0], pa[i, 1], ha[i]) < close
-            ):
+            d = np.sqrt((pa[i, 0] - pb[j, 0]) ** 2 + (pa[i, 1] - pb[j, 1]) ** 2)
+            if d < reach and _too_close(xa[i], xb[j], close, value, scratch):
                 return True
     return False
 
