@@ -561,6 +561,20 @@ def test_brake_back_is_the_python_loop_to_the_bit():
         assert np.array_equal(v, want)
 
 
+def test_wrap_is_the_remainder_to_the_bit():
+    from lmmcodrive.geometry import wrap_to_pi
+    from lmmcodrive.plan.kernels.common import wrap
+
+    rng = np.random.default_rng(3)
+    pi = np.pi
+    near = [np.nextafter(pi, 0), np.nextafter(-pi, 0), np.nextafter(-pi, -4), np.nextafter(pi, 4)]
+    edges = [0.0, -0.0, pi, -pi, 2 * pi, -2 * pi, 3 * pi, *near, 1e-300, -1e-300, 1e6, -1e300, np.inf, -np.inf, np.nan]
+    angles = np.concatenate([edges, rng.normal(0, 3, 2000), rng.uniform(-pi, pi, 2000), rng.normal(0, 1e4, 200)])
+    got = np.array([wrap(a) for a in angles])
+    want = wrap_to_pi(angles)
+    assert np.array_equal(got.view(np.int64), want.view(np.int64))  # every bit, the signs of zeros and NaNs too
+
+
 def test_nearest_at_a_step_is_numpys_norm_to_the_bit():
     from lmmcodrive.plan import kernels
 

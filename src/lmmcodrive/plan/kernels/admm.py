@@ -7,7 +7,7 @@ import numba as nb
 import numpy as np
 
 from lmmcodrive.plan.kernels.common import JIT, wrap
-from lmmcodrive.plan.kernels.ellipse import clear_distance, ellipse_into, pair_penalty
+from lmmcodrive.plan.kernels.ellipse import clear_distance, ellipse_at, headings_cs, pair_penalty
 from lmmcodrive.plan.kernels.lqr import lqr_forward_arc, riccati_factor_arc, riccati_solve_arc
 from lmmcodrive.plan.kernels.model import feedback_rollout, jacobian_into
 from lmmcodrive.plan.kernels.windows import nearest_on_polylines, nearest_piece, tail_states
@@ -17,24 +17,32 @@ NR = 3
 
 
 @nb.njit(**JIT)
-def _pair_rows(Xa, Ea, JEa, Xb, Eb, JEb, oa, ob, eps, both, d, inv, co, act, reach, Ga, Gb, kp, scratch, rows):
+def _pair_rows(Xa, Ea, JEa, Xb, Eb, JEb, csa, csb, oa, ob, eps, both, d, inv, co, act, reach, Ga, Gb, kp, scratch,
+               rows):  # fmt: skip
     """The ``R = T + J`` row blocks of one pair (``linearize``): car a's states ``Xa: (T+1, 4)``, tail ``Ea: (J,
-    4)`` with Jacobians ``JEa: (J, 4, 4)``, the same of b; into ``Ga, Gb: (R, 4, 4)``, ``kp: (R, 4)``. With
-    ``both`` false, b is a fixed trajectory (an obstacle: ``linearize``'s ``OX``) and only a's rows are written
-    (``Gb`` is not touched)."""
+    4)`` with Jacobians ``JEa: (J, 4, 4)``, the same of b; ``csa = (cos, sin, cos, sin)`` of a's headings at its
+    states and tail states (``ellipse.headings_cs``), ``csb`` b's; into ``Ga, Gb: (R, 4, 4)``, ``kp: (R, 4)``.
+    With ``both`` false, b is a fixed trajectory (an obstacle: ``linearize``'s ``OX``) and only a's rows are
+    written (``Gb`` is not touched)."""
     T, nJ = Xa.shape[0] - 1, Ea.shape[0]
+    cxa, sxa, cea, sea = csa
+    cxb, sxb, ceb, seb = csb
     v1, v2, da1, db1, da2, db2 = scratch
     ga, gb, prev, closing = rows
     closing[:] = True
     for rr in range(T + nJ):
         if rr < T:
-            xa, xb = Xa[rr + 1], Xb[rr + 1]
+            ax, ay, bx, by = Xa[rr + 1, 0], Xa[rr + 1, 1], Xb[rr + 1, 0], Xb[rr + 1, 1]
         else:
-            xa, xb = Ea[rr - T], Eb[rr - T]
-        if rr < T - 1 and (xa[0] - xb[0]) ** 2 + (xa[1] - xb[1]) ** 2 > reach * reach:
+            ax, ay, bx, by = Ea[rr - T, 0], Ea[rr - T, 1], Eb[rr - T, 0], Eb[rr - T, 1]
+        if rr < T - 1 and (ax - bx) ** 2 + (ay - by) ** 2 > reach * reach:
             continue
-        ellipse_into(xa, xb, d, inv, co, oa, ob, True, v1, da1, db1)  # a's circles, b's ellipse
-        ellipse_into(xb, xa, d, inv, co, ob, oa, True, v2, da2, db2)  # b's circles, a's ellipse
+        if rr < T:
+            ca, sa, cb, sb = cxa[rr + 1], sxa[rr + 1], cxb[rr + 1], sxb[rr + 1]
+        else:
+            ca, sa, cb, sb = cea[rr - T], sea[rr - T], ceb[rr - T], seb[rr - T]
+        ellipse_at(ax, ay, ca, sa, bx, by, cb, sb, d, inv, co, oa, ob, True, v1, da1, db1)  # a's circles, b's ellipse
+        ellipse_at(bx, by, cb, sb, ax, ay, ca, sa, d, inv, co, ob, oa, True, v2, da2, db2)  # b's circles, a's ellipse
         for c in range(2):
             for i in range(4):
                 ga[c, i], gb[c, i] = -da1[c, i], -db1[c, i]
@@ -174,20 +182,25 @@ def linearize(
     # States farther apart than ``reach`` have l >= act in both orders: no row, and before step T (where the tails'
     # ``closing`` test starts) nothing to compute.
     reach = clear_distance(d, inv, co, act)
+    cx, sx = headings_cs(X)
+    ce, se = headings_cs(E)
     for p in range(P):
         a, b = pairs[p, 0], pairs[p, 1]
         backing = knot[a] >= 0 and knot[a] == knot[b] and (orient[a] < 0.0 or orient[b] < 0.0)
         eps = relaxed if backing else eps_all
         _pair_rows(
-            X[a], E[a], JE[a], X[b], E[b], JE[b], orient[a], orient[b], eps, True, d, inv, co, act, reach,
-            Ga[p], Gb[p], kp[p], scratch, rows,
+            X[a], E[a], JE[a], X[b], E[b], JE[b], (cx[a], sx[a], ce[a], se[a]), (cx[b], sx[b], ce[b], se[b]),
+            orient[a], orient[b], eps, True, d, inv, co, act, reach, Ga[p], Gb[p], kp[p], scratch, rows,
         )  # fmt: skip
-    for o in range(n_obs):
-        a, m = opairs[o, 0], opairs[o, 1]
-        _pair_rows(
-            X[a], E[a], JE[a], OX[m], OE[m], JE[a], orient[a], oorient[m], eps_all, False, d, inv, co, act, reach,
-            Go[o], Go[o], ko[o], scratch, rows,
-        )  # fmt: skip
+    if n_obs > 0:
+        cox, sox = headings_cs(OX)
+        coe, soe = headings_cs(OE)
+        for o in range(n_obs):
+            a, m = opairs[o, 0], opairs[o, 1]
+            _pair_rows(
+                X[a], E[a], JE[a], OX[m], OE[m], JE[a], (cx[a], sx[a], ce[a], se[a]), (cox[m], sox[m], coe[m], soe[m]),
+                orient[a], oorient[m], eps_all, False, d, inv, co, act, reach, Go[o], Go[o], ko[o], scratch, rows,
+            )  # fmt: skip
     return A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp, Go, ko
 
 
@@ -216,6 +229,36 @@ def _acting(Ga, Gb, Go):
 
 
 @nb.njit(**JIT)
+def _live(act_p, kp, yp, zp, pp, sp):
+    """Which pair row blocks ``(P, R)`` the dual iterations must update (``admm_inner``): those where either side
+    acts, the constant is nonzero, or a copy or multiplier of either side is. A block of none of these (a pair
+    step where the cars are far apart and were so before: most of a large group's) stays at zero through the
+    iterations (its ``r``, ``y``, ``z``, ``p`` and ``s`` are all zero again), adds nothing to the residuals, and
+    is skipped (NaN counts as nonzero)."""
+    P, R = kp.shape[0], kp.shape[1]
+    live = np.zeros((P, R), dtype=np.bool_)
+    for p in range(P):
+        for rr in range(R):
+            if act_p[p, 0, rr] or act_p[p, 1, rr]:
+                live[p, rr] = True
+                continue
+            for row in range(4):
+                if kp[p, rr, row] != 0.0:
+                    live[p, rr] = True
+                for side in range(2):
+                    if (
+                        yp[p, side, rr, row] != 0.0
+                        or zp[p, side, rr, row] != 0.0
+                        or pp[p, side, rr, row] != 0.0
+                        or sp[p, side, rr, row] != 0.0
+                    ):
+                        live[p, rr] = True
+                if live[p, rr]:
+                    break
+    return live
+
+
+@nb.njit(**JIT)
 def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
     """``iters`` ADMM iterations (steps 2-5 of ``plan.admm``) of every vehicle, batched; the copies and multipliers
     ``dual = (yu, zu, su, yr, zr, sr, yp, zp, pp, sp, yo, zo, so)`` are updated in place. Obstacle rows
@@ -233,6 +276,7 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
     P, R = Ga.shape[0], Ga.shape[1]
     n_obs = Go.shape[0]
     act_p, act_o = _acting(Ga, Gb, Go)
+    live = _live(act_p, kp, yp, zp, pp, sp)
     c = 1.0 / sigma
     cp = 1.0 / (sigma + 2.0 * rho)
     lxx_a = lxx.copy()
@@ -278,7 +322,7 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
     lu_a = np.empty_like(lu)
     ru = np.empty_like(ku)
     rr_ = np.empty_like(kr)
-    rp = np.empty((P, 2, R, 4))
+    rp = np.zeros((P, 2, R, 4))
     ro = np.empty((n_obs, R, 4))
     cons = np.zeros(iters)
     dres = np.zeros(iters)
@@ -289,6 +333,8 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
         # 2-3. multipliers and r (pair rows: the partner's copy is the other side)
         for p in range(P):
             for rr in range(R):
+                if not live[p, rr]:
+                    continue
                 for row in range(4):
                     y0, y1 = yp[p, 0, rr, row], yp[p, 1, rr, row]
                     pp[p, 0, rr, row] += rho * (y0 - y1)
@@ -381,6 +427,8 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
                 G = Ga[p] if side == 0 else Gb[p]
                 n = pairs[p, side]
                 for rr in range(R):
+                    if not live[p, rr]:
+                        continue
                     st = min(rr + 1, T)
                     acting = act_p[p, side, rr]
                     for row in range(4):
@@ -395,6 +443,8 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
                         dz = max(dz, abs(z - zp[p, side, rr, row]))
                         zp[p, side, rr, row] = z
             for rr in range(R):
+                if not live[p, rr]:
+                    continue
                 for row in range(4):
                     gap = max(gap, abs(yp[p, 0, rr, row] - yp[p, 1, rr, row]))
         for o in range(n_obs):

@@ -23,15 +23,32 @@ def ellipse_into(xa, xb, d, inv, center_offset, oa, ob, gradients, value, dla, d
     if ``gradients``, the gradients into ``dla, dlb: (2, 4)`` (only position and heading entries are written).
     ``oa, ob`` (+1 or -1) orient each car's footprint along its state's heading: -1 for a car whose state is
     flipped while it reverses (``RefWindow.orient``), so its circles and ellipse centre lie behind the state."""
-    ca, sa = np.cos(xa[2]), np.sin(xa[2])
-    cb, sb = np.cos(xb[2]), np.sin(xb[2])
+    ellipse_at(
+        xa[0], xa[1], np.cos(xa[2]), np.sin(xa[2]), xb[0], xb[1], np.cos(xb[2]), np.sin(xb[2]), d, inv,
+        center_offset, oa, ob, gradients, value, dla, dlb,
+    )  # fmt: skip
+
+
+@nb.njit(**JIT)
+def headings_cs(X):
+    """The cosine and sine of the heading of every state of ``X: (..., 4)``: arrays of ``X``'s shape less its last
+    axis, for ``ellipse_at`` (a state meets many others: its heading's trigonometry is taken once)."""
+    heading = X[..., 2]
+    return np.cos(heading), np.sin(heading)
+
+
+@nb.njit(inline="always", **JIT)
+def ellipse_at(ax, ay, ca, sa, bx, by, cb, sb, d, inv, center_offset, oa, ob, gradients, value, dla, dlb):
+    """``ellipse_into`` of the rear axles ``(ax, ay)``, ``(bx, by)`` with the cosine and sine of each heading given
+    (``headings_cs``): the same numbers. Scalars, not rows of the state arrays: in the pair loops a view of a row
+    costs more than the row's arithmetic (its reference count is taken and given back)."""
     center_offset = center_offset * ob
-    mx = xb[0] + center_offset * cb
-    my = xb[1] + center_offset * sb
+    mx = bx + center_offset * cb
+    my = by + center_offset * sb
     for c in range(2):
         dc = d[c] * oa
-        dx = xa[0] + dc * ca - mx
-        dy = xa[1] + dc * sa - my
+        dx = ax + dc * ca - mx
+        dy = ay + dc * sa - my
         lx = cb * dx + sb * dy
         ly = -sb * dx + cb * dy
         ex, ey = lx * inv[0], ly * inv[1]
@@ -71,20 +88,28 @@ def ellipse_rows(xa, xb, d, inv, center_offset, oa, ob, gradients):
 
 
 @nb.njit(**JIT)
-def _penalty_of(Xa, Ea, Xb, Eb, oa, ob, d, inv, co, offset, reach2, v1, v2, scratch_a, scratch_b):
-    """``sum min(l - offset, 0)^2`` of one pair over steps 1..T and the tail states (``pair_penalty``)."""
+def _penalty_of(Xa, Ea, Xb, Eb, csa, csb, oa, ob, d, inv, co, offset, reach2, v1, v2, scratch_a, scratch_b):
+    """``sum min(l - offset, 0)^2`` of one pair over steps 1..T and the tail states (``pair_penalty``); ``csa =
+    (cos, sin, cos, sin)`` of a's headings at its states ``(T+1,)`` and tail states ``(J,)`` (``headings_cs``),
+    ``csb`` b's."""
     T, nJ = Xa.shape[0] - 1, Ea.shape[0]
+    cxa, sxa, cea, sea = csa
+    cxb, sxb, ceb, seb = csb
     s = 0.0
     for rr in range(T + nJ):
         if rr < T:
-            xa, xb = Xa[rr + 1], Xb[rr + 1]
+            ax, ay, bx, by = Xa[rr + 1, 0], Xa[rr + 1, 1], Xb[rr + 1, 0], Xb[rr + 1, 1]
         else:
-            xa, xb = Ea[rr - T], Eb[rr - T]
-        dx, dy = xa[0] - xb[0], xa[1] - xb[1]
+            ax, ay, bx, by = Ea[rr - T, 0], Ea[rr - T, 1], Eb[rr - T, 0], Eb[rr - T, 1]
+        dx, dy = ax - bx, ay - by
         if dx * dx + dy * dy > reach2:
             continue
-        ellipse_into(xa, xb, d, inv, co, oa, ob, False, v1, scratch_a, scratch_b)
-        ellipse_into(xb, xa, d, inv, co, ob, oa, False, v2, scratch_a, scratch_b)
+        if rr < T:
+            ca, sa, cb, sb = cxa[rr + 1], sxa[rr + 1], cxb[rr + 1], sxb[rr + 1]
+        else:
+            ca, sa, cb, sb = cea[rr - T], sea[rr - T], ceb[rr - T], seb[rr - T]
+        ellipse_at(ax, ay, ca, sa, bx, by, cb, sb, d, inv, co, oa, ob, False, v1, scratch_a, scratch_b)
+        ellipse_at(bx, by, cb, sb, ax, ay, ca, sa, d, inv, co, ob, oa, False, v2, scratch_a, scratch_b)
         for c in range(2):
             s += min(v1[c] - offset, 0.0) ** 2 + min(v2[c] - offset, 0.0) ** 2
     return s
@@ -111,18 +136,24 @@ def pair_penalty(X, E, pairs, orient, ellipse, offset, OX, OE, opairs, oorient, 
     reach2 = reach * reach if reach > 0.0 else 0.0
     reach_o = clear_distance(d, inv, co, obstacle_offset)
     reach2_o = reach_o * reach_o if reach_o > 0.0 else 0.0
+    cx, sx = headings_cs(X)
+    ce, se = headings_cs(E)
+    cox, sox = headings_cs(OX[:0] if n_obs == 0 else OX)
+    coe, soe = headings_cs(OE[:0] if n_obs == 0 else OE)
     for al in range(nA):
         for p in range(P):
             a, b = pairs[p, 0], pairs[p, 1]
             out[al, p] = _penalty_of(
-                X[al, a], E[al, a], X[al, b], E[al, b], orient[a], orient[b], d, inv, co, offset, reach2, v1, v2,
-                scratch_a, scratch_b,
+                X[al, a], E[al, a], X[al, b], E[al, b], (cx[al, a], sx[al, a], ce[al, a], se[al, a]),
+                (cx[al, b], sx[al, b], ce[al, b], se[al, b]), orient[a], orient[b], d, inv, co, offset, reach2, v1,
+                v2, scratch_a, scratch_b,
             )  # fmt: skip
         for o in range(n_obs):
             a, m = opairs[o, 0], opairs[o, 1]
             out_o[al, o] = _penalty_of(
-                X[al, a], E[al, a], OX[m], OE[m], orient[a], oorient[m], d, inv, co, obstacle_offset, reach2_o, v1, v2,
-                scratch_a, scratch_b,
+                X[al, a], E[al, a], OX[m], OE[m], (cx[al, a], sx[al, a], ce[al, a], se[al, a]),
+                (cox[m], sox[m], coe[m], soe[m]), orient[a], oorient[m], d, inv, co, obstacle_offset, reach2_o, v1,
+                v2, scratch_a, scratch_b,
             )  # fmt: skip
     return out, out_o
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from lmmcodrive.plan.kernels.common import JIT
+from lmmcodrive.plan.kernels.common import JIT, wrap
 
 
 @nb.njit(**JIT)
@@ -43,7 +43,7 @@ def feedback_rollout(X, U, K, k, alphas, dt, L, steer_max, accel_min, accel_max)
             for t in range(T):
                 for i in range(4):
                     dx[i] = Xn[a, n, t, i] - X[n, t, i]
-                dx[2] = (dx[2] + np.pi) % (2.0 * np.pi) - np.pi
+                dx[2] = wrap(dx[2])
                 u0 = U[n, t, 0] + al * k[n, t, 0]
                 u1 = U[n, t, 1] + al * k[n, t, 1]
                 for m in range(4):
