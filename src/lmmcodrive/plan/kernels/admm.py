@@ -16,7 +16,7 @@ from lmmcodrive.plan.kernels.windows import nearest_on_polylines, nearest_piece,
 NR = 3
 
 
-@nb.njit(**JIT)
+@nb.njit(inline="always", **JIT)
 def _pair_rows(Xa, Ea, JEa, Xb, Eb, JEb, csa, csb, oa, ob, eps, both, d, inv, co, act, reach, Ga, Gb, kp, scratch,
                rows):  # fmt: skip
     """The ``R = T + J`` row blocks of one pair (``linearize``): car a's states ``Xa: (T+1, 4)``, tail ``Ea: (J,
@@ -229,36 +229,6 @@ def _acting(Ga, Gb, Go):
 
 
 @nb.njit(**JIT)
-def _live(act_p, kp, yp, zp, pp, sp):
-    """Which pair row blocks ``(P, R)`` the dual iterations must update (``admm_inner``): those where either side
-    acts, the constant is nonzero, or a copy or multiplier of either side is. A block of none of these (a pair
-    step where the cars are far apart and were so before: most of a large group's) stays at zero through the
-    iterations (its ``r``, ``y``, ``z``, ``p`` and ``s`` are all zero again), adds nothing to the residuals, and
-    is skipped (NaN counts as nonzero)."""
-    P, R = kp.shape[0], kp.shape[1]
-    live = np.zeros((P, R), dtype=np.bool_)
-    for p in range(P):
-        for rr in range(R):
-            if act_p[p, 0, rr] or act_p[p, 1, rr]:
-                live[p, rr] = True
-                continue
-            for row in range(4):
-                if kp[p, rr, row] != 0.0:
-                    live[p, rr] = True
-                for side in range(2):
-                    if (
-                        yp[p, side, rr, row] != 0.0
-                        or zp[p, side, rr, row] != 0.0
-                        or pp[p, side, rr, row] != 0.0
-                        or sp[p, side, rr, row] != 0.0
-                    ):
-                        live[p, rr] = True
-                if live[p, rr]:
-                    break
-    return live
-
-
-@nb.njit(**JIT)
 def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
     """``iters`` ADMM iterations (steps 2-5 of ``plan.admm``) of every vehicle, batched; the copies and multipliers
     ``dual = (yu, zu, su, yr, zr, sr, yp, zp, pp, sp, yo, zo, so)`` are updated in place. Obstacle rows
@@ -276,7 +246,6 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
     P, R = Ga.shape[0], Ga.shape[1]
     n_obs = Go.shape[0]
     act_p, act_o = _acting(Ga, Gb, Go)
-    live = _live(act_p, kp, yp, zp, pp, sp)
     c = 1.0 / sigma
     cp = 1.0 / (sigma + 2.0 * rho)
     lxx_a = lxx.copy()
@@ -322,7 +291,7 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
     lu_a = np.empty_like(lu)
     ru = np.empty_like(ku)
     rr_ = np.empty_like(kr)
-    rp = np.zeros((P, 2, R, 4))
+    rp = np.empty((P, 2, R, 4))
     ro = np.empty((n_obs, R, 4))
     cons = np.zeros(iters)
     dres = np.zeros(iters)
@@ -333,8 +302,6 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
         # 2-3. multipliers and r (pair rows: the partner's copy is the other side)
         for p in range(P):
             for rr in range(R):
-                if not live[p, rr]:
-                    continue
                 for row in range(4):
                     y0, y1 = yp[p, 0, rr, row], yp[p, 1, rr, row]
                     pp[p, 0, rr, row] += rho * (y0 - y1)
@@ -427,8 +394,6 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
                 G = Ga[p] if side == 0 else Gb[p]
                 n = pairs[p, side]
                 for rr in range(R):
-                    if not live[p, rr]:
-                        continue
                     st = min(rr + 1, T)
                     acting = act_p[p, side, rr]
                     for row in range(4):
@@ -443,8 +408,6 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
                         dz = max(dz, abs(z - zp[p, side, rr, row]))
                         zp[p, side, rr, row] = z
             for rr in range(R):
-                if not live[p, rr]:
-                    continue
                 for row in range(4):
                     gap = max(gap, abs(yp[p, 0, rr, row] - yp[p, 1, rr, row]))
         for o in range(n_obs):

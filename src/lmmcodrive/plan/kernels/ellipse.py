@@ -87,7 +87,7 @@ def ellipse_rows(xa, xb, d, inv, center_offset, oa, ob, gradients):
     return value, dla, dlb
 
 
-@nb.njit(**JIT)
+@nb.njit(inline="always", **JIT)
 def _penalty_of(Xa, Ea, Xb, Eb, csa, csb, oa, ob, d, inv, co, offset, reach2, v1, v2, scratch_a, scratch_b):
     """``sum min(l - offset, 0)^2`` of one pair over steps 1..T and the tail states (``pair_penalty``); ``csa =
     (cos, sin, cos, sin)`` of a's headings at its states ``(T+1,)`` and tail states ``(J,)`` (``headings_cs``),

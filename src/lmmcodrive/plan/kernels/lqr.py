@@ -10,7 +10,7 @@ import numpy as np
 from lmmcodrive.plan.kernels.common import JIT
 
 
-@nb.njit(**JIT)
+@nb.njit(inline="always", **JIT)
 def _q_terms(V, At, Bt, lxx_t, luu_t, VA, VB, Qxx, Qux):
     """One step of the matrix recursion: ``Q_xx = l_xx + A' V A`` and ``Q_ux = B' V A`` into ``Qxx``, ``Qux`` (with
     ``VA``, ``VB`` as scratch); returns the entries of ``Q_uu = l_uu + B' V B``."""
@@ -210,7 +210,7 @@ def backward_pass(A, B, lx, lxx, lu, luu, mu):
     return K, k
 
 
-@nb.njit(**JIT)
+@nb.njit(inline="always", **JIT)
 def _q_terms_arc(V, At, Bt, lxx_t, luu_t, VA, VB, Qxx, Qux):
     """``_q_terms`` for the exact-arc model's Jacobians (``riccati_factor_arc``): the same sums in the same order
     without the products by ``A``'s and ``B``'s exact zeros and ones."""

@@ -17,7 +17,7 @@ def arc_terms(v, delta, dt, L):
     return sd, cd, q, L + dt * v * cd - q
 
 
-@nb.njit(**JIT)
+@nb.njit(inline="always", **JIT)
 def step_into(x, u0, u1, dt, L, out):
     v = x[3]
     sd, _, _, b = arc_terms(v, u0, dt, L)
@@ -57,7 +57,7 @@ def feedback_rollout(X, U, K, k, alphas, dt, L, steer_max, accel_min, accel_max)
     return Xn, Un
 
 
-@nb.njit(**JIT)
+@nb.njit(inline="always", **JIT)
 def jacobian_into(x, delta, dt, L, A, B):
     """``A = df/dx`` and ``B = df/du`` of the exact-arc model (``plan.dynamics.jacobians``) at one state."""
     v = x[3]

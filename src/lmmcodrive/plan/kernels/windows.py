@@ -25,7 +25,7 @@ def steer_positions(s_route, speeds, s0, v0, horizon, dt, accel_max):
     return s
 
 
-@nb.njit(**JIT)
+@nb.njit(inline="always", **JIT)
 def nearest_piece(px, py, xy):
     """The piece ``lo`` of polyline ``xy: (W, 2)`` nearest to ``(px, py)`` among the two meeting at the nearest
     vertex, the fraction ``t`` along it and the foot ``(fx, fy)``; the earlier piece wins ties."""
