@@ -834,6 +834,39 @@ def test_reset_multipliers_is_the_array_version_to_the_bit():
             assert np.array_equal(got, ref, equal_nan=True)
 
 
+@pytest.mark.parametrize("tail_time", [0.0, 2.4])
+@pytest.mark.parametrize("seed", [8, 9, 10])
+def test_the_linearisations_acting_blocks_are_the_scan_of_its_rows(seed, tail_time):
+    """The outer iteration takes which pair and obstacle row blocks act from ``_linearize``, which marks them as it
+    writes the rows; ``admm_inner`` scans the arrays for them (``_acting``). The same blocks, with and without
+    braking tails, pairs and obstacles near and far."""
+    from lmmcodrive.plan.kernels import admm as kernel
+
+    X, U, ref = _perturbed("four_way", seed)
+    s = admm.ADMMSettings(tail_time=tail_time)
+    pairs = admm.coupled_pairs(X, np.zeros(len(X), int), s.couple_distance)
+    E, JE = admm.braking_tails(X[:, -1], ref, s)
+    fixed = np.roll(X, -1, axis=0) + np.array([6.0, -4.0, 0.0, 0.0])
+    opairs = np.column_stack((np.arange(len(X)), np.arange(len(X))))
+    OE = np.repeat(fixed[:, -1:], E.shape[1], axis=1)
+    obstacles = admm.Obstacles(fixed, OE, np.ones(len(X)), opairs)
+    arrays = admm.linearize(X, U, ref, pairs, P, ilqr.TrackingWeights(), s, obstacles=obstacles).arrays()
+    lin, acting_p, acting_o = kernel._linearize.py_func(
+        np.ascontiguousarray(X), np.ascontiguousarray(U), *admm.nearest_on_window(X[..., :2], ref),
+        np.ascontiguousarray(ref.xy), np.ascontiguousarray(ref.room), ref.steer_reference(U.shape[1]),
+        np.ascontiguousarray(ref.orient), np.ascontiguousarray(ref.knot, dtype=np.int64), pairs.astype(np.int64), E,
+        JE, *obstacles.arrays(), P.dt, P.wheelbase,
+        np.array([P.steer_max, P.accel_min, P.accel_max, *s.input_activation]), np.asarray(ilqr.TrackingWeights().q),
+        np.asarray(ilqr.TrackingWeights().r), np.array([s.road_activation, s.speed_activation]),
+        admm._ellipse_params(s),
+    )  # fmt: skip
+    for got, want in zip(lin, arrays, strict=True):
+        assert np.array_equal(got, want)
+    want_p, want_o = kernel._acting(lin[10], lin[11], lin[13])
+    assert want_p.any() and not want_p.all()
+    assert np.array_equal(acting_p, want_p) and np.array_equal(acting_o, want_o)
+
+
 def test_the_dual_iterations_skip_only_rows_that_add_nothing():
     """``admm_inner`` skips the Jacobian products of row blocks that are all zero (far pairs): against its own
     Python body with every block taken as acting, on a real linearisation (four cars at a junction, an obstacle

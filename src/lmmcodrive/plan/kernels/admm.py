@@ -18,12 +18,13 @@ NR = 3
 
 @nb.njit(inline="always", **JIT)
 def _pair_rows(Xa, Ea, JEa, Xb, Eb, JEb, csa, csb, oa, ob, eps, both, d, inv, co, act, reach, Ga, Gb, kp, scratch,
-               rows):  # fmt: skip
+               rows, acting_a, acting_b):  # fmt: skip
     """The ``R = T + J`` row blocks of one pair (``linearize``): car a's states ``Xa: (T+1, 4)``, tail ``Ea: (J,
     4)`` with Jacobians ``JEa: (J, 4, 4)``, the same of b; ``csa = (cos, sin, cos, sin)`` of a's headings at its
     states and tail states (``ellipse.headings_cs``), ``csb`` b's; into ``Ga, Gb: (R, 4, 4)``, ``kp: (R, 4)``.
     With ``both`` false, b is a fixed trajectory (an obstacle: ``linearize``'s ``OX``) and only a's rows are
-    written (``Gb`` is not touched)."""
+    written (``Gb`` and ``acting_b`` are not touched). ``acting_a, acting_b: (R,)`` are set where a row block
+    gets a nonzero entry (``_acting`` of the written arrays, without reading them again)."""
     T, nJ = Xa.shape[0] - 1, Ea.shape[0]
     cxa, sxa, cea, sea = csa
     cxb, sxb, ceb, seb = csb
@@ -69,10 +70,14 @@ def _pair_rows(Xa, Ea, JEa, Xb, Eb, JEb, csa, csb, oa, ob, eps, both, d, inv, co
                     Ga[rr, row, i] = sa
                     if both:
                         Gb[rr, row, i] = sb
+                if Ga[rr, row, i] != 0.0:
+                    acting_a[rr] = True
+                if both and Gb[rr, row, i] != 0.0:
+                    acting_b[rr] = True
 
 
 @nb.njit(**JIT)
-def linearize(
+def _linearize(
     X,
     U,
     foot,
@@ -116,7 +121,8 @@ def linearize(
     speed). Obstacle rows: ``opairs: (O, 2)`` (car, obstacle) against fixed trajectories ``OX: (M, T+1, 4)`` with
     tail states ``OE: (M, J, 4)`` and footprint orientations ``oorient: (M,)`` (a car that plans against another's
     plan it cannot change, ``plan.coupling``), the same ``R`` rows wrt the car only: ``Go: (O, R, 4, 4)``,
-    ``ko: (O, R, 4)``."""
+    ``ko: (O, R, 4)``. Returns those 15 arrays, and which of the pair and obstacle row blocks have a nonzero entry
+    (``_acting``'s ``(P, 2, R)`` and ``(O, R)``, found as the rows are written)."""
     N, T = U.shape[0], U.shape[1]
     P, nJ = pairs.shape[0], E.shape[1]
     R = T + nJ
@@ -182,6 +188,8 @@ def linearize(
     # States farther apart than ``reach`` have l >= act in both orders: no row, and before step T (where the tails'
     # ``closing`` test starts) nothing to compute.
     reach = clear_distance(d, inv, co, act)
+    act_p = np.zeros((P, 2, R), dtype=np.bool_)
+    act_o = np.zeros((n_obs, R), dtype=np.bool_)
     cx, sx = headings_cs(X)
     ce, se = headings_cs(E)
     for p in range(P):
@@ -190,7 +198,8 @@ def linearize(
         eps = relaxed if backing else eps_all
         _pair_rows(
             X[a], E[a], JE[a], X[b], E[b], JE[b], (cx[a], sx[a], ce[a], se[a]), (cx[b], sx[b], ce[b], se[b]),
-            orient[a], orient[b], eps, True, d, inv, co, act, reach, Ga[p], Gb[p], kp[p], scratch, rows,
+            orient[a], orient[b], eps, True, d, inv, co, act, reach, Ga[p], Gb[p], kp[p], scratch, rows, act_p[p, 0],
+            act_p[p, 1],
         )  # fmt: skip
     if n_obs > 0:
         cox, sox = headings_cs(OX)
@@ -200,8 +209,23 @@ def linearize(
             _pair_rows(
                 X[a], E[a], JE[a], OX[m], OE[m], JE[a], (cx[a], sx[a], ce[a], se[a]), (cox[m], sox[m], coe[m], soe[m]),
                 orient[a], oorient[m], eps_all, False, d, inv, co, act, reach, Go[o], Go[o], ko[o], scratch, rows,
+                act_o[o], act_o[o],
             )  # fmt: skip
-    return A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp, Go, ko
+    return (A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp, Go, ko), act_p, act_o
+
+
+@nb.njit(**JIT)
+def linearize(
+    X, U, foot, yaw, vref, wxy, room, steer, orient, knot, pairs, E, JE, OX, OE, oorient, opairs, dt, L, limits, q, r,
+    road, ellipse,
+):  # fmt: skip
+    """Every array of one outer iteration's linearisation (``admm.Linearization``), in one pass: ``_linearize``'s
+    (its docstring has the arguments), without the acting row blocks ``outer_iteration`` takes from it."""
+    lin, _, _ = _linearize(
+        X, U, foot, yaw, vref, wxy, room, steer, orient, knot, pairs, E, JE, OX, OE, oorient, opairs, dt, L, limits,
+        q, r, road, ellipse,
+    )  # fmt: skip
+    return lin
 
 
 @nb.njit(**JIT)
@@ -230,6 +254,13 @@ def _acting(Ga, Gb, Go):
 
 @nb.njit(**JIT)
 def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
+    """``_admm_inner`` with the acting row blocks found from ``lin`` (``_acting``); see there."""
+    act_p, act_o = _acting(lin[10], lin[11], lin[13])
+    return _admm_inner(lin, act_p, act_o, pairs, opairs, dual, sigma, rho, mu, iters)
+
+
+@nb.njit(**JIT)
+def _admm_inner(lin, act_p, act_o, pairs, opairs, dual, sigma, rho, mu, iters):
     """``iters`` ADMM iterations (steps 2-5 of ``plan.admm``) of every vehicle, batched; the copies and multipliers
     ``dual = (yu, zu, su, yr, zr, sr, yp, zp, pp, sp, yo, zo, so)`` are updated in place. Obstacle rows
     (``opairs``, car first) are the car's own, like its input and road rows (``c = 1 / sigma``, no partner). The
@@ -238,14 +269,14 @@ def admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters):
     y_b|`` over pair rows and the dual residual ``sigma max |z - z_prev|``.
 
     A row block whose constraint rows are all zero this outer iteration (a pair step where the two cars are far
-    apart: most of a large group's, ``_acting``) adds nothing through its Jacobian, so its products are skipped;
-    its multipliers and copies are updated as before."""
+    apart: most of a large group's; ``act_p: (P, 2, R)``, ``act_o: (O, R)`` say which are not, as ``_acting``
+    finds them) adds nothing through its Jacobian, so its products are skipped; its multipliers and copies are
+    updated as before."""
     A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp, Go, ko = lin
     yu, zu, su, yr, zr, sr, yp, zp, pp, sp, yo, zo, so = dual
     N, T = lu.shape[0], lu.shape[1]
     P, R = Ga.shape[0], Ga.shape[1]
     n_obs = Go.shape[0]
-    act_p, act_o = _acting(Ga, Gb, Go)
     c = 1.0 / sigma
     cp = 1.0 / (sigma + 2.0 * rho)
     lxx_a = lxx.copy()
@@ -568,12 +599,12 @@ def outer_iteration(X, U, refs, tails, window, pairs, obstacles, dual, model, we
     q, r = weights
     road, ellipse, sigma, rho, mu, iters, slack, alphas, taus, decel, offset, obstacle_offset = settings
     labels, group_pairs, pair_labels, n_groups = groups
-    lin = linearize(
+    lin, act_p, act_o = _linearize(
         X, U, foot, fyaw, fv, wxy, room, steer, orient, knot, pairs, E, JE, OX, OE, oorient, opairs, dt, L, limits,
         q, r, road, ellipse,
     )  # fmt: skip
     reset_multipliers(lin, dual, slack)
-    _, _, K, k, cons, dres = admm_inner(lin, pairs, opairs, dual, sigma, rho, mu, iters)
+    _, _, K, k, cons, dres = _admm_inner(lin, act_p, act_o, pairs, opairs, dual, sigma, rho, mu, iters)
     Xn, Un = feedback_rollout(X, U, K, k, alphas, dt, L, limits[0], limits[1], limits[2])
     scored = score_candidates(
         Xn, Un, wxy, wyaw, wv, steer, q, r, taus, decel, labels, group_pairs, pair_labels, n_groups, orient, ellipse,
