@@ -398,6 +398,28 @@ def test_nearest_on_window():
         assert got.shape == want.shape and np.allclose(got, want, atol=1e-12)
 
 
+def test_the_boxed_nearest_piece_is_the_full_search_to_the_bit():
+    """``nearest_piece_boxed`` skips the vertex boxes farther than its hint vertex; its answer is ``nearest_piece``'s
+    for any hint: winding and looping windows, repeated vertices (ties), points on vertices, far away, NaN."""
+    from lmmcodrive.plan.kernels.windows import nearest_piece, nearest_piece_boxed, vertex_boxes
+
+    rng = np.random.default_rng(11)
+    s = np.linspace(0, 40, 45)
+    loop = np.column_stack([8 * np.cos(s / 6), 8 * np.sin(s / 6)])  # more than a turn: the window meets itself
+    winding = np.column_stack([s, 3 * np.sin(s / 3)])
+    ties = np.repeat(winding[::3], 3, axis=0)[:45]  # every vertex three times
+    short = winding[:13]  # the last box holds fewer vertices
+    for xy in (loop, winding, ties, short, rng.normal(0, 5, (45, 2))):
+        boxes = vertex_boxes(xy[None])[0]
+        points = np.concatenate([rng.uniform(-15, 45, (300, 2)), xy[rng.integers(0, len(xy), 40)],
+                                 rng.normal(0, 1e4, (10, 2)), [[np.nan, 0.0], [0.0, np.inf]]])  # fmt: skip
+        for px, py in points:
+            want = nearest_piece(px, py, xy)
+            for hint in (0, len(xy) - 1, int(rng.integers(0, len(xy)))):
+                got = nearest_piece_boxed(px, py, xy, boxes, hint)[:4]
+                assert np.array_equal(np.array(got, float).view(np.int64), np.array(want, float).view(np.int64))
+
+
 def _perturbed(name, seed):
     from tests.plan.scenarios import SCENARIOS
 

@@ -10,7 +10,7 @@ from lmmcodrive.plan.kernels.common import JIT, wrap
 from lmmcodrive.plan.kernels.ellipse import clear_distance, ellipse_at, headings_cs, pair_penalty
 from lmmcodrive.plan.kernels.lqr import lqr_forward_arc, riccati_factor_arc, riccati_solve_arc
 from lmmcodrive.plan.kernels.model import feedback_rollout, jacobian_into
-from lmmcodrive.plan.kernels.windows import nearest_on_polylines, nearest_piece, tail_states
+from lmmcodrive.plan.kernels.windows import nearest_on_polylines, nearest_piece_boxed, tail_states, vertex_boxes
 
 #: State rows per vehicle and step: road left, road right, speed (``linearize``).
 NR = 3
@@ -139,7 +139,9 @@ def _linearize(
     steer_max, accel_min, accel_max, m_steer, m_accel = limits
     road_act, speed_act = road
     W = wxy.shape[1]
+    boxes = vertex_boxes(wxy)
     for n in range(N):
+        hint = 0
         for t in range(T):
             jacobian_into(X[n, t], U[n, t, 0], dt, L, A[n, t], B[n, t])
             d_, a_ = U[n, t, 0], U[n, t, 1]
@@ -163,7 +165,7 @@ def _linearize(
             if t == 0:
                 continue
             lateral = nx * ex + ny * ey
-            lo, frac, _, _ = nearest_piece(foot[n, t, 0], foot[n, t, 1], wxy[n])
+            lo, frac, _, _, hint = nearest_piece_boxed(foot[n, t, 0], foot[n, t, 1], wxy[n], boxes[n], hint)
             hi = min(lo + 1, W - 1)
             right = room[n, lo, 0] + frac * (room[n, hi, 0] - room[n, lo, 0])
             left = room[n, lo, 1] + frac * (room[n, hi, 1] - room[n, lo, 1])

@@ -35,6 +35,14 @@ def nearest_piece(px, py, xy):
         d = (px - xy[w, 0]) ** 2 + (py - xy[w, 1]) ** 2
         if d < best:
             best, bi = d, w
+    return _piece_at(px, py, xy, bi)
+
+
+@nb.njit(inline="always", **JIT)
+def _piece_at(px, py, xy, bi):
+    """``nearest_piece``'s answer once its nearest vertex ``bi`` is known: the nearer of the two pieces meeting
+    there (the earlier on a tie), the fraction along it and the foot."""
+    W = xy.shape[0]
     bd, blo, bt, bx_, by_ = np.inf, 0, 0.0, 0.0, 0.0
     for lo in (max(bi - 1, 0), bi):
         hi = min(lo + 1, W - 1)
@@ -49,19 +57,69 @@ def nearest_piece(px, py, xy):
     return blo, bt, bx_, by_
 
 
+#: Vertices per box of ``vertex_boxes``.
+BOX = 8
+
+
+@nb.njit(**JIT)
+def vertex_boxes(xy):
+    """The bounding box ``(x_min, x_max, y_min, y_max)`` of each run of ``BOX`` consecutive vertices of each
+    polyline ``xy: (N, W, 2)``: ``(N, ceil(W / BOX), 4)``, for ``nearest_piece_boxed``."""
+    N, W = xy.shape[0], xy.shape[1]
+    n_box = (W + BOX - 1) // BOX
+    out = np.empty((N, n_box, 4))
+    for n in range(N):
+        for b in range(n_box):
+            lo = b * BOX
+            x0, x1, y0, y1 = xy[n, lo, 0], xy[n, lo, 0], xy[n, lo, 1], xy[n, lo, 1]
+            for w in range(lo + 1, min(lo + BOX, W)):
+                x0, x1 = min(x0, xy[n, w, 0]), max(x1, xy[n, w, 0])
+                y0, y1 = min(y0, xy[n, w, 1]), max(y1, xy[n, w, 1])
+            out[n, b, 0], out[n, b, 1], out[n, b, 2], out[n, b, 3] = x0, x1, y0, y1
+    return out
+
+
+@nb.njit(inline="always", **JIT)
+def nearest_piece_boxed(px, py, xy, boxes, hint):
+    """``nearest_piece`` to the bit, with the vertices' ``boxes: (ceil(W / BOX), 4)`` (``vertex_boxes``) and a
+    vertex ``hint`` (the answer for the point before on the same path, say): a box whose nearest point is farther
+    than the hint vertex (by more than a relative 1e-9) holds no nearest vertex and is not searched; the others are
+    searched in order as ``nearest_piece`` searches every vertex, so the first of equals still wins. Returns
+    ``nearest_piece``'s answer and the nearest vertex, the next point's hint."""
+    W = xy.shape[0]
+    limit = ((px - xy[hint, 0]) ** 2 + (py - xy[hint, 1]) ** 2) * (1.0 + 1e-9)
+    best, bi = np.inf, 0
+    for b in range(boxes.shape[0]):
+        gx = max(boxes[b, 0] - px, px - boxes[b, 1], 0.0)
+        gy = max(boxes[b, 2] - py, py - boxes[b, 3], 0.0)
+        if gx**2 + gy**2 > limit:  # every vertex of the box is at least this far: none is nearest
+            continue
+        for w in range(b * BOX, min((b + 1) * BOX, W)):
+            d = (px - xy[w, 0]) ** 2 + (py - xy[w, 1]) ** 2
+            if d < best:
+                best, bi = d, w
+    lo, t, fx, fy = _piece_at(px, py, xy, bi)
+    return lo, t, fx, fy, bi
+
+
 @nb.njit(**JIT)
 def nearest_on_polylines(points, owner, xy, yaw, v):
     """For points ``(M, 2)`` on windows ``owner: (M,)`` of polylines ``xy: (N, W, 2)`` (with ``yaw, v: (N, W)``):
     the foot of the perpendicular on the two pieces meeting at the nearest vertex, and the piece's yaw and the
-    interpolated speed there. Returns ``foot: (M, 2)``, ``yaw: (M,)``, ``v: (M,)``."""
+    interpolated speed there. Returns ``foot: (M, 2)``, ``yaw: (M,)``, ``v: (M,)``. Consecutive points of one
+    window (a trajectory's states) start their search from the one before's vertex (``nearest_piece_boxed``)."""
     M = points.shape[0]
     W = xy.shape[1]
     foot = np.empty((M, 2))
     fyaw = np.empty(M)
     fv = np.empty(M)
+    boxes = vertex_boxes(xy)
+    hint = 0
     for m in range(M):
         n = owner[m]
-        lo, t, fx, fy = nearest_piece(points[m, 0], points[m, 1], xy[n])
+        if m == 0 or owner[m - 1] != n:
+            hint = 0
+        lo, t, fx, fy, hint = nearest_piece_boxed(points[m, 0], points[m, 1], xy[n], boxes[n], hint)
         hi = min(lo + 1, W - 1)
         foot[m, 0], foot[m, 1] = fx, fy
         fyaw[m] = yaw[n, lo]
