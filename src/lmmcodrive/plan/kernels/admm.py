@@ -9,7 +9,7 @@ import numpy as np
 from lmmcodrive.plan.kernels.common import JIT, wrap
 from lmmcodrive.plan.kernels.ellipse import clear_distance, ellipse_at, headings_cs, pair_penalty
 from lmmcodrive.plan.kernels.lqr import lqr_forward_arc, riccati_factor_arc, riccati_solve_arc
-from lmmcodrive.plan.kernels.model import feedback_rollout, jacobian_into
+from lmmcodrive.plan.kernels.model import feedback_rollout, jacobian_at
 from lmmcodrive.plan.kernels.windows import nearest_on_polylines, nearest_piece_boxed, tail_states, vertex_boxes
 
 #: State rows per vehicle and step: road left, road right, speed (``linearize``).
@@ -140,10 +140,11 @@ def _linearize(
     road_act, speed_act = road
     W = wxy.shape[1]
     boxes = vertex_boxes(wxy)
+    cx, sx = headings_cs(X)
     for n in range(N):
         hint = 0
         for t in range(T):
-            jacobian_into(X[n, t], U[n, t, 0], dt, L, A[n, t], B[n, t])
+            jacobian_at(X[n, t, 3], cx[n, t], sx[n, t], U[n, t, 0], dt, L, A[n, t], B[n, t])
             d_, a_ = U[n, t, 0], U[n, t, 1]
             lu[n, t, 0], lu[n, t, 1] = 2.0 * r[0] * (d_ - steer[n, t]), 2.0 * r[1] * a_
             luu[n, t, 0, 0], luu[n, t, 1, 1] = 2.0 * r[0], 2.0 * r[1]
@@ -192,7 +193,6 @@ def _linearize(
     reach = clear_distance(d, inv, co, act)
     act_p = np.zeros((P, 2, R), dtype=np.bool_)
     act_o = np.zeros((n_obs, R), dtype=np.bool_)
-    cx, sx = headings_cs(X)
     ce, se = headings_cs(E)
     for p in range(P):
         a, b = pairs[p, 0], pairs[p, 1]

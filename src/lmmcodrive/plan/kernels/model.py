@@ -60,9 +60,14 @@ def feedback_rollout(X, U, K, k, alphas, dt, L, steer_max, accel_min, accel_max)
 @nb.njit(inline="always", **JIT)
 def jacobian_into(x, delta, dt, L, A, B):
     """``A = df/dx`` and ``B = df/du`` of the exact-arc model (``plan.dynamics.jacobians``) at one state."""
-    v = x[3]
+    jacobian_at(x[3], np.cos(x[2]), np.sin(x[2]), delta, dt, L, A, B)
+
+
+@nb.njit(inline="always", **JIT)
+def jacobian_at(v, ct, st, delta, dt, L, A, B):
+    """``jacobian_into`` at speed ``v`` with the cosine and sine of the heading given (``ellipse.headings_cs``, which
+    the pair rows take too): the same numbers."""
     sd, cd, q, b = arc_terms(v, delta, dt, L)
-    ct, st = np.cos(x[2]), np.sin(x[2])
     db_dv = dt * cd + dt * dt * v * sd * sd / q
     db_dd = -dt * v * sd + dt * dt * v * v * sd * cd / q
     A[:, :] = 0.0
