@@ -7,7 +7,8 @@ cache on the text of the function's own file only: after a change to ``plan/kern
 cached ``solve_groups`` (in ``plan/kernels/admm.py``) would go on running the old collision rows, silently, in
 every checkout where the sources change in place (an editable install after a pull, a developer's tree). So the
 project's functions are cached with one stamp for all of them: the text of every project module that compiles
-code (``project_stamp``). A change to any of them compiles them all again, once (about a minute on two cores)."""
+code (``project_stamp``). A change to any of them compiles them all again, once (about a minute and a half on
+two cores)."""
 
 from __future__ import annotations
 
