@@ -77,9 +77,13 @@ def _install() -> bool:
     classes = getattr(impl, "_locator_classes", None)
     if not isinstance(classes, list):
         return False
-    if not any(isinstance(c, type) and issubclass(c, _ProjectStamp) for c in classes):
+
+    def installed() -> bool:
+        return any(isinstance(c, type) and issubclass(c, _ProjectStamp) for c in classes)
+
+    if not installed():
         classes[:0] = _locators()
-    return any(isinstance(c, type) and issubclass(c, _ProjectStamp) for c in classes)
+    return installed()
 
 
 INSTALLED = _install()

@@ -203,16 +203,15 @@ def _linearize(
             orient[a], orient[b], eps, True, d, inv, co, act, reach, Ga[p], Gb[p], kp[p], scratch, rows, act_p[p, 0],
             act_p[p, 1],
         )  # fmt: skip
-    if n_obs > 0:
-        cox, sox = headings_cs(OX)
-        coe, soe = headings_cs(OE)
-        for o in range(n_obs):
-            a, m = opairs[o, 0], opairs[o, 1]
-            _pair_rows(
-                X[a], E[a], JE[a], OX[m], OE[m], JE[a], (cx[a], sx[a], ce[a], se[a]), (cox[m], sox[m], coe[m], soe[m]),
-                orient[a], oorient[m], eps_all, False, d, inv, co, act, reach, Go[o], Go[o], ko[o], scratch, rows,
-                act_o[o], act_o[o],
-            )  # fmt: skip
+    cox, sox = headings_cs(OX)
+    coe, soe = headings_cs(OE)
+    for o in range(n_obs):
+        a, m = opairs[o, 0], opairs[o, 1]
+        _pair_rows(
+            X[a], E[a], JE[a], OX[m], OE[m], JE[a], (cx[a], sx[a], ce[a], se[a]), (cox[m], sox[m], coe[m], soe[m]),
+            orient[a], oorient[m], eps_all, False, d, inv, co, act, reach, Go[o], Go[o], ko[o], scratch, rows,
+            act_o[o], act_o[o],
+        )  # fmt: skip
     return (A, B, lx, lxx, lu, luu, ku, ou, Gr, kr, Ga, Gb, kp, Go, ko), act_p, act_o
 
 

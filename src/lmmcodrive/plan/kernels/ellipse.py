@@ -138,8 +138,8 @@ def pair_penalty(X, E, pairs, orient, ellipse, offset, OX, OE, opairs, oorient, 
     reach2_o = reach_o * reach_o if reach_o > 0.0 else 0.0
     cx, sx = headings_cs(X)
     ce, se = headings_cs(E)
-    cox, sox = headings_cs(OX[:0] if n_obs == 0 else OX)
-    coe, soe = headings_cs(OE[:0] if n_obs == 0 else OE)
+    cox, sox = headings_cs(OX)
+    coe, soe = headings_cs(OE)
     for al in range(nA):
         for p in range(P):
             a, b = pairs[p, 0], pairs[p, 1]
