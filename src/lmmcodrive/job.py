@@ -136,7 +136,7 @@ def run_job(
         if spec.report and spec.executor == "serial" and cells[0].config.render.record:
             # the first cell's frames are rendered on the idle core as its episode records them
             scenario = scenarios.get(scenario_key(cells[0].config)) or build_scenario(cells[0].config)
-            feed = animate_as_recorded(run_dir, cells[0].name, scenario.network, cells[0].config.render.fps)
+            feed = animate_as_recorded(run_dir, cells[0].name, scenario.network, cells[0].config)
         if spec.executor != "serial" and runtime is not None:
             runtime.close()  # the workers open their own
             runtime = None
@@ -183,7 +183,8 @@ def run_job(
                 helper.close()
                 helper = None
         fig4 = None
-        if spec.map_picture and results and not RunFiles(run_dir).bev_initial.is_file():  # not drawn in the pool
+        drawn = feed is not None or RunFiles(run_dir).bev_initial.is_file()  # by the feed, or in the pool
+        if spec.map_picture and results and not drawn:
             frames = results[0].frames.frames if results[0].frames is not None else None
             args = (run_dir, cells[0].name, frames, cells[0].config)
             if spec.report:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import functools
 import html
 import io
 import json
@@ -525,67 +526,74 @@ def animate_aside(run_dir: Path, cells: list[str]) -> Aside | None:
     return Aside(write_animation_of, (str(run_dir), recorded[0]), "the report's animation")
 
 
-def animate_as_recorded(run_dir: Path, cell: str, network, fps: int) -> Feed | None:
-    """The report's animation of ``cell`` (the first cell of a serial run, on the map ``network``, at ``fps``
-    frames a second: its ``render.fps``) made in another process while the cell runs, from the frames its episode
-    sends (``experiment.runner.Feed``; ``finish`` it after the cell, then ``wait``); None when the animation exists
+def animate_as_recorded(run_dir: Path, cell: str, network, config) -> Feed | None:
+    """The report's animation of ``cell`` (the first cell of a serial run, on the map ``network``, under its
+    ``config``) made in another process while the cell runs, from the frames its episode sends
+    (``experiment.runner.Feed``; ``finish`` it after the cell, then ``wait``), and the Fig. 4 pair too
+    (``save_fig4``) unless it exists: drawn as soon as its second frame comes. None when the animation exists
     already."""
     if RunFiles(run_dir).animation.is_file():
         return None
-    return Feed(_LiveAnimation, (network, fps), write_animation_of, "the report's animation")
+    fig4 = not RunFiles(run_dir).bev_initial.is_file()
+    fallback = functools.partial(_animate_first_cell, fig4=fig4)
+    return Feed(_LiveAnimation, (network, config, str(run_dir), cell, fig4), fallback, "the report's animation")
+
+
+def _animate_first_cell(run_dir: str, cell: str, fig4: bool) -> None:
+    """``animate_as_recorded``'s product made here from the frames file (its process failed or was not forked)."""
+    draw_first_cell(run_dir, cell, fig4 and not RunFiles(run_dir).bev_initial.is_file(), True)
 
 
 class _LiveAnimation:
     """``animate_as_recorded``'s consumer: the same animation as ``write_animation_of`` makes of the frames file,
-    rendered, mapped onto the palette and encoded as the frames come (``render.animate.GifFrames``). The episode's
-    length, and so the stride (every k-th frame, ``ANIMATION_FRAMES`` at most), is known only at its end: a frame
-    is rendered when it comes if the animation would show it were the episode to end then, a frame that a longer
-    episode's stride leaves out is dropped (and the frames kept are encoded again, each against its new
-    predecessor), and the frames its stride shows that were not rendered are rendered at the end (a 557-frame
-    episode renders 428 frames for 279 shown, on a core the episode leaves idle)."""
+    each frame it shows (every ``animation_stride``-th, known before the episode starts) rendered, mapped onto the
+    palette and encoded as it comes (``render.animate.GifFrames``), the others never rendered; and the Fig. 4
+    pair, the same as ``save_fig4`` draws of the episode's frames (whose prompts' distance tables they carry)."""
 
-    def __init__(self, network, fps: int) -> None:
-        self.network = network
-        self.fps = fps
-        self.config = BEVConfig(width=ANIMATION_SIZE, height=ANIMATION_SIZE, font_size=10)
+    def __init__(self, network, config, run_dir: str, cell: str, fig4: bool) -> None:
+        self.network, self.config = network, config
+        self.run_dir, self.cell = Path(run_dir), cell
+        self.fig4 = fig4  # the Fig. 4 pair is still to be drawn
+        self.bev = BEVConfig(width=ANIMATION_SIZE, height=ANIMATION_SIZE, font_size=10)
         self.renderer = BEVRenderer()
-        self.frames: list = []
+        self.stride = animation_stride(config)
+        self.count = 0  # frames come so far
+        self.first = self.last = None
         self.gif: GifFrames | None = None
-        self.stride = 1
 
     def add(self, snapshot) -> None:
-        k = len(self.frames)
-        self.frames.append(dataclasses.replace(snapshot, network=self.network))
-        stride = _stride(k + 1)
-        if stride != self.stride:  # a longer episode: the frames its stride leaves out are dropped
-            self.stride = stride
-            self.gif.drop(lambda j: j % stride == 0)
-            self.gif.chain(sorted(self.gif.frames))  # each kept frame after its new predecessor
-        if k % stride == 0:
-            self._add(k)
+        k = self.count
+        self.count += 1
+        self.last = dataclasses.replace(snapshot, network=self.network)
+        if k == 0:
+            self.first = self.last
+        if k % self.stride == 0:
+            rgb = self.renderer.render(self.last, self.bev)[0]
+            if self.gif is None:
+                self.gif = GifFrames(gif_palette(rgb), self.config.render.fps)
+            self.gif.add(k, self.gif.indices(rgb), k - self.stride if k else None)
+        if self.fig4 and k == self.config.render.fig4_round:
+            self._fig4(k)
 
     def finish(self, run_dir: str, cell: str) -> None:
-        if not self.frames:
-            raise ConfigError(f"{cell}: no frames came to animate")
-        stride = _stride(len(self.frames))
-        shown = range(0, len(self.frames), stride)
-        for k in shown:
-            if k not in self.gif.frames:
-                self._add(k)
-        self.gif.save(RunFiles(run_dir).animation, shown)
-        _animation_note(Path(run_dir), cell, stride)
-
-    def _add(self, k: int) -> None:
-        rgb = self.renderer.render(self.frames[k], self.config)[0]
         if self.gif is None:
-            self.gif = GifFrames(gif_palette(rgb), self.fps)
-        before = max((j for j in self.gif.frames if j < k), default=None)
-        self.gif.add(k, self.gif.indices(rgb), before)
+            raise ConfigError(f"{cell}: no frames came to animate")
+        if self.fig4:  # an episode of fewer rounds than render.fig4_round: its last frame
+            self._fig4(self.count - 1)
+        self.gif.save(RunFiles(run_dir).animation, range(0, self.count, self.stride))
+        _animation_note(Path(run_dir), cell, self.stride)
+
+    def _fig4(self, k: int) -> None:
+        _write_fig4(self.run_dir, self.config, self.first, k, self.last)
+        self.fig4 = False
 
 
-def _stride(n: int) -> int:
-    """Every how many of an episode's ``n`` frames the report's animation shows one."""
-    return max(1, math.ceil(n / ANIMATION_FRAMES))
+def animation_stride(config) -> int:
+    """Every how many rounds the report's animation of an episode under ``config`` shows one: so that an episode
+    run to its time cap shows ``ANIMATION_FRAMES`` rounds at most (and the initial scene). Known before the
+    episode runs, so that only the frames shown are rendered; an episode that ends early shows fewer frames."""
+    rounds = math.ceil(config.episode.time_cap / (config.planner.execute * config.vehicle.dt) - 1e-9)
+    return max(1, math.ceil(rounds / ANIMATION_FRAMES))
 
 
 def _animation_note(run_dir: Path, cell: str, stride: int) -> None:
@@ -647,9 +655,14 @@ def save_fig4(run_dir: Path, cell: str, frames=None, config=None) -> None:
         if not path.is_file():
             return
         frames = load_frames(path, load_map(config.map.name, step=config.map.step))
-    renderer = BEVRenderer()
     k = min(config.render.fig4_round, len(frames) - 1)
-    for name, frame in (("bev_initial", frames[0]), (f"bev_round{k}", frames[k])):
+    _write_fig4(run_dir, config, frames[0], k, frames[k])
+
+
+def _write_fig4(run_dir: Path, config, first, k: int, frame_k) -> None:
+    """``save_fig4``'s files of the initial frame ``first`` and of frame ``k``, ``frame_k``."""
+    renderer = BEVRenderer()
+    for name, frame in (("bev_initial", first), (f"bev_round{k}", frame_k)):
         prompt = schedule_prompt(frame, config, renderer)
         for j, (png, _) in enumerate(prompt.images):  # a tiled prompt: bev_initial.png, bev_initial-2.png, ...
             (run_dir / (f"{name}.png" if j == 0 else f"{name}-{j + 1}.png")).write_bytes(png)
@@ -688,7 +701,7 @@ def write_animation_of(run_dir: str, cell: str) -> None:
 def _animate(run_dir: Path, cell: str, out: Path) -> None:
     config = read_cell_config(run_dir, cell)
     frames = load_frames(RunFiles(run_dir).cell(cell).frames, load_map(config.map.name, step=config.map.step))
-    stride = _stride(len(frames))
+    stride = animation_stride(config)
     size = ANIMATION_SIZE
     write_animation(frames[::stride], out, BEVConfig(width=size, height=size, font_size=10), fps=config.render.fps)
     _animation_note(run_dir, cell, stride)

@@ -488,21 +488,27 @@ def test_a_serial_run_animates_its_first_cell_as_it_runs_and_the_same_as_from_it
     from lmmcodrive.experiment.setup import build_scenario
     from lmmcodrive.report import animate_as_recorded, write_animation_of
 
-    monkeypatch.setattr(report, "ANIMATION_FRAMES", 7)  # 41 frames: the stride grows from 1 to 6 as they come
-    base = {**GRID["base"], "render": {"record": True}, "episode": {"time_cap": 40.0}}
+    monkeypatch.setattr(report, "ANIMATION_FRAMES", 7)  # a 40-round cap: every 6th of the 41 frames
+    base = {**GRID["base"], "render": {"record": True, "fig4_round": 5}, "episode": {"time_cap": 40.0}}
     experiment = experiment_from_dict({**GRID, "base": base, "grid": {"methods": ["df", "fcfs"]}})
     write_run_metadata(tmp_path, experiment.base, "lmmcodrive run", {})
     first = experiment.cells()[0]
-    feed = animate_as_recorded(tmp_path, first.name, build_scenario(first.config).network, first.config.render.fps)
+    feed = animate_as_recorded(tmp_path, first.name, build_scenario(first.config).network, first.config)
     with caplog.at_level("WARNING"):
-        run_experiment(experiment, tmp_path, Execution(executor="serial", feed=(first.name, feed)))
+        results = run_experiment(experiment, tmp_path, Execution(executor="serial", feed=(first.name, feed)))
         assert feed.fargs == (str(tmp_path), first.name)  # finished after its cell, while the next one ran
         feed.wait()
     assert "made here instead" not in caplog.text  # made in the feed's process
     streamed = (tmp_path / "animation.gif").read_bytes()
     note = (tmp_path / "plots" / "animation.json").read_text()
-    assert json.loads(note)["stride"] == 6 and animate_as_recorded(tmp_path, first.name, None, 10) is None  # exists
+    assert json.loads(note)["stride"] == 6 and animate_as_recorded(tmp_path, first.name, None, first.config) is None
+    pair = {p.name: p.read_bytes() for p in tmp_path.glob("bev_*")}  # the Fig. 4 pair, drawn by the feed too
+    assert sorted(pair) == ["bev_initial.png", "bev_initial.txt", "bev_round5.png", "bev_round5.txt"]
     (tmp_path / "animation.gif").unlink()
     write_animation_of(str(tmp_path), first.name)  # from the frames file, as the report would
     assert streamed == (tmp_path / "animation.gif").read_bytes()
     assert note == (tmp_path / "plots" / "animation.json").read_text()
+    for p in tmp_path.glob("bev_*"):
+        p.unlink()
+    report.save_fig4(tmp_path, first.name, results[0].frames.frames, first.config)  # as a run without a feed
+    assert pair == {p.name: p.read_bytes() for p in tmp_path.glob("bev_*")}

@@ -104,9 +104,10 @@ def test_render_command_on_a_run(tmp_path):
 
 
 def test_gif_frames_stream_drops_and_identical_frames(tmp_path):
-    """Frames encoded as they come, some dropped later (a growing stride), give the file that the kept frames
-    encoded in one go give, and it decodes to every kept frame exactly: a delta frame's unchanged pixels are
-    transparent over the frame before, and a frame equal to the one before is still a frame."""
+    """Frames encoded as they come, every other one left out when saved (each shown frame encoded again after its
+    new predecessor), give the file that the shown frames encoded in one go give, and it decodes to every shown
+    frame exactly: a delta frame's unchanged pixels are transparent over the frame before, and a frame equal to the
+    one before is still a frame."""
     from PIL import Image
 
     from lmmcodrive.render.animate import TRANSPARENT, GifFrames
@@ -127,8 +128,6 @@ def test_gif_frames_stream_drops_and_identical_frames(tmp_path):
     streamed = GifFrames(palette, fps=5)
     for k, f in enumerate(frames):
         streamed.add(k, f, k - 1 if k else None)
-    streamed.drop(lambda k: k % 2 == 0)
-    streamed.chain(sorted(streamed.frames))
     streamed.save(tmp_path / "streamed.gif", range(0, len(frames), 2))
     direct = GifFrames(palette, fps=5)
     for j, k in enumerate(range(0, len(frames), 2)):

@@ -537,12 +537,12 @@ def _run_serial(todo, run_dir, results, progress, runtime, scenario, feed: tuple
 
 
 def _frame_sender(feed: Feed) -> Callable:
-    """An episode's ``on_frame`` that sends each frame to ``feed`` without its network (the process has the map)
-    and without the prompts' distance table (no picture shows it)."""
+    """An episode's ``on_frame`` that sends each frame to ``feed`` without its network (the process has the map);
+    the frames of the Fig. 4 pair keep their prompts' distance tables (``FrameLog.distance_frames``)."""
 
     def send(snapshot) -> None:
         if feed.open:
-            feed.send(dataclasses.replace(snapshot, network=None, free_distance=None))
+            feed.send(dataclasses.replace(snapshot, network=None))
 
     return send
 

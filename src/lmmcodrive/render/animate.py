@@ -119,11 +119,6 @@ class GifFrames:
         self.frames[k] = frame
         self.encoded[k] = (before, self._encode(k, before))
 
-    def drop(self, keep) -> None:
-        """Forget the frames for which ``keep(k)`` is false."""
-        self.frames = {k: f for k, f in self.frames.items() if keep(k)}
-        self.encoded = {k: e for k, e in self.encoded.items() if keep(k)}
-
     def chain(self, shown) -> None:
         """Encode again each of the frames ``shown`` (in order; each kept) that was encoded after another frame
         than the one before it there."""
