@@ -50,8 +50,9 @@ def _command(module: str, name: str):
 
     def run(args: argparse.Namespace) -> int:
         command = getattr(importlib.import_module(f"lmmcodrive.cli.{module}"), name)
-        if _PROCESS["own"]:
-            gc.freeze()  # see ``entry``
+        if _PROCESS["own"]:  # see ``entry``
+            gc.freeze()
+            gc.enable()
         return command(args)
 
     run.__name__ = name
@@ -209,13 +210,37 @@ _PROCESS = {"own": False}
 def entry() -> NoReturn:
     """The ``lmmcodrive`` console command and ``python -m lmmcodrive``: ``main`` in a process of its own.
 
-    Once the command's modules are loaded, the objects they made (numba's type system, matplotlib, networkx: a
-    few hundred thousand, alive until the process ends) are moved out of the garbage collector's generations
-    (``gc.freeze``), so that neither its full collections during a run nor the last one at exit walk them again:
-    about 0.3 s each in the README's 20-second taste on a 2-core machine. Only here: a program that calls
-    ``main`` keeps its collector as it was."""
+    The command's modules load with the garbage collector off, and the objects they made (numba's type system,
+    matplotlib, networkx: a few hundred thousand, alive until the process ends) are then moved out of its
+    generations (``gc.freeze``), so that no full collection walks them, neither while they load nor during the
+    run: about 0.3 s each in the README's 20-second taste on a 2-core machine. At the end the process skips the
+    interpreter's teardown, which frees all of them one by one for nothing (``_leave``). Only here: a program
+    that calls ``main`` keeps its collector as it was."""
     _PROCESS["own"] = True
-    sys.exit(main())
+    gc.disable()  # on again once the command's modules are loaded (``_command``)
+    _leave(main())
+
+
+def _leave(code: int) -> NoReturn:
+    """Exit with status ``code`` as the interpreter would, less its teardown (0.15-0.3 s after a run on a 2-core
+    machine): once no thread but daemons is left, the ``atexit`` handlers run (logging's, multiprocessing's, which
+    ends its child processes) and the standard streams are flushed, then ``os._exit``. Where a thread still runs,
+    a stream cannot be flushed or this Python has no ``atexit._run_exitfuncs``, the usual exit does it all."""
+    import atexit
+    import os
+    import threading
+
+    run_exitfuncs = getattr(atexit, "_run_exitfuncs", None)
+    alive = [t for t in threading.enumerate() if t is not threading.main_thread() and not t.daemon and t.is_alive()]
+    if alive or run_exitfuncs is None:
+        sys.exit(code)
+    run_exitfuncs()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):  # a closed pipe, say: the interpreter's own exit reports it as it always does
+        sys.exit(code)
+    os._exit(code)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
