@@ -294,6 +294,25 @@ def llama_cpp_python(responder):
     return serve
 
 
+def llama_server(responder):
+    """llama.cpp's own server (``llama-server``, ``tools/server``) with a model loaded without its ``--mmproj``
+    projector (a text-only model, or a vision model started without it): a message with an image part is answered
+    with HTTP 500 and its error object, because the server raises a runtime error for it ("image input is not
+    supported"), whatever the answer format; a JSON schema or ``json_object`` it takes (as a grammar)."""
+
+    def serve(body: dict, n: int):
+        for m in body.get("messages", []):
+            content = m.get("content")
+            if isinstance(content, list) and any(part.get("type") == "image_url" for part in content):
+                message = (
+                    "image input is not supported - hint: if this is unexpected, you may need to provide the mmproj"
+                )
+                return Reply(status=500, body={"error": {"code": 500, "message": message, "type": "server_error"}})
+        return responder(body, n)
+
+    return serve
+
+
 def vllm_old(responder):
     """An older vLLM OpenAI server: 400 with its own error object (``"object": "error"`` at the top, no ``error``
     key) for a response_format type it does not know."""

@@ -11,7 +11,7 @@ import pytest
 from lmmcodrive.errors import ConfigError, LMMError
 from lmmcodrive.lmm.client import LMMClient, check_base_url, endpoint_host, redact_url
 from tests.lmm.conftest import SECRET
-from tests.lmm.server import Reply, error, llama_cpp_python, vllm_old
+from tests.lmm.server import Reply, error, llama_cpp_python, llama_server, vllm_old
 
 MESSAGES = [{"role": "user", "content": "hello"}]
 SCHEMA = {"type": "object", "properties": {"a": {"type": "integer"}}, "required": ["a"], "additionalProperties": False}
@@ -70,6 +70,24 @@ def test_500_until_the_retries_run_out_is_one_error_with_exponential_jittered_wa
 def test_errors_that_retrying_cannot_fix_fail_at_once(serve):
     server = serve(lambda body, n: error(401, "bad key"))
     with pytest.raises(LMMError, match="HTTP 401"):
+        _client(server).complete(MESSAGES, SCHEMA)
+    assert len(server.requests) == 1
+
+
+def test_a_5xx_saying_what_was_asked_is_not_supported_fails_at_once_with_the_servers_reason(serve):
+    """llama.cpp's server answers an image it has no projector for with HTTP 500: the same answer at every try."""
+    server = serve(llama_server(lambda body, n: '{"a": 1}'))
+    image = [{"type": "text", "text": "hello"}, {"type": "image_url", "image_url": {"url": "data:image/png;base64,"}}]
+    waits = []
+    with pytest.raises(LMMError, match=r"after 1 tries: InternalServerError \(HTTP 500\): .*image input is not supp"):
+        _client(server, waits).complete([{"role": "user", "content": image}], SCHEMA)
+    assert len(server.requests) == 1 and waits == []
+    assert _client(server).complete(MESSAGES, SCHEMA).text == '{"a": 1}'  # the same server answers text
+    with pytest.raises(LMMError) as failed:
+        _client(server).complete([{"role": "user", "content": image}], SCHEMA)
+    assert str(failed.value).count("image input is not supported") == 1  # the reason once, not again in the body
+    server = serve(lambda body, n: error(501, "the endpoint is disabled") if n == 0 else '{"a": 1}')
+    with pytest.raises(LMMError, match="HTTP 501"):
         _client(server).complete(MESSAGES, SCHEMA)
     assert len(server.requests) == 1
 

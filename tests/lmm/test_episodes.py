@@ -12,7 +12,7 @@ import pytest
 
 from lmmcodrive.cli import main
 from tests.lmm.conftest import SECRET
-from tests.lmm.server import error, llama_cpp_python, prose, reading_model, vllm_old
+from tests.lmm.server import error, llama_cpp_python, llama_server, prose, reading_model, vllm_old
 
 pytestmark = pytest.mark.slow
 
@@ -182,6 +182,23 @@ def test_lmm_check_on_a_text_only_server_says_images_are_refused(serve, capsys):
     assert main(["lmm", "check", "--lmm-base-url", server.url]) == 0
     rows = dict(line.split(None, 1) for line in capsys.readouterr().out.splitlines())
     assert rows["reachable"] == "True" and rows["images"].startswith("no (") and "HTTP 400" in rows["images"]
+
+
+def test_a_llama_cpp_server_without_a_projector_costs_one_try_a_call_and_says_why(serve, tmp_path, capsys):
+    """llama.cpp's server refuses every image with HTTP 500 when its model has no ``--mmproj``: each call is tried
+    once (not retried with backoff as a failure that might pass), the cell fails naming the reason, and ``lmm
+    check`` says the images are refused and that the server answers without them."""
+    server = serve(llama_server(reading_model))
+    rc, out = _run(tmp_path, "noproj", "--methods", "lmm", "--lmm-base-url", server.url, "--duration", "60")
+    assert rc == 3
+    m = json.loads((out / "episodes" / "lmm-ep1" / "metrics.json").read_text())
+    assert m["lmm_schedule_by_model"] == 0 and m["lmm_fallback_call_failed"] == len(server.requests) > 0
+    assert "image input is not supported" in m["lmm_first_error"]
+    capsys.readouterr()
+    assert main(["lmm", "check", "--lmm-base-url", server.url]) == 0
+    rows = dict(line.split(None, 1) for line in capsys.readouterr().out.splitlines())
+    assert rows["reachable"] == "True" and rows["json_schema"] == "yes"
+    assert rows["images"].startswith("no (") and "HTTP 500" in rows["images"] and "mmproj" in rows["images"]
 
 
 def test_lmm_check_on_a_dead_port_exits_1(capsys):

@@ -5,7 +5,10 @@ list of messages whose image parts are PNG data URLs, asks for JSON, and returns
 usage and latency. It does its own retrying (the SDK's is switched off so that every try is counted): timeouts,
 connection errors, 408/409/429 and 5xx are tried again after ``backoff * 2^k`` seconds with jitter, or after the
 server's ``Retry-After`` when it sends one, at most ``backoff_max``; other errors (401, 404, a bad request that is not
-about the answer format) fail at once. A call that fails after its retries raises ``LMMError``.
+about the answer format) fail at once, and so do a 501/505 and a 5xx whose message says that what was asked is not
+supported (llama.cpp's server answers an image sent to a model without its ``--mmproj`` projector with HTTP 500,
+"image input is not supported": the same answer however often it is asked). A call that fails after its retries
+raises ``LMMError``.
 
 JSON output: ``response_format: auto`` asks for a JSON schema first; a server that refuses it is asked again with
 ``json_object``, then with no format at all. A refusal is an error whose text names the parameter
@@ -41,6 +44,8 @@ OPENAI_URL = "https://api.openai.com/v1"
 NO_KEY = "no-key"
 #: Words in a refusal that say it is about the answer format.
 _FORMAT_WORDS = ("response_format", "json_schema", "json_object", "guided_json", "structured output", "grammar")
+#: Words in a 5xx that say the server cannot do what was asked (not that it failed this time).
+_UNSUPPORTED_WORDS = ("not supported", "unsupported", "not implemented")
 #: The answer format that worked, per (endpoint, model), for this process.
 _NEGOTIATED: dict[tuple[str, str], str] = {}
 
@@ -216,7 +221,11 @@ class LMMClient:
         if isinstance(exc, (o.APITimeoutError, o.APIConnectionError)):
             return True
         status = getattr(exc, "status_code", None)
-        return status in (408, 409, 429) or (status is not None and status >= 500)
+        if status is None or status in (501, 505):
+            return False
+        if status >= 500:
+            return not any(w in _error_text(exc).lower() for w in _UNSUPPORTED_WORDS)
+        return status in (408, 409, 429)
 
     def _about_format(self, exc: Exception) -> bool | None:
         """True: a refusal naming the answer format; None: a bare 400/422 (maybe the format); False: other."""
@@ -307,7 +316,8 @@ def _error_text(exc: Exception) -> str:
     """An API error's message and body as text (vLLM's ``{"object": "error", "message": ...}`` has no ``error``)."""
     parts = [str(getattr(exc, "message", None) or exc)]
     body = getattr(exc, "body", None)
-    if body is not None and str(body) not in parts[0]:
+    said = body.get("message") if isinstance(body, dict) else None  # the error object, whose message the SDK quotes
+    if body is not None and str(body) not in parts[0] and not (isinstance(said, str) and said and said in parts[0]):
         parts.append(str(body))
     return " ".join(parts)
 
