@@ -174,8 +174,9 @@ class PlannerConfig:
             200-CAV generated town far more delivered and fewer collisions, on Town10HD at 100 CAVs about the same,
             on Town02 at 30 a 47-s knot where none lasted 30 s (docs/architecture.md, "Dense fleets").
         safe_stop: after every other repair, the fleet's plans are checked over the steps the world executes and a
-            stop at full force from there; of two cars whose footprints would overlap, one brakes at full force
-            now, or both, where that parts them (``plan.cooperative.ADMMPlanner._safe_stop``; ``admm``).
+            stop at full force from there, each car steering along its path; of two cars whose footprints would
+            overlap, one brakes at full force now, or both, where that parts them
+            (``plan.cooperative.ADMMPlanner._safe_stop``; ``admm``).
         parallel: ``batch`` (all groups in one batched solve) or ``process`` (a process pool: for ADMM one batched
             solve per worker over a share of the groups, for IPOPT one task per group; same plans either way);
             workers: pool size (0: the number of cores).

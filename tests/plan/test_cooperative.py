@@ -297,6 +297,77 @@ def test_planner_safe_stop_brakes_the_car_that_runs_into_another_and_the_one_it_
     assert planner._safe_stop(problem, far) is far  # nothing touches: the round as it was
 
 
+def _left_turn(radius: float = 8.0):
+    """A route turning left on a quarter circle of ``radius`` from heading east at the origin, then straight on
+    north for 60 m."""
+    from lmmcodrive.maps.network import LanePoint
+    from lmmcodrive.routing import _make_route
+
+    angle = np.linspace(0.0, np.pi / 2, 40)
+    arc = np.stack((radius * np.sin(angle), radius - radius * np.cos(angle)), 1)
+    xy = np.concatenate((arc, [[radius, radius + d] for d in range(1, 61)]))
+    here = LanePoint(0, 0.0, 0.0, 0.0, 0.0)
+    return _make_route(xy, (0,), here, here)
+
+
+def test_a_stop_along_the_path_steers_with_its_curvature_where_braking_takes_the_car():
+    """``path_stop_steering``: on the turn the steering of its radius, on the straight after it none, and from a
+    state near the turn's end it straightens where braking reaches the straight; a function of the state and the
+    path, the same for a window of the same route that starts further on."""
+    from lmmcodrive.plan.cooperative import path_stop_steering
+    from lmmcodrive.plan.reference import make_window
+
+    v = vehicle_params(ExperimentConfig().vehicle)
+    turn = _left_turn()
+    speeds = np.full(len(turn.xy), 8.0)
+    on_arc = int(np.argmin(abs(turn.s - 2.0)))
+    window = make_window(turn, speeds, 0, 0, 45)
+    state = np.array([[*turn.xy[on_arc], turn.yaw[on_arc], 2.0]])  # 2 m/s: a stop of 0.4 m, on the arc
+    assert np.allclose(path_stop_steering(state, window, 5, v), np.arctan(v.wheelbase / 8.0), atol=0.01)
+    straight_on = int(np.argmin(abs(turn.s - 20.0)))
+    state = np.array([[*turn.xy[straight_on], turn.yaw[straight_on], 8.0]])
+    assert np.allclose(path_stop_steering(state, make_window(turn, speeds, 10, 0, 45), 20, v), 0.0, atol=1e-9)
+    near_end = int(np.argmin(abs(turn.s - 10.0)))  # 2.6 m before the straight at 8 m/s: straightens within it
+    state = np.array([[*turn.xy[near_end], turn.yaw[near_end], 8.0]])
+    steer = path_stop_steering(state, window, 20, v)[0]
+    assert steer[0] > 0.25 and np.all(np.diff(steer) <= 1e-12) and np.all(steer[6:] == 0.0)
+    assert np.array_equal(steer, path_stop_steering(state, make_window(turn, speeds, 5, 0, 45), 20, v)[0])
+
+
+def test_planner_safe_stop_stops_a_car_along_its_path_not_on_the_arc_of_its_last_steering():
+    """A car at 8 m/s finishing a left turn of 8 m radius: the round leaves it at the turn's end with its wheel
+    still turned (its plan keeps the turn's steering), beside a car standing 3.6 m to its left, facing it (waiting
+    to turn into the junction the first one leaves). Its stop after the round steers along its path, which runs
+    straight on: nothing touches and the round is kept (with the turn's steering held, its stop would curve into
+    the standing car, and it was braked at the junction's exit). Standing 13 m ahead on its path instead, the car
+    waiting is in the way of that stop: it brakes now."""
+    from lmmcodrive.plan.problem import PlanResult
+    from lmmcodrive.plan.reference import make_window, stack_windows
+    from tests.plan.scenarios import straight
+
+    c = _config(name="admm", safe_stop=True)
+    v, R, T, executed = c.vehicle, 8.0, c.planner.horizon, c.planner.execute
+    turn = _left_turn(R)
+    k = int(np.argmin(abs(turn.s - 5.0)))  # 5 m into the turn: the round ends where the path straightens
+    window = make_window(turn, np.full(len(turn.xy), 8.0), k, 0, 45)
+    planner = ADMMPlanner(c.planner, c.vehicle)
+    for other, braked in (((R - 3.6, R + 5.0), 0), ((R, R + 13.0), 1)):
+        ref = stack_windows([window, make_window(straight(other, (0, -1)), np.full(81, 10.0), 0, 0, 45)])
+        x0 = np.array([[*turn.xy[k], turn.yaw[k], 8.0], [*other, -np.pi / 2, 0.0]])
+        U = np.zeros((2, T, 2))
+        U[0, :, 0] = np.arctan(v.wheelbase / R)
+        X, U = rollout_applied(x0, U, vehicle_params(v))
+        assert not len(touching_pairs(X, ref.orient, v, steps=executed))  # the round itself touches nothing
+        assert abs(X[0, executed, 2] - np.pi / 2) < 0.05  # it leaves the car heading north, its wheel turned
+        planned = PlanResult(X, U, 0, 0.0, (1, 1))
+        got = planner._safe_stop(PlanningProblem(x0, U, ref, (np.array([0]), np.array([1]))), planned)
+        if not braked:
+            assert got is planned
+        else:
+            assert got.info["safe_stop_braked"] == 1 and np.all(got.U[0, :, 1] < 0.0)
+            assert not len(touching_pairs(got.X, ref.orient, v))
+
+
 def test_planner_safe_stop_brakes_a_car_that_the_round_would_leave_unable_to_stop_behind_a_standing_one():
     """A car at 8 m/s planned on at its speed, 18 m behind a standing car: the round leaves it 10 m behind at 8
     m/s, too close to stop (6.4 m at 5 m/s^2 and a car's length), though nothing touches in the executed steps;

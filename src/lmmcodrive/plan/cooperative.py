@@ -29,7 +29,7 @@ from lmmcodrive.plan import admm, centralized, ilqr, kernels
 from lmmcodrive.plan.collision import EllipseModel, pair_values
 from lmmcodrive.plan.coupling import CouplingRule, worst_case
 from lmmcodrive.plan.dynamics import rollout_applied
-from lmmcodrive.plan.problem import PlanningProblem, PlanResult, same_level, shift_inputs, vehicle_params
+from lmmcodrive.plan.problem import PlanningProblem, PlanResult, same_level, vehicle_params
 from lmmcodrive.plan.reference import RefWindow
 
 
@@ -202,6 +202,30 @@ def _alone(problem: PlanningProblem, rows: np.ndarray) -> np.ndarray:
         if len(g) > 1:
             joint[np.asarray(g)] = True
     return ~joint[rows]
+
+
+def path_stop_steering(states: np.ndarray, ref: RefWindow, steps: int, params) -> np.ndarray:
+    """The steering ``(n, steps)`` [rad] of a stop at full force (``params.accel_min``) from ``states: (n, 4)``
+    that follows each car's path, its window ``ref.xy``, ``ref.yaw``: ``atan(L kappa)`` within the bound, with the
+    path's curvature at the arc length braking reaches at each step, from the window vertex nearest the car (a car
+    off its path or turned against it keeps that offset: no feedback). A function of the state and the path only,
+    so a stop found clear from where a round leaves a car is the stop the car brakes along from there the next
+    round (the world executes plans exactly)."""
+    xy, yaw = np.asarray(ref.xy, dtype=float), np.asarray(ref.yaw, dtype=float)
+    n = len(states)
+    if n == 0 or xy.shape[1] < 2:
+        return np.zeros((n, steps))
+    rows = np.arange(n)
+    ds = np.hypot(np.diff(xy[:, :, 0], axis=1), np.diff(xy[:, :, 1], axis=1))  # (n, W - 1)
+    s = np.concatenate((np.zeros((n, 1)), np.cumsum(ds, axis=1)), axis=1)
+    turn = (np.diff(yaw, axis=1) + np.pi) % (2.0 * np.pi) - np.pi
+    kappa = np.divide(turn, ds, out=np.zeros_like(ds), where=ds > 1e-9)  # per piece; padding pieces are 0
+    near = np.argmin(np.hypot(xy[:, :, 0] - states[:, None, 0], xy[:, :, 1] - states[:, None, 1]), axis=1)
+    dt = params.dt
+    speed = np.maximum(np.abs(states[:, 3])[:, None] + params.accel_min * dt * np.arange(steps)[None], 0.0)
+    along = s[rows, near][:, None] + np.concatenate((np.zeros((n, 1)), np.cumsum(speed * dt, axis=1)[:, :-1]), 1)
+    piece = np.clip((s[:, None, :] <= along[:, :, None]).sum(axis=2) - 1, 0, ds.shape[1] - 1)
+    return np.clip(np.arctan(params.wheelbase * kappa[rows[:, None], piece]), -params.steer_max, params.steer_max)
 
 
 def touching_pairs(
@@ -476,33 +500,36 @@ class ADMMPlanner(_GroupPlanner):
     def _safe_stop(self, problem: PlanningProblem, result: PlanResult) -> PlanResult:
         """``planner.safe_stop``: the fleet's plans checked once more after every other repair, as the world will
         execute them (``planner.execute`` steps) and then as if every car braked at full force from where they
-        leave it, each steering as its plan goes on to (its last planned steering held; ``STOP_TIME``): where two
-        cars' footprints would overlap, now or in that stop, one of them brakes at full force from now, or both,
-        where that parts the two: of those, what leaves the fewest such pairs in the fleet, then fewer braked, then
-        the car the other is further ahead of (the one behind yields), then the slower car. A car brakes as the
-        last round's check had it stop (the steering of its warm start, the last round's plan shifted), so two cars
+        leave it (``STOP_TIME``), each steering along its path (``path_stop_steering``): where two cars' footprints
+        would overlap, now or in that stop, one of them brakes at full force from now, or both, where that parts
+        the two: of those, what leaves the fewest such pairs in the fleet, then fewer braked, then the car the
+        other is further ahead of (the one behind yields), then the slower car. A car brakes as the last round's
+        check had it stop (along its path from where it stands, which is where that round left it), so two cars
         that passed that check part when both brake; a braked car's new pairs (the car behind it, planned against
-        its plan) are taken in turn. A round thus leaves the fleet where everyone can still stop without a touch
-        wherever braking gives that (RSS's and P-DMPC's fallback: a plan is kept only with a safe stop after it);
-        a pair already too close to part is left to its plans. A round where no pair fails the check is returned
-        as it was."""
+        its plan) are taken in turn. The stop held the car's last planned steering before: a car that left the
+        executed steps still turning then stopped on an arc out of its lane, into the car beside it (traced on
+        Town01 at 50 CAVs, DF episode 2, 177 s: a car finishing a left turn out of a junction was braked there for
+        the car waiting beside the exit, and a 384-s knot grew round it). A round thus leaves the fleet where
+        everyone can still stop without a touch wherever braking gives that (RSS's and P-DMPC's fallback: a plan
+        is kept only with a safe stop after it); a pair already too close to part is left to its plans. A round
+        where no pair fails the check is returned as it was."""
         execute = min(self.config.execute, problem.U0.shape[1])
         orient, x0, n = problem.ref.orient, problem.x0, len(problem.x0)
         steps = round(self.STOP_TIME / self.params.dt)
 
-        def braking(U, length):  # U's steering (its last held), at full braking, for ``length`` steps
-            out = np.zeros((len(U), length, 2))
-            k = min(length, U.shape[1])
-            out[:, :k, 0], out[:, k:, 0], out[:, :, 1] = U[:, :k, 0], U[:, -1:, 0], self.params.accel_min
+        def braking(states, ref, length):  # a stop along the path from ``states``, for ``length`` steps
+            out = np.zeros((len(states), length, 2))
+            out[:, :, 0] = path_stop_steering(states, ref, length, self.params)
+            out[:, :, 1] = self.params.accel_min
             return out
 
-        def failing(X, U, of=None):  # the pairs that touch as executed, or in everyone's stop after it
-            stop = rollout_applied(X[:, execute], braking(shift_inputs(U, execute), steps), self.params)[0]
+        def failing(X, of=None):  # the pairs that touch as executed, or in everyone's stop after it
+            stop = rollout_applied(X[:, execute], braking(X[:, execute], problem.ref, steps), self.params)[0]
             stopped = np.concatenate((X[:, : execute + 1], stop[:, 1:]), axis=1)
             pairs = touching_pairs(stopped, orient, self.vehicle, of=of)
             return pairs[same_level(problem.height, pairs)]
 
-        pairs = failing(result.X, result.U)
+        pairs = failing(result.X)
         if not len(pairs):
             return result
         X, U = result.X.copy(), result.U.copy()
@@ -519,10 +546,10 @@ class ADMMPlanner(_GroupPlanner):
                 if any(braked[c] for c in choice):
                     continue
                 trial, Ut = X.copy(), U.copy()
-                for c in choice:  # the stop the last round's check had for it: the steering of its warm start
-                    Uc = braking(problem.U0[c : c + 1], U.shape[1])[0]
+                for c in choice:  # the stop the last round's check had for it
+                    Uc = braking(x0[c : c + 1], problem.ref.take(np.array([c])), U.shape[1])[0]
                     trial[c], Ut[c] = rollout_applied(x0[c], Uc, self.params)
-                mine = failing(trial, Ut, of=list(choice))  # only the braked cars' pairs change
+                mine = failing(trial, of=list(choice))  # only the braked cars' pairs change
                 if np.any((mine[:, 0] == a) & (mine[:, 1] == b)):
                     continue  # the two still meet
                 others = int(np.sum(~np.isin(pairs, list(choice)).any(axis=1)))
@@ -538,7 +565,7 @@ class ADMMPlanner(_GroupPlanner):
                 continue  # no braking parts them: no car is stood for nothing
             _, choice, X, U = best
             braked[list(choice)] = True
-            pairs = failing(X, U)
+            pairs = failing(X)
         info = dict(result.info, safe_stop_braked=int(braked.sum()))
         return dataclasses.replace(result, X=X, U=U, info=info)
 
