@@ -508,11 +508,11 @@ class ADMMPlanner(_GroupPlanner):
         that passed that check part when both brake; a braked car's new pairs (the car behind it, planned against
         its plan) are taken in turn. The stop held the car's last planned steering before: a car that left the
         executed steps still turning then stopped on an arc out of its lane, into the car beside it (traced on
-        Town01 at 50 CAVs, DF episode 2, 177 s: a car finishing a left turn out of a junction was braked there for
-        the car waiting beside the exit, and a 384-s knot grew round it). A round thus leaves the fleet where
-        everyone can still stop without a touch wherever braking gives that (RSS's and P-DMPC's fallback: a plan
-        is kept only with a safe stop after it); a pair already too close to part is left to its plans. A round
-        where no pair fails the check is returned as it was."""
+        Town01 at 50 CAVs, DF episode 2, 177 s: a car finishing a left turn out of a junction was braked there, its
+        stop curving into the next lane where a car came up towards the junction, and a 384-s knot grew round
+        it). A round thus leaves the fleet where everyone can still stop without a touch wherever braking gives
+        that (RSS's and P-DMPC's fallback: a plan is kept only with a safe stop after it); a pair already too close
+        to part is left to its plans. A round where no pair fails the check is returned as it was."""
         execute = min(self.config.execute, problem.U0.shape[1])
         orient, x0, n = problem.ref.orient, problem.x0, len(problem.x0)
         steps = round(self.STOP_TIME / self.params.dt)
